@@ -1,0 +1,258 @@
+"""Plant, controller and the closed-loop hybrid model of the paper (sections III-IV).
+
+NumPy only: importing this module never imports cvxpy or JAX.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ._errors import InputError, NotStabilizableError
+
+__all__ = [
+    "Plant",
+    "Controller",
+    "ClosedLoop",
+    "closed_loop",
+    "masp",
+    "dwell_time",
+    "DEFAULT_T_SAFETY",
+]
+
+# T = (1 - DEFAULT_T_SAFETY) * MASP: the theorem needs T < MASP strictly (15).
+DEFAULT_T_SAFETY = 1e-3
+
+
+def as_matrix(value, name: str) -> np.ndarray:
+    """Validate one real, finite, non-empty 2-D matrix and return it as float64."""
+    if hasattr(value, "tolist") and not isinstance(value, np.ndarray):
+        value = np.asarray(value)
+    try:
+        arr = np.asarray(value)
+    except Exception as exc:  # ragged lists and the like
+        raise InputError(f"{name}: expected a 2-D array of real numbers ({exc})") from None
+    if arr.dtype == object:
+        raise InputError(f"{name}: expected a 2-D array of real numbers, got ragged or non-numeric entries")
+    if np.iscomplexobj(arr):
+        if np.any(np.imag(arr) != 0):
+            raise InputError(f"{name}: expected real entries, got complex values")
+        arr = np.real(arr)
+    if arr.dtype.kind not in "biuf":
+        raise InputError(f"{name}: expected real numbers, got dtype {arr.dtype}")
+    if arr.ndim != 2:
+        raise InputError(f"{name}: expected a 2-D matrix, got an array of shape {arr.shape}")
+    if arr.size == 0:
+        raise InputError(f"{name}: expected a non-empty matrix, got shape {arr.shape}")
+    arr = arr.astype(np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name}: expected finite entries, got NaN or inf")
+    return arr
+
+
+def _from_state_space(obj, cls_name):
+    """Accept a python-control StateSpace (or anything with A, B, C, D) without importing it."""
+    D = np.asarray(getattr(obj, "D"))
+    if D.size and np.any(D != 0):
+        raise InputError(f"{cls_name}: a state-space model with nonzero D is not supported (the paper's model has D = 0)")
+    return obj.A, obj.B, obj.C
+
+
+def _check_shapes(A, B, C, cls_name):
+    n = A.shape[0]
+    if A.shape[1] != n:
+        raise InputError(f"{cls_name}.A: expected a square matrix, got shape {A.shape}")
+    if B.shape[0] != n:
+        raise InputError(f"{cls_name}.B: expected {n} rows (the order of A), got shape {B.shape}")
+    if C.shape[1] != n:
+        raise InputError(f"{cls_name}.C: expected {n} columns (the order of A), got shape {C.shape}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Plant:
+    """Linear plant (2): `xp' = A xp + B u`, `y = C xp`.
+
+    Arguments may be nested lists, NumPy arrays, or a python-control `StateSpace`
+    with zero `D` passed as `Plant.from_state_space(sys)` (or as the only argument).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+
+    def __init__(self, A, B=None, C=None):
+        if B is None and C is None and hasattr(A, "A") and hasattr(A, "D"):
+            A, B, C = _from_state_space(A, "Plant")
+        if B is None or C is None:
+            raise InputError("Plant: expected matrices A, B and C")
+        A = as_matrix(A, "Plant.A")
+        B = as_matrix(B, "Plant.B")
+        C = as_matrix(C, "Plant.C")
+        _check_shapes(A, B, C, "Plant")
+        for k, v in (("A", A), ("B", B), ("C", C)):
+            v.setflags(write=False)
+            object.__setattr__(self, k, v)
+
+    @classmethod
+    def from_state_space(cls, sys) -> "Plant":
+        return cls(*_from_state_space(sys, "Plant"))
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def nu(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def ny(self) -> int:
+        return self.C.shape[0]
+
+    def to_dict(self) -> dict:
+        return {"A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist()}
+
+    def scaled(self, s: float) -> "Plant":
+        """The plant on the time scale `t' = t / s`: `(s A, s B, C)`."""
+        return Plant(s * self.A, s * self.B, self.C)
+
+    def check_stabilizable_detectable(self, tol: float = 1e-9) -> None:
+        """PBH test: raise NotStabilizableError naming the offending eigenvalue."""
+        n = self.n
+        scale = max(1.0, np.linalg.norm(self.A, 2))
+        for lam in np.linalg.eigvals(self.A):
+            if lam.real < 0:
+                continue
+            M = np.hstack([lam * np.eye(n) - self.A, self.B])
+            if np.linalg.svd(M, compute_uv=False)[-1] <= tol * scale * max(1.0, np.linalg.norm(self.B, 2)):
+                raise NotStabilizableError(
+                    f"plant: not stabilisable, the eigenvalue {_fmt_complex(lam)} of A is uncontrollable from B (PBH test)"
+                )
+            M = np.vstack([lam * np.eye(n) - self.A, self.C])
+            if np.linalg.svd(M, compute_uv=False)[-1] <= tol * scale * max(1.0, np.linalg.norm(self.C, 2)):
+                raise NotStabilizableError(
+                    f"plant: not detectable, the eigenvalue {_fmt_complex(lam)} of A is unobservable from C (PBH test)"
+                )
+
+
+def _fmt_complex(lam) -> str:
+    lam = complex(lam)
+    if abs(lam.imag) < 1e-12:
+        return f"{lam.real:.6g}"
+    return f"{lam.real:.6g}{lam.imag:+.6g}j"
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Controller:
+    """Dynamic output-feedback controller (3): `xc' = A xc + B y_hat`, `u = C xc`."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+
+    def __init__(self, A, B=None, C=None):
+        if B is None and C is None and hasattr(A, "A") and hasattr(A, "D"):
+            A, B, C = _from_state_space(A, "Controller")
+        if B is None or C is None:
+            raise InputError("Controller: expected matrices A, B and C")
+        A = as_matrix(A, "Controller.A")
+        B = as_matrix(B, "Controller.B")
+        C = as_matrix(C, "Controller.C")
+        _check_shapes(A, B, C, "Controller")
+        for k, v in (("A", A), ("B", B), ("C", C)):
+            v.setflags(write=False)
+            object.__setattr__(self, k, v)
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    def to_dict(self) -> dict:
+        return {"A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist()}
+
+    def check_fits(self, plant: Plant) -> None:
+        if self.n != plant.n:
+            raise InputError(f"controller: expected order {plant.n} (the plant's, as in the paper), got order {self.n}")
+        if self.B.shape[1] != plant.ny:
+            raise InputError(f"controller.B: expected {plant.ny} columns (the plant's outputs), got shape {self.B.shape}")
+        if self.C.shape[0] != plant.nu:
+            raise InputError(f"controller.C: expected {plant.nu} rows (the plant's inputs), got shape {self.C.shape}")
+
+    def time_scaled(self, s: float) -> "Controller":
+        """The controller on the time scale `t' = t / s`: `(s A, s B, C)`."""
+        return Controller(s * self.A, s * self.B, self.C)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ClosedLoop:
+    """The matrices of the hybrid model (5)-(6): `x' = A1 x + B1 e`, `e' = A2 x + B2 e`."""
+
+    A1: np.ndarray
+    B1: np.ndarray
+    A2: np.ndarray
+    B2: np.ndarray
+    Cbar: np.ndarray  # y = Cbar x, Cbar = [Cp 0]
+    n: int
+    ny: int
+    nu: int
+
+    @property
+    def L(self) -> float:
+        """`L = |B2|`, the spectral norm (15), (16)."""
+        return float(np.linalg.norm(self.B2, 2))
+
+    @property
+    def flow_matrix(self) -> np.ndarray:
+        """F with `(x, e)' = F (x, e)`."""
+        return np.block([[self.A1, self.B1], [self.A2, self.B2]])
+
+
+def closed_loop(plant: Plant, controller: Controller) -> ClosedLoop:
+    """The closed-loop matrices of (6) (with `A2 = G A1`, `B2 = G B1`, `G = diag(-Cp, -Cc)`)."""
+    controller.check_fits(plant)
+    Ap, Bp, Cp = plant.A, plant.B, plant.C
+    Ac, Bc, Cc = controller.A, controller.B, controller.C
+    n, nu, ny = plant.n, plant.nu, plant.ny
+    A1 = np.block([[Ap, Bp @ Cc], [Bc @ Cp, Ac]])  # (6)
+    B1 = np.block([[np.zeros((n, ny)), Bp], [Bc, np.zeros((n, nu))]])  # (6)
+    G = np.block([[-Cp, np.zeros((ny, n))], [np.zeros((nu, n)), -Cc]])
+    A2 = G @ A1  # (6)
+    B2 = G @ B1  # (6)
+    Cbar = np.hstack([Cp, np.zeros((ny, n))])
+    return ClosedLoop(A1=A1, B1=B1, A2=A2, B2=B2, Cbar=Cbar, n=n, ny=ny, nu=nu)
+
+
+def masp(gamma: float, L: float) -> float:
+    """Maximum allowable sampling period `T(gamma, L)` of (15), Nesic-Teel-Carnevale 2009.
+
+    Three branches, continuous at `gamma = L` (all equal `1/L` there); near `gamma = L` the
+    series `1/L (1 -+ r^2/3 + r^4/5 ...)` is used to avoid cancellation.
+    """
+    gamma = float(gamma)
+    L = float(L)
+    if not (math.isfinite(gamma) and gamma >= 0):
+        raise InputError(f"gamma: expected a finite number >= 0, got {gamma}")
+    if not (math.isfinite(L) and L >= 0):
+        raise InputError(f"L: expected a finite number >= 0, got {L}")
+    if L == 0.0:
+        # e' does not depend on e: the MASP bound of (15) tends to 1/gamma * pi/2
+        return math.inf if gamma == 0 else math.pi / (2 * gamma)
+    q = (gamma / L) ** 2 - 1.0
+    r = math.sqrt(abs(q))
+    if r < 1e-4:
+        # arctan(r)/r = 1 - r^2/3 + ..., arctanh(r)/r = 1 + r^2/3 + ...
+        return (1.0 - q / 3.0 + q * q / 5.0) / L
+    if gamma > L:
+        return math.atan(r) / (L * r)  # (15), gamma > L
+    if r >= 1.0:
+        return math.inf  # gamma = 0: arctanh(1) = inf
+    return math.atanh(r) / (L * r)  # (15), gamma < L
+
+
+def dwell_time(gamma: float, L: float, safety: float = DEFAULT_T_SAFETY) -> float:
+    """`T = (1 - safety) * MASP(gamma, L)`: strictly below the MASP as (14)-(15) require."""
+    if not (0.0 < safety < 1.0):
+        raise InputError(f"safety: expected a relative safety factor in (0, 1), got {safety}")
+    return (1.0 - safety) * masp(gamma, L)
