@@ -62,6 +62,7 @@ class Certificate:
     reasons: tuple[str, ...]
     P: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
     P_source: str = ""
+    state_scaling: tuple | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -74,6 +75,7 @@ class Certificate:
             "reasons": list(self.reasons),
             "P_source": self.P_source,
             "P": None if self.P is None else np.asarray(self.P).tolist(),
+            "state_scaling": None if self.state_scaling is None else list(self.state_scaling),
         }
 
 
@@ -85,9 +87,17 @@ def check_certificate(
     T: float,
     tol: float | None = None,
     P_source: str = "",
+    state_scaling=None,
 ) -> Certificate:
-    """Check every inequality of the guarantee in float64 and report the margins."""
+    """Check every inequality of the guarantee in float64 and report the margins.
+
+    With `state_scaling = d` (powers of two), `P` is given in the coordinates `x = diag(d, 1) xt`
+    and (8) is checked there: the congruence is exact in floating point and preserves definiteness
+    (Sylvester's law of inertia), so badly scaled plants are certified without losing digits.
+    """
     reasons = []
+    if state_scaling is not None:
+        cl = scaled_closed_loop(cl, np.asarray(state_scaling, dtype=np.float64))
     nx, ne = cl.A1.shape[0], cl.B1.shape[1]
     if tol is None:
         tol = default_tol(nx + ne)
@@ -123,4 +133,15 @@ def check_certificate(
     if not lmi_margin > tol:
         reasons.append(f"condition (8) fails: relative largest eigenvalue {-lmi_margin:+.3g} (needs < -{tol:g})")
     ok = not reasons
-    return Certificate(ok, lmi_margin, p_margin, hurwitz, t_margin, tol, tuple(reasons), P, P_source)
+    sc = None if state_scaling is None else tuple(float(x) for x in state_scaling)
+    return Certificate(ok, lmi_margin, p_margin, hurwitz, t_margin, tol, tuple(reasons), P, P_source, sc)
+
+
+def scaled_closed_loop(cl: ClosedLoop, d: np.ndarray) -> ClosedLoop:
+    """The closed loop in the coordinates `x = diag(d, 1) xt` (plant states scaled by d)."""
+    t = np.concatenate([d, np.ones(cl.A1.shape[0] - d.size)])
+    A1 = (cl.A1 * t[None, :]) / t[:, None]
+    B1 = cl.B1 / t[:, None]
+    A2 = cl.A2 * t[None, :]
+    Cbar = cl.Cbar * t[None, :]
+    return dataclasses.replace(cl, A1=A1, B1=B1, A2=A2, Cbar=Cbar)

@@ -19,13 +19,12 @@ import math
 import time
 
 import numpy as np
-import scipy.linalg
 
 from ._certify import Certificate, check_certificate
 from ._document import Design
 from ._errors import CertificationError, InfeasibleError, InputError, JaxetcError, SolverError
 from ._lmi import CodesignLMI, EmulationLMI, find_lyapunov, reconstruct_controller
-from ._model import DEFAULT_T_SAFETY, Controller, Plant, closed_loop, dwell_time, masp
+from ._model import DEFAULT_T_SAFETY, Controller, Plant, balancing_scale, closed_loop, dwell_time, masp
 
 __all__ = ["codesign", "emulate", "polish", "certify", "check_weights", "AUTO_SCALES", "Designer"]
 
@@ -33,6 +32,8 @@ __all__ = ["codesign", "emulate", "polish", "certify", "check_weights", "AUTO_SC
 BACKOFF = (0.0, 1e-6, 1e-4, 1e-3, 1e-2)
 # a certificate whose margins exceed CLEAR * tol ends the back-off; otherwise the best one is kept
 CLEAR = 10.0
+# relative precision of the bisection on mu when the polishing LMI's optimum does not certify
+POLISH_RTOL = 1e-3
 # coarse grid of `--time-scale auto`, refined by a golden-section search in log s
 AUTO_SCALES = tuple(10.0 ** np.arange(-2.0, 1.01, 0.25))
 
@@ -66,16 +67,7 @@ def _emulation_lmi(nx, ne, ny) -> EmulationLMI:
 
 
 def _balance(plant: Plant):
-    """Diagonal state scaling `D` (powers of two) that balances `[[A, B], [C, 0]]`'s state part."""
-    n = plant.n
-    M = np.zeros((n + 1, n + 1))
-    M[:n, :n] = np.abs(plant.A)
-    M[:n, n] = np.abs(plant.B).sum(axis=1)
-    M[n, :n] = np.abs(plant.C).sum(axis=0)
-    _, (scale, _) = scipy.linalg.matrix_balance(M, permute=False, separate=True)
-    d = scale[:n] / scale[n]
-    d = 2.0 ** np.round(np.log2(d))
-    return d
+    return balancing_scale(plant)
 
 
 def _transform(plant: Plant, d: np.ndarray, s: float) -> Plant:
@@ -84,13 +76,6 @@ def _transform(plant: Plant, d: np.ndarray, s: float) -> Plant:
     B = plant.B / d[:, None]
     C = plant.C * d[None, :]
     return Plant(s * A, s * B, C)
-
-
-def _P_back(P_s: np.ndarray, d: np.ndarray, s: float) -> np.ndarray:
-    """Lyapunov matrix of the original closed loop from the one of the transformed plant."""
-    n = d.size
-    tinv = np.concatenate([1.0 / d, np.ones(P_s.shape[0] - n)])
-    return (P_s * tinv[:, None] * tinv[None, :]) / s
 
 
 def _certify_trigger(cl_orig, cl_work, mu_w, eps1_w, s, d, P_candidates, t_safety):
@@ -110,7 +95,7 @@ def _certify_trigger(cl_orig, cl_work, mu_w, eps1_w, s, d, P_candidates, t_safet
         if P_w is not None:
             cands.append(("lyapunov search" + (f", mu backed off by {b:g}" if b else ""), P_w))
         for source, Pw in cands:
-            cert = check_certificate(cl_orig, _P_back(Pw, d, s), mu, eps1, T, P_source=source)
+            cert = check_certificate(cl_orig, Pw / s, mu, eps1, T, P_source=source, state_scaling=d)
             if best is None or _score(cert) > _score(best[0]):
                 best = (cert, mu, eps1, T, b)
         if best is not None and best[0].certified and min(best[0].lmi8_margin, best[0].P_margin) >= CLEAR * best[0].tol:
@@ -135,6 +120,12 @@ def _codesign_at(plant: Plant, w, s: float, t_safety: float, polish_: bool, d) -
     pw = _transform(plant, d, s)
     sol = _codesign_lmi(n, nu, ny).solve(pw, w)
     ctrl_w, P_rec = reconstruct_controller(pw, sol)
+    # a balanced realisation of the same controller (diagonal similarity, powers of two): better
+    # conditioned LMIs and simulations; P follows by congruence
+    dc = _balance(Plant(ctrl_w.A, ctrl_w.B, ctrl_w.C))
+    ctrl_w = Controller((ctrl_w.A * dc[None, :]) / dc[:, None], ctrl_w.B / dc[:, None], ctrl_w.C * dc[None, :])
+    tc = np.concatenate([np.ones(n), dc])
+    P_rec = P_rec * tc[:, None] * tc[None, :]
     # controller back on the original time scale (its coordinates are its own)
     ctrl = Controller(ctrl_w.A / s, ctrl_w.B / s, ctrl_w.C)
     cl = closed_loop(plant, ctrl)
@@ -282,6 +273,21 @@ def polish(design: Design, t_safety: float | None = None, _work=None) -> Design:
     nx, ne, ny = cl.A1.shape[0], cl.B1.shape[1], cl.Cbar.shape[0]
     P_w, mu_w, status = _emulation_lmi(nx, ne, ny).solve_fixed_eps1(cl_w, eps1_w)
     cert, mu, eps1, T, b = _certify_trigger(cl, cl_w, mu_w, eps1_w, s, d, [("polishing LMI (8)", P_w)], t_safety)
+    if not cert.certified and mu_w < design.mu * s**2:
+        # the solver's optimum sits on (or beyond) the boundary: bisect in log mu between it and
+        # the certified co-designed mu, certifying each point with the Lyapunov search
+        lo, hi = mu_w, design.mu * s**2
+        best = None
+        while hi / lo > 1.0 + POLISH_RTOL:
+            mid = math.sqrt(lo * hi)
+            c = _certify_trigger(cl, cl_w, mid, eps1_w, s, d, [], t_safety)
+            if c is not None and c[0].certified:
+                hi, best = mid, c
+            else:
+                lo = mid
+        if best is not None:
+            cert, mu, eps1, T, b = best
+            status = f"{status}; bisection to {POLISH_RTOL:g}"
     if not cert.certified or mu >= design.mu:
         # polishing gave nothing certifiably better: keep the co-designed trigger
         return dataclasses.replace(
@@ -357,7 +363,7 @@ def certify(design: Design, t_safety: float | None = None) -> Certificate:
     P_w = find_lyapunov(closed_loop(_transform(design.plant, d, 1.0), design.controller), design.mu, design.eps1)
     if P_w is None:
         return check_certificate(cl, None, design.mu, design.eps1, design.T)
-    return check_certificate(cl, _P_back(P_w, d, 1.0), design.mu, design.eps1, design.T, P_source="lyapunov search")
+    return check_certificate(cl, P_w, design.mu, design.eps1, design.T, P_source="lyapunov search", state_scaling=d)
 
 
 class Designer:

@@ -118,23 +118,50 @@ class Plant:
         """The plant on the time scale `t' = t / s`: `(s A, s B, C)`."""
         return Plant(s * self.A, s * self.B, self.C)
 
-    def check_stabilizable_detectable(self, tol: float = 1e-9) -> None:
-        """PBH test: raise NotStabilizableError naming the offending eigenvalue."""
+    def check_stabilizable_detectable(self, tol: float = 1e-8) -> None:
+        """PBH test: raise NotStabilizableError naming the offending eigenvalue.
+
+        Done on the balanced plant with `A`, `B`, `C` normalised, so that it does not depend on
+        the units of the states, inputs, outputs or time.
+        """
         n = self.n
-        scale = max(1.0, np.linalg.norm(self.A, 2))
+        d = balancing_scale(self)
+        A = (self.A * d[None, :]) / d[:, None]
+        B = self.B / d[:, None]
+        C = self.C * d[None, :]
+        a = max(np.linalg.norm(A, 2), 1e-300)
+        B = B / max(np.linalg.norm(B, 2), 1e-300)
+        C = C / max(np.linalg.norm(C, 2), 1e-300)
         for lam in np.linalg.eigvals(self.A):
             if lam.real < 0:
                 continue
-            M = np.hstack([lam * np.eye(n) - self.A, self.B])
-            if np.linalg.svd(M, compute_uv=False)[-1] <= tol * scale * max(1.0, np.linalg.norm(self.B, 2)):
+            Mc = np.hstack([(lam * np.eye(n) - A) / a, B])
+            if np.linalg.svd(Mc, compute_uv=False)[-1] <= tol:
                 raise NotStabilizableError(
                     f"plant: not stabilisable, the eigenvalue {_fmt_complex(lam)} of A is uncontrollable from B (PBH test)"
                 )
-            M = np.vstack([lam * np.eye(n) - self.A, self.C])
-            if np.linalg.svd(M, compute_uv=False)[-1] <= tol * scale * max(1.0, np.linalg.norm(self.C, 2)):
+            Mo = np.vstack([(lam * np.eye(n) - A) / a, C])
+            if np.linalg.svd(Mo, compute_uv=False)[-1] <= tol:
                 raise NotStabilizableError(
                     f"plant: not detectable, the eigenvalue {_fmt_complex(lam)} of A is unobservable from C (PBH test)"
                 )
+
+
+def balancing_scale(plant) -> np.ndarray:
+    """Diagonal state scaling `d` (powers of two) balancing `[[|A|, |B| 1], [1' |C|, 0]]`.
+
+    With `xp = diag(d) xt` the plant becomes `(D^-1 A D, D^-1 B, C D)`: exact in floating point.
+    """
+    import scipy.linalg
+
+    n = plant.A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n] = np.abs(plant.A)
+    M[:n, n] = np.abs(plant.B).sum(axis=1)
+    M[n, :n] = np.abs(plant.C).sum(axis=0)
+    _, (scale, _) = scipy.linalg.matrix_balance(M, permute=False, separate=True)
+    d = scale[:n] / scale[n]
+    return 2.0 ** np.round(np.log2(d))
 
 
 def _fmt_complex(lam) -> str:

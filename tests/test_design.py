@@ -1,0 +1,231 @@
+"""Design front end: Theorem 1, problems (19)/(21), time scale, polishing, emulation, certificates."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import jaxetc
+from jaxetc import _design as D
+from jaxetc._certify import check_certificate, emulation_lhs
+from jaxetc._examples import PAPER_ROWS, paper_design
+from jaxetc._model import closed_loop, masp
+
+from .conftest import random_plant
+
+# The paper used SeDuMi; values near the boundary of a strict LMI set differ by solver.
+REL = 0.05
+
+
+def rel(a, b):
+    return abs(a - b) / abs(b)
+
+
+@pytest.mark.parametrize("name", ["paper-19", "paper-21a", "paper-21b"])
+def test_paper_example_reproduces(paper_designs, name):
+    row = PAPER_ROWS[name]
+    d = paper_designs[tuple(float(x) for x in row["weights"])]
+    assert d.certified, d.certificate.reasons
+    lmi = d.lmi
+    assert rel(lmi["mu"], row["mu"]) < REL
+    assert rel(d.L, row["L"]) < 0.01
+    assert rel(d.T, row["T"]) < REL
+    assert d.T < d.masp
+    if name != "paper-19":  # (19) has eps out of its objective: its value is arbitrary (NOTES)
+        assert rel(lmi["eps"], row["eps"]) < REL
+    if name == "paper-19":
+        assert rel(lmi["alpha"], row["alpha"]) < REL
+        assert rel(lmi["beta"], row["beta"]) < REL
+    if name == "paper-21b":
+        assert rel(lmi["mu"] * lmi["eps"], 8049) < REL
+
+
+def test_certificate_is_recomputed_independently(paper_designs):
+    for d in paper_designs.values():
+        cert = d.certificate
+        cl = closed_loop(d.plant, d.controller)
+        # P is stored in the balanced coordinates xp = diag(d) xt: map it back by congruence
+        t = np.concatenate([cert.state_scaling, np.ones(2)])
+        P = cert.P / t[:, None] / t[None, :]
+        M = emulation_lhs(cl, P, d.mu, d.eps1)
+        assert np.linalg.eigvalsh(M)[-1] < 0
+        assert np.linalg.eigvalsh(P)[0] > 0
+        assert np.max(np.linalg.eigvals(cl.A1).real) < 0
+        assert d.T < masp(d.gamma, cl.L)
+
+
+def test_perturbed_designs_fail_the_certificate(paper_designs):
+    d = paper_designs[(1.0, 1.0, 1.0, 1.0)]
+    cl = closed_loop(d.plant, d.controller)
+    P = d.certificate.P
+    sc = d.certificate.state_scaling
+    assert check_certificate(cl, P, d.mu, d.eps1, d.T, state_scaling=sc).certified
+    from jaxetc._certify import scaled_closed_loop
+
+    cl = scaled_closed_loop(cl, np.asarray(sc))
+    # a trigger far below what (8) allows for this P
+    assert not check_certificate(cl, P, d.mu * 1e-3, d.eps1, d.T).certified
+    # T above the MASP
+    assert not check_certificate(cl, P, d.mu, d.eps1, 1.01 * masp(d.gamma, cl.L)).certified
+    # a P that is not positive definite
+    assert not check_certificate(cl, -P, d.mu, d.eps1, d.T).certified
+    # an unstable controller
+    bad = jaxetc.Controller(d.controller.A + 50 * np.eye(2), d.controller.B, d.controller.C)
+    c2 = check_certificate(closed_loop(d.plant, bad), P, d.mu, d.eps1, d.T)
+    assert not c2.certified and any("Hurwitz" in r for r in c2.reasons)
+
+
+def test_time_scale_point_one_gives_larger_T(paper_plant):
+    d = D.codesign(paper_plant, (1, 1, 1, 1), time_scale=0.1)
+    assert d.certified
+    assert d.T >= 0.03
+    # the covariance of (8): the certificate is on the original plant
+    assert d.plant is paper_plant
+
+
+def test_time_scale_auto_beats_fixed_scales(paper_plant):
+    fixed = [D.codesign(paper_plant, (1, 1, 1, 1), time_scale=s).T for s in (1.0, 0.3, 0.1)]
+    auto = D.codesign(paper_plant, (1, 1, 1, 1), time_scale="auto")
+    assert auto.certified
+    assert auto.T >= max(fixed) * (1 - 1e-6)
+    assert auto.info["time_scale_search"]["best_time_scale"] == pytest.approx(auto.lmi["time_scale"])
+
+
+def test_polish_on_paper_third_controller(paper_plant):
+    # the paper's printed controller, eps1 = 1/0.4054: (8) gives mu near 4.8e3 instead of 19856
+    doc = paper_design("paper-21b")
+    ctrl = jaxetc.load_controller(doc)
+    e = D.emulate(paper_plant, ctrl, eps1=1 / 0.4054)
+    assert e.certified
+    assert 4.0e3 < e.mu < 5.6e3
+    assert 0.019 < e.T < 0.025
+
+
+def test_polish_keeps_eps1_and_lowers_mu(paper_designs, paper_plant):
+    d = D.polish(paper_designs[(1.0, 0.0, 0.0, 1e4)])
+    assert d.certified
+    assert d.eps1 == pytest.approx(paper_designs[(1.0, 0.0, 0.0, 1e4)].eps1)
+    assert d.mu < 0.3 * d.trigger_codesign["mu"]
+    assert d.T > 1.8 * d.trigger_codesign["T"]
+    assert d.trigger_codesign["T"] < d.T < d.masp
+
+
+def test_emulation_of_observer_based_controller(paper_plant):
+    from jaxetc._baselines import observer_based_controller
+
+    ctrl = observer_based_controller(paper_plant)
+    e = D.emulate(paper_plant, ctrl)
+    assert e.certified and e.T > 0 and e.method == "emulation"
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+@pytest.mark.parametrize("io", [(1, 1), (2, 2)])
+def test_random_plants_certify_or_raise(n, io):
+    nu, ny = io
+    rng = np.random.default_rng(1000 * n + 10 * nu + ny)
+    outcomes = []
+    for _ in range(2):
+        p = random_plant(rng, n, nu, ny)
+        try:
+            d = D.codesign(p, (1, 1, 1, 1))
+        except jaxetc.InfeasibleError as exc:
+            assert "only sufficient" in str(exc)
+            outcomes.append("infeasible")
+            continue
+        cert = check_certificate(closed_loop(p, d.controller), d.certificate.P, d.mu, d.eps1, d.T, state_scaling=d.certificate.state_scaling)
+        assert cert.certified, cert.reasons
+        outcomes.append("certified")
+    assert outcomes
+
+
+def test_badly_scaled_plant(paper_plant):
+    # the paper's plant 1000 times faster, states scaled by 1e4 and 1e-3
+    Dm = np.diag([1e4, 1e-3])
+    A = 1000 * np.linalg.inv(Dm) @ paper_plant.A @ Dm
+    B = 1000 * np.linalg.inv(Dm) @ paper_plant.B
+    C = paper_plant.C @ Dm
+    p = jaxetc.Plant(A, B, C)
+    d = D.codesign(p, (1, 1, 1, 1), time_scale=1e-3)
+    assert d.certified
+    ref = D.codesign(paper_plant, (1, 1, 1, 1))
+    # T scales with the time factor; the LMIs are not invariant under the state scaling, so the
+    # balanced coordinates give another (certified) design of the same order
+    assert 0.5 * ref.T < d.T * 1000 < 3 * ref.T
+    auto = D.codesign(p, (1, 1, 1, 1), time_scale="auto")
+    assert auto.certified
+
+
+def test_infeasible_lmis_raise_documented_error(monkeypatch, paper_plant):
+    # A genuinely infeasible instance: force the solver to report infeasibility
+    import cvxpy as cp
+
+    from jaxetc import _lmi
+
+    monkeypatch.setattr(_lmi, "_solve", lambda prob, what: cp.INFEASIBLE)
+    with pytest.raises(jaxetc.InfeasibleError, match="only sufficient"):
+        D.codesign(paper_plant, (1, 1, 1, 1))
+
+
+def test_problem_is_dpp_and_reused(paper_plant):
+    a = D._codesign_lmi(2, 1, 1)
+    assert a.problem.is_dpp()
+    D.codesign(paper_plant, (1, 1, 1, 0))
+    D.codesign(paper_plant, (1, 0, 0, 10))
+    assert D._codesign_lmi(2, 1, 1) is a
+
+
+def test_masp_branches_and_continuity():
+    L = 4.0
+    assert masp(L, L) == pytest.approx(1 / L)
+    for g in (L * (1 + 1e-9), L * (1 - 1e-9), L * (1 + 1e-3), L * (1 - 1e-3)):
+        assert masp(g, L) == pytest.approx(1 / L, rel=2e-3)
+    g = 10.0
+    r = math.sqrt((g / L) ** 2 - 1)
+    assert masp(g, L) == pytest.approx(math.atan(r) / (L * r), rel=1e-14)
+    g = 2.0
+    r = math.sqrt(1 - (g / L) ** 2)
+    assert masp(g, L) == pytest.approx(math.atanh(r) / (L * r), rel=1e-14)
+    # monotone decreasing in gamma
+    gs = np.linspace(0.5, 50, 200)
+    vals = [masp(x, L) for x in gs]
+    assert all(a > b for a, b in zip(vals, vals[1:]))
+    assert masp(math.sqrt(18433), 4.0586) == pytest.approx(0.011355, rel=1e-3)
+
+
+def test_document_round_trip(paper_designs, tmp_path):
+    d = paper_designs[(1.0, 1.0, 1.0, 1.0)]
+    f = tmp_path / "d.json"
+    d.save(f)
+    e = jaxetc.load_design(str(f))
+    np.testing.assert_allclose(e.controller.A, d.controller.A)
+    assert e.gamma == d.gamma and e.eps1 == d.eps1 and e.T == d.T
+    assert e.certified
+    doc = json.loads(f.read_text())
+    for k in ("plant", "controller", "trigger", "lmi", "L", "masp", "certificate"):
+        assert k in doc
+    for k in ("gamma", "eps1", "T"):
+        assert k in doc["trigger"]
+    for k in ("mu", "eps", "alpha", "beta", "weights"):
+        assert k in doc["lmi"]
+
+
+def test_hand_written_document_is_accepted():
+    e = jaxetc.load_design(paper_design("paper-21b"))
+    assert e.T == 0.0109 and e.mu == pytest.approx(19856)
+    doc = paper_design("paper-21b")
+    del doc["trigger"]["T"]
+    e = jaxetc.load_design(doc)
+    assert e.T < e.masp
+
+
+def test_similarity_invariance_of_L_and_spectrum(paper_designs):
+    d = paper_designs[(1.0, 1.0, 1.0, 0.0)]
+    paper = jaxetc.load_design(paper_design("paper-19"))
+    # compare invariants, not entries: Cc Bc, L, closed-loop eigenvalues
+    assert float(np.abs(d.controller.C @ d.controller.B).item()) == pytest.approx(
+        float(np.abs(paper.controller.C @ paper.controller.B).item()), rel=0.01
+    )
+    ev = np.sort_complex(np.linalg.eigvals(d.closed_loop.A1))
+    evp = np.sort_complex(np.linalg.eigvals(paper.closed_loop.A1))
+    np.testing.assert_allclose(ev, evp, rtol=0.05, atol=0.02)
