@@ -1,0 +1,707 @@
+"""JAX hybrid simulator of the closed loop (5)-(6) under the triggering rule (14) and the schemes
+the paper compares with. Never imports cvxpy.
+
+The state of a lane is `z = (x, e)` with its clock `tau`; the flow is linear, `z' = F z`,
+`F = [[A1, B1], [A2, B2]]`, and is propagated EXACTLY with matrix exponentials computed once on the
+host (`scipy.linalg.expm`, float64), never with an ODE integrator.
+
+Rule (14) (`kind="continuous"`), jump priority on the boundary: no transmission while `tau < T`; at
+`tau = T` a transmission at once if `phi = gamma^2 |e|^2 - eps1 |y|^2 >= 0`; otherwise at the first
+instant after `T` where `phi >= 0`. Each interval therefore starts with one exact dwell step
+`exp(F T)` (the boundary `tau = T` is always on a step), followed by steps of length `h`.
+
+Event localisation inside a step `[0, h]` with `phi(0) < 0`:
+- if `phi(h) >= 0`, or if a crossing cannot be excluded (below), the step is scanned at `N_SUB`
+  sub-points `j h / N_SUB` with the exact flow; the first sub-interval whose right end has
+  `phi >= 0` is bisected with a table of `exp(F h / 2^k)` down to `h / 2^LEVELS`
+  (<= 1e-10 s by construction of LEVELS), the event is put at the upper end of the final bracket;
+- exclusion of a crossing that goes up and back down inside a step: the cubic Hermite interpolant
+  `H` of `phi` from `phi, phi'` at both ends satisfies `|phi - H| <= h^4/384 max|phi''''|`, and
+  `|phi''''(s)| <= |Q4| |z(s)|^2 <= |Q4| c_h^2 |z(0)|^2` with `Q4` the exact quartic form of
+  `d^4 phi / ds^4` and `c_h = max_{s<=h} |exp(F s)|` (computed on the host with a 2x safety).
+  If `max H + bound < 0` on the step, `phi < 0` on all of it: no crossing is missed. Otherwise the
+  step is scanned; a crossing that starts and ends between two sub-points (an excursion shorter
+  than `h / N_SUB`) is the only one that can still be missed, and the number of scanned steps
+  where no crossing was found is reported per lane (`unresolved_scans`).
+
+Lanes run in lockstep, each with its own clock; the lanes that need a scan are compacted into a
+buffer of `capacity` lanes (so the expensive part runs on those lanes only); a lane beyond the
+capacity simply waits one iteration (its state is unchanged, no event is lost or moved).
+
+The trigger and the flow are homogeneous of degree 2 and 1: at each transmission the state is
+renormalised to `|z| = 1`, which changes no event time and keeps numbers in range for any
+horizon (not for `decentralized`, whose absolute thresholds are not homogeneous).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+
+if "jax" not in sys.modules and not os.environ.get("JAXETC_NO_HOST_DEVICES"):
+    # one XLA host device per core so that Monte Carlo batches are sharded over both cores
+    _flag = "--xla_force_host_platform_device_count"
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_flag}={os.cpu_count() or 1}").strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.linalg  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+from ._document import Design, load_design  # noqa: E402
+from ._errors import InputError  # noqa: E402
+from ._model import closed_loop  # noqa: E402
+
+__all__ = ["HybridSystem", "simulate", "SimulationResult", "STATUS", "MODES"]
+
+MODES = ("continuous", "periodic", "petc", "decentralized")
+# status codes, one per lane
+STATUS = {0: "ok", 1: "non-finite state", 2: "maximum number of steps reached; increase max_steps",
+          3: "event buffer full; increase max_events (statistics are still complete)"}
+N_SUB = 8  # sub-points of the scan of a step where a crossing cannot be excluded
+NEWTON = 3  # safeguarded Newton iterations with the exact series after the Hermite start
+TAYLOR = 14  # terms of the series of the flow inside a step; the step keeps |M| h <= 1 (truncation < 1e-11 |v| h)
+
+
+def _expm(M):
+    return scipy.linalg.expm(M)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class HybridSystem:
+    """Everything the JAX engine needs, computed once on the host (NumPy, float64).
+
+    Static (shape-defining, compiled into the kernel): `nz`, `kind`, `levels`.
+    Traced (a sweep over designs of one size does not recompile): every matrix and threshold.
+    """
+
+    kind: str
+    nx: int
+    ny: int
+    nu: int
+    T: float
+    h: float
+    params: dict  # name -> np.ndarray, the traced inputs of the kernel
+    homogeneous: bool
+    design: Design | None = None
+
+    @property
+    def nz(self) -> int:
+        return self.nx + self.ny + self.nu
+
+    @classmethod
+    def from_design(cls, design, mode: str | None = None, h: float | None = None, sigma=None, eps=None,
+                    T: float | None = None) -> "HybridSystem":
+        """Build the simulator's matrices for a design.
+
+        - `mode`: `continuous` (rule (14)), `periodic` (transmit every `h`), `petc` (rule (14)'s
+          condition `phi >= 0` checked only at multiples of `h`), `decentralized` (Donkers & Heemels
+          2012: node `y` transmits when `|e_y|^2 > sigma_y |y|^2 + eps_y`, node `u` likewise with
+          `u`, each resetting its own part of `e`). Default: the design's `trigger.kind`, else continuous.
+        - `h`: the step (continuous, decentralized) or the period (periodic, petc). Default for
+          continuous: `min(T/2, 0.05 / lambda)`, `lambda` the largest modulus of the eigenvalues of
+          `A1` and of the open-loop `diag(Ap, Ac)` (the flow's fastest time scale); periodic: `T`.
+        """
+        design = load_design(design)
+        tr = design.trigger_extra
+        kind = mode or tr.get("kind", "continuous")
+        if kind not in MODES:
+            raise InputError(f"mode: expected one of {', '.join(MODES)}, got {kind!r}")
+        cl = closed_loop(design.plant, design.controller)
+        nx, ny, nu = cl.A1.shape[0], cl.ny, cl.nu
+        ne = ny + nu
+        F = cl.flow_matrix
+        nz = nx + ne
+        Tdw = float(design.T if T is None else T)
+        if h is None:
+            h = tr.get("h")
+        user_h = h is not None
+        lam = max(np.max(np.abs(np.linalg.eigvals(cl.A1))),
+                  np.max(np.abs(np.linalg.eigvals(np.block([[design.plant.A, np.zeros((nx // 2, nx // 2))],
+                                                             [np.zeros((nx // 2, nx // 2)), design.controller.A]])))),
+                  1e-12)
+        if kind == "continuous":
+            if not (math.isfinite(Tdw) and Tdw > 0):
+                raise InputError(f"trigger.T: expected a positive dwell time for the rule (14), got {Tdw}")
+            if h is None:
+                h = min(Tdw, 0.1 / lam)
+        elif kind in ("periodic", "petc"):
+            if h is None:
+                if kind == "periodic" and Tdw > 0:
+                    h = Tdw
+                else:
+                    raise InputError(f"--h: mode {kind} needs a sampling period h (none in the design's trigger)")
+        else:  # decentralized
+            if h is None:
+                h = 0.05 / lam
+        h = float(h)
+        if not (math.isfinite(h) and h > 0):
+            raise InputError(f"--h: expected a positive step/period, got {h}")
+        # quadratic forms
+        Q = np.zeros((nz, nz))
+        Cb = cl.Cbar
+        Qs, offsets = [], []
+        if kind in ("continuous", "petc"):
+            Q[:nx, :nx] = -design.eps1 * Cb.T @ Cb
+            Q[nx:, nx:] = design.gamma**2 * np.eye(ne)
+            Qs.append(Q)
+            offsets.append(0.0)
+        elif kind == "decentralized":
+            sig = tr.get("sigma", 1e-3) if sigma is None else sigma
+            ep = tr.get("eps", 1e-3) if eps is None else eps
+            sig = _pair(sig, "--sigma")
+            ep = _pair(ep, "--eps")
+            Cu = np.hstack([np.zeros((nu, nx // 2)), design.controller.C])
+            Qy = np.zeros((nz, nz))
+            Qy[nx:nx + ny, nx:nx + ny] = np.eye(ny)
+            Qy[:nx, :nx] = -sig[0] * Cb.T @ Cb
+            Qu = np.zeros((nz, nz))
+            Qu[nx + ny:, nx + ny:] = np.eye(nu)
+            Qu[:nx, :nx] = -sig[1] * Cu.T @ Cu
+            Qs += [Qy, Qu]
+            offsets += [ep[0], ep[1]]
+        else:
+            Qs.append(Q)
+            offsets.append(0.0)
+        homogeneous = kind != "decentralized"
+        # the series of the flow inside a step, d(s) = sum_k s^k M^(k-1) [A1 B1] z / k!, needs |M| h <= 1
+        G = np.zeros((ne, nx))
+        G[:ny, : nx // 2] = -design.plant.C
+        G[ny:, nx // 2:] = -design.controller.C
+        M = cl.A1 + cl.B1 @ G  # = diag(Ap, Ac): x flows open-loop between transmissions
+        Mn = float(np.linalg.norm(M, 2))
+        if kind in ("continuous", "decentralized") and Mn * h > 1.0:
+            if user_h:
+                raise InputError(f"--h: a step of {h:g} s is too long for the flow's time scale (at most {1.0 / Mn:.4g} s)")
+            h = 1.0 / Mn
+        AB = np.hstack([cl.A1, cl.B1])
+        Wt = []
+        Mk = np.eye(nx)
+        for k in range(1, TAYLOR + 1):
+            Wt.append((Mk @ AB).T / math.factorial(k))
+            Mk = M @ Mk
+        Dcoef = np.zeros((TAYLOR, 5))
+        for k in range(1, TAYLOR + 1):
+            for i in range(5):
+                if k >= i:
+                    Dcoef[k - 1, i] = math.factorial(k) / math.factorial(k - i) * h ** (k - i)
+        R = np.vstack([np.eye(nx), G])
+        params = {
+            "Phi_h": _expm(F * h),
+            "Phi3T": np.hstack([_expm(F * Tdw).T, _expm(F * (Tdw + h)).T, _expm(F * h).T])
+            if kind == "continuous" else np.hstack([np.eye(nz), _expm(F * h).T, _expm(F * h).T]),
+            "Q": np.stack(Qs),
+            "Q1": np.stack([q @ F + F.T @ q for q in Qs]),
+            "off": np.asarray(offsets, float),
+            "h": np.float64(h),
+            "T": np.float64(Tdw if kind == "continuous" else 0.0),
+            "Wt": np.hstack(Wt),
+            "R": R,
+            "Dcoef": Dcoef,
+            "rn": np.float64(np.linalg.norm(R, 2)),
+            "qn": np.asarray([np.linalg.norm(q, 2) for q in Qs]),
+        }
+        return cls(kind=kind, nx=nx, ny=ny, nu=nu, T=Tdw, h=h, params=params,
+                   homogeneous=homogeneous, design=design)
+
+    def reset_mask(self) -> np.ndarray:
+        """Rows: nodes; columns: which components of z a node's transmission sets to zero."""
+        nz, nx, ny = self.nz, self.nx, self.ny
+        if self.kind == "decentralized":
+            m = np.zeros((2, nz))
+            m[0, nx:nx + ny] = 1
+            m[1, nx + ny:] = 1
+            return m
+        m = np.zeros((1, nz))
+        m[0, nx:] = 1
+        return m
+
+
+def _pair(v, what):
+    if isinstance(v, (int, float)):
+        v = [v, v]
+    try:
+        v = [float(x) for x in v]
+    except (TypeError, ValueError):
+        raise InputError(f"{what}: expected one number or two (y node, u node), got {v!r}") from None
+    if len(v) == 1:
+        v = v * 2
+    if len(v) != 2 or not all(math.isfinite(x) and x >= 0 for x in v):
+        raise InputError(f"{what}: expected one or two numbers >= 0, got {v!r}")
+    return v
+
+
+# ----------------------------------------------------------------------------------------------
+# the kernel
+
+
+def _quad(z, Q):
+    """`z' Q z` for a batch of states z (N, nz) and a stack of forms Q (k, nz, nz) -> (N, k)."""
+    return jnp.einsum("ni,kij,nj->nk", z, Q, z)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Cfg:
+    kind: str
+    nz: int
+    nx: int
+    n_nodes: int
+    taylor: int
+    homogeneous: bool
+    capacity: int
+    max_events: int  # 0: no buffer
+    n_bins: int
+    dtype: str
+
+
+HIST_LO, HIST_HI, HIST_PER_DECADE = -8.0, 3.0, 20
+HIST_BINS = int((HIST_HI - HIST_LO) * HIST_PER_DECADE)
+
+
+def hist_edges() -> np.ndarray:
+    return 10.0 ** np.linspace(HIST_LO, HIST_HI, HIST_BINS + 1)
+
+
+def _make_kernel(cfg: _Cfg):
+    dt = jnp.dtype(cfg.dtype)
+    kind = cfg.kind
+    nz, nx = cfg.nz, cfg.nx
+    cap = cfg.capacity
+    K = cfg.max_events
+
+    def kernel(p, z0, valid, horizon, max_steps):
+        N = z0.shape[0]
+        Q = p["Q"]
+        Q1 = p["Q1"]
+        off = p["off"]
+        h = p["h"]
+        T = p["T"]
+        reset = p["reset"]  # (n_nodes, nz): 1 where a node's transmission zeroes z
+        keep = 1.0 - reset
+
+        def phis(z):
+            return _quad(z, Q) - off[None, :]
+
+        def dphis(z):
+            return _quad(z, Q1)
+
+        zeros = jnp.zeros((N,), dt)
+        state = dict(
+            z=z0.astype(dt),
+            t=zeros,
+            k=jnp.zeros((N,), jnp.int64),  # step counter (periodic, petc: t = k h exactly)
+            dwell=jnp.full((N,), kind == "continuous"),
+            n_ev=jnp.zeros((N,), jnp.int64),
+            t_first=jnp.full((N,), jnp.inf, dt),
+            t_last=jnp.full((N,), jnp.nan, dt),
+            iet_min=jnp.full((N,), jnp.inf, dt),
+            iet_max=jnp.zeros((N,), dt),
+            unresolved=jnp.zeros((N,), jnp.int64),
+            loc_err=jnp.zeros((N,), dt),
+            status=jnp.zeros((N,), jnp.int32),
+            done=~valid,
+            hist=jnp.zeros((HIST_BINS,), jnp.int64),
+            it=jnp.asarray(0, jnp.int64),
+        )
+        if K:
+            state["buf"] = jnp.full((N, K), jnp.inf, dt)
+
+        def record(s, ev, t_ev):
+            """Statistics of the transmissions at t_ev in the lanes ev (already within horizon)."""
+            n1 = s["n_ev"] + ev
+            iet = t_ev - s["t_last"]
+            has_iet = ev & (s["n_ev"] >= 1)
+            iet_safe = jnp.where(has_iet, iet, 1.0)
+            b = jnp.clip(jnp.floor((jnp.log10(iet_safe) - HIST_LO) * HIST_PER_DECADE), 0, HIST_BINS - 1).astype(jnp.int32)
+            hist = s["hist"].at[b].add(has_iet.astype(jnp.int64))
+            out = dict(
+                n_ev=n1,
+                t_first=jnp.where(ev & (s["n_ev"] == 0), t_ev, s["t_first"]),
+                t_last=jnp.where(ev, t_ev, s["t_last"]),
+                iet_min=jnp.where(has_iet, jnp.minimum(s["iet_min"], iet), s["iet_min"]),
+                iet_max=jnp.where(has_iet, jnp.maximum(s["iet_max"], iet), s["iet_max"]),
+                hist=hist,
+            )
+            if K:
+                idx = jnp.minimum(s["n_ev"], K - 1)
+                cur = s["buf"][jnp.arange(N), idx]
+                out["buf"] = s["buf"].at[jnp.arange(N), idx].set(jnp.where(ev & (s["n_ev"] < K), t_ev, cur))
+            return out
+
+        def jump(z, nodes):
+            """Reset the error of the transmitting nodes (nodes: (N, n_nodes) bool), renormalise."""
+            m = jnp.prod(jnp.where(nodes[:, :, None], keep[None, :, :], 1.0), axis=1)
+            z = z * m
+            if cfg.homogeneous:
+                nrm = jnp.linalg.norm(z, axis=1, keepdims=True)
+                z = jnp.where(nrm > 0, z / jnp.where(nrm > 0, nrm, 1.0), z)
+            return z
+
+        R = p["R"]  # (nz, nx): z(s) = z(0) + R d(s), d the increment of x
+        Kt = cfg.taylor
+
+        def taylor(za):
+            """Coefficients c_k, k = 1..K, of d(s) = sum c_k s^k (exact series, truncated)."""
+            return (za @ p["Wt"]).reshape(za.shape[0], Kt, nx)
+
+        def d_eval(c, sv):
+            """d(s) and d'(s) for per-(lane, node) times sv (N, nn); c (N, K, nx)."""
+            sv = sv[..., None]
+            d = jnp.zeros(sv.shape[:-1] + (nx,), dt)
+            dd = jnp.zeros_like(d)
+            for k in range(Kt, 0, -1):  # Horner
+                ck = c[:, None, k - 1, :]
+                d = d * sv + ck
+                dd = dd * sv + k * ck
+            return d * sv, dd  # d(s) = s (c1 + c2 s + ...), d'(s) = c1 + 2 c2 s + ...
+
+        def phi_node(zs, zds):
+            """phi_k and phi_k' per node for states zs (N, nn, nz) and their derivatives zds."""
+            Qz = jnp.einsum("nki,kij->nkj", zs, Q)
+            ph = jnp.sum(Qz * zs, axis=-1) - off[None, :]
+            dph = 2.0 * jnp.sum(Qz * zds, axis=-1)
+            return ph, dph
+
+        def newton(za, c, lo, hi, plo, dlo, phi_, dhi):
+            """First crossing of each node in [lo, hi] (phi(lo) < 0 <= phi(hi)): Hermite start, then
+            safeguarded Newton with the exact series. Returns s (N, nn) and |last Newton step|."""
+            w = hi - lo
+            m0, m1 = dlo * w, dhi * w
+            sig = jnp.clip(plo / jnp.where(plo - phi_ != 0, plo - phi_, 1.0), 0.0, 1.0)
+            for _ in range(3):  # Newton on the cubic Hermite interpolant
+                H = (2 * sig**3 - 3 * sig**2 + 1) * plo + (sig**3 - 2 * sig**2 + sig) * m0 \
+                    + (-2 * sig**3 + 3 * sig**2) * phi_ + (sig**3 - sig**2) * m1
+                dH = (6 * sig**2 - 6 * sig) * plo + (3 * sig**2 - 4 * sig + 1) * m0 \
+                    + (6 * sig - 6 * sig**2) * phi_ + (3 * sig**2 - 2 * sig) * m1
+                nxt = sig - H / jnp.where(dH > 0, dH, 1.0)
+                sig = jnp.where((dH > 0) & (nxt > 0) & (nxt < 1), nxt, sig)
+            sv = lo + sig * w
+            a, b = lo, hi
+            err = w
+            for _ in range(NEWTON):
+                d, dd = d_eval(c, sv)
+                zs = za[:, None, :] + d @ R.T
+                zds = dd @ R.T
+                ph, dph = phi_node(zs, zds)
+                a = jnp.where(ph < 0, jnp.maximum(a, sv), a)
+                b = jnp.where(ph >= 0, jnp.minimum(b, sv), b)
+                nxt = sv - ph / jnp.where(dph > 0, dph, 1.0)
+                ok = (dph > 0) & (nxt >= a) & (nxt <= b)
+                nxt = jnp.where(ok, nxt, 0.5 * (a + b))
+                err = jnp.where(ok, jnp.abs(nxt - sv), b - a)
+                sv = nxt
+            return sv, err
+
+        def hump_bound(c, nrm_za):
+            """Per lane and node: h^4/384 sup|phi''''| over the step, bounded from the series."""
+            nk = jnp.linalg.norm(c, axis=-1)  # (N, K)
+            D = nk @ p["Dcoef"]  # (N, 5): bounds on |d^(i)(s)| over [0, h], i = 0..4
+            rn = p["rn"]
+            zs = nrm_za + rn * D[:, 0]
+            b = 2 * zs * rn * D[:, 4] + 8 * rn**2 * D[:, 1] * D[:, 3] + 6 * rn**2 * D[:, 2] ** 2
+            return (h**4 / 384.0) * b[:, None] * p["qn"][None, :]
+
+        def hermite_max(p0, d0, p1, d1):
+            """Max over [0, h] of the cubic Hermite interpolant (endpoints and critical points)."""
+            m0, m1 = d0 * h, d1 * h
+            A = 6 * p0 + 3 * m0 - 6 * p1 + 3 * m1
+            B = -6 * p0 - 4 * m0 + 6 * p1 - 2 * m1
+            C = m0
+            best = jnp.maximum(p0, p1)
+            disc = B * B - 4 * A * C
+            sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+            lin = jnp.abs(A) <= 1e-14 * (jnp.abs(B) + jnp.abs(C))
+            safeA = jnp.where(A != 0, 2 * A, 1.0)
+            roots = [jnp.where(lin, -C / jnp.where(B != 0, B, 1.0), (-B + sq) / safeA),
+                     jnp.where(lin, -1.0, (-B - sq) / safeA)]
+            for r in roots:
+                okr = (disc >= 0) & (r > 0) & (r < 1)
+                Hr = (2 * r**3 - 3 * r**2 + 1) * p0 + (r**3 - 2 * r**2 + r) * m0 \
+                    + (-2 * r**3 + 3 * r**2) * p1 + (r**3 - r**2) * m1
+                best = jnp.where(okr, jnp.maximum(best, Hr), best)
+            return best
+
+        def body(s):
+            active = ~s["done"]
+            z = s["z"]
+            t = s["t"]
+            new = {}
+            if kind in ("periodic", "petc"):
+                z1 = z @ p["Phi_h"].T
+                k1 = s["k"] + 1
+                t1 = k1.astype(dt) * h
+                inside = active & (t1 <= horizon)
+                if kind == "periodic":
+                    fire = inside
+                    nodes = jnp.ones((N, 1), bool)
+                else:
+                    nodes = phis(z1) >= 0
+                    fire = inside & jnp.any(nodes, axis=-1)
+                zn = jnp.where(fire[:, None], jump(z1, nodes), z1)
+                new.update(record(s, fire, t1))
+                new["z"] = jnp.where(active[:, None], zn, z)
+                new["k"] = jnp.where(active, k1, s["k"])
+                new["t"] = jnp.where(active, t1, t)
+                done = s["done"] | (active & (t1 + h > horizon * (1 + 1e-12)))
+            else:
+                nn = Q.shape[0]
+                dwell = s["dwell"] & active
+                Z3 = z @ p["Phi3T"]  # (N, 3 nz): exp(F T) z, exp(F (T + h)) z, exp(F h) z
+                zT, zTh, zh = Z3[:, :nz], Z3[:, nz:2 * nz], Z3[:, 2 * nz:]
+                za = jnp.where(dwell[:, None], zT, z)  # start of the step to check
+                zb = jnp.where(dwell[:, None], zTh, zh)  # its end, h later
+                ta = jnp.where(dwell, t + T, t)
+                pa = phis(za)
+                pb = phis(zb)
+                da = dphis(za)
+                db = dphis(zb)
+                # at tau = T (dwell lanes), or at the start of a regular step: transmit at once if
+                # phi >= 0 (jump priority on the boundary)
+                at_a = active & jnp.any(pa >= 0, axis=-1)
+                stepl = active & ~at_a
+                cross = pb >= 0  # (N, nn)
+                c = taylor(za)
+                bnd = hump_bound(c, jnp.linalg.norm(za, axis=-1))
+                flag = stepl[:, None] & ~cross & (hermite_max(pa, da, pb, db) + bnd >= 0)
+                s_main, err_main = newton(za, c, jnp.zeros_like(pa), jnp.full_like(pa, h), pa, da, pb, db)
+                s_main = jnp.where(cross, s_main, jnp.inf)
+                err_main = jnp.where(cross, err_main, 0.0)
+                # lanes whose step may hide a crossing: scan it at N_SUB sub-points (compacted)
+                fb = stepl & jnp.any(flag, axis=-1)
+                idx = jnp.nonzero(fb, size=cap, fill_value=N)[0]
+                valid = idx < N
+
+                def fallback(_):
+                    gi = jnp.minimum(idx, N - 1)
+                    zc, cc = za[gi], c[gi]
+                    grid = jnp.arange(1, N_SUB + 1, dtype=dt) * (h / N_SUB)
+                    dg, ddg = jax.vmap(lambda sv: d_eval(cc, jnp.full((cap, nn), sv, dt)))(grid)
+                    zg = zc[None, :, None, :] + dg @ R.T  # (N_SUB, cap, nn, nz)
+                    pg, dpg = jax.vmap(phi_node)(zg, ddg @ R.T)  # (N_SUB, cap, nn)
+                    anyg = jnp.any(pg >= 0, axis=-1)  # (N_SUB, cap)
+                    fnd = jnp.any(anyg, axis=0)
+                    j = jnp.argmax(anyg, axis=0)
+                    ar = jnp.arange(cap)
+                    jm = jnp.maximum(j - 1, 0)
+                    lo = jnp.where(j == 0, 0.0, grid[jm])
+                    hi = grid[j]
+                    plo = jnp.where((j == 0)[:, None], pa[gi], pg[jm, ar])
+                    dlo = jnp.where((j == 0)[:, None], da[gi], dpg[jm, ar])
+                    phi_ = pg[j, ar]
+                    dhi = dpg[j, ar]
+                    lo2 = jnp.broadcast_to(lo[:, None], plo.shape)
+                    hi2 = jnp.broadcast_to(hi[:, None], plo.shape)
+                    sf, ef = newton(zc, cc, lo2, hi2, plo, dlo, phi_, dhi)
+                    hit = (phi_ >= 0) & fnd[:, None]
+                    sf = jnp.where(hit, sf, jnp.inf)
+                    ef = jnp.where(hit, ef, 0.0)
+                    s_full = jnp.full((N, nn), jnp.inf, dt).at[idx].set(sf, mode="drop")
+                    e_full = jnp.zeros((N, nn), dt).at[idx].set(ef, mode="drop")
+                    proc = jnp.zeros((N,), bool).at[idx].set(valid, mode="drop")
+                    nf = jnp.zeros((N,), bool).at[idx].set(valid & ~fnd, mode="drop")
+                    return s_full, e_full, proc, nf
+
+                def nofallback(_):
+                    return (jnp.full((N, nn), jnp.inf, dt), jnp.zeros((N, nn), dt), jnp.zeros((N,), bool),
+                            jnp.zeros((N,), bool))
+
+                s_fb, e_fb, proc, nofound = jax.lax.cond(jnp.any(fb), fallback, nofallback, None)
+                deferred = fb & ~proc
+                s_node = jnp.where(proc[:, None], jnp.minimum(s_fb, s_main), s_main)
+                e_node = jnp.where(proc[:, None] & (s_fb <= s_main), e_fb, err_main)
+                s_ev = jnp.min(s_node, axis=-1)
+                found = stepl & ~deferred & jnp.isfinite(s_ev)
+                s_safe = jnp.where(found, s_ev, 0.0)
+                d_ev, _ = d_eval(c, s_safe[:, None])
+                z_ev = za + d_ev[:, 0, :] @ R.T
+                first = s_node <= s_ev[:, None]
+                fire = at_a | found
+                fire_t = jnp.where(at_a, ta, ta + s_safe)
+                nodes = jnp.where(at_a[:, None], pa >= 0, first)
+                z_at = jnp.where(at_a[:, None], za, z_ev)
+                zj = jump(z_at, nodes)
+                adv = stepl & ~deferred & ~found
+                in_h = fire_t <= horizon
+                fire_in = fire & in_h
+                z_next = jnp.where(fire[:, None], zj, jnp.where(adv[:, None], zb, z))
+                t_next = jnp.where(fire, fire_t, jnp.where(adv, ta + h, t))
+                new.update(record(s, fire_in, fire_t))
+                new["z"] = jnp.where(active[:, None], z_next, z)
+                new["t"] = jnp.where(active, t_next, t)
+                new["dwell"] = jnp.where(active, (fire & (kind == "continuous")) | (dwell & deferred), s["dwell"])
+                new["unresolved"] = s["unresolved"] + nofound
+                le = jnp.min(jnp.where(first, e_node, jnp.inf), axis=-1)
+                new["loc_err"] = jnp.maximum(s["loc_err"], jnp.where(found & in_h, le, 0.0))
+                done = s["done"] | (active & ((fire & ~in_h) | (t_next >= horizon)))
+            zfin = new["z"]
+            bad = active & ~jnp.all(jnp.isfinite(zfin), axis=-1)
+            status = jnp.where(bad, 1, s["status"])
+            done = done | bad
+            out = dict(s)
+            out.update(new)
+            out["status"] = status
+            out["done"] = done
+            out["it"] = s["it"] + 1
+            return out
+
+        def cond(s):
+            return jnp.any(~s["done"]) & (s["it"] < max_steps)
+
+        s = jax.lax.while_loop(cond, body, state)
+        status = jnp.where(~s["done"], 2, s["status"])
+        if K:
+            status = jnp.where((status == 0) & (s["n_ev"] > K), 3, status)
+        res = dict(n_ev=s["n_ev"], t_first=s["t_first"], t_last=s["t_last"], iet_min=s["iet_min"],
+                   iet_max=s["iet_max"], unresolved=s["unresolved"], loc_err=s["loc_err"], status=status, hist=s["hist"],
+                   iterations=s["it"])
+        if K:
+            res["buf"] = s["buf"]
+        return res
+
+    return kernel
+
+
+_KERNELS: dict = {}
+TRACE_COUNT = {"n": 0}  # incremented each time a kernel is traced (tests check no recompilation)
+
+
+def get_kernel(cfg: _Cfg, n_devices: int):
+    key = (cfg, n_devices)
+    if key not in _KERNELS:
+        raw = _make_kernel(cfg)
+
+        def counted(p, z0, valid, horizon, max_steps):
+            TRACE_COUNT["n"] += 1
+            return raw(p, z0, valid, horizon, max_steps)
+
+        if n_devices > 1:
+            _KERNELS[key] = jax.pmap(counted, in_axes=(None, 0, 0, None, None))
+        else:
+            _KERNELS[key] = jax.jit(counted)
+    return _KERNELS[key]
+
+
+def kernel_params(system: HybridSystem, dtype) -> dict:
+    p = {k: np.asarray(v, dtype=dtype) for k, v in system.params.items()}
+    p["reset"] = system.reset_mask().astype(dtype)
+    return p
+
+
+def make_cfg(system: HybridSystem, capacity: int, max_events: int, dtype: str) -> _Cfg:
+    n_nodes = system.params["Q"].shape[0]
+    return _Cfg(kind=system.kind, nz=system.nz, nx=system.nx, n_nodes=n_nodes, taylor=TAYLOR,
+                homogeneous=system.homogeneous, capacity=int(capacity), max_events=int(max_events),
+                n_bins=HIST_BINS, dtype=dtype)
+
+
+def default_max_steps(system: HybridSystem, horizon: float) -> int:
+    # each pair of iterations advances a lane by at least min(T, h) unless it waits for the buffer
+    base = horizon / system.h
+    if system.kind == "continuous":
+        base += 2 * horizon / max(system.T, 1e-300)
+    return int(4 * base + 1000)
+
+
+def check_horizon(horizon) -> float:
+    try:
+        horizon = float(horizon)
+    except (TypeError, ValueError):
+        raise InputError(f"horizon: expected a positive number of seconds, got {horizon!r}") from None
+    if not (math.isfinite(horizon) and horizon > 0):
+        raise InputError(f"horizon: expected a positive number of seconds, got {horizon}")
+    return horizon
+
+
+def check_z0(z0, nz: int, what: str = "z0") -> np.ndarray:
+    try:
+        a = np.asarray(z0, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{what}: expected numbers, got {z0!r}") from None
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] != nz:
+        raise InputError(f"{what}: expected {nz} values (x then e, as in (5)) per initial condition, got shape {np.shape(z0)}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{what}: expected finite values, got NaN or inf")
+    return a
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulationResult:
+    """One trajectory: transmission times within the horizon and a status."""
+
+    event_times: np.ndarray
+    status: str
+    horizon: float
+    mode: str
+    T: float
+    n_events: int
+    unresolved_scans: int
+
+    @property
+    def inter_event_times(self) -> np.ndarray:
+        return np.diff(self.event_times)
+
+    def to_dict(self) -> dict:
+        return {"event_times": self.event_times.tolist(), "inter_event_times": self.inter_event_times.tolist(),
+                "status": self.status, "horizon": self.horizon, "mode": self.mode, "T": self.T,
+                "n_events": self.n_events, "unresolved_scans": self.unresolved_scans}
+
+    def plot(self, path=None, ax=None, title=None):
+        """Inter-transmission times against time, like the paper's Figure 2."""
+        import matplotlib
+
+        if path is not None:
+            matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        own = ax is None
+        if own:
+            fig, ax = plt.subplots(figsize=(7, 3.5))
+        ev = self.event_times
+        ax.plot(ev[1:], np.diff(ev), ".", ms=3, label="inter-transmission time")
+        if self.T > 0:
+            ax.axhline(self.T, color="C3", lw=1, ls="--", label=f"T = {self.T:.4g} s")
+        ax.set_xlabel("time t of the transmission (s)")
+        ax.set_ylabel("t_i - t_(i-1) (s)")
+        ax.set_title(title or f"inter-transmission times ({self.mode}, {self.n_events} transmissions)")
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+        if own and path is not None:
+            fig.tight_layout()
+            fig.savefig(path, dpi=120)
+            plt.close(fig)
+        return ax
+
+
+def simulate(design, z0, horizon: float = 20.0, mode: str | None = None, h: float | None = None, sigma=None,
+             eps=None, max_events: int = 200_000, dtype: str = "float64", max_steps: int | None = None) -> SimulationResult:
+    """Simulate one trajectory from `z0 = (x(0), e(0))`, `tau(0) = 0`, and return its transmissions."""
+    system = design if isinstance(design, HybridSystem) else HybridSystem.from_design(design, mode, h, sigma, eps)
+    horizon = check_horizon(horizon)
+    z = check_z0(z0, system.nz)
+    if z.shape[0] != 1:
+        raise InputError(f"z0: expected one initial condition, got {z.shape[0]}")
+    _check_dtype(dtype)
+    if not (isinstance(max_events, int) and max_events > 0):
+        raise InputError(f"max_events: expected a positive integer, got {max_events!r}")
+    ms = max_steps or default_max_steps(system, horizon)
+    cfg = make_cfg(system, capacity=1, max_events=max_events, dtype=dtype)
+    kern = get_kernel(cfg, 1)
+    out = jax.device_get(kern(kernel_params(system, dtype), jnp.asarray(z, dtype), jnp.ones((1,), bool),
+                              jnp.asarray(horizon, dtype), jnp.asarray(ms, jnp.int64)))
+    n = int(out["n_ev"][0])
+    ev = np.asarray(out["buf"][0, : min(n, max_events)], dtype=np.float64)
+    return SimulationResult(event_times=ev, status=STATUS[int(out["status"][0])], horizon=horizon, mode=system.kind,
+                            T=system.T if system.kind == "continuous" else (system.h if system.kind == "periodic" else 0.0),
+                            n_events=n, unresolved_scans=int(out["unresolved"][0]))
+
+
+def _check_dtype(dtype):
+    if dtype not in ("float64", "float32"):
+        raise InputError(f"dtype: expected 'float64' or 'float32', got {dtype!r}")
