@@ -1,36 +1,39 @@
 """JAX hybrid simulator of the closed loop (5)-(6) under the triggering rule (14) and the schemes
 the paper compares with. Never imports cvxpy.
 
-The state of a lane is `z = (x, e)` with its clock `tau`; the flow is linear, `z' = F z`,
-`F = [[A1, B1], [A2, B2]]`, and is propagated EXACTLY with matrix exponentials computed once on the
-host (`scipy.linalg.expm`, float64), never with an ODE integrator.
+The state of a lane is `z = (x, e)` with its clock; the flow is linear, `z' = F z`,
+`F = [[A1, B1], [A2, B2]]`, and is propagated EXACTLY from step to step with matrix exponentials
+computed once on the host (`scipy.linalg.expm`, float64), never with an ODE integrator.
 
 Rule (14) (`kind="continuous"`), jump priority on the boundary: no transmission while `tau < T`; at
 `tau = T` a transmission at once if `phi = gamma^2 |e|^2 - eps1 |y|^2 >= 0`; otherwise at the first
-instant after `T` where `phi >= 0`. Each interval therefore starts with one exact dwell step
-`exp(F T)` (the boundary `tau = T` is always on a step), followed by steps of length `h`.
+instant after `T` where `phi >= 0`. After a transmission a lane makes one iteration that applies
+`exp(F T)` (so `tau = T` is always on a step) and checks the step `[T, T + h]` with `exp(F (T+h))`;
+later iterations check steps `[tau, tau + h]` with `exp(F h)`.
 
-Event localisation inside a step `[0, h]` with `phi(0) < 0`:
-- if `phi(h) >= 0`, or if a crossing cannot be excluded (below), the step is scanned at `N_SUB`
-  sub-points `j h / N_SUB` with the exact flow; the first sub-interval whose right end has
-  `phi >= 0` is bisected with a table of `exp(F h / 2^k)` down to `h / 2^LEVELS`
-  (<= 1e-10 s by construction of LEVELS), the event is put at the upper end of the final bracket;
-- exclusion of a crossing that goes up and back down inside a step: the cubic Hermite interpolant
-  `H` of `phi` from `phi, phi'` at both ends satisfies `|phi - H| <= h^4/384 max|phi''''|`, and
-  `|phi''''(s)| <= |Q4| |z(s)|^2 <= |Q4| c_h^2 |z(0)|^2` with `Q4` the exact quartic form of
-  `d^4 phi / ds^4` and `c_h = max_{s<=h} |exp(F s)|` (computed on the host with a 2x safety).
-  If `max H + bound < 0` on the step, `phi < 0` on all of it: no crossing is missed. Otherwise the
-  step is scanned; a crossing that starts and ends between two sub-points (an excursion shorter
-  than `h / N_SUB`) is the only one that can still be missed, and the number of scanned steps
-  where no crossing was found is reported per lane (`unresolved_scans`).
+Inside a step, between transmissions, `e(s) = e + G (x(s) - x)` and `x(s) = x + d(s)` with the exact
+series `d(s) = sum_k s^k M^(k-1) [A1 B1] z / k!`, `M = diag(Ap, Ac)`; `K` terms with
+`(|M| h)^K/(K+1)! <= 1e-15` (`|M| h <= 1` is enforced). Event localisation in a step where
+`phi(0) < 0 <= phi(h)`: the root of the cubic Hermite interpolant of `phi` (from `phi, phi'` at both
+ends) starts `NEWTON` safeguarded Newton steps on the series (bracket kept, bisection when Newton
+leaves it). The estimated error `step^2 / h` must be below 1e-12 s; lanes where it is not go to the
+slow path, which iterates to that tolerance (`loc_err` reports the estimate per lane; tests compare
+with an independent SciPy reference to 1e-8 s over whole trajectories).
 
-Lanes run in lockstep, each with its own clock; the lanes that need a scan are compacted into a
-buffer of `capacity` lanes (so the expensive part runs on those lanes only); a lane beyond the
-capacity simply waits one iteration (its state is unchanged, no event is lost or moved).
+A crossing that goes up and back down inside a step: with `H` the cubic Hermite interpolant,
+`|phi - H| <= h^4/384 sup|phi|`, and `sup|phi|` is bounded per lane from the norms of the
+series' coefficients (`hump_bound`). Where `max H + bound < 0`, `phi < 0` on the whole step: no
+crossing can be missed there. Elsewhere the step goes to the slow path: it is scanned at `N_SUB`
+sub-points with the series and the first sub-interval whose right end has `phi >= 0` is refined. Only
+an excursion that starts and ends between two sub-points of such a step could still be missed; the
+number of scanned steps in which no crossing was found is reported (`unresolved_scans`).
+
+Lanes run in lockstep, each with its own clock. The slow path runs on lanes compacted into a buffer of
+`capacity` lanes; a lane beyond it waits one iteration (its state unchanged, no event lost or moved).
 
 The trigger and the flow are homogeneous of degree 2 and 1: at each transmission the state is
-renormalised to `|z| = 1`, which changes no event time and keeps numbers in range for any
-horizon (not for `decentralized`, whose absolute thresholds are not homogeneous).
+renormalised to `|z| = 1`, which changes no event time and keeps numbers in range for any horizon
+(not for `decentralized`, whose absolute thresholds are not homogeneous).
 """
 
 from __future__ import annotations
@@ -64,8 +67,11 @@ MODES = ("continuous", "periodic", "petc", "decentralized")
 STATUS = {0: "ok", 1: "non-finite state", 2: "maximum number of steps reached; increase max_steps",
           3: "event buffer full; increase max_events (statistics are still complete)"}
 N_SUB = 8  # sub-points of the scan of a step where a crossing cannot be excluded
-NEWTON = 3  # safeguarded Newton iterations with the exact series after the Hermite start
-TAYLOR = 14  # terms of the series of the flow inside a step; the step keeps |M| h <= 1 (truncation < 1e-11 |v| h)
+NEWTON = 2  # safeguarded Newton iterations with the exact series after the Hermite start (fast path)
+REFINE_MAX = 80  # iterations of the slow path's safeguarded Newton/bisection, until |step| <= tol
+# terms of the series of the flow inside a step: the smallest of these whose truncation bound
+# (|M| h)^K / (K+1)! is below 1e-15 (a static shape: few values, few compilations); |M| h <= 1
+TAYLOR_CHOICES = (4, 6, 8, 10, 12, 14, 16, 18)
 
 
 def _expm(M):
@@ -88,6 +94,7 @@ class HybridSystem:
     h: float
     params: dict  # name -> np.ndarray, the traced inputs of the kernel
     homogeneous: bool
+    taylor: int = 14
     design: Design | None = None
 
     @property
@@ -104,8 +111,9 @@ class HybridSystem:
           2012: node `y` transmits when `|e_y|^2 > sigma_y |y|^2 + eps_y`, node `u` likewise with
           `u`, each resetting its own part of `e`). Default: the design's `trigger.kind`, else continuous.
         - `h`: the step (continuous, decentralized) or the period (periodic, petc). Default for
-          continuous: `min(T/2, 0.05 / lambda)`, `lambda` the largest modulus of the eigenvalues of
-          `A1` and of the open-loop `diag(Ap, Ac)` (the flow's fastest time scale); periodic: `T`.
+          continuous: `min(1.5 T, 0.15 / lambda)`, `lambda` the largest modulus of the eigenvalues of
+          `A1` and of the open-loop `diag(Ap, Ac)` (the flow's fastest time scale), and at most
+          `1 / |diag(Ap, Ac)|`; decentralized: `min(0.05 / lambda, 1 / |diag(Ap, Ac)|)`; periodic: `T`.
         """
         design = load_design(design)
         tr = design.trigger_extra
@@ -129,7 +137,7 @@ class HybridSystem:
             if not (math.isfinite(Tdw) and Tdw > 0):
                 raise InputError(f"trigger.T: expected a positive dwell time for the rule (14), got {Tdw}")
             if h is None:
-                h = min(Tdw, 0.1 / lam)
+                h = min(1.5 * Tdw, 0.15 / lam)
         elif kind in ("periodic", "petc"):
             if h is None:
                 if kind == "periodic" and Tdw > 0:
@@ -182,31 +190,32 @@ class HybridSystem:
         AB = np.hstack([cl.A1, cl.B1])
         Wt = []
         Mk = np.eye(nx)
-        for k in range(1, TAYLOR + 1):
+        taylor = next((k for k in TAYLOR_CHOICES if (Mn * h) ** k / math.factorial(k + 1) <= 1e-15), TAYLOR_CHOICES[-1])
+        for k in range(1, taylor + 1):
             Wt.append((Mk @ AB).T / math.factorial(k))
             Mk = M @ Mk
-        Dcoef = np.zeros((TAYLOR, 5))
-        for k in range(1, TAYLOR + 1):
+        Dcoef = np.zeros((taylor, 5))
+        for k in range(1, taylor + 1):
             for i in range(5):
                 if k >= i:
                     Dcoef[k - 1, i] = math.factorial(k) / math.factorial(k - i) * h ** (k - i)
         R = np.vstack([np.eye(nx), G])
         params = {
             "Phi_h": _expm(F * h),
-            "Phi3T": np.hstack([_expm(F * Tdw).T, _expm(F * (Tdw + h)).T, _expm(F * h).T])
-            if kind == "continuous" else np.hstack([np.eye(nz), _expm(F * h).T, _expm(F * h).T]),
+            "Phi3": np.vstack([_expm(F * Tdw), _expm(F * (Tdw + h)), _expm(F * h)])
+            if kind == "continuous" else np.vstack([np.eye(nz), _expm(F * h), _expm(F * h)]),
             "Q": np.stack(Qs),
-            "Q1": np.stack([q @ F + F.T @ q for q in Qs]),
+            "QQ1": np.vstack(Qs + [q @ F + F.T @ q for q in Qs]),
             "off": np.asarray(offsets, float),
             "h": np.float64(h),
             "T": np.float64(Tdw if kind == "continuous" else 0.0),
-            "Wt": np.hstack(Wt),
+            "Wt": np.hstack(Wt).T.copy(),
             "R": R,
-            "Dcoef": Dcoef,
+            "DcoefT": Dcoef.T.copy(),
             "rn": np.float64(np.linalg.norm(R, 2)),
             "qn": np.asarray([np.linalg.norm(q, 2) for q in Qs]),
         }
-        return cls(kind=kind, nx=nx, ny=ny, nu=nu, T=Tdw, h=h, params=params,
+        return cls(kind=kind, nx=nx, ny=ny, nu=nu, T=Tdw, h=h, params=params, taylor=taylor,
                    homogeneous=homogeneous, design=design)
 
     def reset_mask(self) -> np.ndarray:
@@ -240,11 +249,6 @@ def _pair(v, what):
 # the kernel
 
 
-def _quad(z, Q):
-    """`z' Q z` for a batch of states z (N, nz) and a stack of forms Q (k, nz, nz) -> (N, k)."""
-    return jnp.einsum("ni,kij,nj->nk", z, Q, z)
-
-
 @dataclasses.dataclass(frozen=True)
 class _Cfg:
     kind: str
@@ -268,31 +272,129 @@ def hist_edges() -> np.ndarray:
 
 
 def _make_kernel(cfg: _Cfg):
+    """The lockstep kernel. Layout: states are stored lane-minor, `z` of shape (nz, N), so that every
+    operation vectorises over the lanes (XLA on CPU vectorises the minor dimension)."""
     dt = jnp.dtype(cfg.dtype)
     kind = cfg.kind
     nz, nx = cfg.nz, cfg.nx
     cap = cfg.capacity
     K = cfg.max_events
+    Kt = cfg.taylor
 
     def kernel(p, z0, valid, horizon, max_steps):
         N = z0.shape[0]
-        Q = p["Q"]
-        Q1 = p["Q1"]
-        off = p["off"]
+        Q = p["Q"]  # (nn, nz, nz)
+        nn = Q.shape[0]
+        QQ = p["QQ1"]  # (2 nn nz, nz): the forms of phi_k and phi_k' stacked
+        off = p["off"][:, None]  # (nn, 1)
         h = p["h"]
         T = p["T"]
-        reset = p["reset"]  # (n_nodes, nz): 1 where a node's transmission zeroes z
-        keep = 1.0 - reset
+        R = p["R"]  # (nz, nx): z(s) = z(0) + R d(s), d the increment of x
+        keep = 1.0 - p["reset"]  # (nn, nz)
+        # convergence of the localisation: 1e-12 s in float64 (the contract is 1e-10 s)
+        tol = jnp.maximum(jnp.asarray(1e-12, dt), 64 * jnp.finfo(dt).eps * h)
 
-        def phis(z):
-            return _quad(z, Q) - off[None, :]
+        def forms(z):
+            """phi_k and phi_k' at states z (nz, M) -> two arrays (nn, M)."""
+            y = (QQ @ z).reshape(2, nn, nz, z.shape[-1])
+            v = jnp.sum(y * z[None, None], axis=2)
+            return v[0] - off, v[1]
 
-        def dphis(z):
-            return _quad(z, Q1)
+        def phi_only(z):
+            y = (QQ[: nn * nz] @ z).reshape(nn, nz, z.shape[-1])
+            return jnp.sum(y * z[None], axis=1) - off
+
+        def d_eval(c, sv):
+            """d(s), d'(s) for times sv (nn, M); c (K, nx, M) -> (nn, nx, M) each. Horner."""
+            s3 = sv[:, None, :]
+            d = jnp.zeros((sv.shape[0], nx, sv.shape[1]), dt)
+            dd = jnp.zeros_like(d)
+            for k in range(Kt, 0, -1):
+                ck = c[k - 1][None]
+                d = d * s3 + ck
+                dd = dd * s3 + k * ck
+            return d * s3, dd
+
+        def node_forms(zs, zds):
+            """phi_k(zs_k) and phi_k'(zs_k) = 2 zs_k' Q_k zs'_k for per-node states (nn, nz, M)."""
+            Qz = jnp.einsum("kij,kjm->kim", Q, zs)
+            return jnp.sum(Qz * zs, axis=1) - off, 2.0 * jnp.sum(Qz * zds, axis=1)
+
+        def lift(za, d):
+            """z(s) = za + R d for per-node increments d (nn, nx, M)."""
+            return za[None] + jnp.einsum("ij,kjm->kim", R, d)
+
+        def hermite_start(lo, hi, plo, dlo, phi_, dhi):
+            """Root of the cubic Hermite interpolant of phi on [lo, hi] (3 scalar Newton steps)."""
+            w = hi - lo
+            m0, m1 = dlo * w, dhi * w
+            sig = jnp.clip(plo / jnp.where(plo - phi_ != 0, plo - phi_, 1.0), 0.0, 1.0)
+            for _ in range(3):
+                H = (2 * sig**3 - 3 * sig**2 + 1) * plo + (sig**3 - 2 * sig**2 + sig) * m0 \
+                    + (-2 * sig**3 + 3 * sig**2) * phi_ + (sig**3 - sig**2) * m1
+                dH = (6 * sig**2 - 6 * sig) * plo + (3 * sig**2 - 4 * sig + 1) * m0 \
+                    + (6 * sig - 6 * sig**2) * phi_ + (3 * sig**2 - 2 * sig) * m1
+                nxt = sig - H / jnp.where(dH > 0, dH, 1.0)
+                sig = jnp.where((dH > 0) & (nxt >= 0) & (nxt <= 1), nxt, sig)
+            return lo + sig * w
+
+        def newton_step(za, c, sv, a, b):
+            """One safeguarded Newton step with the exact series; returns the new iterate, the
+            updated bracket, |step| (or the bracket width after a bisection) and the state at the
+            new iterate (first-order from the evaluation point: error O(step^2))."""
+            d, dd = d_eval(c, sv)
+            zds = jnp.einsum("ij,kjm->kim", R, dd)
+            zs = lift(za, d)
+            ph, dph = node_forms(zs, zds)
+            a = jnp.where(ph < 0, jnp.maximum(a, sv), a)
+            b = jnp.where(ph >= 0, jnp.minimum(b, sv), b)
+            nxt = sv - ph / jnp.where(dph > 0, dph, 1.0)
+            ok = (dph > 0) & (nxt >= a) & (nxt <= b)
+            nxt = jnp.where(ok, nxt, 0.5 * (a + b))
+            # Newton's error after this step is about |phi''/(2 phi')| step^2, and |phi''/phi'| is of
+            # the order of the inverse of the interval's time scale, at most 1/h here: estimate step^2/h
+            err = jnp.where(ok, (nxt - sv) ** 2 / h, b - a)
+            zn = zs + zds * (nxt - sv)[:, None, :]
+            return nxt, a, b, err, zn
+
+        def newton(za, c, lo, hi, plo, dlo, phi_, dhi, iters):
+            sv = hermite_start(lo, hi, plo, dlo, phi_, dhi)
+            a, b = lo, hi
+            for _ in range(iters):
+                sv, a, b, err, zn = newton_step(za, c, sv, a, b)
+            return sv, a, b, err, zn
+
+        def hump_bound(c, nrm_za):
+            """h^4/384 sup|phi_k''''| over the step, bounded from the series (per node, lane)."""
+            nk = jnp.sqrt(jnp.sum(c * c, axis=1))  # (K, M)
+            D = p["DcoefT"] @ nk  # (5, M): bounds on |d^(i)(s)|, s in [0, h]
+            rn = p["rn"]
+            zs = nrm_za + rn * D[0]
+            b = 2 * zs * rn * D[4] + 8 * rn**2 * D[1] * D[3] + 6 * rn**2 * D[2] ** 2
+            return (h**4 / 384.0) * p["qn"][:, None] * b[None, :]
+
+        def hermite_max(p0, d0, p1, d1):
+            """Max over [0, h] of the cubic Hermite interpolant (endpoints and critical points)."""
+            m0, m1 = d0 * h, d1 * h
+            A = 6 * p0 + 3 * m0 - 6 * p1 + 3 * m1
+            B = -6 * p0 - 4 * m0 + 6 * p1 - 2 * m1
+            C = m0
+            best = jnp.maximum(p0, p1)
+            disc = B * B - 4 * A * C
+            sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+            lin = jnp.abs(A) <= 1e-14 * (jnp.abs(B) + jnp.abs(C))
+            safeA = jnp.where(A != 0, 2 * A, 1.0)
+            for r in (jnp.where(lin, -C / jnp.where(B != 0, B, 1.0), (-B + sq) / safeA),
+                      jnp.where(lin, -1.0, (-B - sq) / safeA)):
+                okr = (disc >= 0) & (r > 0) & (r < 1)
+                Hr = (2 * r**3 - 3 * r**2 + 1) * p0 + (r**3 - 2 * r**2 + r) * m0 \
+                    + (-2 * r**3 + 3 * r**2) * p1 + (r**3 - r**2) * m1
+                best = jnp.where(okr, jnp.maximum(best, Hr), best)
+            return best
 
         zeros = jnp.zeros((N,), dt)
         state = dict(
-            z=z0.astype(dt),
+            z=z0.astype(dt).T,
             t=zeros,
             k=jnp.zeros((N,), jnp.int64),  # step counter (periodic, petc: t = k h exactly)
             dwell=jnp.full((N,), kind == "continuous"),
@@ -313,118 +415,33 @@ def _make_kernel(cfg: _Cfg):
 
         def record(s, ev, t_ev):
             """Statistics of the transmissions at t_ev in the lanes ev (already within horizon)."""
-            n1 = s["n_ev"] + ev
             iet = t_ev - s["t_last"]
             has_iet = ev & (s["n_ev"] >= 1)
             iet_safe = jnp.where(has_iet, iet, 1.0)
             b = jnp.clip(jnp.floor((jnp.log10(iet_safe) - HIST_LO) * HIST_PER_DECADE), 0, HIST_BINS - 1).astype(jnp.int32)
-            hist = s["hist"].at[b].add(has_iet.astype(jnp.int64))
             out = dict(
-                n_ev=n1,
+                n_ev=s["n_ev"] + ev,
                 t_first=jnp.where(ev & (s["n_ev"] == 0), t_ev, s["t_first"]),
                 t_last=jnp.where(ev, t_ev, s["t_last"]),
                 iet_min=jnp.where(has_iet, jnp.minimum(s["iet_min"], iet), s["iet_min"]),
                 iet_max=jnp.where(has_iet, jnp.maximum(s["iet_max"], iet), s["iet_max"]),
-                hist=hist,
+                hist=s["hist"].at[b].add(has_iet.astype(jnp.int64)),
             )
             if K:
+                ar = jnp.arange(N)
                 idx = jnp.minimum(s["n_ev"], K - 1)
-                cur = s["buf"][jnp.arange(N), idx]
-                out["buf"] = s["buf"].at[jnp.arange(N), idx].set(jnp.where(ev & (s["n_ev"] < K), t_ev, cur))
+                cur = s["buf"][ar, idx]
+                out["buf"] = s["buf"].at[ar, idx].set(jnp.where(ev & (s["n_ev"] < K), t_ev, cur))
             return out
 
         def jump(z, nodes):
-            """Reset the error of the transmitting nodes (nodes: (N, n_nodes) bool), renormalise."""
-            m = jnp.prod(jnp.where(nodes[:, :, None], keep[None, :, :], 1.0), axis=1)
+            """Reset the error of the transmitting nodes (nodes: (nn, N) bool), renormalise."""
+            m = jnp.prod(jnp.where(nodes[:, None, :], keep[:, :, None], 1.0), axis=0)
             z = z * m
             if cfg.homogeneous:
-                nrm = jnp.linalg.norm(z, axis=1, keepdims=True)
+                nrm = jnp.sqrt(jnp.sum(z * z, axis=0))
                 z = jnp.where(nrm > 0, z / jnp.where(nrm > 0, nrm, 1.0), z)
             return z
-
-        R = p["R"]  # (nz, nx): z(s) = z(0) + R d(s), d the increment of x
-        Kt = cfg.taylor
-
-        def taylor(za):
-            """Coefficients c_k, k = 1..K, of d(s) = sum c_k s^k (exact series, truncated)."""
-            return (za @ p["Wt"]).reshape(za.shape[0], Kt, nx)
-
-        def d_eval(c, sv):
-            """d(s) and d'(s) for per-(lane, node) times sv (N, nn); c (N, K, nx)."""
-            sv = sv[..., None]
-            d = jnp.zeros(sv.shape[:-1] + (nx,), dt)
-            dd = jnp.zeros_like(d)
-            for k in range(Kt, 0, -1):  # Horner
-                ck = c[:, None, k - 1, :]
-                d = d * sv + ck
-                dd = dd * sv + k * ck
-            return d * sv, dd  # d(s) = s (c1 + c2 s + ...), d'(s) = c1 + 2 c2 s + ...
-
-        def phi_node(zs, zds):
-            """phi_k and phi_k' per node for states zs (N, nn, nz) and their derivatives zds."""
-            Qz = jnp.einsum("nki,kij->nkj", zs, Q)
-            ph = jnp.sum(Qz * zs, axis=-1) - off[None, :]
-            dph = 2.0 * jnp.sum(Qz * zds, axis=-1)
-            return ph, dph
-
-        def newton(za, c, lo, hi, plo, dlo, phi_, dhi):
-            """First crossing of each node in [lo, hi] (phi(lo) < 0 <= phi(hi)): Hermite start, then
-            safeguarded Newton with the exact series. Returns s (N, nn) and |last Newton step|."""
-            w = hi - lo
-            m0, m1 = dlo * w, dhi * w
-            sig = jnp.clip(plo / jnp.where(plo - phi_ != 0, plo - phi_, 1.0), 0.0, 1.0)
-            for _ in range(3):  # Newton on the cubic Hermite interpolant
-                H = (2 * sig**3 - 3 * sig**2 + 1) * plo + (sig**3 - 2 * sig**2 + sig) * m0 \
-                    + (-2 * sig**3 + 3 * sig**2) * phi_ + (sig**3 - sig**2) * m1
-                dH = (6 * sig**2 - 6 * sig) * plo + (3 * sig**2 - 4 * sig + 1) * m0 \
-                    + (6 * sig - 6 * sig**2) * phi_ + (3 * sig**2 - 2 * sig) * m1
-                nxt = sig - H / jnp.where(dH > 0, dH, 1.0)
-                sig = jnp.where((dH > 0) & (nxt > 0) & (nxt < 1), nxt, sig)
-            sv = lo + sig * w
-            a, b = lo, hi
-            err = w
-            for _ in range(NEWTON):
-                d, dd = d_eval(c, sv)
-                zs = za[:, None, :] + d @ R.T
-                zds = dd @ R.T
-                ph, dph = phi_node(zs, zds)
-                a = jnp.where(ph < 0, jnp.maximum(a, sv), a)
-                b = jnp.where(ph >= 0, jnp.minimum(b, sv), b)
-                nxt = sv - ph / jnp.where(dph > 0, dph, 1.0)
-                ok = (dph > 0) & (nxt >= a) & (nxt <= b)
-                nxt = jnp.where(ok, nxt, 0.5 * (a + b))
-                err = jnp.where(ok, jnp.abs(nxt - sv), b - a)
-                sv = nxt
-            return sv, err
-
-        def hump_bound(c, nrm_za):
-            """Per lane and node: h^4/384 sup|phi''''| over the step, bounded from the series."""
-            nk = jnp.linalg.norm(c, axis=-1)  # (N, K)
-            D = nk @ p["Dcoef"]  # (N, 5): bounds on |d^(i)(s)| over [0, h], i = 0..4
-            rn = p["rn"]
-            zs = nrm_za + rn * D[:, 0]
-            b = 2 * zs * rn * D[:, 4] + 8 * rn**2 * D[:, 1] * D[:, 3] + 6 * rn**2 * D[:, 2] ** 2
-            return (h**4 / 384.0) * b[:, None] * p["qn"][None, :]
-
-        def hermite_max(p0, d0, p1, d1):
-            """Max over [0, h] of the cubic Hermite interpolant (endpoints and critical points)."""
-            m0, m1 = d0 * h, d1 * h
-            A = 6 * p0 + 3 * m0 - 6 * p1 + 3 * m1
-            B = -6 * p0 - 4 * m0 + 6 * p1 - 2 * m1
-            C = m0
-            best = jnp.maximum(p0, p1)
-            disc = B * B - 4 * A * C
-            sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-            lin = jnp.abs(A) <= 1e-14 * (jnp.abs(B) + jnp.abs(C))
-            safeA = jnp.where(A != 0, 2 * A, 1.0)
-            roots = [jnp.where(lin, -C / jnp.where(B != 0, B, 1.0), (-B + sq) / safeA),
-                     jnp.where(lin, -1.0, (-B - sq) / safeA)]
-            for r in roots:
-                okr = (disc >= 0) & (r > 0) & (r < 1)
-                Hr = (2 * r**3 - 3 * r**2 + 1) * p0 + (r**3 - 2 * r**2 + r) * m0 \
-                    + (-2 * r**3 + 3 * r**2) * p1 + (r**3 - r**2) * m1
-                best = jnp.where(okr, jnp.maximum(best, Hr), best)
-            return best
 
         def body(s):
             active = ~s["done"]
@@ -432,120 +449,129 @@ def _make_kernel(cfg: _Cfg):
             t = s["t"]
             new = {}
             if kind in ("periodic", "petc"):
-                z1 = z @ p["Phi_h"].T
+                z1 = p["Phi_h"] @ z
                 k1 = s["k"] + 1
                 t1 = k1.astype(dt) * h
                 inside = active & (t1 <= horizon)
                 if kind == "periodic":
+                    nodes = jnp.ones((1, N), bool)
                     fire = inside
-                    nodes = jnp.ones((N, 1), bool)
                 else:
-                    nodes = phis(z1) >= 0
-                    fire = inside & jnp.any(nodes, axis=-1)
-                zn = jnp.where(fire[:, None], jump(z1, nodes), z1)
+                    nodes = phi_only(z1) >= 0
+                    fire = inside & jnp.any(nodes, axis=0)
+                zn = jnp.where(fire[None], jump(z1, nodes), z1)
                 new.update(record(s, fire, t1))
-                new["z"] = jnp.where(active[:, None], zn, z)
+                new["z"] = jnp.where(active[None], zn, z)
                 new["k"] = jnp.where(active, k1, s["k"])
                 new["t"] = jnp.where(active, t1, t)
                 done = s["done"] | (active & (t1 + h > horizon * (1 + 1e-12)))
             else:
-                nn = Q.shape[0]
                 dwell = s["dwell"] & active
-                Z3 = z @ p["Phi3T"]  # (N, 3 nz): exp(F T) z, exp(F (T + h)) z, exp(F h) z
-                zT, zTh, zh = Z3[:, :nz], Z3[:, nz:2 * nz], Z3[:, 2 * nz:]
-                za = jnp.where(dwell[:, None], zT, z)  # start of the step to check
-                zb = jnp.where(dwell[:, None], zTh, zh)  # its end, h later
+                Z3 = p["Phi3"] @ z  # (3 nz, N): exp(F T) z, exp(F (T + h)) z, exp(F h) z
+                za = jnp.where(dwell[None], Z3[:nz], z)  # start of the step to check
+                zb = jnp.where(dwell[None], Z3[nz:2 * nz], Z3[2 * nz:])  # its end, h later
                 ta = jnp.where(dwell, t + T, t)
-                pa = phis(za)
-                pb = phis(zb)
-                da = dphis(za)
-                db = dphis(zb)
+                pa, da = forms(za)
+                pb, db = forms(zb)
                 # at tau = T (dwell lanes), or at the start of a regular step: transmit at once if
                 # phi >= 0 (jump priority on the boundary)
-                at_a = active & jnp.any(pa >= 0, axis=-1)
+                at_a = active & jnp.any(pa >= 0, axis=0)
                 stepl = active & ~at_a
-                cross = pb >= 0  # (N, nn)
-                c = taylor(za)
-                bnd = hump_bound(c, jnp.linalg.norm(za, axis=-1))
-                flag = stepl[:, None] & ~cross & (hermite_max(pa, da, pb, db) + bnd >= 0)
-                s_main, err_main = newton(za, c, jnp.zeros_like(pa), jnp.full_like(pa, h), pa, da, pb, db)
-                s_main = jnp.where(cross, s_main, jnp.inf)
-                err_main = jnp.where(cross, err_main, 0.0)
-                # lanes whose step may hide a crossing: scan it at N_SUB sub-points (compacted)
-                fb = stepl & jnp.any(flag, axis=-1)
-                idx = jnp.nonzero(fb, size=cap, fill_value=N)[0]
-                valid = idx < N
+                cross = pb >= 0  # (nn, N)
+                c = (p["Wt"] @ za).reshape(Kt, nx, N)  # series of the flow from za
+                bnd = hump_bound(c, jnp.sqrt(jnp.sum(za * za, axis=0)))
+                flag = stepl[None] & ~cross & (hermite_max(pa, da, pb, db) + bnd >= 0)
+                zero = jnp.zeros_like(pa)
+                s_m, a_m, b_m, err_m, zn_m = newton(za, c, zero, zero + h, pa, da, pb, db, NEWTON)
+                s_m = jnp.where(cross, s_m, jnp.inf)
+                # slow path, on compacted lanes: a step where a crossing cannot be excluded is scanned
+                # at N_SUB sub-points; a crossing whose Newton step did not converge is refined
+                slow = stepl & (jnp.any(flag, axis=0) | jnp.any(cross & (err_m > tol), axis=0))
+                idx = jnp.nonzero(slow, size=cap, fill_value=N)[0]
+                valid_c = idx < N
 
-                def fallback(_):
+                def slow_path(_):
                     gi = jnp.minimum(idx, N - 1)
-                    zc, cc = za[gi], c[gi]
+                    zc, cc = za[:, gi], c[:, :, gi]
                     grid = jnp.arange(1, N_SUB + 1, dtype=dt) * (h / N_SUB)
-                    dg, ddg = jax.vmap(lambda sv: d_eval(cc, jnp.full((cap, nn), sv, dt)))(grid)
-                    zg = zc[None, :, None, :] + dg @ R.T  # (N_SUB, cap, nn, nz)
-                    pg, dpg = jax.vmap(phi_node)(zg, ddg @ R.T)  # (N_SUB, cap, nn)
-                    anyg = jnp.any(pg >= 0, axis=-1)  # (N_SUB, cap)
+
+                    def at(sv):
+                        d, dd = d_eval(cc, jnp.full((nn, cap), sv, dt))
+                        return node_forms(lift(zc, d), jnp.einsum("ij,kjm->kim", R, dd))
+
+                    pg, dpg = jax.vmap(at)(grid)  # (N_SUB, nn, cap)
+                    anyg = jnp.any(pg >= 0, axis=1)  # (N_SUB, cap)
                     fnd = jnp.any(anyg, axis=0)
                     j = jnp.argmax(anyg, axis=0)
                     ar = jnp.arange(cap)
                     jm = jnp.maximum(j - 1, 0)
-                    lo = jnp.where(j == 0, 0.0, grid[jm])
-                    hi = grid[j]
-                    plo = jnp.where((j == 0)[:, None], pa[gi], pg[jm, ar])
-                    dlo = jnp.where((j == 0)[:, None], da[gi], dpg[jm, ar])
-                    phi_ = pg[j, ar]
-                    dhi = dpg[j, ar]
-                    lo2 = jnp.broadcast_to(lo[:, None], plo.shape)
-                    hi2 = jnp.broadcast_to(hi[:, None], plo.shape)
-                    sf, ef = newton(zc, cc, lo2, hi2, plo, dlo, phi_, dhi)
-                    hit = (phi_ >= 0) & fnd[:, None]
-                    sf = jnp.where(hit, sf, jnp.inf)
-                    ef = jnp.where(hit, ef, 0.0)
-                    s_full = jnp.full((N, nn), jnp.inf, dt).at[idx].set(sf, mode="drop")
-                    e_full = jnp.zeros((N, nn), dt).at[idx].set(ef, mode="drop")
-                    proc = jnp.zeros((N,), bool).at[idx].set(valid, mode="drop")
-                    nf = jnp.zeros((N,), bool).at[idx].set(valid & ~fnd, mode="drop")
-                    return s_full, e_full, proc, nf
+                    first = (j == 0)[None]
+                    lo = jnp.broadcast_to(jnp.where(j == 0, 0.0, grid[jm])[None], (nn, cap))
+                    hi = jnp.broadcast_to(grid[j][None], (nn, cap))
+                    plo = jnp.where(first, pa[:, gi], pg[jm, :, ar].T)
+                    dlo = jnp.where(first, da[:, gi], dpg[jm, :, ar].T)
+                    phi_ = pg[j, :, ar].T
+                    dhi = dpg[j, :, ar].T
+                    hit = (phi_ >= 0) & fnd[None]
+                    sv = hermite_start(lo, hi, plo, dlo, phi_, dhi)
+                    init = (sv, lo, hi, jnp.where(hit, hi - lo, 0.0), jnp.zeros((nn, nz, cap), dt),
+                            jnp.asarray(0, jnp.int32))
 
-                def nofallback(_):
-                    return (jnp.full((N, nn), jnp.inf, dt), jnp.zeros((N, nn), dt), jnp.zeros((N,), bool),
-                            jnp.zeros((N,), bool))
+                    def rcond(st):
+                        return (st[5] < REFINE_MAX) & jnp.any(st[3] > tol)
 
-                s_fb, e_fb, proc, nofound = jax.lax.cond(jnp.any(fb), fallback, nofallback, None)
-                deferred = fb & ~proc
-                s_node = jnp.where(proc[:, None], jnp.minimum(s_fb, s_main), s_main)
-                e_node = jnp.where(proc[:, None] & (s_fb <= s_main), e_fb, err_main)
-                s_ev = jnp.min(s_node, axis=-1)
+                    def rbody(st):
+                        sv, a, b, err, zn, i = st
+                        sv2, a2, b2, err2, zn2 = newton_step(zc, cc, sv, a, b)
+                        return sv2, a2, b2, jnp.where(hit, err2, 0.0), zn2, i + 1
+
+                    sv, _, _, err, zn, _ = jax.lax.while_loop(rcond, rbody, init)
+                    sf = jnp.where(hit, sv, jnp.inf)
+                    s_full = jnp.full((nn, N), jnp.inf, dt).at[:, idx].set(sf, mode="drop")
+                    e_full = jnp.zeros((nn, N), dt).at[:, idx].set(err, mode="drop")
+                    z_full = jnp.zeros((nn, nz, N), dt).at[:, :, idx].set(zn, mode="drop")
+                    proc = jnp.zeros((N,), bool).at[idx].set(valid_c, mode="drop")
+                    nf = jnp.zeros((N,), bool).at[idx].set(valid_c & ~fnd, mode="drop")
+                    return s_full, e_full, z_full, proc, nf
+
+                def fast_path(_):
+                    return (jnp.full((nn, N), jnp.inf, dt), jnp.zeros((nn, N), dt), jnp.zeros((nn, nz, N), dt),
+                            jnp.zeros((N,), bool), jnp.zeros((N,), bool))
+
+                s_sl, e_sl, z_sl, proc, nofound = jax.lax.cond(jnp.any(slow), slow_path, fast_path, None)
+                deferred = slow & ~proc
+                use_sl = proc[None]
+                s_node = jnp.where(use_sl, s_sl, s_m)
+                e_node = jnp.where(use_sl, e_sl, jnp.where(cross, err_m, 0.0))
+                z_node = jnp.where(use_sl[:, None], z_sl, zn_m)
+                s_ev = jnp.min(s_node, axis=0)
                 found = stepl & ~deferred & jnp.isfinite(s_ev)
                 s_safe = jnp.where(found, s_ev, 0.0)
-                d_ev, _ = d_eval(c, s_safe[:, None])
-                z_ev = za + d_ev[:, 0, :] @ R.T
-                first = s_node <= s_ev[:, None]
+                # the state at the event: that of the first node to fire
+                kfirst = jnp.argmin(s_node, axis=0)
+                z_ev = jnp.take_along_axis(z_node, kfirst[None, None, :], axis=0)[0] if nn > 1 else z_node[0]
+                first_node = s_node <= s_ev[None]
                 fire = at_a | found
                 fire_t = jnp.where(at_a, ta, ta + s_safe)
-                nodes = jnp.where(at_a[:, None], pa >= 0, first)
-                z_at = jnp.where(at_a[:, None], za, z_ev)
-                zj = jump(z_at, nodes)
+                nodes = jnp.where(at_a[None], pa >= 0, first_node)
+                zj = jump(jnp.where(at_a[None], za, z_ev), nodes)
                 adv = stepl & ~deferred & ~found
                 in_h = fire_t <= horizon
-                fire_in = fire & in_h
-                z_next = jnp.where(fire[:, None], zj, jnp.where(adv[:, None], zb, z))
+                z_next = jnp.where(fire[None], zj, jnp.where(adv[None], zb, z))
                 t_next = jnp.where(fire, fire_t, jnp.where(adv, ta + h, t))
-                new.update(record(s, fire_in, fire_t))
-                new["z"] = jnp.where(active[:, None], z_next, z)
+                new.update(record(s, fire & in_h, fire_t))
+                new["z"] = jnp.where(active[None], z_next, z)
                 new["t"] = jnp.where(active, t_next, t)
                 new["dwell"] = jnp.where(active, (fire & (kind == "continuous")) | (dwell & deferred), s["dwell"])
                 new["unresolved"] = s["unresolved"] + nofound
-                le = jnp.min(jnp.where(first, e_node, jnp.inf), axis=-1)
+                le = jnp.min(jnp.where(first_node, e_node, jnp.inf), axis=0)
                 new["loc_err"] = jnp.maximum(s["loc_err"], jnp.where(found & in_h, le, 0.0))
                 done = s["done"] | (active & ((fire & ~in_h) | (t_next >= horizon)))
-            zfin = new["z"]
-            bad = active & ~jnp.all(jnp.isfinite(zfin), axis=-1)
-            status = jnp.where(bad, 1, s["status"])
-            done = done | bad
+            bad = active & ~jnp.all(jnp.isfinite(new["z"]), axis=0)
             out = dict(s)
             out.update(new)
-            out["status"] = status
-            out["done"] = done
+            out["status"] = jnp.where(bad, 1, s["status"])
+            out["done"] = done | bad
             out["it"] = s["it"] + 1
             return out
 
@@ -557,8 +583,8 @@ def _make_kernel(cfg: _Cfg):
         if K:
             status = jnp.where((status == 0) & (s["n_ev"] > K), 3, status)
         res = dict(n_ev=s["n_ev"], t_first=s["t_first"], t_last=s["t_last"], iet_min=s["iet_min"],
-                   iet_max=s["iet_max"], unresolved=s["unresolved"], loc_err=s["loc_err"], status=status, hist=s["hist"],
-                   iterations=s["it"])
+                   iet_max=s["iet_max"], unresolved=s["unresolved"], loc_err=s["loc_err"], status=status,
+                   hist=s["hist"], iterations=s["it"])
         if K:
             res["buf"] = s["buf"]
         return res
@@ -594,7 +620,7 @@ def kernel_params(system: HybridSystem, dtype) -> dict:
 
 def make_cfg(system: HybridSystem, capacity: int, max_events: int, dtype: str) -> _Cfg:
     n_nodes = system.params["Q"].shape[0]
-    return _Cfg(kind=system.kind, nz=system.nz, nx=system.nx, n_nodes=n_nodes, taylor=TAYLOR,
+    return _Cfg(kind=system.kind, nz=system.nz, nx=system.nx, n_nodes=n_nodes, taylor=system.taylor,
                 homogeneous=system.homogeneous, capacity=int(capacity), max_events=int(max_events),
                 n_bins=HIST_BINS, dtype=dtype)
 
