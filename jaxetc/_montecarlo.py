@@ -53,6 +53,19 @@ def sample_ball(samples: int, dim: int, radius: float, seed: int = 0, start: int
     return out
 
 
+_EXECUTABLES: dict = {}
+
+
+def _compiled(kern, key, args):
+    """Ahead-of-time compiled kernel for these shapes, and the compile time (0 when cached)."""
+    if key in _EXECUTABLES:
+        return _EXECUTABLES[key], 0.0
+    t0 = time.perf_counter()
+    exe = kern.lower(*args).compile()
+    _EXECUTABLES[key] = exe
+    return exe, time.perf_counter() - t0
+
+
 def _check_count(n, what):
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
         raise InputError(f"{what}: expected a positive integer, got {n!r}")
@@ -314,18 +327,18 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         if ndev > 1:
             zc = zc.reshape(ndev, per, system.nz)
             valid = valid.reshape(ndev, per)
-        tc = time.perf_counter()
-        out = kern(params, jnp.asarray(zc), jnp.asarray(valid), hz, msj)
-        out = jax.device_get(out)
+        args = (params, jnp.asarray(zc), jnp.asarray(valid), hz, msj)
         if start == 0:
-            compile_s = time.perf_counter() - tc  # includes the first chunk's run
+            exe, compile_s = _compiled(kern, (cfg, ndev, per), args)
+            t0 = time.perf_counter()  # wall time excludes compilation, reported apart
+        out = jax.device_get(exe(*args))
         for f in fields:
             acc[f].append(np.asarray(out[f]).reshape(-1)[:cnt])
         hh = np.asarray(out["hist"]).reshape(-1, np.asarray(out["hist"]).shape[-1]).sum(axis=0)
         hist = hh if hist.size == 0 else hist + hh
         if first_events:
             bufs.append(np.asarray(out["buf"]).reshape(-1, first_events)[:cnt])
-        if progress:
+        if progress and n > launch:
             _progress(start + cnt, n, t0)
     wall = time.perf_counter() - t0
     res = {f: np.concatenate(acc[f]) for f in fields}

@@ -55,3 +55,42 @@ def reference_events(design, z0, n_events=50, horizon=20.0, scan=None, xtol=1e-1
         z[nx:] = 0.0
         z = z / np.linalg.norm(z)
     return np.array(events)
+
+
+def reference_decentralized(design, z0, n_events=10, sigma=(1e-3, 1e-3), eps=(1e-3, 1e-3), scan=1e-5, horizon=5.0):
+    """Decentralised rule of Donkers & Heemels 2012: node y transmits when |e_y|^2 > sigma_y |y|^2 + eps_y,
+    node u when |e_u|^2 > sigma_u |u|^2 + eps_u; each resets its own part of e. Events of either node."""
+    cl = closed_loop(design.plant, design.controller)
+    F = cl.flow_matrix
+    nx = cl.A1.shape[0]
+    ny = cl.ny
+    Cy = cl.Cbar
+    Cu = np.hstack([np.zeros((cl.nu, nx // 2)), design.controller.C])
+
+    def phis(z):
+        x, ey, eu = z[:nx], z[nx:nx + ny], z[nx + ny:]
+        return np.array([ey @ ey - sigma[0] * (Cy @ x) @ (Cy @ x) - eps[0], eu @ eu - sigma[1] * (Cu @ x) @ (Cu @ x) - eps[1]])
+
+    def flow(z, s):
+        return scipy.linalg.expm(F * s) @ z
+
+    z = np.asarray(z0, float)
+    t = 0.0
+    events = []
+    while len(events) < n_events and t < horizon:
+        a = 0.0
+        while True:
+            b = a + scan
+            if np.max(phis(flow(z, b))) >= 0:
+                break
+            a = b
+        tau = scipy.optimize.brentq(lambda s: np.max(phis(flow(z, s))), a, b, xtol=1e-15, rtol=4 * np.finfo(float).eps)
+        t += tau
+        events.append(t)
+        z = flow(z, tau)
+        hit = phis(z) >= -1e-12 * (1 + np.abs(phis(z)))
+        if hit[0]:
+            z[nx:nx + ny] = 0.0
+        if hit[1]:
+            z[nx + ny:] = 0.0
+    return np.array(events)

@@ -1,0 +1,239 @@
+"""The JAX hybrid simulator and the Monte Carlo statistics (issue: simulator and evaluator)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jaxetc
+from jaxetc import _sim as S
+from jaxetc._examples import PAPER_ROWS, paper_design
+from jaxetc._montecarlo import monte_carlo, sample_ball
+from jaxetc._sim import simulate
+
+from .reference import reference_decentralized, reference_events
+
+PAPER = ["paper-19", "paper-21a", "paper-21b"]
+Z0S = [[10, -10, 0, 0, 0, 0], [3, 1, -2, 5, 0.5, -1], [-7, 2, 4, -1, 0, 3]]
+
+
+def design(name):
+    return jaxetc.load_design(paper_design(name))
+
+
+@pytest.mark.parametrize("name", PAPER)
+def test_first_50_transmissions_agree_with_scipy_reference(name):
+    d = design(name)
+    for z0 in Z0S:
+        ref = reference_events(d, z0, 50)
+        ours = simulate(d, z0, horizon=20).event_times[:50]
+        assert ours.size == 50
+        np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-8)
+
+
+def test_whole_trajectory_agrees_with_reference():
+    d = design("paper-21b")
+    ref = reference_events(d, Z0S[0], 100_000, horizon=20)
+    r = simulate(d, Z0S[0], horizon=20)
+    assert r.n_events == ref.size
+    np.testing.assert_allclose(r.event_times, ref, rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("name", PAPER)
+def test_table_one_from_published_controllers(name):
+    row = PAPER_ROWS[name]
+    d = design(name)
+    r = monte_carlo(d, samples=100, radius=25, horizon=20, seed=0)
+    assert r.status_counts == {"ok": 100}
+    assert r.tau_min == pytest.approx(d.T, abs=1e-12)  # tau_min = T
+    lo, hi = r.tau_avg_ci
+    assert lo <= r.tau_avg <= hi
+    # the published controllers are rounded to 4 digits and the initial conditions are not the paper's
+    assert r.tau_avg == pytest.approx(row["tau_avg"], rel=0.05)
+
+
+def test_closed_form_integrator_loop():
+    # xp' = u, y = xp; xc' = 0, u = xc: between transmissions e_y = -xc tau, e_u = 0, so the crossing
+    # gamma |xc| tau = sqrt(eps1) |xp + xc tau| gives tau_k = 2^k for gamma = 2, eps1 = 1: t_k = 2^k - 1
+    doc = {"plant": {"A": [[0.0]], "B": [[1.0]], "C": [[1.0]]},
+           "controller": {"A": [[0.0]], "B": [[0.0]], "C": [[1.0]]},
+           "trigger": {"gamma": 2.0, "eps1": 1.0, "T": 0.01}}
+    r = simulate(doc, [1.0, 1.0, 0.0, 0.0], horizon=40)
+    np.testing.assert_allclose(r.event_times, [1, 3, 7, 15, 31], rtol=0, atol=1e-10)
+    # with a dwell time longer than the first interval, the first transmission is at T exactly
+    doc["trigger"]["T"] = 1.5
+    r = simulate(doc, [1.0, 1.0, 0.0, 0.0], horizon=10)
+    assert r.event_times[0] == pytest.approx(1.5, abs=1e-15)
+    # after t = 1.5, xp = 2.5: tau = sqrt(1) * 2.5 / (1 * (2 - 1)) = 2.5
+    assert r.event_times[1] == pytest.approx(4.0, abs=1e-10)
+
+
+def test_batch_equals_python_loop():
+    d = design("paper-21a")
+    z = sample_ball(12, 6, 25.0, seed=3)
+    mc = monte_carlo(d, z0=z, horizon=5.0, first_events=40)
+    for i in range(z.shape[0]):
+        one = simulate(d, z[i], horizon=5.0)
+        n = min(40, one.n_events)
+        np.testing.assert_allclose(mc.first_events[i, :n], one.event_times[:n], rtol=0, atol=1e-11)
+        assert mc.n_events[i] == one.n_events
+
+
+def test_chunks_and_devices_do_not_change_results():
+    d = design("paper-21b")
+    a = monte_carlo(d, samples=37, horizon=3.0, seed=5, chunk=8)
+    b = monte_carlo(d, samples=37, horizon=3.0, seed=5, chunk=64, devices=1)
+    np.testing.assert_array_equal(a.n_events, b.n_events)
+    np.testing.assert_allclose(a.t_last, b.t_last, rtol=0, atol=1e-11)
+    np.testing.assert_array_equal(a.hist, b.hist)
+
+
+def test_float32_close_to_float64():
+    d = design("paper-21b")
+    r64 = simulate(d, Z0S[1], horizon=5)
+    r32 = simulate(d, Z0S[1], horizon=5, dtype="float32")
+    np.testing.assert_allclose(r32.event_times[:30], r64.event_times[:30], rtol=0, atol=1e-5)
+
+
+def test_renormalisation_changes_no_event_time():
+    d = design("paper-21b")
+    z0 = np.array(Z0S[2], float)
+    a = simulate(d, z0, horizon=10).event_times
+    b = simulate(d, 1e6 * z0, horizon=10).event_times
+    c = simulate(d, 1e-6 * z0, horizon=10).event_times
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a, c, rtol=0, atol=1e-12)
+
+
+def test_periodic_and_petc():
+    d = design("paper-21b")
+    r = simulate(d, Z0S[0], horizon=1.0, mode="periodic", h=0.01)
+    np.testing.assert_allclose(r.event_times, 0.01 * np.arange(1, 101), rtol=0, atol=1e-14)
+    h = 1e-3
+    r = simulate(d, Z0S[0], horizon=1.0, mode="petc", h=h)
+    k = r.event_times / h
+    np.testing.assert_allclose(k, np.round(k), rtol=0, atol=1e-9)
+    assert r.n_events < 1000  # not every sample
+    iet = np.diff(r.event_times)
+    assert iet.min() >= h * (1 - 1e-9)
+
+
+def test_decentralized_against_reference():
+    d = design("paper-19")
+    z0 = [1, -1, 0.5, 0.2, 0, 0]
+    ref = reference_decentralized(d, z0, n_events=12)
+    r = simulate(d, z0, horizon=ref[-1] + 1e-9, mode="decentralized", sigma=[1e-3, 1e-3], eps=[1e-3, 1e-3])
+    np.testing.assert_allclose(r.event_times[:12], ref, rtol=0, atol=1e-8)
+
+
+def test_no_recompilation_across_designs_of_one_size():
+    a = S.HybridSystem.from_design(design("paper-21a"))
+    b = S.HybridSystem.from_design(design("paper-21b"))
+    assert a.taylor == b.taylor
+    monte_carlo(a, samples=16, horizon=0.5)
+    n = S.TRACE_COUNT["n"]
+    monte_carlo(b, samples=16, horizon=0.7)
+    monte_carlo(b.design.with_trigger(eps1=1.0), samples=16, horizon=0.7)
+    assert S.TRACE_COUNT["n"] == n
+
+
+def test_status_per_lane_never_kills_the_batch():
+    d = design("paper-21b")
+    z = np.array([Z0S[0], [1e308, 1e308, 1e308, 1e308, 0, 0], Z0S[1]], float)
+    r = monte_carlo(d, z0=z, horizon=2.0)
+    assert r.status[0] == 0 and r.status[2] == 0
+    assert S.STATUS[int(r.status[1])] == "non-finite state"
+    r = monte_carlo(d, z0=z[[0, 2]], horizon=2.0, max_steps=5)
+    assert all("maximum number of steps" in S.STATUS[int(s)] for s in r.status)
+
+
+def test_statistics_definitions():
+    d = design("paper-21b")
+    r = monte_carlo(d, samples=20, horizon=2.0, seed=1, first_events=1000)
+    assert np.all(r.n_events < 1000)
+    iets, means = [], []
+    for i in range(20):
+        ev = r.first_events[i, : r.n_events[i]]
+        assert r.t_first[i] == ev[0]
+        iets.append(np.diff(ev))
+        means.append(np.diff(ev).mean())
+    pooled = np.concatenate(iets)
+    assert r.tau_avg == pytest.approx(pooled.mean(), rel=1e-12)
+    assert r.tau_avg_per_ic == pytest.approx(np.mean(means), rel=1e-12)
+    assert r.tau_min == pytest.approx(pooled.min(), rel=1e-12)
+    assert r.hist.sum() == pooled.size
+    lo, hi = r.tau_avg_ci
+    assert lo < r.tau_avg < hi
+
+
+def test_sample_ball_is_uniform_and_reproducible():
+    z = sample_ball(20000, 6, 25.0, seed=7)
+    r = np.linalg.norm(z, axis=1)
+    assert r.max() <= 25.0
+    # P(|z| <= r) = (r/25)^6 in the 6-ball
+    assert np.mean(r <= 25.0 * 0.5 ** (1 / 6)) == pytest.approx(0.5, abs=0.02)
+    np.testing.assert_array_equal(z[5000:6000], sample_ball(1000, 6, 25.0, seed=7, start=5000))
+    assert not np.array_equal(z[:10], sample_ball(10, 6, 25.0, seed=8))
+
+
+def run_cli(args, cwd):
+    return subprocess.run([sys.executable, "-m", "jaxetc", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_cli_simulate_and_evaluate(tmp_path):
+    r = run_cli(["simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--json", "--plot", str(tmp_path / "f.png")], tmp_path)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["status"] == "ok" and len(d["event_times"]) == len(d["inter_event_times"]) + 1
+    assert (tmp_path / "f.png").stat().st_size > 10_000
+    r = run_cli(["evaluate", "paper-21b", "--samples", "50", "--horizon", "2", "--json", "--out", str(tmp_path / "ev")], tmp_path)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    for k in ("samples", "horizon", "tau_min", "tau_avg", "tau_avg_ci", "events_per_ic", "wall_s", "status_counts", "quantiles"):
+        assert k in s
+    assert s["samples"] == 50
+    lines = (tmp_path / "ev" / "per_ic.csv").read_text().splitlines()
+    assert len(lines) == 51
+    assert (tmp_path / "ev" / "histogram.png").stat().st_size > 10_000
+    # an existing output directory is not overwritten silently
+    r = run_cli(["evaluate", "paper-21b", "--samples", "5", "--horizon", "1", "--out", str(tmp_path / "ev")], tmp_path)
+    assert r.returncode != 0 and "--force" in r.stderr
+
+
+@pytest.mark.parametrize(
+    "args,match",
+    [
+        (["simulate", "paper-21b", "--z0", "1,2,3"], "--z0"),
+        (["simulate", "paper-21b", "--z0", "1,2,3,4,nan,0"], "finite"),
+        (["simulate", "paper-21b", "--z0", "1,2,3,4,5,6", "--horizon", "0"], "--horizon"),
+        (["evaluate", "paper-21b", "--samples", "0"], "--samples"),
+        (["evaluate", "paper-21b", "--samples", "10", "--radius", "-1"], "--radius"),
+        (["evaluate", "paper-21b", "--horizon", "-5"], "--horizon"),
+        (["evaluate", "paper-21b", "--mode", "petc"], "--h"),
+    ],
+)
+def test_cli_bad_input(tmp_path, args, match):
+    r = run_cli(args, tmp_path)
+    assert r.returncode != 0
+    assert "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert match in r.stderr
+
+
+def test_cli_design_without_trigger_and_not_a_design(tmp_path):
+    doc = paper_design("paper-21b")
+    del doc["trigger"]
+    (tmp_path / "nt.json").write_text(json.dumps(doc))
+    (tmp_path / "x.json").write_text(json.dumps({"foo": 1}))
+    (tmp_path / "bad.json").write_text("[1, 2")
+    for f, match in (("nt.json", "trigger"), ("x.json", "not a design"), ("bad.json", "not valid JSON")):
+        r = run_cli(["evaluate", str(tmp_path / f), "--samples", "5"], tmp_path)
+        assert r.returncode != 0 and "Traceback" not in r.stderr and match in r.stderr, r.stderr
+
+
+def test_simulator_does_not_import_cvxpy():
+    code = "import jaxetc, jaxetc._sim, jaxetc._montecarlo, sys; jaxetc.simulate; print('cvxpy' in sys.modules)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.stdout.strip() == "False", r.stderr
