@@ -42,6 +42,11 @@ _LAZY = {
     "monte_carlo": "._montecarlo",
     "MonteCarloResult": "._montecarlo",
     "sample_ball": "._montecarlo",
+    # studies
+    "tune": "._tune",
+    "sweep": "._sweep",
+    "reproduce": "._reproduce",
+    "bench": "._bench",
 }
 
 

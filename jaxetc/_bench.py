@@ -1,0 +1,287 @@
+"""`jaxetc bench`: jaxetc against what users would pick instead, measured side by side in one run.
+
+Workload: the paper's third design (weights 1,0,0,1e4, the printed controller), about 750
+transmissions per initial condition in 20 s; initial conditions uniform in the ball of radius 25,
+float64. Figure of merit: initial-condition-seconds simulated per wall second (ICs x horizon / wall),
+compile time apart, with the largest difference of transmission times to the NumPy reference.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._document import atomic_write_text
+from ._errors import InputError
+
+__all__ = ["bench"]
+
+FLOOR_FILE = Path(__file__).with_name("bench_floor.json")
+
+
+def _jaxetc(design, z, horizon, devices=None, keep=50, repeat=2):
+    """Best of `repeat` runs (the first run after compilation also warms up the thread pools)."""
+    from ._montecarlo import monte_carlo
+
+    best = None
+    for _ in range(repeat):
+        r = monte_carlo(design, z0=z, horizon=horizon, devices=devices, first_events=keep)
+        if best is None or r.wall_s < best.wall_s:
+            comp = best.compile_s if best is not None else r.compile_s
+            best = r
+            best.compile_s = max(comp, r.compile_s)
+    return best
+
+
+def _device_kind():
+    import jax
+
+    d = jax.devices()
+    return f"{len(d)} x {d[0].device_kind} ({d[0].platform})"
+
+
+def _rss_million(horizon):
+    code = (
+        "import resource, time, jaxetc\n"
+        "from jaxetc._montecarlo import monte_carlo\n"
+        "d = jaxetc.load_design('paper-21b')\n"
+        f"r = monte_carlo(d, samples=1_000_000, radius=25.0, horizon={horizon}, seed=0)\n"
+        "import json; print(json.dumps({'wall_s': r.wall_s, 'compile_s': r.compile_s, 'ic_s_per_s': r.ic_seconds_per_s,"
+        " 'tau_avg': r.tau_avg, 'rss_mib': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if out.returncode != 0:
+        return {"error": out.stderr.strip().splitlines()[-1] if out.stderr.strip() else "failed"}
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _design_sweep(n_points):
+    from ._design import codesign
+    from ._examples import donkers2012
+
+    plant = donkers2012()
+    codesign(plant, (1, 1, 1, 1))  # compile the cvxpy problem once
+    l4 = np.geomspace(1e-2, 1e4, n_points)
+    t0 = time.perf_counter()
+    ok = 0
+    for v in l4:
+        try:
+            ok += codesign(plant, (1, 0, 0, float(v)), check_plant=False).certified
+        except Exception:
+            pass
+    dt = time.perf_counter() - t0
+    return {"points": n_points, "certified": int(ok), "wall_s": dt, "solves_per_s": n_points / dt}
+
+
+def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True):
+    from ._document import load_design
+    from ._montecarlo import sample_ball
+    from . import _peers
+
+    design = load_design("paper-21b")
+    say = (lambda m: (sys.stderr.write(m + "\n"), sys.stderr.flush())) if progress else (lambda m: None)
+    res = {"workload": "paper-21b (printed controller), radius 25, float64", "device": _device_kind(),
+           "cpu_count": os.cpu_count(), "quick": quick, "jaxetc": [], "peers": {}, "skipped": {}}
+    horizon = 5.0 if quick else 20.0
+    res["horizon"] = horizon
+    sizes = [2000] if quick else [100, 1000, 10_000, 100_000]
+    ref_n = 2000 if quick else 1000
+    # jaxetc, scaling with the number of initial conditions
+    for n in sizes:
+        z = sample_ball(n, 6, 25.0, seed=0)
+        say(f"  jaxetc: {n} initial conditions, {horizon:g} s ...")
+        r = _jaxetc(design, z, horizon)
+        res["jaxetc"].append({"samples": n, "wall_s": r.wall_s, "compile_s": r.compile_s, "ic_s_per_s": r.ic_seconds_per_s,
+                              "events_per_ic": r.events_per_ic, "devices": r.devices})
+        if n == ref_n:
+            ours_ref = r
+    # the NumPy lockstep reference on the same initial conditions
+    z_ref = sample_ball(ref_n, 6, 25.0, seed=0)
+    if ref_n not in sizes:
+        ours_ref = _jaxetc(design, z_ref, horizon)
+    if "numpy" in peers:
+        say(f"  NumPy lockstep: {ref_n} initial conditions ...")
+        t0 = time.perf_counter()
+        n_np, first_np = _peers.numpy_lockstep(design, z_ref, horizon)
+        dt = time.perf_counter() - t0
+        diff = _maxdiff(first_np, ours_ref.first_events)
+        res["peers"]["numpy"] = {"samples": ref_n, "wall_s": dt, "ic_s_per_s": ref_n * horizon / dt,
+                                 "max_time_diff_s": diff, "same_counts": bool(np.array_equal(n_np, ours_ref.n_events))}
+        if not quick:
+            z4 = sample_ball(10_000, 6, 25.0, seed=0)
+            say("  NumPy lockstep: 10000 initial conditions ...")
+            t0 = time.perf_counter()
+            _peers.numpy_lockstep(design, z4, horizon)
+            dt = time.perf_counter() - t0
+            res["peers"]["numpy_10000"] = {"samples": 10_000, "wall_s": dt, "ic_s_per_s": 10_000 * horizon / dt}
+    if "scipy" in peers:
+        ns = 1 if quick else 5
+        say(f"  SciPy solve_ivp: {ns} initial conditions ...")
+        t0 = time.perf_counter()
+        n_sp, first_sp = _peers.scipy_events(design, z_ref[:ns], horizon)
+        dt = time.perf_counter() - t0
+        res["peers"]["scipy"] = {"samples": ns, "wall_s": dt, "ic_s_per_s": ns * horizon / dt,
+                                 "max_time_diff_s": _maxdiff(first_sp, ours_ref.first_events[:ns])}
+    if "diffrax" in peers:
+        try:
+            import diffrax  # noqa: F401
+
+            for nd in ([100] if quick else [100, 1000]):
+                say(f"  diffrax: {nd} initial conditions ...")
+                t0 = time.perf_counter()
+                _peers.diffrax_events(design, z_ref[:2], horizon)  # compile
+                tc = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                n_dx, first_dx = _peers.diffrax_events(design, sample_ball(nd, 6, 25.0, seed=0), horizon)
+                dt = time.perf_counter() - t0
+                ours_d = _jaxetc(design, sample_ball(nd, 6, 25.0, seed=0), horizon)
+                res["peers"][f"diffrax_{nd}"] = {"samples": nd, "wall_s": dt, "compile_s": tc, "ic_s_per_s": nd * horizon / dt,
+                                                 "max_time_diff_s": _maxdiff(first_dx, ours_d.first_events)}
+        except ImportError:
+            res["skipped"]["diffrax"] = "not installed (pip install 'jaxetc[bench]')"
+    # cores
+    import jax
+
+    if len(jax.devices()) > 1:
+        ncore = 2000 if quick else 10_000
+        zc = sample_ball(ncore, 6, 25.0, seed=0)
+        r1 = _jaxetc(design, zc, horizon, devices=1)
+        r2 = _jaxetc(design, zc, horizon)
+        res["cores"] = {"samples": ncore, "one_device_ic_s_per_s": r1.ic_seconds_per_s,
+                        "all_devices_ic_s_per_s": r2.ic_seconds_per_s, "devices": r2.devices,
+                        "speedup": r2.ic_seconds_per_s / r1.ic_seconds_per_s}
+    if not quick:
+        say("  one million initial conditions (horizon 2 s), in a child process for its peak memory ...")
+        res["million"] = {"horizon": 2.0, **_rss_million(2.0)}
+    say("  design sweep (reusing the compiled problem) ...")
+    res["design_sweep"] = _design_sweep(10 if quick else 100)
+    r_np = res["peers"].get("numpy")
+    if r_np:
+        res["ratio_vs_numpy"] = ours_ref.ic_seconds_per_s / r_np["ic_s_per_s"]
+    if "scipy" in res["peers"]:
+        res["ratio_vs_scipy"] = ours_ref.ic_seconds_per_s / res["peers"]["scipy"]["ic_s_per_s"]
+    res["rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    res["target_ic_s_per_s"] = 1e5
+    return res
+
+
+def _maxdiff(a, b):
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    m = np.isfinite(a) & np.isfinite(b)
+    if not m.any():
+        return None
+    return float(np.max(np.abs(a[m] - b[m])))
+
+
+def _table(res) -> str:
+    L = [f"jaxetc bench ({'quick' if res['quick'] else 'full'}): {res['workload']}, horizon {res['horizon']:g} s, {res['device']}"]
+    L.append(f"  {'what':<34} {'ICs':>8} {'wall s':>8} {'compile s':>9} {'IC-s/s':>10} {'max |dt| s':>11}")
+    for r in res["jaxetc"]:
+        L.append(f"  {'jaxetc':<34} {r['samples']:>8} {r['wall_s']:8.2f} {r['compile_s']:9.2f} {r['ic_s_per_s']:10.0f}")
+    for k, r in res["peers"].items():
+        md = r.get("max_time_diff_s")
+        L.append(f"  {k:<34} {r['samples']:>8} {r['wall_s']:8.2f} {r.get('compile_s', 0):9.2f} {r['ic_s_per_s']:10.0f} "
+                 f"{'' if md is None else f'{md:11.2e}'}")
+    for k, v in res["skipped"].items():
+        L.append(f"  {k:<34} skipped: {v}")
+    if "ratio_vs_numpy" in res:
+        L.append(f"  ratio jaxetc / NumPy lockstep: {res['ratio_vs_numpy']:.1f}x")
+    if "ratio_vs_scipy" in res:
+        L.append(f"  ratio jaxetc / SciPy solve_ivp: {res['ratio_vs_scipy']:.0f}x")
+    if "cores" in res:
+        c = res["cores"]
+        L.append(f"  cores: {c['devices']} devices {c['all_devices_ic_s_per_s']:.0f} IC-s/s vs 1 device "
+                 f"{c['one_device_ic_s_per_s']:.0f}: {c['speedup']:.2f}x")
+    if "million" in res:
+        m = res["million"]
+        if "error" in m:
+            L.append(f"  1e6 initial conditions: failed ({m['error']})")
+        else:
+            L.append(f"  1e6 initial conditions, {m['horizon']:g} s: {m['wall_s']:.1f} s, {m['ic_s_per_s']:.0f} IC-s/s, "
+                     f"peak RSS {m['rss_mib']:.0f} MiB")
+    ds = res["design_sweep"]
+    L.append(f"  design sweep: {ds['points']} co-designs (certified {ds['certified']}) in {ds['wall_s']:.1f} s = "
+             f"{ds['solves_per_s']:.1f} solves/s")
+    best = max(r["ic_s_per_s"] for r in res["jaxetc"])
+    gap = res["target_ic_s_per_s"] / best
+    L.append(f"  target 1e5 IC-s/s: best measured {best:.0f} IC-s/s" + (f", {gap:.1f}x short" if gap > 1 else ", reached"))
+    return "\n".join(L)
+
+
+def plot(res, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    ax = axes[0]
+    x = [r["samples"] for r in res["jaxetc"]]
+    y = [r["ic_s_per_s"] for r in res["jaxetc"]]
+    ax.loglog(x, y, "o-", label="jaxetc")
+    for k, r in res["peers"].items():
+        ax.loglog([r["samples"]], [r["ic_s_per_s"]], "s", label=k)
+    if "million" in res and "ic_s_per_s" in res["million"]:
+        ax.loglog([1e6], [res["million"]["ic_s_per_s"]], "o", color="C0", mfc="none", label="jaxetc 1e6 (2 s horizon)")
+    ax.axhline(res["target_ic_s_per_s"], color="k", ls=":", label="target 1e5")
+    ax.set_xlabel("initial conditions")
+    ax.set_ylabel("IC-seconds per second")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    if "cores" in res:
+        c = res["cores"]
+        ax.bar(["1 device", f"{c['devices']} devices"], [c["one_device_ic_s_per_s"], c["all_devices_ic_s_per_s"]])
+        ax.set_ylabel("IC-seconds per second")
+        ax.set_title(f"{c['samples']} initial conditions")
+    fig.suptitle(res["device"], fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def cmd_bench(args):
+    peers = tuple(p.strip() for p in args.peers.split(",") if p.strip())
+    bad = [p for p in peers if p not in ("scipy", "diffrax", "numpy")]
+    if bad:
+        raise InputError(f"--peers: expected a subset of scipy,diffrax,numpy, got {','.join(bad)}")
+    res = bench(quick=args.quick, peers=peers, progress=not args.quiet)
+    if args.out:
+        d = Path(args.out)
+        d.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(d / "bench.json", json.dumps(res, indent=2) + "\n")
+        plot(res, d / "bench.png")
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(_table(res))
+    if args.check:
+        floor = json.loads(FLOOR_FILE.read_text())["ratio_vs_numpy_quick"]
+        ratio = res.get("ratio_vs_numpy")
+        if ratio is None:
+            raise InputError("--check needs the numpy peer")
+        if ratio < floor:
+            print(f"jaxetc: error: performance regression: jaxetc / NumPy = {ratio:.2f}x, below the floor {floor}x "
+                  f"({FLOOR_FILE.name})", file=sys.stderr)
+            return 1
+        print(f"performance check passed: jaxetc / NumPy = {ratio:.1f}x >= floor {floor}x")
+    return 0
+
+
+def add_parser(sub):
+    p = sub.add_parser("bench", help="throughput against SciPy, diffrax and a NumPy reference, side by side")
+    p.add_argument("--quick", action="store_true", help="a short run for CI (tens of seconds)")
+    p.add_argument("--peers", default="scipy,diffrax,numpy")
+    p.add_argument("--check", action="store_true", help="fail when the ratio to NumPy falls below the stored floor")
+    p.add_argument("--out", default=None, help="directory for bench.json and bench.png")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_bench)

@@ -1,0 +1,231 @@
+"""`jaxetc reproduce`: the paper's example end to end, and what each of jaxetc's knobs buys.
+
+Table I's protocol: initial conditions uniform in the ball of radius 25 in `(x, e)`, `tau(0) = 0`,
+20 s; 100 conditions as in the paper, and a large sample (10,000 by default) with the same seed.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._document import atomic_write_text
+from ._errors import InputError
+
+__all__ = ["reproduce"]
+
+WEIGHTS = {"19": (1.0, 1.0, 1.0, 0.0), "21a": (1.0, 1.0, 1.0, 1.0), "21b": (1.0, 0.0, 0.0, 1e4)}
+LABEL = {"19": "(19), l = 1,1,1", "21a": "(21), l = 1,1,1,1", "21b": "(21), l = 1,0,0,1e4"}
+CSV_COLUMNS = ["row", "description", "mode", "certified", "T", "mu", "eps", "L", "alpha", "beta", "eps_mu",
+               "tau_min_100", "tau_avg_100", "tau_avg_100_lo", "tau_avg_100_hi", "samples_large", "tau_min_large",
+               "tau_avg_large", "tau_avg_large_lo", "tau_avg_large_hi", "events_per_ic_large", "paper_T", "paper_mu",
+               "paper_eps", "paper_L", "paper_tau_min", "paper_tau_avg"]
+
+
+@dataclasses.dataclass
+class Row:
+    slug: str
+    description: str
+    design: object
+    mode: str = "continuous"
+    h: float | None = None
+    paper: dict | None = None
+    large_cap: int | None = None  # evaluate the large sample with at most this many conditions
+    results: dict = dataclasses.field(default_factory=dict)
+
+
+def _say(msg, quiet):
+    if not quiet:
+        sys.stderr.write(msg + "\n")
+        sys.stderr.flush()
+
+
+def build_rows(quick: bool, quiet: bool, tune_samples: int):
+    from ._baselines import observer_based_controller
+    from ._design import codesign, emulate, polish
+    from ._document import load_design
+    from ._examples import PAPER_ROWS, donkers2012, paper_design
+    from ._tune import tune
+
+    plant = donkers2012()
+    rows = []
+    grid = "rel:1e-3:1e1:5" if quick else "rel:1e-3:1e2:26"
+    for k, w in WEIGHTS.items():
+        pr = PAPER_ROWS[f"paper-{k}"]
+        paper = {"T": pr["T"], "mu": pr["mu"], "eps": pr["eps"], "L": pr["L"], "tau_min": pr["tau_min"], "tau_avg": pr["tau_avg"]}
+        _say(f"  designing {LABEL[k]} ...", quiet)
+        rows.append(Row(f"paper_{k}", f"paper {LABEL[k]}: printed controller and trigger", load_design(paper_design(f"paper-{k}")), paper=paper))
+        ours = codesign(plant, w)
+        rows.append(Row(f"ours_{k}", f"ours {LABEL[k]}, time scale 1", ours, paper=paper))
+        rows.append(Row(f"ours_{k}_polish", f"ours {LABEL[k]} + polished trigger (8)", polish(ours)))
+        _say(f"  tuning the trigger of ours {LABEL[k]} ...", quiet)
+        tuned = tune(ours, eps1_grid=grid, samples=tune_samples).best
+        rows.append(Row(f"ours_{k}_tuned", f"ours {LABEL[k]} + trigger tuned by measured tau_avg", tuned))
+        auto = codesign(plant, w, time_scale="auto", polish=True)
+        rows.append(Row(f"ours_{k}_auto", f"ours {LABEL[k]} at time scale {auto.lmi['time_scale']:.3g} (auto) + polish", auto))
+    _say("  alternatives ...", quiet)
+    obs = observer_based_controller(plant)
+    rows.append(Row("emulation_lqg", "emulation: LQG observer-based controller (Q = I, R = 1) + trigger of (8), weights 1,1",
+                    emulate(plant, obs)))
+    ours19 = next(r.design for r in rows if r.slug == "ours_19")
+    rows.append(Row("time_triggered", f"time-triggered at the MASP: ours (19) controller, period T = {ours19.T:.4g}",
+                    ours19, mode="periodic", h=ours19.T))
+    ours21b = next(r.design for r in rows if r.slug == "ours_21b")
+    rows.append(Row("petc_1e-4", "PETC, h = 1e-4 (as Meng et al.): ours (21), l = 1,0,0,1e4, its rule checked every h",
+                    ours21b, mode="petc", h=1e-4, paper={"T": 1e-4, "tau_min": 1e-4}, large_cap=1000))
+    p19 = next(r.design for r in rows if r.slug == "paper_19")
+    rows.append(Row("donkers_heemels", "Donkers & Heemels 2012, decentralised, sigma = eps = 1e-3, on the paper's (19) printed controller",
+                    p19, mode="decentralized", paper={"T": 6.5e-9, "tau_min": 4.8055e-6, "tau_avg": 2.2905e-4}, large_cap=1000))
+    return rows
+
+
+def _evaluate(row: Row, samples_large: int, quiet: bool):
+    from ._montecarlo import monte_carlo
+    from ._sim import HybridSystem
+
+    system = HybridSystem.from_design(row.design, mode=row.mode, h=row.h)
+    r100 = monte_carlo(system, samples=100, radius=25.0, horizon=20.0, seed=0)
+    n = samples_large if row.large_cap is None else min(samples_large, row.large_cap)
+    rl = r100 if n == 100 else monte_carlo(system, samples=n, radius=25.0, horizon=20.0, seed=0, progress=not quiet)
+    row.results = {"r100": r100, "rl": rl, "system": system}
+    return row
+
+
+def _num(v, fmt="{:.4g}"):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "—"
+    return fmt.format(v)
+
+
+def _row_values(row: Row) -> dict:
+    d = row.design
+    r100, rl = row.results["r100"], row.results["rl"]
+    lmi = d.lmi or {}
+    cont = row.mode == "continuous"
+    T = d.T if cont else (row.h if row.mode in ("periodic", "petc") else None)
+    vals = {
+        "row": row.slug, "description": row.description, "mode": row.mode,
+        "certified": bool(d.certified) if cont or row.mode == "periodic" else "",
+        "T": T, "mu": d.mu if cont else None, "eps": (1.0 / d.eps1) if cont else None, "L": d.L,
+        "alpha": lmi.get("alpha") if row.slug.startswith("ours") and "tuned" not in row.slug and "polish" not in row.slug else None,
+        "beta": lmi.get("beta") if row.slug.startswith("ours") and "tuned" not in row.slug and "polish" not in row.slug else None,
+        "eps_mu": d.mu / d.eps1 if cont else None,
+        "tau_min_100": r100.tau_min, "tau_avg_100": r100.tau_avg, "tau_avg_100_lo": r100.tau_avg_ci[0],
+        "tau_avg_100_hi": r100.tau_avg_ci[1], "samples_large": rl.samples, "tau_min_large": rl.tau_min,
+        "tau_avg_large": rl.tau_avg, "tau_avg_large_lo": rl.tau_avg_ci[0], "tau_avg_large_hi": rl.tau_avg_ci[1],
+        "events_per_ic_large": rl.events_per_ic,
+    }
+    p = row.paper or {}
+    for k in ("T", "mu", "eps", "L", "tau_min", "tau_avg"):
+        vals[f"paper_{k}"] = p.get(k)
+    return vals
+
+
+def _write_csv(path, values):
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_COLUMNS)
+    for v in values:
+        w.writerow(["" if v[c] is None else (repr(v[c]) if isinstance(v[c], float) else v[c]) for c in CSV_COLUMNS])
+    atomic_write_text(path, buf.getvalue())
+
+
+def _report(values, rows, args_d, wall, out: Path) -> str:
+    L = []
+    L.append("# jaxetc reproduce: Abdelrahim, Postoyan, Daafouz, Nešić (CDC 2014), example (20)\n")
+    L.append(f"Generated by `jaxetc reproduce` (jaxetc 0.1.0) on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+             f"{platform.machine()}, Python {platform.python_version()}; wall time {wall:.0f} s. Arguments: `{json.dumps(args_d)}`.\n")
+    L.append("Protocol of Table I: initial conditions uniform in the ball of radius 25 in (x, e), tau(0) = 0, 20 s of "
+             "simulated time, seed 0. `tau_avg` pools all inter-transmission intervals (sum of (t_n - t_1) over sum of "
+             "(n - 1)); the interval is a 95% CI of that ratio estimator. `T` is the guaranteed dwell time (for PETC and "
+             "time-triggered rows: the period). Every co-designed, polished, tuned and emulation trigger below is "
+             "certified in float64 (condition (8) with a Lyapunov matrix, A1 Hurwitz, T < MASP); the paper's printed "
+             "rows are evaluated as printed (4 digits, T slightly above the MASP, see NOTES.md), not certified.\n")
+    L.append("## Table I, ours beside the paper's\n")
+    L.append("| row | T | mu | eps | L | eps·mu | tau_min (100) | tau_avg (100) [95% CI] | tau_avg (large) [95% CI] | paper: T / mu / eps / L | paper: tau_min / tau_avg |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    for v in values:
+        paper_a = " / ".join(_num(v[f"paper_{k}"]) for k in ("T", "mu", "eps", "L")) if any(v[f"paper_{k}"] is not None for k in ("T", "mu", "eps", "L")) else ""
+        paper_b = " / ".join(_num(v[f"paper_{k}"]) for k in ("tau_min", "tau_avg")) if any(v[f"paper_{k}"] is not None for k in ("tau_min", "tau_avg")) else ""
+        L.append(f"| {v['description']} | {_num(v['T'])} | {_num(v['mu'])} | {_num(v['eps'])} | {_num(v['L'])} | {_num(v['eps_mu'])} | "
+                 f"{_num(v['tau_min_100'])} | {_num(v['tau_avg_100'])} [{_num(v['tau_avg_100_lo'])}, {_num(v['tau_avg_100_hi'])}] | "
+                 f"{_num(v['tau_avg_large'])} [{_num(v['tau_avg_large_lo'])}, {_num(v['tau_avg_large_hi'])}] (n = {v['samples_large']}) | {paper_a} | {paper_b} |")
+    L.append("")
+    best = max((v for v in values if v["mode"] == "continuous" and v["certified"]), key=lambda v: v["tau_avg_large"])
+    p21b = next(v for v in values if v["row"] == "paper_21b")
+    L.append(f"Fewest transmissions with the same guarantee (global asymptotic stability and a certified dwell time): "
+             f"**{best['description']}**, tau_avg = {best['tau_avg_large']:.4g} s, {best['tau_avg_large'] / p21b['tau_avg_large']:.1f} times the "
+             f"paper's best row evaluated by the same engine ({p21b['tau_avg_large']:.4g} s), with T = {best['T']:.4g} s.\n")
+    L.append("## Notes\n")
+    L.append("- Our LMI values differ from the paper's by a few percent (SeDuMi versus Clarabel near the boundary of a strict "
+             "LMI set); (19) leaves eps out of its objective, so its value is arbitrary. alpha and beta are shown in table1.csv.")
+    L.append("- The Donkers & Heemels row uses the paper's printed (19) controller (their Example 2 controller is not printed "
+             "in the paper); its paper figures are for their own controller. It has no dwell time (its guaranteed bound is "
+             "theirs, 6.5e-9 s) and gives practical stability only.")
+    L.append("- The PETC and Donkers & Heemels rows are evaluated on at most 1000 conditions in the large sample (their "
+             "inter-transmission times are short, so each condition costs many steps).")
+    L.append("- Figures: `fig2_<row>.png` (inter-transmission times for (x(0), e(0)) = (10, -10, 0, 0, 0, 0), Figure 2) "
+             "and `hist_<row>.png` (histograms of the large sample) for every row; `table1.csv` has every column.")
+    return "\n".join(L) + "\n"
+
+
+def reproduce(out="reproduce_out", samples: int = 10_000, quick: bool = False, quiet: bool = False, force: bool = False):
+    from ._sim import simulate
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} exists and is not a directory")
+    if out.exists() and (out / "report.md").exists() and not force:
+        raise InputError(f"--out: {out} already holds a report; pass --force to overwrite it")
+    out.mkdir(parents=True, exist_ok=True)
+    if quick:
+        samples = min(samples, 200)
+    _say(f"jaxetc reproduce: designs (quick = {quick}) ...", quiet)
+    rows = build_rows(quick, quiet, tune_samples=30 if quick else 100)
+    _say(f"  evaluating {len(rows)} rows: 100 conditions and {samples} ...", quiet)
+    for i, row in enumerate(rows):
+        _say(f"  [{i + 1}/{len(rows)}] {row.description}", quiet)
+        _evaluate(row, samples, quiet)
+        fig = simulate(row.results["system"], [10, -10, 0, 0, 0, 0], horizon=20.0)
+        fig.plot(out / f"fig2_{row.slug}.png", title=f"Figure 2: {row.description}"[:110])
+        row.results["rl"].plot_histogram(out / f"hist_{row.slug}.png", title=row.description[:110])
+    values = [_row_values(r) for r in rows]
+    _write_csv(out / "table1.csv", values)
+    wall = time.perf_counter() - t0
+    report = _report(values, rows, {"samples": samples, "quick": quick}, wall, out)
+    atomic_write_text(out / "report.md", report)
+    return values, report
+
+
+def cmd_reproduce(args):
+    from ._cli_sim import _pos_int
+
+    values, report = reproduce(out=args.out, samples=_pos_int(args.samples, "--samples"), quick=args.quick,
+                               quiet=args.quiet, force=args.force)
+    if args.json:
+        print(json.dumps(values))
+    else:
+        print(report)
+        print(f"written: {args.out}/report.md, table1.csv, fig2_*.png, hist_*.png")
+    return 0
+
+
+def add_parser(sub):
+    p = sub.add_parser("reproduce", help="the paper's example end to end: Table I, Figure 2, and beyond (the main job)")
+    p.add_argument("--out", default="reproduce_out", help="output directory (default reproduce_out)")
+    p.add_argument("--samples", default="10000", help="size of the large sample (default 10000)")
+    p.add_argument("--quick", action="store_true", help="a reduced run for CI (at most 200 conditions, coarse tuning grid)")
+    p.add_argument("--force", action="store_true", help="overwrite a previous report in --out")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_reproduce)
