@@ -1,0 +1,192 @@
+"""reproduce, tune, sweep, bench, experiments (issues: reproduction and sweeps; performance)."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxetc
+from jaxetc import _sweep
+from jaxetc._examples import paper_design
+from jaxetc._tune import parse_grid, tune
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def quick_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    r = subprocess.run([sys.executable, "-m", "jaxetc", "reproduce", "--quick", "--out", str(out), "--force", "--quiet"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out, r.stdout
+
+
+def _rows(out):
+    with open(out / "table1.csv") as f:
+        return {r["row"]: r for r in csv.DictReader(f)}
+
+
+def test_reproduce_quick_writes_report_csv_figures(quick_report):
+    out, stdout = quick_report
+    report = (out / "report.md").read_text()
+    assert "Table I" in report and "paper" in report
+    rows = _rows(out)
+    assert len(rows) == 19
+    for slug in rows:
+        for kind in ("fig2", "hist"):
+            png = out / f"{kind}_{slug}.png"
+            assert png.stat().st_size > 15_000, png  # a real plot, not a placeholder
+    assert "Table I" in stdout
+
+
+def test_reproduce_values_against_the_paper(quick_report):
+    out, _ = quick_report
+    rows = _rows(out)
+    f = lambda r, k: float(rows[r][k])  # noqa: E731
+    for k in ("19", "21a", "21b"):
+        for slug in (f"ours_{k}", f"ours_{k}_polish", f"ours_{k}_tuned", f"ours_{k}_auto"):
+            assert rows[slug]["certified"] == "True"
+            # tau_min = T: the dwell time is attained (Lemma 1)
+            assert f(slug, "tau_min_100") == pytest.approx(f(slug, "T"), rel=1e-9)
+        assert f(f"ours_{k}", "T") == pytest.approx(f(f"ours_{k}", "paper_T"), rel=0.05)
+        assert f(f"ours_{k}", "mu") == pytest.approx(f(f"ours_{k}", "paper_mu"), rel=0.05)
+    t = [f(f"ours_{k}", "tau_avg_100") for k in ("19", "21a", "21b")]
+    assert t[0] <= t[1] < t[2]
+    assert t[2] >= 2 * t[0]
+    # the paper's printed third design, evaluated by the same engine: Table I's 0.0261
+    assert f("paper_21b", "tau_avg_100") == pytest.approx(0.0261, rel=0.05)
+    # the knobs the paper leaves unused buy transmissions with the same guarantee
+    assert f("ours_21b_auto", "tau_avg_100") > 2.5 * f("paper_21b", "tau_avg_100")
+    # the alternatives the paper compares with
+    assert f("time_triggered", "tau_avg_100") == pytest.approx(f("time_triggered", "T"), rel=1e-9)
+    assert f("petc_1e-4", "tau_min_100") >= 1e-4 * (1 - 1e-9)
+    assert f("donkers_heemels", "tau_min_100") < f("ours_21b", "T")
+
+
+def test_tune_on_paper_third_controller():
+    res = tune(paper_design("paper-21b"), eps1_grid="rel:1e-2:1e0:9", samples=100, horizon=20.0)
+    cert = [r for r in res.rows if r["certified"]]
+    assert cert
+    assert res.best.certified
+    for r in cert:  # every returned trigger certifies and keeps T below the MASP
+        assert r["T"] < r["masp"]
+    assert res.best.info["tune"]["tau_avg"] >= 0.08
+    # the paper's own eps1 point of the family: mu near 4.8e3, T near 0.0217 (issue text)
+    d = jaxetc.emulate(jaxetc.donkers2012(), jaxetc.load_controller(paper_design("paper-21b")), eps1=2.467)
+    assert 4.2e3 < d.mu < 5.5e3 and 0.020 < d.T < 0.023
+
+
+def test_tune_cli_writes_a_design_that_evaluate_reads(tmp_path):
+    out = tmp_path / "t.json"
+    r = subprocess.run([sys.executable, "-m", "jaxetc", "tune", "paper-21b", "--eps1-grid", "0.1,0.2,2.467", "--samples", "20",
+                        "--horizon", "5", "--out", str(out), "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(out.read_text())
+    assert doc["certificate"]["certified"] and doc["method"] == "tuned"
+    assert (tmp_path / "t_tune.png").stat().st_size > 15_000
+    r = subprocess.run([sys.executable, "-m", "jaxetc", "evaluate", str(out), "--samples", "10", "--horizon", "2", "--json"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_parse_grid():
+    np.testing.assert_allclose(parse_grid("log:1e-2:1e2:5"), [1e-2, 1e-1, 1, 10, 100])
+    np.testing.assert_allclose(parse_grid("rel:0.1:10:3", center=2.0), [0.2, 2.0, 20.0])
+    for bad in ("log:0:1:3", "a,b", "-1,2"):
+        with pytest.raises(jaxetc.InputError, match="eps1-grid"):
+            parse_grid(bad, center=1.0)
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+SWEEP_ARGS = dict(time_scales=(1.0, 0.3), samples=15, horizon=2.0, seed=3)
+
+
+def test_sweep_resume_after_interruption_gives_the_same_csv(tmp_path, monkeypatch):
+    w = _sweep.parse_weights(weights="1,1,1,0;1,0,0,1e4")
+    full = _sweep.sweep("donkers2012", w, out=tmp_path / "full", **SWEEP_ARGS)
+    assert len(full) == 4 and all(r["certified"] == "True" for r in full)
+    # interrupted after two points (as Ctrl-C would), with a half-written line at the end (as a kill would)
+    real = _sweep._point
+    calls = {"n": 0}
+
+    def flaky(a):
+        calls["n"] += 1
+        if calls["n"] > 2:
+            raise KeyboardInterrupt
+        return real(a)
+
+    monkeypatch.setattr(_sweep, "_point", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        _sweep.sweep("donkers2012", w, out=tmp_path / "part", **SWEEP_ARGS)
+    done = _sweep.read_rows(tmp_path / "part" / "sweep.csv")
+    assert len(done) == 2
+    with open(tmp_path / "part" / "sweep.csv", "a") as f:
+        f.write("3,1.0,0.0,0.0,100")  # partial last line
+    monkeypatch.setattr(_sweep, "_point", real)
+    resumed = _sweep.sweep("donkers2012", w, out=tmp_path / "part", **SWEEP_ARGS)
+    assert _strip(resumed) == _strip(full)
+    a = (tmp_path / "full" / "sweep.csv").read_text().splitlines()
+    b = (tmp_path / "part" / "sweep.csv").read_text().splitlines()
+    drop = _sweep.COLUMNS.index("wall_s")
+    assert [ln.split(",")[:drop] for ln in a] == [ln.split(",")[:drop] for ln in b]
+    assert (tmp_path / "full" / "sweep.png").stat().st_size > 15_000
+    # a rerun skips everything that is done
+    calls["n"] = 0
+    monkeypatch.setattr(_sweep, "_point", flaky)
+    again = _sweep.sweep("donkers2012", w, out=tmp_path / "full", **SWEEP_ARGS)
+    assert calls["n"] == 0 and _strip(again) == _strip(full)
+
+
+def test_sweep_parallel_equals_serial(tmp_path):
+    w = _sweep.parse_weights(grid="1,0,0,{1e-1..1e3:3}")
+    serial = _sweep.sweep("donkers2012", w, workers=1, **SWEEP_ARGS)
+    parallel = _sweep.sweep("donkers2012", w, workers=2, out=tmp_path / "par", **SWEEP_ARGS)
+    assert _strip(parallel) == _strip(serial)
+
+
+def test_sweep_failing_design_is_a_row_with_its_reason(tmp_path):
+    bad = tmp_path / "p.json"
+    bad.write_text(json.dumps({"A": [[1, 0], [0, -1]], "B": [[0], [1]], "C": [[1, 1]]}))
+    rows = _sweep.sweep(str(bad), [(1.0, 1.0, 1.0, 1.0)], samples=5, horizon=1.0, out=tmp_path / "s")
+    assert rows[0]["certified"] == "False" and "stabilisable" in rows[0]["reason"]
+
+
+def test_sweep_refuses_other_arguments_in_the_same_dir(tmp_path):
+    w = [(1.0, 1.0, 1.0, 1.0)]
+    _sweep.sweep("donkers2012", w, samples=5, horizon=1.0, out=tmp_path / "s")
+    with pytest.raises(jaxetc.InputError, match="other arguments"):
+        _sweep.sweep("donkers2012", w, samples=6, horizon=1.0, out=tmp_path / "s")
+
+
+def test_bench_check_fails_below_the_floor(monkeypatch, capsys):
+    from jaxetc import _bench
+
+    fake = {"quick": True, "workload": "w", "horizon": 5.0, "device": "cpu", "jaxetc": [{"samples": 1, "wall_s": 1, "compile_s": 1,
+            "ic_s_per_s": 10.0}], "peers": {"numpy": {"samples": 1, "wall_s": 1, "ic_s_per_s": 10.0}}, "skipped": {},
+            "design_sweep": {"points": 1, "certified": 1, "wall_s": 1, "solves_per_s": 1}, "ratio_vs_numpy": 1.0,
+            "target_ic_s_per_s": 1e5}
+    monkeypatch.setattr(_bench, "bench", lambda **kw: fake)
+
+    class A:
+        quick, peers, quiet, out, json, check = True, "numpy", True, None, False, True
+
+    assert _bench.cmd_bench(A()) == 1
+    assert "performance regression" in capsys.readouterr().err
+    fake["ratio_vs_numpy"] = 100.0
+    assert _bench.cmd_bench(A()) == 0
+
+
+@pytest.mark.parametrize("script", ["table1.py", "figure2.py", "lambda_sweep.py", "bench_design.py", "bench_sim.py"])
+def test_experiments_run_in_reduced_size(script, tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "experiments" / script), "--smoke"], capture_output=True, text=True,
+                       cwd=tmp_path, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip()
