@@ -134,7 +134,7 @@ def cmd_evaluate(args):
     z0 = load_z0_file(args.z0_file) if args.z0_file else None
     res = monte_carlo(system, samples=samples, radius=radius, horizon=horizon, seed=args.seed, z0=z0,
                       chunk=args.chunk, devices=args.devices, dtype=args.dtype, progress=not args.quiet,
-                      first_events=args.first_events)
+                      first_events=args.first_events, histogram=bool(args.out))
     summary = res.to_dict()
     summary["design_T"] = design.T
     if args.out:

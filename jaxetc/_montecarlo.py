@@ -266,13 +266,16 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
                 mode: str | None = None, h: float | None = None, sigma=None, eps=None, z0=None,
                 chunk: int | None = None, devices: int | None = None, dtype: str = "float64",
                 first_events: int = 0, progress: bool = False, max_steps: int | None = None,
-                capacity_fraction: float = 0.25) -> MonteCarloResult:
+                capacity_fraction: float = 1 / 32, histogram: bool = False) -> MonteCarloResult:
     """Monte Carlo evaluation: `samples` initial conditions uniform in the ball of `radius` in `(x, e)`
     space with `tau(0) = 0` (Table I's protocol), or the given `z0` (array (N, nz)).
 
     The batch is cut into chunks of `chunk` conditions per device (default 8192; memory is
     O(chunk)), and the chunks are sharded over the XLA devices (`devices`, default all: one per CPU
     core, or the GPU). `first_events = K` keeps the first K transmission times of every condition.
+    `histogram=True` also pools every inter-transmission time into a log-binned histogram (`hist`,
+    bins `hist_edges()`), at the price of a scatter per step (about 15% of the run time);
+    `capacity_fraction` sizes the buffer of the simulator's slow path (a lane beyond it waits).
     """
     import jax
     import jax.numpy as jnp
@@ -300,9 +303,9 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     per = max(per, 1)
     if not (0 < capacity_fraction <= 1):
         raise InputError(f"capacity_fraction: expected a number in (0, 1], got {capacity_fraction}")
-    cap = max(1, min(per, int(math.ceil(per * capacity_fraction))))
+    cap = max(min(per, 16), min(per, int(math.ceil(per * capacity_fraction))))
     ms = max_steps or default_max_steps(system, horizon)
-    cfg = make_cfg(system, capacity=cap, max_events=int(first_events), dtype=dtype)
+    cfg = make_cfg(system, capacity=cap, max_events=int(first_events), dtype=dtype, histogram=histogram)
     kern = get_kernel(cfg, ndev)
     params = kernel_params(system, dtype)
     hz = jnp.asarray(horizon, dtype)

@@ -93,9 +93,10 @@ def _evaluate(row: Row, samples_large: int, quiet: bool):
     from ._sim import HybridSystem
 
     system = HybridSystem.from_design(row.design, mode=row.mode, h=row.h)
-    r100 = monte_carlo(system, samples=100, radius=25.0, horizon=20.0, seed=0)
+    r100 = monte_carlo(system, samples=100, radius=25.0, horizon=20.0, seed=0, histogram=True)
     n = samples_large if row.large_cap is None else min(samples_large, row.large_cap)
-    rl = r100 if n == 100 else monte_carlo(system, samples=n, radius=25.0, horizon=20.0, seed=0, progress=not quiet)
+    rl = r100 if n == 100 else monte_carlo(system, samples=n, radius=25.0, horizon=20.0, seed=0, progress=not quiet,
+                                           histogram=True)
     row.results = {"r100": r100, "rl": rl, "system": system}
     return row
 

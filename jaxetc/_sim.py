@@ -194,9 +194,9 @@ class HybridSystem:
         for k in range(1, taylor + 1):
             Wt.append((Mk @ AB).T / math.factorial(k))
             Mk = M @ Mk
-        Dcoef = np.zeros((taylor, 5))
+        Dcoef = np.zeros((taylor, 6))
         for k in range(1, taylor + 1):
-            for i in range(5):
+            for i in range(6):
                 if k >= i:
                     Dcoef[k - 1, i] = math.factorial(k) / math.factorial(k - i) * h ** (k - i)
         R = np.vstack([np.eye(nx), G])
@@ -205,13 +205,14 @@ class HybridSystem:
             "Phi3": np.vstack([_expm(F * Tdw), _expm(F * (Tdw + h)), _expm(F * h)])
             if kind == "continuous" else np.vstack([np.eye(nz), _expm(F * h), _expm(F * h)]),
             "Q": np.stack(Qs),
-            "QQ1": np.vstack(Qs + [q @ F + F.T @ q for q in Qs]),
+            "QQ1": np.vstack(Qs + [q @ F + F.T @ q for q in Qs] + [F.T @ (q @ F + F.T @ q) + (q @ F + F.T @ q) @ F for q in Qs]),
             "off": np.asarray(offsets, float),
             "h": np.float64(h),
             "T": np.float64(Tdw if kind == "continuous" else 0.0),
             "Wt": np.hstack(Wt).T.copy(),
             "R": R,
             "DcoefT": Dcoef.T.copy(),
+            "Ksum": np.kron(np.eye(taylor), np.ones((1, nx))),
             "rn": np.float64(np.linalg.norm(R, 2)),
             "qn": np.asarray([np.linalg.norm(q, 2) for q in Qs]),
         }
@@ -259,6 +260,7 @@ class _Cfg:
     homogeneous: bool
     capacity: int
     max_events: int  # 0: no buffer
+    histogram: bool  # pool all inter-transmission times into a log-binned histogram (a scatter per step)
     n_bins: int
     dtype: str
 
@@ -285,7 +287,7 @@ def _make_kernel(cfg: _Cfg):
         N = z0.shape[0]
         Q = p["Q"]  # (nn, nz, nz)
         nn = Q.shape[0]
-        QQ = p["QQ1"]  # (2 nn nz, nz): the forms of phi_k and phi_k' stacked
+        QQ = p["QQ1"]  # (3 nn nz, nz): the forms of phi_k, phi_k' and phi_k'' stacked
         off = p["off"][:, None]  # (nn, 1)
         h = p["h"]
         T = p["T"]
@@ -295,10 +297,10 @@ def _make_kernel(cfg: _Cfg):
         tol = jnp.maximum(jnp.asarray(1e-12, dt), 64 * jnp.finfo(dt).eps * h)
 
         def forms(z):
-            """phi_k and phi_k' at states z (nz, M) -> two arrays (nn, M)."""
-            y = (QQ @ z).reshape(2, nn, nz, z.shape[-1])
+            """phi_k, phi_k' and phi_k'' at states z (nz, M) -> three arrays (nn, M)."""
+            y = (QQ @ z).reshape(3, nn, nz, z.shape[-1])
             v = jnp.sum(y * z[None, None], axis=2)
-            return v[0] - off, v[1]
+            return v[0] - off, v[1], v[2]
 
         def phi_only(z):
             y = (QQ[: nn * nz] @ z).reshape(nn, nz, z.shape[-1])
@@ -365,13 +367,17 @@ def _make_kernel(cfg: _Cfg):
             return sv, a, b, err, zn
 
         def hump_bound(c, nrm_za):
-            """h^4/384 sup|phi_k''''| over the step, bounded from the series (per node, lane)."""
-            nk = jnp.sqrt(jnp.sum(c * c, axis=1))  # (K, M)
-            D = p["DcoefT"] @ nk  # (5, M): bounds on |d^(i)(s)|, s in [0, h]
+            """Bounds over the step, per node and lane, from the norms of the series' coefficients:
+            h^4/384 sup|phi_k^(4)| and h^4/384 sup|phi_k^(5)| (the errors of the cubic Hermite
+            interpolants of phi_k and of phi_k')."""
+            nk = jnp.sqrt(p["Ksum"] @ (c * c).reshape(Kt * nx, c.shape[-1]))  # (K, M): |c_k|
+            D = p["DcoefT"] @ nk  # (6, M): bounds on |d^(i)(s)|, s in [0, h], i = 0..5
             rn = p["rn"]
             zs = nrm_za + rn * D[0]
-            b = 2 * zs * rn * D[4] + 8 * rn**2 * D[1] * D[3] + 6 * rn**2 * D[2] ** 2
-            return (h**4 / 384.0) * p["qn"][:, None] * b[None, :]
+            b4 = 2 * zs * rn * D[4] + 8 * rn**2 * D[1] * D[3] + 6 * rn**2 * D[2] ** 2
+            b5 = 2 * zs * rn * D[5] + 10 * rn**2 * D[1] * D[4] + 20 * rn**2 * D[2] * D[3]
+            w = (h**4 / 384.0) * p["qn"][:, None]
+            return w * b4[None, :], w * b5[None, :]
 
         def hermite_max(p0, d0, p1, d1):
             """Max over [0, h] of the cubic Hermite interpolant (endpoints and critical points)."""
@@ -418,14 +424,15 @@ def _make_kernel(cfg: _Cfg):
             iet = t_ev - s["t_last"]
             has_iet = ev & (s["n_ev"] >= 1)
             iet_safe = jnp.where(has_iet, iet, 1.0)
-            b = jnp.clip(jnp.floor((jnp.log10(iet_safe) - HIST_LO) * HIST_PER_DECADE), 0, HIST_BINS - 1).astype(jnp.int32)
+            if cfg.histogram:
+                b = jnp.clip(jnp.floor((jnp.log10(iet_safe) - HIST_LO) * HIST_PER_DECADE), 0, HIST_BINS - 1).astype(jnp.int32)
             out = dict(
                 n_ev=s["n_ev"] + ev,
                 t_first=jnp.where(ev & (s["n_ev"] == 0), t_ev, s["t_first"]),
                 t_last=jnp.where(ev, t_ev, s["t_last"]),
                 iet_min=jnp.where(has_iet, jnp.minimum(s["iet_min"], iet), s["iet_min"]),
                 iet_max=jnp.where(has_iet, jnp.maximum(s["iet_max"], iet), s["iet_max"]),
-                hist=s["hist"].at[b].add(has_iet.astype(jnp.int64)),
+                hist=s["hist"].at[b].add(has_iet.astype(jnp.int64)) if cfg.histogram else s["hist"],
             )
             if K:
                 ar = jnp.arange(N)
@@ -471,16 +478,21 @@ def _make_kernel(cfg: _Cfg):
                 za = jnp.where(dwell[None], Z3[:nz], z)  # start of the step to check
                 zb = jnp.where(dwell[None], Z3[nz:2 * nz], Z3[2 * nz:])  # its end, h later
                 ta = jnp.where(dwell, t + T, t)
-                pa, da = forms(za)
-                pb, db = forms(zb)
+                pa, da, dda = forms(za)
+                pb, db, ddb = forms(zb)
                 # at tau = T (dwell lanes), or at the start of a regular step: transmit at once if
                 # phi >= 0 (jump priority on the boundary)
                 at_a = active & jnp.any(pa >= 0, axis=0)
                 stepl = active & ~at_a
                 cross = pb >= 0  # (nn, N)
                 c = (p["Wt"] @ za).reshape(Kt, nx, N)  # series of the flow from za
-                bnd = hump_bound(c, jnp.sqrt(jnp.sum(za * za, axis=0)))
-                flag = stepl[None] & ~cross & (hermite_max(pa, da, pb, db) + bnd >= 0)
+                b4, b5 = hump_bound(c, jnp.sqrt(jnp.sum(za * za, axis=0)))
+                # no crossing can hide in the step if the Hermite interpolant of phi plus its error
+                # bound stays below 0, or if phi is monotone on it (the interpolant of phi' minus its
+                # error bound keeps one sign), since then max phi = max(phi(0), phi(h)) < 0
+                rises = -hermite_max(-da, -dda, -db, -ddb) - b5 > 0
+                falls = hermite_max(da, dda, db, ddb) + b5 < 0
+                flag = stepl[None] & ~cross & (hermite_max(pa, da, pb, db) + b4 >= 0) & ~rises & ~falls
                 zero = jnp.zeros_like(pa)
                 s_m, a_m, b_m, err_m, zn_m = newton(za, c, zero, zero + h, pa, da, pb, db, NEWTON)
                 s_m = jnp.where(cross, s_m, jnp.inf)
@@ -618,11 +630,11 @@ def kernel_params(system: HybridSystem, dtype) -> dict:
     return p
 
 
-def make_cfg(system: HybridSystem, capacity: int, max_events: int, dtype: str) -> _Cfg:
+def make_cfg(system: HybridSystem, capacity: int, max_events: int, dtype: str, histogram: bool = False) -> _Cfg:
     n_nodes = system.params["Q"].shape[0]
     return _Cfg(kind=system.kind, nz=system.nz, nx=system.nx, n_nodes=n_nodes, taylor=system.taylor,
                 homogeneous=system.homogeneous, capacity=int(capacity), max_events=int(max_events),
-                n_bins=HIST_BINS, dtype=dtype)
+                histogram=bool(histogram), n_bins=HIST_BINS, dtype=dtype)
 
 
 def default_max_steps(system: HybridSystem, horizon: float) -> int:

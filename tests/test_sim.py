@@ -83,8 +83,9 @@ def test_batch_equals_python_loop():
 
 def test_chunks_and_devices_do_not_change_results():
     d = design("paper-21b")
-    a = monte_carlo(d, samples=37, horizon=3.0, seed=5, chunk=8)
-    b = monte_carlo(d, samples=37, horizon=3.0, seed=5, chunk=64, devices=1)
+    a = monte_carlo(d, samples=37, horizon=3.0, seed=5, chunk=8, histogram=True)
+    b = monte_carlo(d, samples=37, horizon=3.0, seed=5, chunk=64, devices=1, histogram=True)
+    assert a.hist.sum() > 0
     np.testing.assert_array_equal(a.n_events, b.n_events)
     np.testing.assert_allclose(a.t_last, b.t_last, rtol=0, atol=1e-11)
     np.testing.assert_array_equal(a.hist, b.hist)
@@ -151,7 +152,7 @@ def test_status_per_lane_never_kills_the_batch():
 
 def test_statistics_definitions():
     d = design("paper-21b")
-    r = monte_carlo(d, samples=20, horizon=2.0, seed=1, first_events=1000)
+    r = monte_carlo(d, samples=20, horizon=2.0, seed=1, first_events=1000, histogram=True)
     assert np.all(r.n_events < 1000)
     iets, means = [], []
     for i in range(20):
