@@ -22,8 +22,11 @@ with an independent SciPy reference to 1e-8 s over whole trajectories).
 
 A crossing that goes up and back down inside a step: with `H` the cubic Hermite interpolant,
 `|phi - H| <= h^4/384 sup|phi|`, and `sup|phi|` is bounded per lane from the norms of the
-series' coefficients (`hump_bound`). Where `max H + bound < 0`, `phi < 0` on the whole step: no
-crossing can be missed there. Elsewhere the step goes to the slow path: it is scanned at `N_SUB`
+series' coefficients (`hump_bound`). Where `max H + bound < 0`, `phi < 0` on the whole step; where
+the Hermite interpolant of `phi'` (from `phi'`, `phi''` at both ends) minus its own error bound
+(from the fifth derivative) keeps one sign, `phi` is monotone on the step and its maximum is at an
+end, so again `phi < 0` on all of it. In both cases no crossing can be missed. Elsewhere the step
+goes to the slow path: it is scanned at `N_SUB`
 sub-points with the series and the first sub-interval whose right end has `phi >= 0` is refined. Only
 an excursion that starts and ends between two sub-points of such a step could still be missed; the
 number of scanned steps in which no crossing was found is reported (`unresolved_scans`).
