@@ -21,7 +21,7 @@ slow path, which iterates to that tolerance (`loc_err` reports the estimate per 
 with an independent SciPy reference to 1e-8 s over whole trajectories).
 
 A crossing that goes up and back down inside a step: with `H` the cubic Hermite interpolant,
-`|phi - H| <= h^4/384 sup|phi|`, and `sup|phi|` is bounded per lane from the norms of the
+`|phi - H| <= h^4/384 sup|phi^(4)|`, and `sup|phi^(4)|` is bounded per lane from the norms of the
 series' coefficients (`hump_bound`). Where `max H + bound < 0`, `phi < 0` on the whole step; where
 the Hermite interpolant of `phi'` (from `phi'`, `phi''` at both ends) minus its own error bound
 (from the fifth derivative) keeps one sign, `phi` is monotone on the step and its maximum is at an
