@@ -133,16 +133,21 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True):
         try:
             import diffrax  # noqa: F401
 
-            for nd in ([100] if quick else [100, 1000]):
-                say(f"  diffrax: {nd} initial conditions ...")
+            # diffrax over at most 5 s of simulated time (IC-s/s does not depend on the horizon, and
+            # its vmapped loops slow down badly on long horizons)
+            hd = min(horizon, 5.0)
+            for nd in ([20] if quick else [100]):
+                say(f"  diffrax: {nd} initial conditions, {hd:g} s ...")
+                zd = sample_ball(nd, 6, 25.0, seed=0)
                 t0 = time.perf_counter()
-                _peers.diffrax_events(design, z_ref[:2], horizon)  # compile
+                _peers.diffrax_events(design, zd, hd)  # compile (and a first run)
                 tc = time.perf_counter() - t0
                 t0 = time.perf_counter()
-                n_dx, first_dx = _peers.diffrax_events(design, sample_ball(nd, 6, 25.0, seed=0), horizon)
+                n_dx, first_dx = _peers.diffrax_events(design, zd, hd)
                 dt = time.perf_counter() - t0
-                ours_d = _jaxetc(design, sample_ball(nd, 6, 25.0, seed=0), horizon)
-                res["peers"][f"diffrax_{nd}"] = {"samples": nd, "wall_s": dt, "compile_s": tc, "ic_s_per_s": nd * horizon / dt,
+                ours_d = _jaxetc(design, zd, hd)
+                res["peers"][f"diffrax_{nd}"] = {"samples": nd, "horizon": hd, "wall_s": dt, "compile_s": max(tc - dt, 0.0),
+                                                 "ic_s_per_s": nd * hd / dt,
                                                  "max_time_diff_s": _maxdiff(first_dx, ours_d.first_events)}
         except ImportError:
             res["skipped"]["diffrax"] = "not installed (pip install 'jaxetc[bench]')"

@@ -10,18 +10,13 @@ from pathlib import Path
 import numpy as np
 
 from ._errors import InputError
+from ._model import positive_number
 
 MODES = ("continuous", "periodic", "petc", "decentralized")
 
 
 def _pos_float(text, what):
-    try:
-        v = float(text)
-    except (TypeError, ValueError):
-        raise InputError(f"{what}: expected a positive number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise InputError(f"{what}: expected a positive number, got {text!r}")
-    return v
+    return positive_number(text, what)
 
 
 def _pos_int(text, what):
@@ -181,7 +176,7 @@ def add_parsers(sub):
     p.add_argument("--radius", default="25", help="radius of the ball of initial conditions in (x, e) (default 25)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--z0-file", default=None, help="initial conditions from a .npy or CSV file (one per row)")
-    p.add_argument("--chunk", type=int, default=None, help="initial conditions per device per launch (default 8192)")
+    p.add_argument("--chunk", type=int, default=None, help="initial conditions per device per launch (default 4096)")
     p.add_argument("--devices", type=int, default=None, help="XLA devices to shard over (default all)")
     p.add_argument("--first-events", type=int, default=0, help="keep the first K transmission times per condition")
     p.add_argument("--out", default=None, help="directory for summary.json, per_ic.csv and histogram.png")

@@ -283,3 +283,14 @@ def dwell_time(gamma: float, L: float, safety: float = DEFAULT_T_SAFETY) -> floa
     if not (0.0 < safety < 1.0):
         raise InputError(f"safety: expected a relative safety factor in (0, 1), got {safety}")
     return (1.0 - safety) * masp(gamma, L)
+
+
+def positive_number(value, what: str) -> float:
+    """`value` as a finite float > 0, else an InputError naming `what`."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{what}: expected a positive number, got {value!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise InputError(f"{what}: expected a positive number, got {value!r}")
+    return v

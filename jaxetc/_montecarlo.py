@@ -24,6 +24,7 @@ from ._sim import (STATUS, HybridSystem, check_horizon, check_z0, default_max_st
 
 __all__ = ["monte_carlo", "MonteCarloResult", "sample_ball"]
 
+DEFAULT_CHUNK = 4096  # initial conditions per device per launch (memory is O(chunk))
 QUANTILES = (0.0, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 1.0)
 _BLOCK = 65536  # initial conditions are drawn in blocks of this size, block b from the seed (seed, b)
 
@@ -270,7 +271,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     """Monte Carlo evaluation: `samples` initial conditions uniform in the ball of `radius` in `(x, e)`
     space with `tau(0) = 0` (Table I's protocol), or the given `z0` (array (N, nz)).
 
-    The batch is cut into chunks of `chunk` conditions per device (default 8192; memory is
+    The batch is cut into chunks of `chunk` conditions per device (default 4096; memory is
     O(chunk)), and the chunks are sharded over the XLA devices (`devices`, default all: one per CPU
     core, or the GPU). `first_events = K` keeps the first K transmission times of every condition.
     `histogram=True` also pools every inter-transmission time into a log-binned histogram (`hist`,
@@ -296,11 +297,12 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     ndev = len(all_dev) if devices is None else int(devices)
     if not (1 <= ndev <= len(all_dev)):
         raise InputError(f"devices: expected 1..{len(all_dev)}, got {devices!r}")
-    per = int(chunk) if chunk else 8192
+    per = int(chunk) if chunk else DEFAULT_CHUNK
     if per <= 0:
         raise InputError(f"chunk: expected a positive integer, got {chunk!r}")
-    per = min(per, -(-n // ndev))  # no more than needed
-    per = max(per, 1)
+    # equal launches: as many as the chunk size needs, each as full as possible
+    launches = -(-n // (per * ndev))
+    per = max(1, -(-n // (launches * ndev)))
     if not (0 < capacity_fraction <= 1):
         raise InputError(f"capacity_fraction: expected a number in (0, 1], got {capacity_fraction}")
     cap = max(min(per, 16), min(per, int(math.ceil(per * capacity_fraction))))

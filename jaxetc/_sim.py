@@ -61,7 +61,7 @@ jax.config.update("jax_enable_x64", True)
 
 from ._document import Design, load_design  # noqa: E402
 from ._errors import InputError  # noqa: E402
-from ._model import closed_loop  # noqa: E402
+from ._model import closed_loop, positive_number  # noqa: E402
 
 __all__ = ["HybridSystem", "simulate", "SimulationResult", "STATUS", "MODES"]
 
@@ -649,13 +649,7 @@ def default_max_steps(system: HybridSystem, horizon: float) -> int:
 
 
 def check_horizon(horizon) -> float:
-    try:
-        horizon = float(horizon)
-    except (TypeError, ValueError):
-        raise InputError(f"horizon: expected a positive number of seconds, got {horizon!r}") from None
-    if not (math.isfinite(horizon) and horizon > 0):
-        raise InputError(f"horizon: expected a positive number of seconds, got {horizon}")
-    return horizon
+    return positive_number(horizon, "horizon (seconds)")
 
 
 def check_z0(z0, nz: int, what: str = "z0") -> np.ndarray:

@@ -184,7 +184,7 @@ def test_bench_check_fails_below_the_floor(monkeypatch, capsys):
     assert _bench.cmd_bench(A()) == 0
 
 
-@pytest.mark.parametrize("script", ["table1.py", "figure2.py", "lambda_sweep.py", "bench_design.py", "bench_sim.py"])
+@pytest.mark.parametrize("script", ["table1.py", "figure2.py", "lambda_sweep.py", "bench_design.py", "bench_sim.py", "profile_sim.py"])
 def test_experiments_run_in_reduced_size(script, tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "experiments" / script), "--smoke"], capture_output=True, text=True,
                        cwd=tmp_path, timeout=600)
