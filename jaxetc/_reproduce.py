@@ -190,9 +190,10 @@ def reproduce(out="reproduce_out", samples: int = 10_000, quick: bool = False, q
         raise InputError(f"--out: {out} already holds a report; pass --force to overwrite it")
     out.mkdir(parents=True, exist_ok=True)
     if quick:
-        samples = min(samples, 200)
+        # one batch shape for every evaluation (100 conditions): one compilation per scheme
+        samples = 100
     _say(f"jaxetc reproduce: designs (quick = {quick}) ...", quiet)
-    rows = build_rows(quick, quiet, tune_samples=30 if quick else 100)
+    rows = build_rows(quick, quiet, tune_samples=100)
     _say(f"  evaluating {len(rows)} rows: 100 conditions and {samples} ...", quiet)
     for i, row in enumerate(rows):
         _say(f"  [{i + 1}/{len(rows)}] {row.description}", quiet)
@@ -225,7 +226,7 @@ def add_parser(sub):
     p = sub.add_parser("reproduce", help="the paper's example end to end: Table I, Figure 2, and beyond (the main job)")
     p.add_argument("--out", default="reproduce_out", help="output directory (default reproduce_out)")
     p.add_argument("--samples", default="10000", help="size of the large sample (default 10000)")
-    p.add_argument("--quick", action="store_true", help="a reduced run for CI (at most 200 conditions, coarse tuning grid)")
+    p.add_argument("--quick", action="store_true", help="a reduced run for CI (100 conditions only, coarse tuning grid)")
     p.add_argument("--force", action="store_true", help="overwrite a previous report in --out")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
