@@ -83,8 +83,10 @@ def cmd_emulate(args):
     plant = load_plant(args.plant)
     controller = load_controller(args.controller, plant)
     weights = _floats(args.weights, "--weights", 2)
+    if args.time_scale == "auto":
+        raise InputError("--time-scale: emulate takes a positive number (the automatic search is for co-design)")
     design = emulate(
-        plant, controller, weights=weights, eps1=args.eps1, time_scale=_time_scale(args.time_scale) if args.time_scale != "auto" else 1.0,
+        plant, controller, weights=weights, eps1=args.eps1, time_scale=_time_scale(args.time_scale),
         t_safety=args.t_safety, allow_uncertified=args.allow_uncertified,
     )
     _emit_design(design, args)

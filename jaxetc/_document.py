@@ -122,9 +122,10 @@ class Design:
         )
         if self.lmi:
             l = self.lmi
+            g = lambda k: "—" if l.get(k) is None else f"{l[k]:.6g}"  # noqa: E731
+            eps_mu = "—" if l.get("mu") is None or l.get("eps") is None else f"{l['mu'] * l['eps']:.6g}"
             lines.append(
-                f"  LMIs: mu = {l['mu']:.6g}, eps = {l['eps']:.6g}, alpha = {l.get('alpha', float('nan')):.6g}, "
-                f"beta = {l.get('beta', float('nan')):.6g}, eps*mu = {l['mu'] * l['eps']:.6g}, "
+                f"  LMIs: mu = {g('mu')}, eps = {g('eps')}, alpha = {g('alpha')}, beta = {g('beta')}, eps*mu = {eps_mu}, "
                 f"weights = {l.get('weights')}, time scale = {l.get('time_scale', 1)}, status = {l.get('status')}"
             )
         if self.trigger_codesign:
@@ -296,6 +297,8 @@ def load_plant(src) -> Plant:
 
     if isinstance(src, str) and src in _examples.PLANTS:
         return _examples.PLANTS[src]()
+    if isinstance(src, str) and src in _examples.DESIGNS:
+        return plant_from_dict(_examples.DESIGNS[src]()["plant"], src)
     d = src if isinstance(src, dict) else read_json(src, "PLANT")
     if "plant" in d and isinstance(d["plant"], dict):
         d = d["plant"]

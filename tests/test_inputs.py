@@ -126,6 +126,12 @@ def test_cli_design_json_and_out_is_not_overwritten(tmp_path):
     e = json.loads(r.stdout)
     assert e["method"] == "emulation" and e["certificate"]["certified"]
     assert e["trigger"]["mu"] < doc["trigger"]["mu"]
+    # the readable summaries, for every kind of design document
+    for args in (["emulate", "donkers2012", "--controller", str(out)], ["design", "donkers2012", "--polish"]):
+        r = run_cli(args, tmp_path)
+        assert r.returncode == 0 and "CERTIFIED" in r.stdout and "Traceback" not in r.stderr, r.stderr
+    r = run_cli(["emulate", "donkers2012", "--controller", str(out), "--time-scale", "auto"], tmp_path)
+    assert r.returncode != 0 and "--time-scale" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_cli_emulate_wrong_order(tmp_path):
