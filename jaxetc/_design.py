@@ -16,13 +16,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import time
 
 import numpy as np
 
 from ._certify import Certificate, check_certificate
 from ._document import Design
-from ._errors import CertificationError, InfeasibleError, InputError, JaxetcError, SolverError
+from ._errors import CertificationError, InfeasibleError, InputError, SolverError
 from ._lmi import CodesignLMI, EmulationLMI, find_lyapunov, reconstruct_controller
 from ._model import DEFAULT_T_SAFETY, Controller, Plant, balancing_scale, closed_loop, dwell_time, masp
 
@@ -107,12 +106,6 @@ def _score(cert: Certificate):
     m = cert.lmi8_margin if np.isfinite(cert.lmi8_margin) else -np.inf
     p = cert.P_margin if np.isfinite(cert.P_margin) else -np.inf
     return (cert.certified, min(m, p))
-
-
-@dataclasses.dataclass
-class _Solved:
-    design: Design
-    objective: float
 
 
 def _codesign_at(plant: Plant, w, s: float, t_safety: float, polish_: bool, d) -> Design:
@@ -382,5 +375,3 @@ class Designer:
         opts.update(kw)
         return codesign(self.plant, weights, time_scale=time_scale, check_plant=False, **opts)
 
-
-JaxetcError  # re-exported names used by callers

@@ -16,7 +16,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from ._document import atomic_write_text
 from ._errors import InputError

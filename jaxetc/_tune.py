@@ -16,7 +16,7 @@ import sys
 
 import numpy as np
 
-from ._document import Design, atomic_write_text, load_design
+from ._document import Design, load_design
 from ._errors import InputError, JaxetcError
 
 __all__ = ["tune", "TuneResult", "parse_grid"]
