@@ -190,9 +190,10 @@ class MonteCarloResult:
             "unresolved_scans": int(self.unresolved.sum()),
             "wall_s": self.wall_s, "compile_s": self.compile_s, "devices": self.devices,
             "ic_seconds_per_s": self.ic_seconds_per_s,
-            "histogram": {"edges": "10**linspace(-8, 3, 221)", "counts_nonzero": {
-                str(i): int(c) for i, c in enumerate(self.hist) if c}},
         }
+        if self.meta.get("pooled_histogram"):
+            d["histogram"] = {"edges": "10**linspace(-8, 3, 221)", "counts_nonzero": {
+                str(i): int(c) for i, c in enumerate(self.hist) if c}}
         d.update(self.meta)
         return d
 
@@ -229,6 +230,9 @@ class MonteCarloResult:
             lo, hi = max(nz[0] - 2, 0), min(nz[-1] + 3, self.hist.size)
             ax.stairs(self.hist[lo:hi], edges[lo:hi + 1], fill=True, alpha=0.7)
             ax.set_xscale("log")
+        else:
+            ax.text(0.5, 0.5, "pooled histogram not computed\n(monte_carlo(..., histogram=True))",
+                    ha="center", va="center", transform=ax.transAxes)
         if self.T > 0:
             ax.axvline(self.T, color="C3", ls="--", lw=1, label=f"T = {self.T:.4g}")
         ax.axvline(self.tau_avg, color="k", lw=1, label=f"tau_avg = {self.tau_avg:.4g}")
@@ -355,6 +359,6 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         wall_s=wall, compile_s=compile_s, devices=ndev,
         first_events=np.concatenate(bufs) if first_events else None,
         meta={"seed": seed if Z is None else None, "radius": radius if Z is None else None, "chunk": per,
-              "capacity": cap, "dtype": dtype},
+              "capacity": cap, "dtype": dtype, "pooled_histogram": bool(histogram)},
     )
 
