@@ -65,10 +65,6 @@ def _emulation_lmi(nx, ne, ny) -> EmulationLMI:
     return EmulationLMI(nx, ne, ny)
 
 
-def _balance(plant: Plant):
-    return balancing_scale(plant)
-
-
 def _transform(plant: Plant, d: np.ndarray, s: float) -> Plant:
     """The plant in balanced coordinates `xp = diag(d) xt`, on the time scale s."""
     A = (plant.A * d[None, :]) / d[:, None]
@@ -115,7 +111,7 @@ def _codesign_at(plant: Plant, w, s: float, t_safety: float, polish_: bool, d) -
     ctrl_w, P_rec = reconstruct_controller(pw, sol)
     # a balanced realisation of the same controller (diagonal similarity, powers of two): better
     # conditioned LMIs and simulations; P follows by congruence
-    dc = _balance(Plant(ctrl_w.A, ctrl_w.B, ctrl_w.C))
+    dc = balancing_scale(Plant(ctrl_w.A, ctrl_w.B, ctrl_w.C))
     ctrl_w = Controller((ctrl_w.A * dc[None, :]) / dc[:, None], ctrl_w.B / dc[:, None], ctrl_w.C * dc[None, :])
     tc = np.concatenate([np.ones(n), dc])
     P_rec = P_rec * tc[:, None] * tc[None, :]
@@ -184,7 +180,7 @@ def codesign(
         raise InputError(f"t_safety: expected a relative safety factor in (0, 1), got {t_safety}")
     if check_plant:
         plant.check_stabilizable_detectable()
-    d = _balance(plant) if balance else np.ones(plant.n)
+    d = balancing_scale(plant) if balance else np.ones(plant.n)
     if isinstance(time_scale, str):
         if time_scale != "auto":
             raise InputError(f"time_scale: expected a positive number or 'auto', got {time_scale!r}")
@@ -257,7 +253,7 @@ def polish(design: Design, t_safety: float | None = None, _work=None) -> Design:
     plant, ctrl = design.plant, design.controller
     cl = closed_loop(plant, ctrl)
     if _work is None:
-        d = _balance(plant)
+        d = balancing_scale(plant)
         s = float((design.lmi or {}).get("time_scale", 1.0))
         cl_w = closed_loop(_transform(plant, d, s), Controller(s * ctrl.A, s * ctrl.B, ctrl.C))
     else:
@@ -324,7 +320,7 @@ def emulate(
             f"controller: the closed loop is not stable (A1 has an eigenvalue with real part {eigmax:.4g}); "
             "condition (8) cannot hold"
         )
-    d = _balance(plant)
+    d = balancing_scale(plant)
     cl_w = closed_loop(_transform(plant, d, s), Controller(s * controller.A, s * controller.B, controller.C))
     nx, ne, ny = cl.A1.shape[0], cl.B1.shape[1], cl.Cbar.shape[0]
     prob = _emulation_lmi(nx, ne, ny)
@@ -350,7 +346,7 @@ def emulate(
 def certify(design: Design, t_safety: float | None = None) -> Certificate:
     """Certify any design (also a hand-written one) for its own trigger: find `P` for (8)."""
     cl = closed_loop(design.plant, design.controller)
-    d = _balance(design.plant)
+    d = balancing_scale(design.plant)
     if t_safety is None:
         t_safety = DEFAULT_T_SAFETY
     P_w = find_lyapunov(closed_loop(_transform(design.plant, d, 1.0), design.controller), design.mu, design.eps1)

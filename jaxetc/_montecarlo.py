@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from ._errors import InputError
-from ._sim import (STATUS, HybridSystem, check_horizon, check_z0, default_max_steps, get_kernel, hist_edges,
+from ._sim import (HIST_BINS, STATUS, HybridSystem, check_horizon, check_z0, default_max_steps, get_kernel, hist_edges,
                    kernel_params, make_cfg, _check_dtype)
 
 __all__ = ["monte_carlo", "MonteCarloResult", "sample_ball"]
@@ -320,7 +320,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     fields = ("n_ev", "t_first", "t_last", "iet_min", "iet_max", "unresolved", "status")
     acc = {f: [] for f in fields}
     bufs = []
-    hist = np.zeros(0)
+    hist = np.zeros(HIST_BINS, np.int64)
     t0 = time.perf_counter()
     compile_s = 0.0
     zs_all = [] if Z is None else None
@@ -343,8 +343,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         out = jax.device_get(exe(*args))
         for f in fields:
             acc[f].append(np.asarray(out[f]).reshape(-1)[:cnt])
-        hh = np.asarray(out["hist"]).reshape(-1, np.asarray(out["hist"]).shape[-1]).sum(axis=0)
-        hist = hh if hist.size == 0 else hist + hh
+        hist += np.asarray(out["hist"]).reshape(-1, HIST_BINS).sum(axis=0)
         if first_events:
             bufs.append(np.asarray(out["buf"]).reshape(-1, first_events)[:cnt])
         if progress and n > launch:

@@ -85,7 +85,7 @@ def _expm(M):
 class HybridSystem:
     """Everything the JAX engine needs, computed once on the host (NumPy, float64).
 
-    Static (shape-defining, compiled into the kernel): `nz`, `kind`, `levels`.
+    Static (shape-defining, compiled into the kernel): `nz`, `kind`, `taylor`.
     Traced (a sweep over designs of one size does not recompile): every matrix and threshold.
     """
 
@@ -203,10 +203,11 @@ class HybridSystem:
                 if k >= i:
                     Dcoef[k - 1, i] = math.factorial(k) / math.factorial(k - i) * h ** (k - i)
         R = np.vstack([np.eye(nx), G])
+        Phi_h = _expm(F * h)
         params = {
-            "Phi_h": _expm(F * h),
-            "Phi3": np.vstack([_expm(F * Tdw), _expm(F * (Tdw + h)), _expm(F * h)])
-            if kind == "continuous" else np.vstack([np.eye(nz), _expm(F * h), _expm(F * h)]),
+            "Phi_h": Phi_h,
+            "Phi3": np.vstack([_expm(F * Tdw), _expm(F * (Tdw + h)), Phi_h])
+            if kind == "continuous" else np.vstack([np.eye(nz), Phi_h, Phi_h]),
             "Q": np.stack(Qs),
             "QQ1": np.vstack(Qs + [q @ F + F.T @ q for q in Qs] + [F.T @ (q @ F + F.T @ q) + (q @ F + F.T @ q) @ F for q in Qs]),
             "off": np.asarray(offsets, float),
@@ -264,7 +265,6 @@ class _Cfg:
     capacity: int
     max_events: int  # 0: no buffer
     histogram: bool  # pool all inter-transmission times into a log-binned histogram (a scatter per step)
-    n_bins: int
     dtype: str
 
 
@@ -637,7 +637,7 @@ def make_cfg(system: HybridSystem, capacity: int, max_events: int, dtype: str, h
     n_nodes = system.params["Q"].shape[0]
     return _Cfg(kind=system.kind, nz=system.nz, nx=system.nx, n_nodes=n_nodes, taylor=system.taylor,
                 homogeneous=system.homogeneous, capacity=int(capacity), max_events=int(max_events),
-                histogram=bool(histogram), n_bins=HIST_BINS, dtype=dtype)
+                histogram=bool(histogram), dtype=dtype)
 
 
 def default_max_steps(system: HybridSystem, horizon: float) -> int:
