@@ -42,6 +42,7 @@ renormalised to `|z| = 1`, which changes no event time and keeps numbers in rang
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import sys
@@ -69,23 +70,73 @@ MODES = ("continuous", "periodic", "petc", "decentralized")
 # status codes, one per lane
 STATUS = {0: "ok", 1: "non-finite state", 2: "maximum number of steps reached; increase max_steps",
           3: "event buffer full; increase max_events (statistics are still complete)"}
-N_SUB = 8  # sub-points of the scan of a step where a crossing cannot be excluded
-NEWTON = 2  # safeguarded Newton iterations with the exact series after the Hermite start (fast path)
+N_SUB = 16  # sub-intervals of the slow path's scan of a step
+NEWTON = int(os.environ.get("JAXETC_NEWTON", 4))  # safeguarded Newton steps on the trigger polynomial (fast path)
 REFINE_MAX = 80  # iterations of the slow path's safeguarded Newton/bisection, until |step| <= tol
 # terms of the series of the flow inside a step: the smallest of these whose truncation bound
 # (|M| h)^K / (K+1)! is below 1e-15 (a static shape: few values, few compilations); |M| h <= 1
 TAYLOR_CHOICES = (4, 6, 8, 10, 12, 14, 16, 18)
+# degree of the trigger's polynomial on a step: the smallest of these whose tail is below 1e-15 of its
+# size (static, like the number of terms of the series of the flow)
+DEGREE_CHOICES = (8, 10, 12, 14, 16, 18, 20)
+H_PER_T = float(os.environ.get("JAXETC_H_PER_T", 1.5))  # default step, in dwell times
 
 
 def _expm(M):
     return scipy.linalg.expm(M)
 
 
+def _trigger_polynomials(Qs, M, AB, R, h, extra=40):
+    """The Taylor coefficients of the trigger functions on a step, in sigma = s / h.
+
+    Between transmissions `z(s) = sum_k s^k E_k z(0)`, `E_0 = I`, `E_k = R M^(k-1) [A1 B1] / k!`
+    (x flows open-loop while the transmitted values are held), so `phi_q(z(s)) = z(0)' (sum_m sigma^m
+    W_q,m) z(0)` with `W_q,m = h^m sum_(i+j=m) E_i' Q_q E_j` (symmetric). Returns the coefficients up to
+    the largest degree of DEGREE_CHOICES, shape (nn, D + 1, nz, nz), and `tail[q, m] >= sum_(m' > m)
+    |W_q,m'|_2` (twice the sum of its `extra` next terms, which decay like 1/m!)."""
+    nz = R.shape[0]
+    n = DEGREE_CHOICES[-1] + extra
+    E = [np.eye(nz)]
+    Mk = np.eye(M.shape[0])
+    for k in range(1, n + 1):
+        E.append(R @ (Mk @ AB) * (h**k / math.factorial(k)))
+        Mk = M @ Mk
+    W, tail = [], []
+    for Q in Qs:
+        Wm = []
+        for m in range(n + 1):
+            acc = sum(E[i].T @ Q @ E[m - i] for i in range(m + 1))
+            Wm.append(0.5 * (acc + acc.T))
+        norms = np.array([np.linalg.norm(w, 2) for w in Wm])
+        W.append(np.stack(Wm[: DEGREE_CHOICES[-1] + 1]))
+        tail.append(2.0 * np.array([norms[m + 1:].sum() for m in range(DEGREE_CHOICES[-1] + 1)]))
+    return np.stack(W), np.stack(tail)
+
+
+def _bernstein_matrix(n):
+    """b = B p: the Bernstein coefficients on [0, 1] of the polynomial sum_m p_m sigma^m of degree n;
+    min b <= p(sigma) <= max b on [0, 1], and p has at most as many roots in (0, 1) as b has sign changes."""
+    B = np.zeros((n + 1, n + 1))
+    for j in range(n + 1):
+        for m in range(j + 1):
+            B[j, m] = math.comb(j, m) / math.comb(n, m)
+    return B
+
+
+def _shift_matrix(n, a, w):
+    """q = S p: the coefficients of q(tau) = p(a + w tau)."""
+    S = np.zeros((n + 1, n + 1))
+    for m in range(n + 1):
+        for k in range(m + 1):
+            S[k, m] = math.comb(m, k) * a ** (m - k) * w**k
+    return S
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class HybridSystem:
     """Everything the JAX engine needs, computed once on the host (NumPy, float64).
 
-    Static (shape-defining, compiled into the kernel): `nz`, `kind`, `taylor`.
+    Static (shape-defining, compiled into the kernel): `nz`, `kind`, `taylor`, `degree`.
     Traced (a sweep over designs of one size does not recompile): every matrix and threshold.
     """
 
@@ -98,6 +149,7 @@ class HybridSystem:
     params: dict  # name -> np.ndarray, the traced inputs of the kernel
     homogeneous: bool
     taylor: int = 14
+    degree: int = 12
     design: Design | None = None
 
     @property
@@ -140,7 +192,7 @@ class HybridSystem:
             if not (math.isfinite(Tdw) and Tdw > 0):
                 raise InputError(f"trigger.T: expected a positive dwell time for the rule (14), got {Tdw}")
             if h is None:
-                h = min(1.5 * Tdw, 0.15 / lam)
+                h = min(H_PER_T * Tdw, 0.15 / lam)
         elif kind in ("periodic", "petc"):
             if h is None:
                 if kind == "periodic" and Tdw > 0:
@@ -191,36 +243,57 @@ class HybridSystem:
                 raise InputError(f"--h: a step of {h:g} s is too long for the flow's time scale (at most {1.0 / Mn:.4g} s)")
             h = 1.0 / Mn
         AB = np.hstack([cl.A1, cl.B1])
+        R = np.vstack([np.eye(nx), G])  # z(s) = z(0) + R d(s)
+        if kind in ("continuous", "decentralized"):
+            # the trigger functions as polynomials in sigma = s / h on the step: the step is shortened
+            # until the tail of their series past the largest degree is below 1e-15 of their size
+            while True:
+                W, tail = _trigger_polynomials(Qs, M, AB, R, h)
+                size = float(np.max(np.linalg.norm(W, 2, axis=(2, 3))))
+                ok = [d for d in DEGREE_CHOICES if np.max(tail[:, d]) <= 1e-15 * size]
+                if ok:
+                    degree = ok[0]
+                    break
+                if user_h:
+                    raise InputError(f"--h: a step of {h:g} s is too long for the flow's time scale "
+                                     f"(the trigger's series needs more than {DEGREE_CHOICES[-1]} terms)")
+                h *= 0.8
+        else:  # not used by the sampled schemes' kernel, kept for a uniform set of inputs
+            W, tail = _trigger_polynomials(Qs, M, AB, R, min(h, 1.0 / max(Mn, 1e-300)))
+            degree = DEGREE_CHOICES[0]
+        W, tail = W[:, : degree + 1], tail[:, degree]
         Wt = []
         Mk = np.eye(nx)
         taylor = next((k for k in TAYLOR_CHOICES if (Mn * h) ** k / math.factorial(k + 1) <= 1e-15), TAYLOR_CHOICES[-1])
         for k in range(1, taylor + 1):
             Wt.append((Mk @ AB).T / math.factorial(k))
             Mk = M @ Mk
-        Dcoef = np.zeros((taylor, 6))
-        for k in range(1, taylor + 1):
-            for i in range(6):
-                if k >= i:
-                    Dcoef[k - 1, i] = math.factorial(k) / math.factorial(k - i) * h ** (k - i)
-        R = np.vstack([np.eye(nx), G])
+        iu, ju = np.triu_indices(nz)
+        # p_q,m = za' W_q,m za and the Bernstein coefficients b_q = B p_q, both as one product with the
+        # packed upper triangle of za za'
+        Wsym = W[:, :, iu, ju] * np.where(iu == ju, 1.0, 2.0)  # (nn, D + 1, nsym)
+        B = _bernstein_matrix(degree)
+        BW = np.einsum("jm,qmk->qjk", B, Wsym)
+        SB = np.stack([B @ _shift_matrix(degree, j / N_SUB, 1.0 / N_SUB) for j in range(N_SUB)])
+        # rounding of the Bernstein coefficients, relative to |za|^2 and the unit roundoff
+        rsum = np.max(np.sum(np.abs(BW), axis=2), axis=1)
         Phi_h = _expm(F * h)
         params = {
             "Phi_h": Phi_h,
-            "Phi3": np.vstack([_expm(F * Tdw), _expm(F * (Tdw + h)), Phi_h])
-            if kind == "continuous" else np.vstack([np.eye(nz), Phi_h, Phi_h]),
+            "Phi_T": _expm(F * Tdw) if kind == "continuous" else np.eye(nz),
             "Q": np.stack(Qs),
-            "QQ1": np.vstack(Qs + [q @ F + F.T @ q for q in Qs] + [F.T @ (q @ F + F.T @ q) + (q @ F + F.T @ q) @ F for q in Qs]),
             "off": np.asarray(offsets, float),
             "h": np.float64(h),
             "T": np.float64(Tdw if kind == "continuous" else 0.0),
             "Wt": np.hstack(Wt).T.copy(),
             "R": R,
-            "DcoefT": Dcoef.T.copy(),
-            "Ksum": np.kron(np.eye(taylor), np.ones((1, nx))),
-            "rn": np.float64(np.linalg.norm(R, 2)),
-            "qn": np.asarray([np.linalg.norm(q, 2) for q in Qs]),
+            "WB": np.concatenate([Wsym.reshape(-1, iu.size), BW.reshape(-1, iu.size)]),
+            "off_basis": np.stack([np.eye(1, degree + 1)[0], np.ones(degree + 1)]),  # where -off enters P and b
+            "SB": SB,
+            "tail": np.asarray(tail),
+            "rsum": rsum,
         }
-        return cls(kind=kind, nx=nx, ny=ny, nu=nu, T=Tdw, h=h, params=params, taylor=taylor,
+        return cls(kind=kind, nx=nx, ny=ny, nu=nu, T=Tdw, h=h, params=params, taylor=taylor, degree=degree,
                    homogeneous=homogeneous, design=design)
 
     def reset_mask(self) -> np.ndarray:
@@ -261,6 +334,7 @@ class _Cfg:
     nx: int
     n_nodes: int
     taylor: int
+    degree: int
     homogeneous: bool
     capacity: int
     max_events: int  # 0: no buffer
@@ -290,7 +364,6 @@ def _make_kernel(cfg: _Cfg):
         N = z0.shape[0]
         Q = p["Q"]  # (nn, nz, nz)
         nn = Q.shape[0]
-        QQ = p["QQ1"]  # (3 nn nz, nz): the forms of phi_k, phi_k' and phi_k'' stacked
         off = p["off"][:, None]  # (nn, 1)
         h = p["h"]
         T = p["T"]
@@ -299,107 +372,79 @@ def _make_kernel(cfg: _Cfg):
         # convergence of the localisation: 1e-12 s in float64 (the contract is 1e-10 s)
         tol = jnp.maximum(jnp.asarray(1e-12, dt), 64 * jnp.finfo(dt).eps * h)
 
-        def forms(z):
-            """phi_k, phi_k' and phi_k'' at states z (nz, M) -> three arrays (nn, M)."""
-            y = (QQ @ z).reshape(3, nn, nz, z.shape[-1])
-            v = jnp.sum(y * z[None, None], axis=2)
-            return v[0] - off, v[1], v[2]
+        deg = cfg.degree
+        D1 = deg + 1
+        iu, ju = np.triu_indices(nz)
+        diag = [k for k in range(iu.size) if iu[k] == ju[k]]
+        rnd = 4 * (iu.size + D1) * jnp.finfo(dt).eps  # relative rounding of a Bernstein coefficient
+
+        # small reductions written out as elementwise chains: XLA fuses them with their neighbours
+        # (as reductions over a short axis they become separate, slow kernels)
+        def rows_sum(x, axis):
+            return functools.reduce(jnp.add, [jax.lax.index_in_dim(x, i, axis, False) for i in range(x.shape[axis])])
+
+        def rows_max(x, axis):
+            return functools.reduce(jnp.maximum, [jax.lax.index_in_dim(x, i, axis, False) for i in range(x.shape[axis])])
+
+        def rows_min(x, axis):
+            return functools.reduce(jnp.minimum, [jax.lax.index_in_dim(x, i, axis, False) for i in range(x.shape[axis])])
+
+        def rows_all(x, axis):
+            return functools.reduce(jnp.logical_and, [jax.lax.index_in_dim(x, i, axis, False) for i in range(x.shape[axis])])
+
+        def rows_any(x, axis):
+            return functools.reduce(jnp.logical_or, [jax.lax.index_in_dim(x, i, axis, False) for i in range(x.shape[axis])])
 
         def phi_only(z):
-            y = (QQ[: nn * nz] @ z).reshape(nn, nz, z.shape[-1])
-            return jnp.sum(y * z[None], axis=1) - off
+            """phi_q(z) for states z (nz, M) -> (nn, M)."""
+            Qz = jnp.einsum("qij,jm->qim", Q, z)
+            return jnp.sum(Qz * z[None], axis=1) - off
 
-        def d_eval(c, sv):
-            """d(s), d'(s) for times sv (nn, M); c (K, nx, M) -> (nn, nx, M) each. Horner."""
-            s3 = sv[:, None, :]
-            d = jnp.zeros((sv.shape[0], nx, sv.shape[1]), dt)
-            dd = jnp.zeros_like(d)
-            for k in range(Kt, 0, -1):
-                ck = c[k - 1][None]
-                d = d * s3 + ck
-                dd = dd * s3 + k * ck
-            return d * s3, dd
+        def trigger_poly(za):
+            """The coefficients in sigma = s / h of the trigger functions on the step from za, in the
+            monomial and in the Bernstein basis, (nn, D1, M) each; and |za|^2."""
+            rows = [za[i] * za[j] for i, j in zip(iu, ju)]  # (no gather: rows, fused)
+            PB = (p["WB"] @ jnp.stack(rows)).reshape(2, nn, D1, za.shape[-1]) - off[None, :, :, None] * p["off_basis"][:, None, :, None]
+            return PB[0], PB[1], functools.reduce(jnp.add, [rows[k] for k in diag])
 
-        def node_forms(zs, zds):
-            """phi_k(zs_k) and phi_k'(zs_k) = 2 zs_k' Q_k zs'_k for per-node states (nn, nz, M)."""
-            Qz = jnp.einsum("kij,kjm->kim", Q, zs)
-            return jnp.sum(Qz * zs, axis=1) - off, 2.0 * jnp.sum(Qz * zds, axis=1)
+        def horner(P, sg):
+            """p(sigma) and p'(sigma) for P (nn, D1, M) at sg (nn, M)."""
+            v = P[:, deg]
+            dv = jnp.zeros_like(v)
+            for m in range(deg - 1, -1, -1):
+                dv = dv * sg + v
+                v = v * sg + P[:, m]
+            return v, dv
 
-        def lift(za, d):
-            """z(s) = za + R d for per-node increments d (nn, nx, M)."""
-            return za[None] + jnp.einsum("ij,kjm->kim", R, d)
-
-        def hermite_start(lo, hi, plo, dlo, phi_, dhi):
-            """Root of the cubic Hermite interpolant of phi on [lo, hi] (3 scalar Newton steps)."""
-            w = hi - lo
-            m0, m1 = dlo * w, dhi * w
-            sig = jnp.clip(plo / jnp.where(plo - phi_ != 0, plo - phi_, 1.0), 0.0, 1.0)
-            for _ in range(3):
-                H = (2 * sig**3 - 3 * sig**2 + 1) * plo + (sig**3 - 2 * sig**2 + sig) * m0 \
-                    + (-2 * sig**3 + 3 * sig**2) * phi_ + (sig**3 - sig**2) * m1
-                dH = (6 * sig**2 - 6 * sig) * plo + (3 * sig**2 - 4 * sig + 1) * m0 \
-                    + (6 * sig - 6 * sig**2) * phi_ + (3 * sig**2 - 2 * sig) * m1
-                nxt = sig - H / jnp.where(dH > 0, dH, 1.0)
-                sig = jnp.where((dH > 0) & (nxt >= 0) & (nxt <= 1), nxt, sig)
-            return lo + sig * w
-
-        def newton_step(za, c, sv, a, b):
-            """One safeguarded Newton step with the exact series; returns the new iterate, the
-            updated bracket, |step| (or the bracket width after a bisection) and the state at the
-            new iterate (first-order from the evaluation point: error O(step^2))."""
-            d, dd = d_eval(c, sv)
-            zds = jnp.einsum("ij,kjm->kim", R, dd)
-            zs = lift(za, d)
-            ph, dph = node_forms(zs, zds)
-            a = jnp.where(ph < 0, jnp.maximum(a, sv), a)
-            b = jnp.where(ph >= 0, jnp.minimum(b, sv), b)
-            nxt = sv - ph / jnp.where(dph > 0, dph, 1.0)
-            ok = (dph > 0) & (nxt >= a) & (nxt <= b)
+        def newton_step(P, sg, a, b):
+            """One safeguarded Newton step on the polynomial (bisection of the bracket [a, b] where Newton
+            leaves it); returns the iterate, the bracket and |step| (the bracket's width after a bisection)."""
+            v, dv = horner(P, sg)
+            a = jnp.where(v < 0, jnp.maximum(a, sg), a)
+            b = jnp.where(v >= 0, jnp.minimum(b, sg), b)
+            nxt = sg - v / jnp.where(dv > 0, dv, 1.0)
+            ok = (dv > 0) & (nxt >= a) & (nxt <= b)
             nxt = jnp.where(ok, nxt, 0.5 * (a + b))
-            # Newton's error after this step is about |phi''/(2 phi')| step^2, and |phi''/phi'| is of
-            # the order of the inverse of the interval's time scale, at most 1/h here: estimate step^2/h
-            err = jnp.where(ok, (nxt - sv) ** 2 / h, b - a)
-            zn = zs + zds * (nxt - sv)[:, None, :]
-            return nxt, a, b, err, zn
+            return nxt, a, b, jnp.where(ok, jnp.abs(nxt - sg), b - a)
 
-        def newton(za, c, lo, hi, plo, dlo, phi_, dhi, iters):
-            sv = hermite_start(lo, hi, plo, dlo, phi_, dhi)
-            a, b = lo, hi
-            for _ in range(iters):
-                sv, a, b, err, zn = newton_step(za, c, sv, a, b)
-            return sv, a, b, err, zn
+        def materialise(x):
+            return jax.lax.cond(h > 0, lambda v: v, lambda v: jax.tree.map(jnp.zeros_like, v), x)
 
-        def hump_bound(c, nrm_za):
-            """Bounds over the step, per node and lane, from the norms of the series' coefficients:
-            h^4/384 sup|phi_k^(4)| and h^4/384 sup|phi_k^(5)| (the errors of the cubic Hermite
-            interpolants of phi_k and of phi_k')."""
-            nk = jnp.sqrt(p["Ksum"] @ (c * c).reshape(Kt * nx, c.shape[-1]))  # (K, M): |c_k|
-            D = p["DcoefT"] @ nk  # (6, M): bounds on |d^(i)(s)|, s in [0, h], i = 0..5
-            rn = p["rn"]
-            zs = nrm_za + rn * D[0]
-            b4 = 2 * zs * rn * D[4] + 8 * rn**2 * D[1] * D[3] + 6 * rn**2 * D[2] ** 2
-            b5 = 2 * zs * rn * D[5] + 10 * rn**2 * D[1] * D[4] + 20 * rn**2 * D[2] * D[3]
-            w = (h**4 / 384.0) * p["qn"][:, None]
-            return w * b4[None, :], w * b5[None, :]
+        def false_position(a, b, pa_, pb_):
+            return a + (b - a) * jnp.clip(pa_ / jnp.where(pa_ - pb_ != 0, pa_ - pb_, 1.0), 0.0, 1.0)
 
-        def hermite_max(p0, d0, p1, d1):
-            """Max over [0, h] of the cubic Hermite interpolant (endpoints and critical points)."""
-            m0, m1 = d0 * h, d1 * h
-            A = 6 * p0 + 3 * m0 - 6 * p1 + 3 * m1
-            B = -6 * p0 - 4 * m0 + 6 * p1 - 2 * m1
-            C = m0
-            best = jnp.maximum(p0, p1)
-            disc = B * B - 4 * A * C
-            sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-            lin = jnp.abs(A) <= 1e-14 * (jnp.abs(B) + jnp.abs(C))
-            safeA = jnp.where(A != 0, 2 * A, 1.0)
-            for r in (jnp.where(lin, -C / jnp.where(B != 0, B, 1.0), (-B + sq) / safeA),
-                      jnp.where(lin, -1.0, (-B - sq) / safeA)):
-                okr = (disc >= 0) & (r > 0) & (r < 1)
-                Hr = (2 * r**3 - 3 * r**2 + 1) * p0 + (r**3 - 2 * r**2 + r) * m0 \
-                    + (-2 * r**3 + 3 * r**2) * p1 + (r**3 - r**2) * m1
-                best = jnp.where(okr, jnp.maximum(best, Hr), best)
-            return best
+        def state_at(za, sv):
+            """z(s) = za + R d(s) at times sv (M,) in seconds: the series of the flow, Horner."""
+            c = (p["Wt"] @ za).reshape(Kt, nx, za.shape[-1])
+            d = c[Kt - 1]
+            for k in range(Kt - 2, -1, -1):
+                d = d * sv + c[k]
+            return za + R @ (d * sv)
+
+        def bernstein_clear(Bc, delta):
+            """phi_q < 0 on the interval (to the rounding floor): the Bernstein coefficients but the last
+            below -delta (|phi - p| <= delta there) and the last, p at the right end, below 0."""
+            return (rows_max(Bc[:, :deg], 1) + delta < 0) & (Bc[:, deg] < 0)
 
         zeros = jnp.zeros((N,), dt)
         state = dict(
@@ -446,10 +491,10 @@ def _make_kernel(cfg: _Cfg):
 
         def jump(z, nodes):
             """Reset the error of the transmitting nodes (nodes: (nn, N) bool), renormalise."""
-            m = jnp.prod(jnp.where(nodes[:, None, :], keep[:, :, None], 1.0), axis=0)
+            m = functools.reduce(jnp.multiply, [jnp.where(nodes[q][None], keep[q][:, None], 1.0) for q in range(nn)])
             z = z * m
             if cfg.homogeneous:
-                nrm = jnp.sqrt(jnp.sum(z * z, axis=0))
+                nrm = jnp.sqrt(rows_sum(z * z, 0))
                 z = jnp.where(nrm > 0, z / jnp.where(nrm > 0, nrm, 1.0), z)
             return z
 
@@ -477,100 +522,92 @@ def _make_kernel(cfg: _Cfg):
                 done = s["done"] | (active & (t1 + h > horizon * (1 + 1e-12)))
             else:
                 dwell = s["dwell"] & active
-                Z3 = p["Phi3"] @ z  # (3 nz, N): exp(F T) z, exp(F (T + h)) z, exp(F h) z
-                za = jnp.where(dwell[None], Z3[:nz], z)  # start of the step to check
-                zb = jnp.where(dwell[None], Z3[nz:2 * nz], Z3[2 * nz:])  # its end, h later
+                za = jnp.where(dwell[None], p["Phi_T"] @ z, z)  # start of the step to check
+                zb = p["Phi_h"] @ za  # its end, h later
                 ta = jnp.where(dwell, t + T, t)
-                pa, da, dda = forms(za)
-                pb, db, ddb = forms(zb)
+                P, Bc, nrm2 = trigger_poly(za)  # (nn, D1, N): monomial and Bernstein coefficients
+                pa = Bc[:, 0]
+                pb = Bc[:, deg]
                 # at tau = T (dwell lanes), or at the start of a regular step: transmit at once if
                 # phi >= 0 (jump priority on the boundary)
-                at_a = active & jnp.any(pa >= 0, axis=0)
+                at_a = active & rows_any(pa >= 0, 0)
                 stepl = active & ~at_a
                 cross = pb >= 0  # (nn, N)
-                c = (p["Wt"] @ za).reshape(Kt, nx, N)  # series of the flow from za
-                b4, b5 = hump_bound(c, jnp.sqrt(jnp.sum(za * za, axis=0)))
-                # no crossing can hide in the step if the Hermite interpolant of phi plus its error
-                # bound stays below 0, or if phi is monotone on it (the interpolant of phi' minus its
-                # error bound keeps one sign), since then max phi = max(phi(0), phi(h)) < 0
-                rises = -hermite_max(-da, -dda, -db, -ddb) - b5 > 0
-                falls = hermite_max(da, dda, db, ddb) + b5 < 0
-                flag = stepl[None] & ~cross & (hermite_max(pa, da, pb, db) + b4 >= 0) & ~rises & ~falls
+                # |phi_q - p_q| <= delta on the step: the series' tail and the rounding of the coefficients
+                delta = (p["tail"][:, None] + rnd * p["rsum"][:, None]) * nrm2[None] + rnd * off
+                clear = bernstein_clear(Bc, delta)
+                # a crossing step with one sign change of the Bernstein coefficients, none of them within
+                # delta of 0: exactly one root in the step, found by Newton from the false position
+                sgn = Bc >= 0
+                simple = (rows_sum((sgn[:, 1:] != sgn[:, :-1]).astype(jnp.int32), 1) == 1) & \
+                    ~rows_any(jnp.abs(Bc[:, 1:deg]) <= delta[:, None], 1)
                 zero = jnp.zeros_like(pa)
-                s_m, a_m, b_m, err_m, zn_m = newton(za, c, zero, zero + h, pa, da, pb, db, NEWTON)
-                s_m = jnp.where(cross, s_m, jnp.inf)
-                # slow path, on compacted lanes: a step where a crossing cannot be excluded is scanned
-                # at N_SUB sub-points; a crossing whose Newton step did not converge is refined
-                slow = stepl & (jnp.any(flag, axis=0) | jnp.any(cross & (err_m > tol), axis=0))
+                sg, a_n, b_n = false_position(zero, zero + 1.0, pa, pb), zero, zero + 1.0
+                for _ in range(NEWTON):
+                    sg, a_n, b_n, _e = newton_step(P, sg, a_n, b_n)
+                sg, a_n, b_n, err_m = newton_step(P, sg, a_n, b_n)  # its |step| bounds the error before it
+                # materialise the roots once: otherwise XLA fuses the Newton chain into every row of the
+                # state updates that depend on it and recomputes it there
+                sg, err_m = materialise((sg, err_m * h))
+                s_m = jnp.where(cross, sg, jnp.inf)
+                # slow path, on compacted lanes: a step where a crossing cannot be excluded, or whose
+                # crossing is not simple or not converged, is split into N_SUB sub-intervals
+                slow = stepl & rows_any((~cross & ~clear) | (cross & ~(simple & (err_m <= tol))), 0)
                 idx = jnp.nonzero(slow, size=cap, fill_value=N)[0]
                 valid_c = idx < N
 
                 def slow_path(_):
                     gi = jnp.minimum(idx, N - 1)
-                    zc, cc = za[:, gi], c[:, :, gi]
-                    grid = jnp.arange(1, N_SUB + 1, dtype=dt) * (h / N_SUB)
-
-                    def at(sv):
-                        d, dd = d_eval(cc, jnp.full((nn, cap), sv, dt))
-                        return node_forms(lift(zc, d), jnp.einsum("ij,kjm->kim", R, dd))
-
-                    pg, dpg = jax.vmap(at)(grid)  # (N_SUB, nn, cap)
-                    anyg = jnp.any(pg >= 0, axis=1)  # (N_SUB, cap)
-                    fnd = jnp.any(anyg, axis=0)
-                    j = jnp.argmax(anyg, axis=0)
-                    ar = jnp.arange(cap)
-                    jm = jnp.maximum(j - 1, 0)
-                    first = (j == 0)[None]
-                    lo = jnp.broadcast_to(jnp.where(j == 0, 0.0, grid[jm])[None], (nn, cap))
-                    hi = jnp.broadcast_to(grid[j][None], (nn, cap))
-                    plo = jnp.where(first, pa[:, gi], pg[jm, :, ar].T)
-                    dlo = jnp.where(first, da[:, gi], dpg[jm, :, ar].T)
-                    phi_ = pg[j, :, ar].T
-                    dhi = dpg[j, :, ar].T
-                    hit = (phi_ >= 0) & fnd[None]
-                    sv = hermite_start(lo, hi, plo, dlo, phi_, dhi)
-                    init = (sv, lo, hi, jnp.where(hit, hi - lo, 0.0), jnp.zeros((nn, nz, cap), dt),
-                            jnp.asarray(0, jnp.int32))
+                    Pc, dc = P[:, :, gi], delta[:, gi]
+                    Bs = jnp.einsum("jab,qbn->jqan", p["SB"], Pc)  # (N_SUB, nn, D1, cap)
+                    right = Bs[:, :, deg]
+                    clear_j = jax.vmap(bernstein_clear, in_axes=(0, None))(Bs, dc)
+                    hitj = right >= 0
+                    fnd = jnp.any(hitj, axis=0)  # (nn, cap)
+                    jst = jnp.argmax(hitj, axis=0)
+                    before = jnp.arange(N_SUB)[:, None, None] < jnp.where(fnd, jst, N_SUB)[None]
+                    unres = jnp.sum(before & ~clear_j & ~hitj, axis=(0, 1))
+                    lo = jst.astype(dt) / N_SUB
+                    hi = lo + 1.0 / N_SUB
+                    plo = jnp.take_along_axis(Bs[:, :, 0], jst[None], axis=0)[0]
+                    phi_ = jnp.take_along_axis(right, jst[None], axis=0)[0]
+                    init = (false_position(lo, hi, jnp.minimum(plo, 0.0), phi_), lo, hi,
+                            jnp.where(fnd, hi - lo, 0.0), jnp.asarray(0, jnp.int32))
 
                     def rcond(st):
-                        return (st[5] < REFINE_MAX) & jnp.any(st[3] > tol)
+                        return (st[4] < REFINE_MAX) & jnp.any(st[3] * h > tol)
 
                     def rbody(st):
-                        sv, a, b, err, zn, i = st
-                        sv2, a2, b2, err2, zn2 = newton_step(zc, cc, sv, a, b)
-                        return sv2, a2, b2, jnp.where(hit, err2, 0.0), zn2, i + 1
+                        sg, a, b, err, i = st
+                        sg2, a2, b2, err2 = newton_step(Pc, sg, a, b)
+                        return sg2, a2, b2, jnp.where(fnd, err2, 0.0), i + 1
 
-                    sv, _, _, err, zn, _ = jax.lax.while_loop(rcond, rbody, init)
-                    sf = jnp.where(hit, sv, jnp.inf)
+                    sg, _, _, err, _ = jax.lax.while_loop(rcond, rbody, init)
+                    sf = jnp.where(fnd, sg, jnp.inf)
                     s_full = jnp.full((nn, N), jnp.inf, dt).at[:, idx].set(sf, mode="drop")
-                    e_full = jnp.zeros((nn, N), dt).at[:, idx].set(err, mode="drop")
-                    z_full = jnp.zeros((nn, nz, N), dt).at[:, :, idx].set(zn, mode="drop")
+                    e_full = jnp.zeros((nn, N), dt).at[:, idx].set(err * h, mode="drop")
                     proc = jnp.zeros((N,), bool).at[idx].set(valid_c, mode="drop")
-                    nf = jnp.zeros((N,), bool).at[idx].set(valid_c & ~fnd, mode="drop")
-                    return s_full, e_full, z_full, proc, nf
+                    nf = jnp.zeros((N,), jnp.int64).at[idx].set(jnp.where(valid_c, unres, 0), mode="drop")
+                    return s_full, e_full, proc, nf
 
                 def fast_path(_):
-                    return (jnp.full((nn, N), jnp.inf, dt), jnp.zeros((nn, N), dt), jnp.zeros((nn, nz, N), dt),
-                            jnp.zeros((N,), bool), jnp.zeros((N,), bool))
+                    return (jnp.full((nn, N), jnp.inf, dt), jnp.zeros((nn, N), dt), jnp.zeros((N,), bool),
+                            jnp.zeros((N,), jnp.int64))
 
-                s_sl, e_sl, z_sl, proc, nofound = jax.lax.cond(jnp.any(slow), slow_path, fast_path, None)
+                s_sl, e_sl, proc, nofound = jax.lax.cond(jnp.any(slow), slow_path, fast_path, None)
                 deferred = slow & ~proc
                 use_sl = proc[None]
-                s_node = jnp.where(use_sl, s_sl, s_m)
+                s_node = jnp.where(use_sl, s_sl, s_m)  # in units of h
                 e_node = jnp.where(use_sl, e_sl, jnp.where(cross, err_m, 0.0))
-                z_node = jnp.where(use_sl[:, None], z_sl, zn_m)
-                s_ev = jnp.min(s_node, axis=0)
+                s_ev = rows_min(s_node, 0)
                 found = stepl & ~deferred & jnp.isfinite(s_ev)
-                s_safe = jnp.where(found, s_ev, 0.0)
-                # the state at the event: that of the first node to fire
-                kfirst = jnp.argmin(s_node, axis=0)
-                z_ev = jnp.take_along_axis(z_node, kfirst[None, None, :], axis=0)[0] if nn > 1 else z_node[0]
+                s_safe = jnp.where(found, s_ev, 0.0) * h
                 first_node = s_node <= s_ev[None]
                 fire = at_a | found
                 fire_t = jnp.where(at_a, ta, ta + s_safe)
                 nodes = jnp.where(at_a[None], pa >= 0, first_node)
-                zj = jump(jnp.where(at_a[None], za, z_ev), nodes)
                 adv = stepl & ~deferred & ~found
+                zj = jump(jnp.where(at_a[None], za, state_at(za, s_safe)), nodes)
                 in_h = fire_t <= horizon
                 z_next = jnp.where(fire[None], zj, jnp.where(adv[None], zb, z))
                 t_next = jnp.where(fire, fire_t, jnp.where(adv, ta + h, t))
@@ -579,10 +616,10 @@ def _make_kernel(cfg: _Cfg):
                 new["t"] = jnp.where(active, t_next, t)
                 new["dwell"] = jnp.where(active, (fire & (kind == "continuous")) | (dwell & deferred), s["dwell"])
                 new["unresolved"] = s["unresolved"] + nofound
-                le = jnp.min(jnp.where(first_node, e_node, jnp.inf), axis=0)
+                le = rows_min(jnp.where(first_node, e_node, jnp.inf), 0)
                 new["loc_err"] = jnp.maximum(s["loc_err"], jnp.where(found & in_h, le, 0.0))
                 done = s["done"] | (active & ((fire & ~in_h) | (t_next >= horizon)))
-            bad = active & ~jnp.all(jnp.isfinite(new["z"]), axis=0)
+            bad = active & ~rows_all(jnp.isfinite(new["z"]), 0)
             out = dict(s)
             out.update(new)
             out["status"] = jnp.where(bad, 1, s["status"])
@@ -635,7 +672,7 @@ def kernel_params(system: HybridSystem, dtype) -> dict:
 
 def make_cfg(system: HybridSystem, capacity: int, max_events: int, dtype: str, histogram: bool = False) -> _Cfg:
     n_nodes = system.params["Q"].shape[0]
-    return _Cfg(kind=system.kind, nz=system.nz, nx=system.nx, n_nodes=n_nodes, taylor=system.taylor,
+    return _Cfg(kind=system.kind, nz=system.nz, nx=system.nx, n_nodes=n_nodes, taylor=system.taylor, degree=system.degree,
                 homogeneous=system.homogeneous, capacity=int(capacity), max_events=int(max_events),
                 histogram=bool(histogram), dtype=dtype)
 
