@@ -8,35 +8,41 @@ computed once on the host (`scipy.linalg.expm`, float64), never with an ODE inte
 Rule (14) (`kind="continuous"`), jump priority on the boundary: no transmission while `tau < T`; at
 `tau = T` a transmission at once if `phi = gamma^2 |e|^2 - eps1 |y|^2 >= 0`; otherwise at the first
 instant after `T` where `phi >= 0`. After a transmission a lane makes one iteration that applies
-`exp(F T)` (so `tau = T` is always on a step) and checks the step `[T, T + h]` with `exp(F (T+h))`;
-later iterations check steps `[tau, tau + h]` with `exp(F h)`.
+`exp(F T)` (so `tau = T` is always on a step) and checks the step `[T, T + h]`; later iterations
+check steps `[tau, tau + h]` with `exp(F h)`.
 
-Inside a step, between transmissions, `e(s) = e + G (x(s) - x)` and `x(s) = x + d(s)` with the exact
-series `d(s) = sum_k s^k M^(k-1) [A1 B1] z / k!`, `M = diag(Ap, Ac)`; `K` terms with
-`(|M| h)^K/(K+1)! <= 1e-15` (`|M| h <= 1` is enforced). Event localisation in a step where
-`phi(0) < 0 <= phi(h)`: the root of the cubic Hermite interpolant of `phi` (from `phi, phi'` at both
-ends) starts `NEWTON` safeguarded Newton steps on the series (bracket kept, bisection when Newton
-leaves it). The estimated error `step^2 / h` must be below 1e-12 s; lanes where it is not go to the
-slow path, which iterates to that tolerance (`loc_err` reports the estimate per lane; tests compare
-with an independent SciPy reference to 1e-8 s over whole trajectories).
+Inside a step, between transmissions, `z(s) = sum_k s^k E_k z(0)` (x flows open-loop while the
+transmitted values are held), so the trigger function is a power series in `sigma = s / h` whose
+coefficients are quadratic forms of the state at the step's start, `p_m = z' W_m z`, with the
+`W_m` computed once on the host. The kernel takes the polynomial of degree `degree` (the smallest
+of DEGREE_CHOICES whose tail is below 1e-15 of the series' size; the step is shortened if none is)
+and `delta`, a bound on `|phi - p|` on the step from that tail and from the rounding of the
+coefficients. From one matrix product per step it gets `p` in the monomial and in the Bernstein basis:
+- no crossing in the step where every Bernstein coefficient but the last is below `-delta` and the
+  last, `p(1)`, is below 0 (the polynomial lies below the maximum of its Bernstein coefficients);
+- a crossing where `p(1) >= 0`: if the Bernstein coefficients change sign once, none within `delta`
+  of 0, the step holds exactly one root (Descartes' rule for the Bernstein basis), found by
+  safeguarded Newton on the polynomial from the false position (`NEWTON` steps and one more whose
+  size bounds the error, below 1e-12 s).
+Any other step (a possible excursion above 0 between the ends, several roots, no convergence) goes
+to the slow path, on lanes compacted into a buffer of `capacity` lanes (a lane beyond it waits one
+iteration, its state unchanged, no event lost or moved). There the step is split into N_SUB
+sub-intervals, each with its own Bernstein coefficients; the first whose right end has `phi >= 0`
+is refined to 1e-12 s; a sub-interval before it that can neither be excluded nor shows a sign change
+is counted in `unresolved_scans` (an excursion above 0 shorter than `h / N_SUB` could hide there).
+The state at the transmission is the series of the flow, `za + R d(s)` (`taylor` terms,
+`(|M| h)^K / (K+1)! <= 1e-15`). `loc_err` reports the error estimate of each localisation; tests
+compare with an independent SciPy reference to 1e-8 s over whole trajectories.
 
-A crossing that goes up and back down inside a step: with `H` the cubic Hermite interpolant,
-`|phi - H| <= h^4/384 sup|phi^(4)|`, and `sup|phi^(4)|` is bounded per lane from the norms of the
-series' coefficients (`hump_bound`). Where `max H + bound < 0`, `phi < 0` on the whole step; where
-the Hermite interpolant of `phi'` (from `phi'`, `phi''` at both ends) minus its own error bound
-(from the fifth derivative) keeps one sign, `phi` is monotone on the step and its maximum is at an
-end, so again `phi < 0` on all of it. In both cases no crossing can be missed. Elsewhere the step
-goes to the slow path: it is scanned at `N_SUB`
-sub-points with the series and the first sub-interval whose right end has `phi >= 0` is refined. Only
-an excursion that starts and ends between two sub-points of such a step could still be missed; the
-number of scanned steps in which no crossing was found is reported (`unresolved_scans`).
+Lanes run in lockstep, each with its own clock. The trigger and the flow are homogeneous of degree 2
+and 1: at each transmission the state is renormalised to `|z| = 1`, which changes no event time and
+keeps numbers in range for any horizon (not for `decentralized`, whose absolute thresholds are not
+homogeneous).
 
-Lanes run in lockstep, each with its own clock. The slow path runs on lanes compacted into a buffer of
-`capacity` lanes; a lane beyond it waits one iteration (its state unchanged, no event lost or moved).
-
-The trigger and the flow are homogeneous of degree 2 and 1: at each transmission the state is
-renormalised to `|z| = 1`, which changes no event time and keeps numbers in range for any horizon
-(not for `decentralized`, whose absolute thresholds are not homogeneous).
+Written for XLA on CPU: states are stored lane-minor, `(nz, N)`, so that every operation vectorises
+over the lanes; short reductions are written out as elementwise chains (fused with their
+neighbours), and the roots are materialised once (through a conditional) so that XLA does not
+recompute the Newton chain inside every row of the state updates that use it.
 """
 
 from __future__ import annotations
@@ -71,7 +77,7 @@ MODES = ("continuous", "periodic", "petc", "decentralized")
 STATUS = {0: "ok", 1: "non-finite state", 2: "maximum number of steps reached; increase max_steps",
           3: "event buffer full; increase max_events (statistics are still complete)"}
 N_SUB = 16  # sub-intervals of the slow path's scan of a step
-NEWTON = int(os.environ.get("JAXETC_NEWTON", 4))  # safeguarded Newton steps on the trigger polynomial (fast path)
+NEWTON = 4  # safeguarded Newton steps on the trigger polynomial before the last one (fast path)
 REFINE_MAX = 80  # iterations of the slow path's safeguarded Newton/bisection, until |step| <= tol
 # terms of the series of the flow inside a step: the smallest of these whose truncation bound
 # (|M| h)^K / (K+1)! is below 1e-15 (a static shape: few values, few compilations); |M| h <= 1
@@ -79,7 +85,7 @@ TAYLOR_CHOICES = (4, 6, 8, 10, 12, 14, 16, 18)
 # degree of the trigger's polynomial on a step: the smallest of these whose tail is below 1e-15 of its
 # size (static, like the number of terms of the series of the flow)
 DEGREE_CHOICES = (8, 10, 12, 14, 16, 18, 20)
-H_PER_T = float(os.environ.get("JAXETC_H_PER_T", 1.5))  # default step, in dwell times
+H_PER_T = 2.5  # default step of rule (14), in dwell times (at most 0.15 / lambda, see from_design)
 
 
 def _expm(M):
@@ -166,9 +172,11 @@ class HybridSystem:
           2012: node `y` transmits when `|e_y|^2 > sigma_y |y|^2 + eps_y`, node `u` likewise with
           `u`, each resetting its own part of `e`). Default: the design's `trigger.kind`, else continuous.
         - `h`: the step (continuous, decentralized) or the period (periodic, petc). Default for
-          continuous: `min(1.5 T, 0.15 / lambda)`, `lambda` the largest modulus of the eigenvalues of
-          `A1` and of the open-loop `diag(Ap, Ac)` (the flow's fastest time scale), and at most
+          continuous: `min(H_PER_T T, 0.15 / lambda)`, `lambda` the largest modulus of the eigenvalues
+          of `A1` and of the open-loop `diag(Ap, Ac)` (the flow's fastest time scale), and at most
           `1 / |diag(Ap, Ac)|`; decentralized: `min(0.05 / lambda, 1 / |diag(Ap, Ac)|)`; periodic: `T`.
+          Continuous and decentralized: shortened (by factors 0.8) until the trigger's series is
+          below 1e-15 of its size past degree DEGREE_CHOICES[-1]; a given `h` that needs it is refused.
         """
         design = load_design(design)
         tr = design.trigger_extra
@@ -566,11 +574,39 @@ def _make_kernel(cfg: _Cfg):
                     fnd = jnp.any(hitj, axis=0)  # (nn, cap)
                     jst = jnp.argmax(hitj, axis=0)
                     before = jnp.arange(N_SUB)[:, None, None] < jnp.where(fnd, jst, N_SUB)[None]
-                    unres = jnp.sum(before & ~clear_j & ~hitj, axis=(0, 1))
-                    lo = jst.astype(dt) / N_SUB
-                    hi = lo + 1.0 / N_SUB
-                    plo = jnp.take_along_axis(Bs[:, :, 0], jst[None], axis=0)[0]
-                    phi_ = jnp.take_along_axis(right, jst[None], axis=0)[0]
+                    unc = before & ~clear_j & ~hitj  # neither excluded nor a sign change at the ends
+                    # the first such sub-interval: the maximum of phi there (bisection on phi' where it
+                    # goes from + to -); phi >= 0 there is a crossing before it, in [left end, maximum];
+                    # phi < 0 there and phi' with one sign change (its Bernstein coefficients, the
+                    # differences of phi's) excludes a crossing in it
+                    has_u = jnp.any(unc, axis=0)
+                    ju = jnp.argmax(unc, axis=0)
+                    Bu = jnp.take_along_axis(Bs, ju[None, :, None, :], axis=0)[0]  # (nn, D1, cap)
+                    lo_u = ju.astype(dt) / N_SUB
+                    hi_u = lo_u + 1.0 / N_SUB
+                    d_lo = horner(Pc, lo_u)[1]
+                    d_hi = horner(Pc, hi_u)[1]
+                    inner = has_u & (d_lo > 0) & (d_hi < 0)
+
+                    def bisect(_, ab):
+                        a, b = ab
+                        m = 0.5 * (a + b)
+                        up = horner(Pc, m)[1] > 0
+                        return jnp.where(up, m, a), jnp.where(up, b, m)
+
+                    a_u, b_u = jax.lax.fori_loop(0, 60, bisect, (lo_u, hi_u))
+                    c_u = 0.5 * (a_u + b_u)
+                    p_c = horner(Pc, c_u)[0]
+                    hump = inner & (p_c >= 0)
+                    dif = Bu[:, 1:] - Bu[:, :-1]
+                    one_crit = jnp.sum(((dif[:, 1:] >= 0) != (dif[:, :-1] >= 0)).astype(jnp.int32), axis=1) <= 1
+                    settled = has_u & (hump | one_crit)
+                    unres = jnp.sum(jnp.where(hump, 0, jnp.sum(unc, axis=0) - settled), axis=0)
+                    fnd = fnd | hump
+                    lo = jnp.where(hump, lo_u, jst.astype(dt) / N_SUB)
+                    hi = jnp.where(hump, c_u, lo + 1.0 / N_SUB)
+                    plo = jnp.where(hump, Bu[:, 0], jnp.take_along_axis(Bs[:, :, 0], jst[None], axis=0)[0])
+                    phi_ = jnp.where(hump, p_c, jnp.take_along_axis(right, jst[None], axis=0)[0])
                     init = (false_position(lo, hi, jnp.minimum(plo, 0.0), phi_), lo, hi,
                             jnp.where(fnd, hi - lo, 0.0), jnp.asarray(0, jnp.int32))
 

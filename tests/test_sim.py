@@ -1,6 +1,7 @@
 """The JAX hybrid simulator and the Monte Carlo statistics (issue: simulator and evaluator)."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -238,3 +239,74 @@ def test_simulator_does_not_import_cvxpy():
     code = "import jaxetc, jaxetc._sim, jaxetc._montecarlo, sys; jaxetc.simulate; print('cvxpy' in sys.modules)"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.stdout.strip() == "False", r.stderr
+
+
+def _hump_design(w, dc, gamma=2.0, a=3.0, T=0.01):
+    # an oscillator with an offset output: y = a + cos(w s), e_y = 1 - cos(w s), e_u = 0 (zero controller),
+    # so phi >= 0 iff cos(w s) <= c* = -1 + dc: a smooth excursion above 0 around s = pi / w that lasts
+    # 2 sqrt(2 dc) / w, far less than a step for dc = 1e-8; the first crossing is at
+    # s = (pi - 2 asin(sqrt(dc / 2))) / w
+    eps1 = (gamma * (2 - dc) / (a - 1 + dc)) ** 2
+    doc = {"plant": {"A": [[0, w, 0], [-w, 0, 0], [0, 0, 0]], "B": [[0.0], [0.0], [1.0]], "C": [[1.0, 0.0, 1.0]]},
+           "controller": {"A": [[0.0] * 3] * 3, "B": [[0.0]] * 3, "C": [[0.0] * 3]},
+           "trigger": {"gamma": gamma, "eps1": eps1, "T": T}}
+    z0 = [1.0, 0.0, a, 0.0, 0.0, 0.0, 0.0, 0.0]
+    return doc, z0, (np.pi - 2 * np.arcsin(np.sqrt(dc / 2))) / w
+
+
+@pytest.mark.parametrize("w", [1.0, 1.37, 0.83])
+@pytest.mark.parametrize("dc", [1e-6, 1e-8])
+def test_short_excursion_inside_a_step_is_found(w, dc):
+    doc, z0, s_e = _hump_design(w, dc)
+    sysm = S.HybridSystem.from_design(doc)
+    assert 2 * np.sqrt(2 * dc) / w < sysm.h  # the excursion is shorter than a step
+    r = simulate(doc, z0, horizon=s_e + 0.05)
+    assert r.n_events >= 1 and r.unresolved_scans == 0
+    assert abs(r.event_times[0] - s_e) <= 1e-9
+
+
+def test_trigger_polynomial_matches_the_exact_flow():
+    import scipy.linalg
+
+    from jaxetc._model import closed_loop
+
+    d = design("paper-21b")
+    sysm = S.HybridSystem.from_design(d)
+    F = closed_loop(d.plant, d.controller).flow_matrix
+    Q = sysm.params["Q"][0]
+    deg, nz = sysm.degree, sysm.nz
+    iu, ju = np.triu_indices(nz)
+    Wsym = sysm.params["WB"][: deg + 1]
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        z = rng.normal(size=nz)
+        P = Wsym @ (z[iu] * z[ju])
+        scale = np.linalg.norm(Q, 2) * (z @ z)
+        for sg in (0.0, 0.1, 0.37, 0.8, 1.0):
+            zs = scipy.linalg.expm(F * sg * sysm.h) @ z
+            exact = zs @ Q @ zs
+            poly = np.polynomial.polynomial.polyval(sg, P)
+            assert abs(poly - exact) <= 1e-13 * scale + sysm.params["tail"][0] * (z @ z)
+    assert sysm.params["tail"][0] <= 1e-15 * np.linalg.norm(Q, 2) * 10
+
+
+def test_bernstein_and_shift_matrices():
+    from numpy.polynomial import polynomial as Pn
+
+    rng = np.random.default_rng(1)
+    n = 12
+    B = S._bernstein_matrix(n)
+    for _ in range(5):
+        p = rng.normal(size=n + 1)
+        b = B @ p
+        # independent: sum_j b_j C(n, j) s^j (1 - s)^(n - j) expanded with numpy gives back p
+        back = sum(b[j] * math.comb(n, j) * Pn.polymul(Pn.polypow([0, 1], j), Pn.polypow([1, -1], n - j))
+                   for j in range(n + 1))
+        np.testing.assert_allclose(back, p, rtol=0, atol=1e-9 * np.abs(p).max())
+        s = np.linspace(0, 1, 2001)
+        v = Pn.polyval(s, p)
+        assert b.min() - 1e-12 <= v.min() and v.max() <= b.max() + 1e-12
+        assert b[0] == pytest.approx(p[0]) and b[-1] == pytest.approx(p.sum())
+        a, w = 0.3125, 0.0625
+        q = S._shift_matrix(n, a, w) @ p
+        np.testing.assert_allclose(Pn.polyval(s, q), Pn.polyval(a + w * s, p), rtol=0, atol=1e-12 * np.abs(p).sum())
