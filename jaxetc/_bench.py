@@ -163,8 +163,8 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True):
                         "all_devices_ic_s_per_s": r2.ic_seconds_per_s, "devices": r2.devices,
                         "speedup": r2.ic_seconds_per_s / r1.ic_seconds_per_s}
     if not quick:
-        say("  one million initial conditions (horizon 2 s), in a child process for its peak memory ...")
-        res["million"] = {"horizon": 2.0, **_rss_million(2.0)}
+        say(f"  one million initial conditions (horizon {horizon:g} s; a few minutes), in a child process for its peak memory ...")
+        res["million"] = {"horizon": horizon, **_rss_million(horizon)}
     say("  design sweep (reusing the compiled problem) ...")
     res["design_sweep"] = _design_sweep(10 if quick else 100)
     r_np = res["peers"].get("numpy")
@@ -235,7 +235,7 @@ def plot(res, path):
     for k, r in res["peers"].items():
         ax.loglog([r["samples"]], [r["ic_s_per_s"]], "s", label=k)
     if "million" in res and "ic_s_per_s" in res["million"]:
-        ax.loglog([1e6], [res["million"]["ic_s_per_s"]], "o", color="C0", mfc="none", label="jaxetc 1e6 (2 s horizon)")
+        ax.loglog([1e6], [res["million"]["ic_s_per_s"]], "o", color="C0", mfc="none", label=f"jaxetc 1e6 ({res['million']['horizon']:g} s horizon)")
     ax.axhline(res["target_ic_s_per_s"], color="k", ls=":", label="target 1e5")
     ax.set_xlabel("initial conditions")
     ax.set_ylabel("IC-seconds per second")

@@ -176,7 +176,7 @@ def add_parsers(sub):
     p.add_argument("--radius", default="25", help="radius of the ball of initial conditions in (x, e) (default 25)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--z0-file", default=None, help="initial conditions from a .npy or CSV file (one per row)")
-    p.add_argument("--chunk", type=int, default=None, help="initial conditions per device per launch (default 4096)")
+    p.add_argument("--chunk", type=int, default=None, help="lanes per device (default 1024, fewer for small batches); each runs a queue of conditions")
     p.add_argument("--devices", type=int, default=None, help="XLA devices to shard over (default all)")
     p.add_argument("--first-events", type=int, default=0, help="keep the first K transmission times per condition")
     p.add_argument("--out", default=None, help="directory for summary.json, per_ic.csv and histogram.png")

@@ -24,7 +24,9 @@ from ._sim import (HIST_BINS, STATUS, HybridSystem, check_horizon, check_z0, def
 
 __all__ = ["monte_carlo", "MonteCarloResult", "sample_ball"]
 
-DEFAULT_CHUNK = 4096  # initial conditions per device per launch (memory is O(chunk))
+DEFAULT_CHUNK = 1024  # lanes per device (the kernel's working set is O(chunk): 1024 keeps it in cache)
+MIN_LANES = 256  # fewer lanes than this per device do not amortise the cost of an iteration
+QUEUE_ROUNDS = 32  # a launch runs up to this many conditions per lane (memory O(chunk * QUEUE_ROUNDS))
 QUANTILES = (0.0, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 1.0)
 _BLOCK = 65536  # initial conditions are drawn in blocks of this size, block b from the seed (seed, b)
 
@@ -275,9 +277,10 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     """Monte Carlo evaluation: `samples` initial conditions uniform in the ball of `radius` in `(x, e)`
     space with `tau(0) = 0` (Table I's protocol), or the given `z0` (array (N, nz)).
 
-    The batch is cut into chunks of `chunk` conditions per device (default 4096; memory is
-    O(chunk)), and the chunks are sharded over the XLA devices (`devices`, default all: one per CPU
-    core, or the GPU). `first_events = K` keeps the first K transmission times of every condition.
+    Each device runs `chunk` lanes (default 1024, fewer for small batches) over a queue of up to `QUEUE_ROUNDS * chunk`
+    conditions per launch: a lane whose trajectory is finished takes the next condition, so lanes do
+    not wait for the slowest of their batch (memory is O(chunk * QUEUE_ROUNDS)); launches are
+    sharded over the XLA devices (`devices`, default all: one per CPU core, or the GPU). `first_events = K` keeps the first K transmission times of every condition.
     `histogram=True` also pools every inter-transmission time into a log-binned histogram (`hist`,
     bins `hist_edges()`), at the price of a scatter per step (about 15% of the run time);
     `capacity_fraction` sizes the buffer of the simulator's slow path (a lane beyond it waits).
@@ -304,14 +307,20 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     per = int(chunk) if chunk else DEFAULT_CHUNK
     if per <= 0:
         raise InputError(f"chunk: expected a positive integer, got {chunk!r}")
-    # equal launches: as many as the chunk size needs, each as full as possible
-    launches = -(-n // (per * ndev))
-    per = max(1, -(-n // (launches * ndev)))
+    # `per` lanes per device run a queue of up to QUEUE_ROUNDS * per conditions each launch (a lane that
+    # finishes takes the next condition); equal launches, as many as needed, each as full as possible
+    lanes = per
+    launches = -(-n // (lanes * QUEUE_ROUNDS * ndev))
+    per = max(1, -(-n // (launches * ndev)))  # conditions per device per launch
+    if not chunk:  # by default at least about 6 conditions per lane: a short tail at the end of the queue
+        lanes = min(lanes, max(MIN_LANES, -(-per // 6)))
+    lanes = min(lanes, per)
     if not (0 < capacity_fraction <= 1):
         raise InputError(f"capacity_fraction: expected a number in (0, 1], got {capacity_fraction}")
-    cap = max(min(per, 16), min(per, int(math.ceil(per * capacity_fraction))))
+    cap = max(min(lanes, 16), min(lanes, int(math.ceil(lanes * capacity_fraction))))
     ms = max_steps or default_max_steps(system, horizon)
-    cfg = make_cfg(system, capacity=cap, max_events=int(first_events), dtype=dtype, histogram=histogram)
+    cfg = make_cfg(system, capacity=cap, max_events=int(first_events), dtype=dtype, histogram=histogram,
+                   lanes=lanes if lanes < per else 0)
     kern = get_kernel(cfg, ndev)
     params = kernel_params(system, dtype)
     hz = jnp.asarray(horizon, dtype)
@@ -357,7 +366,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         horizon=horizon, mode=system.kind, T=system.T if system.kind == "continuous" else 0.0, h=system.h,
         wall_s=wall, compile_s=compile_s, devices=ndev,
         first_events=np.concatenate(bufs) if first_events else None,
-        meta={"seed": seed if Z is None else None, "radius": radius if Z is None else None, "chunk": per,
+        meta={"seed": seed if Z is None else None, "radius": radius if Z is None else None, "chunk": lanes, "queue": per,
               "capacity": cap, "dtype": dtype, "pooled_histogram": bool(histogram)},
     )
 

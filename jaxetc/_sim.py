@@ -348,8 +348,11 @@ class _Cfg:
     max_events: int  # 0: no buffer
     histogram: bool  # pool all inter-transmission times into a log-binned histogram (a scatter per step)
     dtype: str
+    lanes: int = 0  # lanes that run a longer queue of initial conditions (0: one lane per condition)
+    refill: int = 16  # at most this many lanes take a new condition per iteration
 
 
+LANE_STATS = ("n_ev", "t_first", "t_last", "iet_min", "iet_max", "unresolved", "loc_err", "status")
 HIST_LO, HIST_HI, HIST_PER_DECADE = -8.0, 3.0, 20
 HIST_BINS = int((HIST_HI - HIST_LO) * HIST_PER_DECADE)
 
@@ -369,7 +372,13 @@ def _make_kernel(cfg: _Cfg):
     Kt = cfg.taylor
 
     def kernel(p, z0, valid, horizon, max_steps):
-        N = z0.shape[0]
+        # z0 is a queue of Nq initial conditions run on N lanes: a lane whose trajectory is finished
+        # writes its statistics out and takes the next condition of the queue (at most `n_take` lanes per
+        # iteration), so that lanes do not wait in lockstep for the slowest of their batch
+        Nq = z0.shape[0]
+        N = min(cfg.lanes, Nq) if cfg.lanes else Nq
+        refill = N < Nq
+        n_take = max(1, min(N, cfg.refill))
         Q = p["Q"]  # (nn, nz, nz)
         nn = Q.shape[0]
         off = p["off"][:, None]  # (nn, 1)
@@ -456,7 +465,7 @@ def _make_kernel(cfg: _Cfg):
 
         zeros = jnp.zeros((N,), dt)
         state = dict(
-            z=z0.astype(dt).T,
+            z=z0[:N].astype(dt).T,
             t=zeros,
             k=jnp.zeros((N,), jnp.int64),  # step counter (periodic, petc: t = k h exactly)
             dwell=jnp.full((N,), kind == "continuous"),
@@ -468,12 +477,52 @@ def _make_kernel(cfg: _Cfg):
             unresolved=jnp.zeros((N,), jnp.int64),
             loc_err=jnp.zeros((N,), dt),
             status=jnp.zeros((N,), jnp.int32),
-            done=~valid,
+            steps=jnp.zeros((N,), jnp.int64),  # iterations of the lane's current trajectory
+            done=~valid[:N],
             hist=jnp.zeros((HIST_BINS,), jnp.int64),
             it=jnp.asarray(0, jnp.int64),
         )
         if K:
             state["buf"] = jnp.full((N, K), jnp.inf, dt)
+        fresh = {f: v for f, v in state.items() if f in LANE_STATS + ("t", "k", "dwell", "steps", "buf")}
+        if refill:
+            state["ic"] = jnp.arange(N)
+            state["next"] = jnp.asarray(N, jnp.int64)
+            for f in LANE_STATS:
+                state["res_" + f] = jnp.zeros((Nq,), state[f].dtype)
+            if K:
+                state["res_buf"] = jnp.full((Nq, K), jnp.inf, dt)
+
+        def flush(s, lanes, ics):
+            """Write the statistics of the lanes `lanes` to the results of the conditions `ics`
+            (an index Nq is dropped)."""
+            out = dict(s)
+            st = jnp.where(~s["done"][lanes], 2, s["status"][lanes])  # still running: step limit
+            for f in LANE_STATS:
+                v = st if f == "status" else s[f][lanes]
+                out["res_" + f] = s["res_" + f].at[ics].set(v, mode="drop")
+            if K:
+                out["res_buf"] = s["res_buf"].at[ics].set(s["buf"][lanes], mode="drop")
+            return out
+
+        def take_next(s):
+            """Lanes whose condition is finished (at most n_take of them) write it out and start the next one."""
+            fin = s["done"] & (s["ic"] < Nq)
+            ridx = jnp.nonzero(fin, size=n_take, fill_value=N)[0]
+            rv = ridx < N
+            gi = jnp.minimum(ridx, N - 1)
+            out = flush(s, gi, jnp.where(rv, s["ic"][gi], Nq))
+            new_ic = s["next"] + jnp.arange(n_take)
+            has_new = rv & (new_ic < Nq)
+            nic = jnp.where(has_new, new_ic, Nq)
+            src = jnp.minimum(nic, Nq - 1)
+            out["ic"] = s["ic"].at[ridx].set(nic, mode="drop")
+            out["z"] = s["z"].at[:, ridx].set(z0[src].astype(dt).T, mode="drop")
+            for f, v0 in fresh.items():
+                out[f] = s[f].at[ridx].set(v0[:n_take], mode="drop")
+            out["done"] = s["done"].at[ridx].set(~(has_new & valid[src]), mode="drop")
+            out["next"] = s["next"] + jnp.sum(rv)
+            return out
 
         def record(s, ev, t_ev):
             """Statistics of the transmissions at t_ev in the lanes ev (already within horizon)."""
@@ -659,22 +708,37 @@ def _make_kernel(cfg: _Cfg):
             out = dict(s)
             out.update(new)
             out["status"] = jnp.where(bad, 1, s["status"])
+            out["steps"] = s["steps"] + active
+            over = active & ~(done | bad) & (out["steps"] >= max_steps)  # status 2 when written out
             out["done"] = done | bad
             out["it"] = s["it"] + 1
+            if refill:
+                out["status"] = jnp.where(over, 2, out["status"])
+                out["done"] = out["done"] | over
+                out = take_next(out)
             return out
 
         def cond(s):
+            if refill:
+                return jnp.any(~s["done"] | (s["ic"] < Nq)) & (s["it"] < (Nq // N + 2) * max_steps)
             return jnp.any(~s["done"]) & (s["it"] < max_steps)
 
         s = jax.lax.while_loop(cond, body, state)
-        status = jnp.where(~s["done"], 2, s["status"])
+        if refill:
+            s = flush(s, jnp.arange(N), s["ic"])  # anything left (only after the step limit)
+            st = {f: s["res_" + f] for f in LANE_STATS}
+        else:
+            st = {f: s[f] for f in LANE_STATS}
+            st["status"] = jnp.where(~s["done"], 2, s["status"])
+            st["buf"] = s.get("buf")
+        status = st["status"]
         if K:
-            status = jnp.where((status == 0) & (s["n_ev"] > K), 3, status)
-        res = dict(n_ev=s["n_ev"], t_first=s["t_first"], t_last=s["t_last"], iet_min=s["iet_min"],
-                   iet_max=s["iet_max"], unresolved=s["unresolved"], loc_err=s["loc_err"], status=status,
+            status = jnp.where((status == 0) & (st["n_ev"] > K), 3, status)
+        res = dict(n_ev=st["n_ev"], t_first=st["t_first"], t_last=st["t_last"], iet_min=st["iet_min"],
+                   iet_max=st["iet_max"], unresolved=st["unresolved"], loc_err=st["loc_err"], status=status,
                    hist=s["hist"], iterations=s["it"])
         if K:
-            res["buf"] = s["buf"]
+            res["buf"] = s["res_buf"] if refill else s["buf"]
         return res
 
     return kernel
@@ -706,11 +770,12 @@ def kernel_params(system: HybridSystem, dtype) -> dict:
     return p
 
 
-def make_cfg(system: HybridSystem, capacity: int, max_events: int, dtype: str, histogram: bool = False) -> _Cfg:
+def make_cfg(system: HybridSystem, capacity: int, max_events: int, dtype: str, histogram: bool = False,
+             lanes: int = 0) -> _Cfg:
     n_nodes = system.params["Q"].shape[0]
     return _Cfg(kind=system.kind, nz=system.nz, nx=system.nx, n_nodes=n_nodes, taylor=system.taylor, degree=system.degree,
                 homogeneous=system.homogeneous, capacity=int(capacity), max_events=int(max_events),
-                histogram=bool(histogram), dtype=dtype)
+                histogram=bool(histogram), dtype=dtype, lanes=int(lanes))
 
 
 def default_max_steps(system: HybridSystem, horizon: float) -> int:

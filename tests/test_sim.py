@@ -149,6 +149,30 @@ def test_status_per_lane_never_kills_the_batch():
     assert S.STATUS[int(r.status[1])] == "non-finite state"
     r = monte_carlo(d, z0=z[[0, 2]], horizon=2.0, max_steps=5)
     assert all("maximum number of steps" in S.STATUS[int(s)] for s in r.status)
+    # the same with lanes that take new conditions from a queue: the step limit is per condition
+    zq = np.vstack([z] * 4)
+    r = monte_carlo(d, z0=zq, horizon=2.0, chunk=2, devices=1)
+    assert r.meta["queue"] > r.meta["chunk"]
+    np.testing.assert_array_equal(r.status, [0, 1, 0] * 4)
+    r = monte_carlo(d, z0=zq, horizon=2.0, chunk=2, devices=1, max_steps=5)
+    assert all(S.STATUS[int(s)] in ("non-finite state", STATUS_STEPS) for s in r.status)
+    assert sum(S.STATUS[int(s)] == STATUS_STEPS for s in r.status) == 8
+
+
+STATUS_STEPS = S.STATUS[2]
+
+
+def test_lanes_refilled_from_a_queue_give_the_same_results():
+    d = design("paper-21b")
+    z = sample_ball(40, 6, 25.0, seed=11)
+    a = monte_carlo(d, z0=z, horizon=4.0, chunk=3, devices=1, first_events=30)  # 3 lanes, a queue of 40
+    b = monte_carlo(d, z0=z, horizon=4.0, chunk=64, devices=1, first_events=30)  # one lane per condition
+    assert a.meta["chunk"] == 3 and a.meta["queue"] == 40 and b.meta["chunk"] == 40
+    np.testing.assert_array_equal(a.n_events, b.n_events)
+    np.testing.assert_array_equal(a.status, b.status)
+    for f in ("t_first", "t_last", "iet_min", "iet_max"):
+        np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=0, atol=1e-11)
+    np.testing.assert_allclose(a.first_events, b.first_events, rtol=0, atol=1e-11)
 
 
 def test_statistics_definitions():
