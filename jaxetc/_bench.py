@@ -172,6 +172,9 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True):
         res["ratio_vs_numpy"] = ours_ref.ic_seconds_per_s / r_np["ic_s_per_s"]
     if "scipy" in res["peers"]:
         res["ratio_vs_scipy"] = ours_ref.ic_seconds_per_s / res["peers"]["scipy"]["ic_s_per_s"]
+    ours_1e4 = [r for r in res["jaxetc"] if r["samples"] == 10_000]
+    if "numpy_10000" in res["peers"] and ours_1e4:
+        res["ratio_vs_numpy_10000"] = ours_1e4[0]["ic_s_per_s"] / res["peers"]["numpy_10000"]["ic_s_per_s"]
     res["rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     res["target_ic_s_per_s"] = 1e5
     return res
@@ -198,7 +201,8 @@ def _table(res) -> str:
     for k, v in res["skipped"].items():
         L.append(f"  {k:<34} skipped: {v}")
     if "ratio_vs_numpy" in res:
-        L.append(f"  ratio jaxetc / NumPy lockstep: {res['ratio_vs_numpy']:.1f}x")
+        L.append(f"  ratio jaxetc / NumPy lockstep: {res['ratio_vs_numpy']:.1f}x"
+                 + (f" (at 10,000 conditions: {res['ratio_vs_numpy_10000']:.1f}x)" if "ratio_vs_numpy_10000" in res else ""))
     if "ratio_vs_scipy" in res:
         L.append(f"  ratio jaxetc / SciPy solve_ivp: {res['ratio_vs_scipy']:.0f}x")
     if "cores" in res:
@@ -215,9 +219,17 @@ def _table(res) -> str:
     ds = res["design_sweep"]
     L.append(f"  design sweep: {ds['points']} co-designs (certified {ds['certified']}) in {ds['wall_s']:.1f} s = "
              f"{ds['solves_per_s']:.1f} solves/s")
-    best = max(r["ic_s_per_s"] for r in res["jaxetc"])
-    gap = res["target_ic_s_per_s"] / best
-    L.append(f"  target 1e5 IC-s/s: best measured {best:.0f} IC-s/s" + (f", {gap:.1f}x short" if gap > 1 else ", reached"))
+    tgt = res["target_ic_s_per_s"]
+    if res["quick"]:
+        best = max(r["ic_s_per_s"] for r in res["jaxetc"])
+        L.append(f"  target 1e5 IC-s/s (for 1e4 to 1e6 conditions over 20 s; not this quick workload): "
+                 f"{best:.0f} IC-s/s here")
+    else:
+        pts = [(r["samples"], r["ic_s_per_s"]) for r in res["jaxetc"] if r["samples"] >= 10_000]
+        if "million" in res and "ic_s_per_s" in res["million"] and res["million"]["horizon"] == res["horizon"]:
+            pts.append((1_000_000, res["million"]["ic_s_per_s"]))
+        parts = [f"{n:.0e}: {v:.0f} ({'reached' if v >= tgt else f'{tgt / v:.2f}x short'})" for n, v in pts]
+        L.append("  target 1e5 IC-s/s for 1e4 to 1e6 conditions: " + ", ".join(parts))
     return "\n".join(L)
 
 
