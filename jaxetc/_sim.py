@@ -28,8 +28,11 @@ Any other step (a possible excursion above 0 between the ends, several roots, no
 to the slow path, on lanes compacted into a buffer of `capacity` lanes (a lane beyond it waits one
 iteration, its state unchanged, no event lost or moved). There the step is split into N_SUB
 sub-intervals, each with its own Bernstein coefficients; the first whose right end has `phi >= 0`
-is refined to 1e-12 s; a sub-interval before it that can neither be excluded nor shows a sign change
-is counted in `unresolved_scans` (an excursion above 0 shorter than `h / N_SUB` could hide there).
+is refined to 1e-12 s. In the first sub-interval before it that can neither be excluded nor shows a
+sign change, the maximum of `phi` is found (bisection on `phi'` where it goes from + to -): `phi >= 0`
+there is the crossing, in `[left end, maximum]` (an excursion above 0 shorter than a sub-interval is
+found); `phi < 0` with `phi'` changing sign once there (the differences of the Bernstein coefficients)
+excludes it. What this cannot settle is counted in `unresolved_scans`.
 The state at the transmission is the series of the flow, `za + R d(s)` (`taylor` terms,
 `(|M| h)^K / (K+1)! <= 1e-15`). `loc_err` reports the error estimate of each localisation; tests
 compare with an independent SciPy reference to 1e-8 s over whole trajectories.
@@ -397,20 +400,11 @@ def _make_kernel(cfg: _Cfg):
 
         # small reductions written out as elementwise chains: XLA fuses them with their neighbours
         # (as reductions over a short axis they become separate, slow kernels)
-        def rows_sum(x, axis):
-            return functools.reduce(jnp.add, [jax.lax.index_in_dim(x, i, axis, False) for i in range(x.shape[axis])])
+        def rows(op):
+            return lambda x, axis: functools.reduce(op, [jax.lax.index_in_dim(x, i, axis, False) for i in range(x.shape[axis])])
 
-        def rows_max(x, axis):
-            return functools.reduce(jnp.maximum, [jax.lax.index_in_dim(x, i, axis, False) for i in range(x.shape[axis])])
-
-        def rows_min(x, axis):
-            return functools.reduce(jnp.minimum, [jax.lax.index_in_dim(x, i, axis, False) for i in range(x.shape[axis])])
-
-        def rows_all(x, axis):
-            return functools.reduce(jnp.logical_and, [jax.lax.index_in_dim(x, i, axis, False) for i in range(x.shape[axis])])
-
-        def rows_any(x, axis):
-            return functools.reduce(jnp.logical_or, [jax.lax.index_in_dim(x, i, axis, False) for i in range(x.shape[axis])])
+        rows_sum, rows_max, rows_min = rows(jnp.add), rows(jnp.maximum), rows(jnp.minimum)
+        rows_all, rows_any = rows(jnp.logical_and), rows(jnp.logical_or)
 
         def phi_only(z):
             """phi_q(z) for states z (nz, M) -> (nn, M)."""
@@ -420,9 +414,9 @@ def _make_kernel(cfg: _Cfg):
         def trigger_poly(za):
             """The coefficients in sigma = s / h of the trigger functions on the step from za, in the
             monomial and in the Bernstein basis, (nn, D1, M) each; and |za|^2."""
-            rows = [za[i] * za[j] for i, j in zip(iu, ju)]  # (no gather: rows, fused)
-            PB = (p["WB"] @ jnp.stack(rows)).reshape(2, nn, D1, za.shape[-1]) - off[None, :, :, None] * p["off_basis"][:, None, :, None]
-            return PB[0], PB[1], functools.reduce(jnp.add, [rows[k] for k in diag])
+            prods = [za[i] * za[j] for i, j in zip(iu, ju)]  # the packed za za' (row by row: no gather)
+            PB = (p["WB"] @ jnp.stack(prods)).reshape(2, nn, D1, za.shape[-1]) - off[None, :, :, None] * p["off_basis"][:, None, :, None]
+            return PB[0], PB[1], functools.reduce(jnp.add, [prods[k] for k in diag])
 
         def horner(P, sg):
             """p(sigma) and p'(sigma) for P (nn, D1, M) at sg (nn, M)."""

@@ -84,7 +84,11 @@ def reference_decentralized(design, z0, n_events=10, sigma=(1e-3, 1e-3), eps=(1e
             if np.max(phis(flow(z, b))) >= 0:
                 break
             a = b
-        tau = scipy.optimize.brentq(lambda s: np.max(phis(flow(z, s))), a, b, xtol=1e-15, rtol=4 * np.finfo(float).eps)
+        def f(s):
+            return np.max(phis(flow(z, s)))
+
+        # a node already at its threshold right after the other one's reset transmits at once
+        tau = 0.0 if f(a) >= 0 else scipy.optimize.brentq(f, a, b, xtol=1e-15, rtol=4 * np.finfo(float).eps)
         t += tau
         events.append(t)
         z = flow(z, tau)

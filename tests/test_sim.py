@@ -130,6 +130,17 @@ def test_decentralized_against_reference():
     np.testing.assert_allclose(r.event_times[:12], ref, rtol=0, atol=1e-8)
 
 
+def test_decentralized_monte_carlo_against_reference():
+    # condition 53 of this sample: near-simultaneous transmissions of the two nodes (intervals down
+    # to 3e-8 s); the engine before the trigger polynomial was off by 1e-9 s from its 79th event
+    d = design("paper-19")
+    z = sample_ball(200, 6, 25.0, seed=0)[53:54]
+    r = monte_carlo(d, z0=z, horizon=0.02, mode="decentralized", sigma=[1e-3, 1e-3], eps=[1e-3, 1e-3], first_events=84)
+    ref = reference_decentralized(d, z[0], n_events=84, scan=1e-6, horizon=0.02)
+    assert ref.size == 84
+    np.testing.assert_allclose(r.first_events[0], ref, rtol=0, atol=1e-12)
+
+
 def test_no_recompilation_across_designs_of_one_size():
     a = S.HybridSystem.from_design(design("paper-21a"))
     b = S.HybridSystem.from_design(design("paper-21b"))
