@@ -26,7 +26,10 @@ __all__ = ["bench"]
 FLOOR_FILE = Path(__file__).with_name("bench_floor.json")
 
 
-def _jaxetc(design, z, horizon, devices=None, keep=50, repeat=2):
+KEEP = 50  # transmission times kept per condition where jaxetc is compared with the peers
+
+
+def _jaxetc(design, z, horizon, devices=None, keep=KEEP, repeat=2):
     """Best of `repeat` runs (the first run after compilation also warms up the thread pools)."""
     from ._montecarlo import monte_carlo
 
@@ -93,19 +96,20 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True):
     res["horizon"] = horizon
     sizes = [2000] if quick else [100, 1000, 10_000, 100_000]
     ref_n = 2000 if quick else 1000
-    # jaxetc, scaling with the number of initial conditions
+    # jaxetc, scaling with the number of initial conditions: the statistics (tau_min, tau_avg, ...)
     for n in sizes:
         z = sample_ball(n, 6, 25.0, seed=0)
         say(f"  jaxetc: {n} initial conditions, {horizon:g} s ...")
-        r = _jaxetc(design, z, horizon)
+        r = _jaxetc(design, z, horizon, keep=0)
         res["jaxetc"].append({"samples": n, "wall_s": r.wall_s, "compile_s": r.compile_s, "ic_s_per_s": r.ic_seconds_per_s,
                               "events_per_ic": r.events_per_ic, "devices": r.devices})
-        if n == ref_n:
-            ours_ref = r
-    # the NumPy lockstep reference on the same initial conditions
+    # and with the first KEEP transmission times of every condition kept, as the peers keep them: the
+    # run compared with the peers (times, ratios)
     z_ref = sample_ball(ref_n, 6, 25.0, seed=0)
-    if ref_n not in sizes:
-        ours_ref = _jaxetc(design, z_ref, horizon)
+    say(f"  jaxetc: {ref_n} initial conditions, {horizon:g} s, first {KEEP} transmission times kept ...")
+    ours_ref = _jaxetc(design, z_ref, horizon, keep=KEEP)
+    res["jaxetc_kept"] = {"samples": ref_n, "kept": KEEP, "wall_s": ours_ref.wall_s, "compile_s": ours_ref.compile_s,
+                          "ic_s_per_s": ours_ref.ic_seconds_per_s}
     if "numpy" in peers:
         say(f"  NumPy lockstep: {ref_n} initial conditions ...")
         t0 = time.perf_counter()
@@ -194,6 +198,9 @@ def _table(res) -> str:
     L.append(f"  {'what':<34} {'ICs':>8} {'wall s':>8} {'compile s':>9} {'IC-s/s':>10} {'max |dt| s':>11}")
     for r in res["jaxetc"]:
         L.append(f"  {'jaxetc':<34} {r['samples']:>8} {r['wall_s']:8.2f} {r['compile_s']:9.2f} {r['ic_s_per_s']:10.0f}")
+    if "jaxetc_kept" in res:
+        r = res["jaxetc_kept"]
+        L.append(f"  {'jaxetc, first %d times kept' % r['kept']:<34} {r['samples']:>8} {r['wall_s']:8.2f} {r['compile_s']:9.2f} {r['ic_s_per_s']:10.0f}")
     for k, r in res["peers"].items():
         md = r.get("max_time_diff_s")
         L.append(f"  {k:<34} {r['samples']:>8} {r['wall_s']:8.2f} {r.get('compile_s', 0):9.2f} {r['ic_s_per_s']:10.0f} "
@@ -202,7 +209,7 @@ def _table(res) -> str:
         L.append(f"  {k:<34} skipped: {v}")
     if "ratio_vs_numpy" in res:
         L.append(f"  ratio jaxetc / NumPy lockstep: {res['ratio_vs_numpy']:.1f}x"
-                 + (f" (at 10,000 conditions: {res['ratio_vs_numpy_10000']:.1f}x)" if "ratio_vs_numpy_10000" in res else ""))
+                 + (f" (at 10,000 conditions, statistics only: {res['ratio_vs_numpy_10000']:.1f}x)" if "ratio_vs_numpy_10000" in res else ""))
     if "ratio_vs_scipy" in res:
         L.append(f"  ratio jaxetc / SciPy solve_ivp: {res['ratio_vs_scipy']:.0f}x")
     if "cores" in res:
