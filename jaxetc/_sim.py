@@ -478,7 +478,9 @@ def _make_kernel(cfg: _Cfg):
         )
         if K:
             state["buf"] = jnp.full((N, K), jnp.inf, dt)
-        fresh = {f: v for f, v in state.items() if f in LANE_STATS + ("t", "k", "dwell", "steps", "buf")}
+        # (a lane's buffer row is not reset when it takes a new condition: the slots past its count of
+        # transmissions are masked when written out, which spares a copy of the buffer per iteration)
+        fresh = {f: v for f, v in state.items() if f in LANE_STATS + ("t", "k", "dwell", "steps")}
         if refill:
             state["ic"] = jnp.arange(N)
             state["next"] = jnp.asarray(N, jnp.int64)
@@ -496,7 +498,8 @@ def _make_kernel(cfg: _Cfg):
                 v = st if f == "status" else s[f][lanes]
                 out["res_" + f] = s["res_" + f].at[ics].set(v, mode="drop")
             if K:
-                out["res_buf"] = s["res_buf"].at[ics].set(s["buf"][lanes], mode="drop")
+                kept = jnp.arange(K)[None, :] < s["n_ev"][lanes][:, None]
+                out["res_buf"] = s["res_buf"].at[ics].set(jnp.where(kept, s["buf"][lanes], jnp.inf), mode="drop")
             return out
 
         def take_next(s):
@@ -534,10 +537,10 @@ def _make_kernel(cfg: _Cfg):
                 hist=s["hist"].at[b].add(has_iet.astype(jnp.int64)) if cfg.histogram else s["hist"],
             )
             if K:
-                ar = jnp.arange(N)
-                idx = jnp.minimum(s["n_ev"], K - 1)
-                cur = s["buf"][ar, idx]
-                out["buf"] = s["buf"].at[ar, idx].set(jnp.where(ev & (s["n_ev"] < K), t_ev, cur))
+                # a scatter that never reads the buffer (lanes that do not record write out of range,
+                # dropped), so that XLA updates it in place instead of copying it every iteration
+                rows = jnp.where(ev & (s["n_ev"] < K), jnp.arange(N), N)
+                out["buf"] = s["buf"].at[rows, jnp.minimum(s["n_ev"], K - 1)].set(t_ev, mode="drop")
             return out
 
         def jump(z, nodes):
