@@ -471,23 +471,23 @@ def _make_kernel(cfg: _Cfg):
             unresolved=jnp.zeros((N,), jnp.int64),
             loc_err=jnp.zeros((N,), dt),
             status=jnp.zeros((N,), jnp.int32),
-            steps=jnp.zeros((N,), jnp.int64),  # iterations of the lane's current trajectory
             done=~valid[:N],
             hist=jnp.zeros((HIST_BINS,), jnp.int64),
             it=jnp.asarray(0, jnp.int64),
         )
         if K:
             state["buf"] = jnp.full((N, K), jnp.inf, dt)
-        # (a lane's buffer row is not reset when it takes a new condition: the slots past its count of
-        # transmissions are masked when written out, which spares a copy of the buffer per iteration)
-        fresh = {f: v for f, v in state.items() if f in LANE_STATS + ("t", "k", "dwell", "steps")}
-        if refill:
+        if refill:  # (without a queue, the loop's own count is every lane's step count)
+            state["steps"] = jnp.zeros((N,), jnp.int64)  # iterations of the lane's current trajectory
             state["ic"] = jnp.arange(N)
             state["next"] = jnp.asarray(N, jnp.int64)
             for f in LANE_STATS:
                 state["res_" + f] = jnp.zeros((Nq,), state[f].dtype)
             if K:
                 state["res_buf"] = jnp.full((Nq, K), jnp.inf, dt)
+        # what a lane starts a new condition with (its buffer row is not reset: the slots past its count
+        # of transmissions are masked when written out, which spares a copy of the buffer per iteration)
+        fresh = {f: v for f, v in state.items() if f in LANE_STATS + ("t", "k", "dwell", "steps")}
 
         def flush(s, lanes, ics):
             """Write the statistics of the lanes `lanes` to the results of the conditions `ics`
@@ -705,11 +705,11 @@ def _make_kernel(cfg: _Cfg):
             out = dict(s)
             out.update(new)
             out["status"] = jnp.where(bad, 1, s["status"])
-            out["steps"] = s["steps"] + active
-            over = active & ~(done | bad) & (out["steps"] >= max_steps)  # status 2 when written out
             out["done"] = done | bad
             out["it"] = s["it"] + 1
             if refill:
+                out["steps"] = s["steps"] + active
+                over = active & ~(done | bad) & (out["steps"] >= max_steps)  # status 2 when written out
                 out["status"] = jnp.where(over, 2, out["status"])
                 out["done"] = out["done"] | over
                 out = take_next(out)
