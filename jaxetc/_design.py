@@ -2,7 +2,7 @@
 
 This module imports cvxpy; the simulator never imports it.
 
-Time scale (NOTES.md): for `A -> s A, B -> s B` the emulation condition (8) is covariant
+Time scale: for `A -> s A, B -> s B` the emulation condition (8) is covariant
 (`P -> s P`, `mu -> s^2 mu`, `eps1 -> s^2 eps1`, `T -> T / s`) while the LMIs (9)-(10) are not. We
 solve them for the plant `(s A, s B, C)` and map the design back:
 `Ac = Ac_s / s`, `Bc = Bc_s / s`, `Cc = Cc_s`, `mu = mu_s / s^2`, `eps = s^2 eps_s`, `P = P_s / s`.

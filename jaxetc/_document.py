@@ -172,6 +172,7 @@ def atomic_write_text(path, text: str, overwrite: bool = True) -> None:
         raise InputError(f"{path}: the directory {parent} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp creates 0600; a written file keeps the umask's mode
         with os.fdopen(fd, "w") as f:
             f.write(text)
             f.flush()
@@ -183,6 +184,12 @@ def atomic_write_text(path, text: str, overwrite: bool = True) -> None:
         except OSError:
             pass
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def read_json(path, what: str) -> dict:

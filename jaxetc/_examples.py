@@ -14,7 +14,7 @@ def donkers2012() -> Plant:
     return Plant([[0.0, 1.0], [-2.0, 3.0]], [[0.0], [1.0]], [[-1.0, 4.0]])
 
 
-# The paper's section V, as printed (4 digits); `T` as printed (slightly above the MASP, see NOTES).
+# The paper's section V, as printed (4 digits); `T` as printed (slightly above the MASP of (15): MASP(sqrt(18433), 4.0586) = 0.011355).
 PAPER_ROWS = {
     "paper-19": dict(
         weights=(1, 1, 1, 0), T=0.0114, mu=18433, eps=2.7709e6, L=4.0586, alpha=4681.5, beta=4.6599,

@@ -149,7 +149,7 @@ def _report(values, rows, args_d, wall, out: Path) -> str:
              "(n - 1)); the interval is a 95% CI of that ratio estimator. `T` is the guaranteed dwell time (for PETC and "
              "time-triggered rows: the period). Every co-designed, polished, tuned and emulation trigger below is "
              "certified in float64 (condition (8) with a Lyapunov matrix, A1 Hurwitz, T < MASP); the paper's printed "
-             "rows are evaluated as printed (4 digits, T slightly above the MASP, see NOTES.md), not certified.\n")
+             "rows are evaluated as printed (4 digits; their T is slightly above the MASP (15) of the printed gamma and L), not certified.\n")
     L.append("## Table I, ours beside the paper's\n")
     L.append("| row | T | mu | eps | L | eps·mu | tau_min (100) | tau_avg (100) [95% CI] | tau_avg (large) [95% CI] | paper: T / mu / eps / L | paper: tau_min / tau_avg |")
     L.append("|---|---|---|---|---|---|---|---|---|---|---|")

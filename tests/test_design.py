@@ -32,7 +32,7 @@ def test_paper_example_reproduces(paper_designs, name):
     assert rel(d.L, row["L"]) < 0.01
     assert rel(d.T, row["T"]) < REL
     assert d.T < d.masp
-    if name != "paper-19":  # (19) has eps out of its objective: its value is arbitrary (NOTES)
+    if name != "paper-19":  # (19) has eps out of its objective: its value is arbitrary (the paper, section VI)
         assert rel(lmi["eps"], row["eps"]) < REL
     if name == "paper-19":
         assert rel(lmi["alpha"], row["alpha"]) < REL

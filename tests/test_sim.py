@@ -17,6 +17,15 @@ from jaxetc._sim import simulate
 from .reference import reference_decentralized, reference_events
 
 PAPER = ["paper-19", "paper-21a", "paper-21b"]
+LOC_TOL = 1e-12  # the kernel's convergence tolerance of one localisation (s)
+
+
+def event_time_bound(times, loc_tol=LOC_TOL):
+    """Bound on the difference of the k-th transmission time of two runs that each localise every
+    transmission to `loc_tol`: the errors of k intervals add up (2 k loc_tol), and so does the
+    rounding of the k additions that form t_k (k u t_k per run)."""
+    k = np.arange(1, len(times) + 1)
+    return 2 * k * (loc_tol + np.finfo(float).eps / 2 * np.abs(times))
 Z0S = [[10, -10, 0, 0, 0, 0], [3, 1, -2, 5, 0.5, -1], [-7, 2, 4, -1, 0, 3]]
 
 
@@ -105,8 +114,9 @@ def test_renormalisation_changes_no_event_time():
     a = simulate(d, z0, horizon=10).event_times
     b = simulate(d, 1e6 * z0, horizon=10).event_times
     c = simulate(d, 1e-6 * z0, horizon=10).event_times
-    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(a, c, rtol=0, atol=1e-12)
+    assert a.size == b.size == c.size
+    bound = event_time_bound(a)
+    assert np.all(np.abs(a - b) <= bound) and np.all(np.abs(a - c) <= bound)
 
 
 def test_periodic_and_petc():
@@ -138,7 +148,7 @@ def test_decentralized_monte_carlo_against_reference():
     r = monte_carlo(d, z0=z, horizon=0.02, mode="decentralized", sigma=[1e-3, 1e-3], eps=[1e-3, 1e-3], first_events=84)
     ref = reference_decentralized(d, z[0], n_events=84, scan=1e-6, horizon=0.02)
     assert ref.size == 84
-    np.testing.assert_allclose(r.first_events[0], ref, rtol=0, atol=1e-12)
+    assert np.all(np.abs(r.first_events[0] - ref) <= event_time_bound(ref))
 
 
 def test_no_recompilation_across_designs_of_one_size():
