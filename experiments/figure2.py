@@ -9,7 +9,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 import jaxetc  # noqa: E402
-from jaxetc._examples import PAPER_ROWS  # noqa: E402
+from jaxetc.examples import PAPER_ROWS  # noqa: E402
 
 p = argparse.ArgumentParser()
 p.add_argument("--smoke", action="store_true")

@@ -3,7 +3,7 @@
 
 import argparse
 
-from jaxetc._sweep import parse_weights, sweep
+from jaxetc.studies.sweep import parse_weights, sweep
 
 p = argparse.ArgumentParser()
 p.add_argument("--smoke", action="store_true")

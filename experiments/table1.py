@@ -4,7 +4,7 @@ conditions in the ball of radius 25, 20 s. `--smoke` shrinks it for CI."""
 import argparse
 
 import jaxetc
-from jaxetc._examples import PAPER_ROWS
+from jaxetc.examples import PAPER_ROWS
 
 p = argparse.ArgumentParser()
 p.add_argument("--smoke", action="store_true")

@@ -2,51 +2,69 @@
 controllers, after Abdelrahim, Postoyan, Daafouz and Nesic, "Co-design of output feedback laws and
 event-triggering conditions for linear systems", IEEE CDC 2014.
 
-The design front end (cvxpy + Clarabel) and the JAX simulator are imported lazily: importing
-`jaxetc` or its simulator never imports cvxpy, and importing the design part never imports JAX.
+The pipeline, one subpackage a stage (README, "Architecture"):
+plant -> `design` (LMIs, certificate) -> `sim` (hybrid system, lanes, accumulators) -> `stats`
+(Monte Carlo driver, result) -> `studies` (tune, sweep, optimize, reproduce, bench) -> `cli`.
+
+Everything is imported lazily: importing `jaxetc` imports neither cvxpy nor JAX, the simulator never
+imports cvxpy and the design front end never imports JAX.
 """
 
-from ._certify import Certificate as Certificate
-from ._certify import check_certificate as check_certificate
-from ._document import Design as Design
-from ._document import load_controller as load_controller
-from ._document import load_design as load_design
-from ._document import load_plant as load_plant
-from ._errors import CertificationError as CertificationError
-from ._errors import InfeasibleError as InfeasibleError
-from ._errors import InputError as InputError
-from ._errors import JaxetcError as JaxetcError
-from ._errors import NotStabilizableError as NotStabilizableError
-from ._errors import SolverError as SolverError
-from ._examples import donkers2012 as donkers2012
-from ._examples import paper_design as paper_design
-from ._model import ClosedLoop as ClosedLoop
-from ._model import Controller as Controller
-from ._model import Plant as Plant
-from ._model import closed_loop as closed_loop
-from ._model import dwell_time as dwell_time
-from ._model import masp as masp
+from .errors import CertificationError as CertificationError
+from .errors import InfeasibleError as InfeasibleError
+from .errors import InputError as InputError
+from .errors import JaxetcError as JaxetcError
+from .errors import NotStabilizableError as NotStabilizableError
+from .errors import SolverError as SolverError
+from .model import ClosedLoop as ClosedLoop
+from .model import Controller as Controller
+from .model import Plant as Plant
+from .model import closed_loop as closed_loop
+from .model import dwell_time as dwell_time
+from .model import masp as masp
 
-__version__ = "0.1.0"
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("jaxetc")
+    except Exception:  # running from a source tree that is not installed
+        return "0+unknown"
+
+
+__version__ = _version()
 
 _LAZY = {
+    # documents and examples (NumPy)
+    "Design": ".document",
+    "load_design": ".document",
+    "load_plant": ".document",
+    "load_controller": ".document",
+    "donkers2012": ".examples",
+    "paper_design": ".examples",
     # design front end (cvxpy)
-    "codesign": "._design",
-    "emulate": "._design",
-    "polish": "._design",
-    "certify": "._design",
-    "Designer": "._design",
-    # simulator and statistics (JAX)
-    "simulate": "._sim",
-    "HybridSystem": "._sim",
-    "monte_carlo": "._montecarlo",
-    "MonteCarloResult": "._montecarlo",
-    "sample_ball": "._montecarlo",
+    "Certificate": ".design.certificate",
+    "check_certificate": ".design.certificate",
+    "codesign": ".design.codesign",
+    "polish": ".design.trigger",
+    "certify": ".design.trigger",
+    "Designer": ".design.codesign",
+    "emulate": ".design.emulation",
+    # simulator (JAX)
+    "simulate": ".sim.simulate",
+    "SimulationResult": ".sim.simulate",
+    "HybridSystem": ".sim.system",
+    # statistics
+    "monte_carlo": ".stats.driver",
+    "MonteCarloResult": ".stats.result",
+    "sample_ball": ".stats.sampling",
     # studies
-    "tune": "._tune",
-    "sweep": "._sweep",
-    "reproduce": "._reproduce",
-    "bench": "._bench",
+    "tune": ".studies.tune",
+    "sweep": ".studies.sweep",
+    "optimize": ".studies.optimize",
+    "reproduce": ".studies.reproduce",
+    "bench": ".studies.bench",
 }
 
 

@@ -18,7 +18,7 @@ def paper_plant():
 @pytest.fixture(scope="session")
 def paper_designs(paper_plant):
     """Our three co-designs of Table I (weights of the paper, time scale 1)."""
-    from jaxetc._design import codesign
+    from jaxetc import codesign
 
     return {
         w: codesign(paper_plant, w)

@@ -10,7 +10,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from jaxetc._model import closed_loop
+from jaxetc.model import closed_loop
 
 
 def reference_events(design, z0, n_events=50, horizon=20.0, scan=None, xtol=1e-14):

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import jaxetc
-from jaxetc import _design as D
-from jaxetc._certify import check_certificate, emulation_lhs
-from jaxetc._examples import PAPER_ROWS, paper_design
-from jaxetc._model import closed_loop, masp
+from jaxetc.design import trigger as DT
+from jaxetc.design.certificate import check_certificate, emulation_lhs
+from jaxetc.examples import PAPER_ROWS, paper_design
+from jaxetc.model import closed_loop, masp
 
 from .conftest import random_plant
 
@@ -61,7 +61,7 @@ def test_perturbed_designs_fail_the_certificate(paper_designs):
     P = d.certificate.P
     sc = d.certificate.state_scaling
     assert check_certificate(cl, P, d.mu, d.eps1, d.T, state_scaling=sc).certified
-    from jaxetc._certify import scaled_closed_loop
+    from jaxetc.design.certificate import scaled_closed_loop
 
     cl = scaled_closed_loop(cl, np.asarray(sc))
     # a trigger far below what (8) allows for this P
@@ -77,7 +77,7 @@ def test_perturbed_designs_fail_the_certificate(paper_designs):
 
 
 def test_time_scale_point_one_gives_larger_T(paper_plant):
-    d = D.codesign(paper_plant, (1, 1, 1, 1), time_scale=0.1)
+    d = jaxetc.codesign(paper_plant, (1, 1, 1, 1), time_scale=0.1)
     assert d.certified
     assert d.T >= 0.03
     # the covariance of (8): the certificate is on the original plant
@@ -85,8 +85,8 @@ def test_time_scale_point_one_gives_larger_T(paper_plant):
 
 
 def test_time_scale_auto_beats_fixed_scales(paper_plant):
-    fixed = [D.codesign(paper_plant, (1, 1, 1, 1), time_scale=s).T for s in (1.0, 0.3, 0.1)]
-    auto = D.codesign(paper_plant, (1, 1, 1, 1), time_scale="auto")
+    fixed = [jaxetc.codesign(paper_plant, (1, 1, 1, 1), time_scale=s).T for s in (1.0, 0.3, 0.1)]
+    auto = jaxetc.codesign(paper_plant, (1, 1, 1, 1), time_scale="auto")
     assert auto.certified
     assert auto.T >= max(fixed) * (1 - 1e-6)
     assert auto.info["time_scale_search"]["best_time_scale"] == pytest.approx(auto.lmi["time_scale"])
@@ -96,14 +96,14 @@ def test_polish_on_paper_third_controller(paper_plant):
     # the paper's printed controller, eps1 = 1/0.4054: (8) gives mu near 4.8e3 instead of 19856
     doc = paper_design("paper-21b")
     ctrl = jaxetc.load_controller(doc)
-    e = D.emulate(paper_plant, ctrl, eps1=1 / 0.4054)
+    e = jaxetc.emulate(paper_plant, ctrl, eps1=1 / 0.4054)
     assert e.certified
     assert 4.0e3 < e.mu < 5.6e3
     assert 0.019 < e.T < 0.025
 
 
 def test_polish_keeps_eps1_and_lowers_mu(paper_designs, paper_plant):
-    d = D.polish(paper_designs[(1.0, 0.0, 0.0, 1e4)])
+    d = jaxetc.polish(paper_designs[(1.0, 0.0, 0.0, 1e4)])
     assert d.certified
     assert d.eps1 == pytest.approx(paper_designs[(1.0, 0.0, 0.0, 1e4)].eps1)
     assert d.mu < 0.3 * d.trigger_codesign["mu"]
@@ -112,10 +112,10 @@ def test_polish_keeps_eps1_and_lowers_mu(paper_designs, paper_plant):
 
 
 def test_emulation_of_observer_based_controller(paper_plant):
-    from jaxetc._baselines import observer_based_controller
+    from jaxetc.design.baselines import observer_based_controller
 
     ctrl = observer_based_controller(paper_plant)
-    e = D.emulate(paper_plant, ctrl)
+    e = jaxetc.emulate(paper_plant, ctrl)
     assert e.certified and e.T > 0 and e.method == "emulation"
 
 
@@ -128,7 +128,7 @@ def test_random_plants_certify_or_raise(n, io):
     for _ in range(2):
         p = random_plant(rng, n, nu, ny)
         try:
-            d = D.codesign(p, (1, 1, 1, 1))
+            d = jaxetc.codesign(p, (1, 1, 1, 1))
         except jaxetc.InfeasibleError as exc:
             assert "only sufficient" in str(exc)
             outcomes.append("infeasible")
@@ -146,13 +146,14 @@ def test_badly_scaled_plant(paper_plant):
     B = 1000 * np.linalg.inv(Dm) @ paper_plant.B
     C = paper_plant.C @ Dm
     p = jaxetc.Plant(A, B, C)
-    d = D.codesign(p, (1, 1, 1, 1), time_scale=1e-3)
-    assert d.certified
-    ref = D.codesign(paper_plant, (1, 1, 1, 1))
+    # the time scale is relative to the plant's own (10^round(log10(1 / rho(A))) = 1e-3 here)
+    d = jaxetc.codesign(p, (1, 1, 1, 1))
+    assert d.certified and d.lmi["time_scale_abs"] == pytest.approx(1e-3)
+    ref = jaxetc.codesign(paper_plant, (1, 1, 1, 1))
     # T scales with the time factor; the LMIs are not invariant under the state scaling, so the
     # balanced coordinates give another (certified) design of the same order
     assert 0.5 * ref.T < d.T * 1000 < 3 * ref.T
-    auto = D.codesign(p, (1, 1, 1, 1), time_scale="auto")
+    auto = jaxetc.codesign(p, (1, 1, 1, 1), time_scale="auto")
     assert auto.certified
 
 
@@ -160,19 +161,19 @@ def test_infeasible_lmis_raise_documented_error(monkeypatch, paper_plant):
     # A genuinely infeasible instance: force the solver to report infeasibility
     import cvxpy as cp
 
-    from jaxetc import _lmi
+    from jaxetc.design import lmi as _lmi
 
     monkeypatch.setattr(_lmi, "_solve", lambda prob, what: cp.INFEASIBLE)
     with pytest.raises(jaxetc.InfeasibleError, match="only sufficient"):
-        D.codesign(paper_plant, (1, 1, 1, 1))
+        jaxetc.codesign(paper_plant, (1, 1, 1, 1))
 
 
 def test_problem_is_dpp_and_reused(paper_plant):
-    a = D._codesign_lmi(2, 1, 1)
+    a = DT.codesign_lmi(2, 1, 1)
     assert a.problem.is_dpp()
-    D.codesign(paper_plant, (1, 1, 1, 0))
-    D.codesign(paper_plant, (1, 0, 0, 10))
-    assert D._codesign_lmi(2, 1, 1) is a
+    jaxetc.codesign(paper_plant, (1, 1, 1, 0))
+    jaxetc.codesign(paper_plant, (1, 0, 0, 10))
+    assert DT.codesign_lmi(2, 1, 1) is a
 
 
 def test_masp_branches_and_continuity():

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import jaxetc
-from jaxetc import _design as D
-from jaxetc._cli import main
+from jaxetc.design import trigger as DT
+from jaxetc.cli import main
 
 GOOD = dict(A=[[0, 1], [-2, 3]], B=[[0], [1]], C=[[-1, 4]])
 
@@ -37,25 +37,25 @@ def test_plant_validation(A, B, C, match):
 def test_not_stabilisable_names_eigenvalue():
     p = jaxetc.Plant([[1.0, 0.0], [0.0, -1.0]], [[0.0], [1.0]], [[1.0, 1.0]])
     with pytest.raises(jaxetc.NotStabilizableError, match=r"not stabilisable.*eigenvalue 1"):
-        D.codesign(p)
+        jaxetc.codesign(p)
 
 
 def test_not_detectable_names_eigenvalue():
     p = jaxetc.Plant([[2.0, 0.0], [0.0, -1.0]], [[1.0], [1.0]], [[0.0, 1.0]])
     with pytest.raises(jaxetc.NotStabilizableError, match=r"not detectable.*eigenvalue 2"):
-        D.codesign(p)
+        jaxetc.codesign(p)
 
 
 @pytest.mark.parametrize("w", [(-1, 1, 1, 1), (0, 0, 0, 0), (1, 1), (1, float("nan"), 1, 1), ("a", 1, 1)])
 def test_bad_weights(w, paper_plant):
     with pytest.raises(jaxetc.InputError, match="weights"):
-        D.codesign(paper_plant, w)
+        jaxetc.codesign(paper_plant, w)
 
 
 def test_controller_of_wrong_order(paper_plant):
     c = jaxetc.Controller([[-1.0]], [[1.0]], [[1.0]])
     with pytest.raises(jaxetc.InputError, match="order 2"):
-        D.emulate(paper_plant, c)
+        jaxetc.emulate(paper_plant, c)
 
 
 def test_state_space_objects_are_accepted():

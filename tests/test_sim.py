@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 
 import jaxetc
-from jaxetc import _sim as S
-from jaxetc._examples import PAPER_ROWS, paper_design
-from jaxetc._montecarlo import monte_carlo, sample_ball
-from jaxetc._sim import simulate
+from jaxetc.sim import loop, tables
+from jaxetc.sim.accumulators import STATUS
+from jaxetc.sim.system import HybridSystem
+from jaxetc.examples import PAPER_ROWS, paper_design
+from jaxetc import monte_carlo, sample_ball
+from jaxetc import simulate
 
 from .reference import reference_decentralized, reference_events
 
@@ -152,35 +154,45 @@ def test_decentralized_monte_carlo_against_reference():
 
 
 def test_no_recompilation_across_designs_of_one_size():
-    a = S.HybridSystem.from_design(design("paper-21a"))
-    b = S.HybridSystem.from_design(design("paper-21b"))
+    a = HybridSystem.from_design(design("paper-21a"))
+    b = HybridSystem.from_design(design("paper-21b"))
     assert a.taylor == b.taylor
     monte_carlo(a, samples=16, horizon=0.5)
-    n = S.TRACE_COUNT["n"]
+    n = loop.TRACE_COUNT["n"]
     monte_carlo(b, samples=16, horizon=0.7)
     monte_carlo(b.design.with_trigger(eps1=1.0), samples=16, horizon=0.7)
-    assert S.TRACE_COUNT["n"] == n
+    assert loop.TRACE_COUNT["n"] == n
 
 
 def test_status_per_lane_never_kills_the_batch():
     d = design("paper-21b")
+    # the rule (14) is homogeneous: a huge initial condition is renormalised exactly (by a power of two) and
+    # has the transmissions of the same direction at unit size; only its cost is beyond float64 (status 4)
+    big = np.array([1e308, 1e308, 1e308, 1e308, 0, 0])
+    z = np.array([Z0S[0], big, Z0S[1], big * 2.0**-1020], float)
+    r = monte_carlo(d, z0=z, horizon=2.0, first_events=1000)
+    assert r.status[0] == 0 and r.status[2] == 0 and r.status[3] == 0
+    assert STATUS[int(r.status[1])].startswith("cost beyond float64") and np.isinf(r.cost[1])
+    np.testing.assert_array_equal(r.first_events[1], r.first_events[3])  # 2^-1020 apart: the same lane, bit for bit
+    assert np.isfinite(r.cost[3]) and r.decay_rate[1] == r.decay_rate[3]
+    # the decentralised rule has absolute thresholds (not homogeneous): that size overflows, and says so
     z = np.array([Z0S[0], [1e308, 1e308, 1e308, 1e308, 0, 0], Z0S[1]], float)
-    r = monte_carlo(d, z0=z, horizon=2.0)
+    r = monte_carlo(d, z0=z, horizon=0.01, mode="decentralized")
     assert r.status[0] == 0 and r.status[2] == 0
-    assert S.STATUS[int(r.status[1])] == "non-finite state"
+    assert STATUS[int(r.status[1])] == "non-finite state"
     r = monte_carlo(d, z0=z[[0, 2]], horizon=2.0, max_steps=5)
-    assert all("maximum number of steps" in S.STATUS[int(s)] for s in r.status)
+    assert all("maximum number of steps" in STATUS[int(s)] for s in r.status)
     # the same with lanes that take new conditions from a queue: the step limit is per condition
     zq = np.vstack([z] * 4)
-    r = monte_carlo(d, z0=zq, horizon=2.0, chunk=2, devices=1)
+    r = monte_carlo(d, z0=zq, horizon=0.01, chunk=2, devices=1, mode="decentralized")
     assert r.meta["queue"] > r.meta["chunk"]
     np.testing.assert_array_equal(r.status, [0, 1, 0] * 4)
-    r = monte_carlo(d, z0=zq, horizon=2.0, chunk=2, devices=1, max_steps=5)
-    assert all(S.STATUS[int(s)] in ("non-finite state", STATUS_STEPS) for s in r.status)
-    assert sum(S.STATUS[int(s)] == STATUS_STEPS for s in r.status) == 8
+    r = monte_carlo(d, z0=zq, horizon=0.5, chunk=2, devices=1, max_steps=5, mode="decentralized")
+    assert all(STATUS[int(s)] in ("non-finite state", STATUS_STEPS) for s in r.status)
+    assert sum(STATUS[int(s)] == STATUS_STEPS for s in r.status) == 8
 
 
-STATUS_STEPS = S.STATUS[2]
+STATUS_STEPS = STATUS[2]
 
 
 def test_lanes_refilled_from_a_queue_give_the_same_results():
@@ -281,7 +293,8 @@ def test_cli_design_without_trigger_and_not_a_design(tmp_path):
 
 
 def test_simulator_does_not_import_cvxpy():
-    code = "import jaxetc, jaxetc._sim, jaxetc._montecarlo, sys; jaxetc.simulate; print('cvxpy' in sys.modules)"
+    code = ("import jaxetc, jaxetc.sim.loop, jaxetc.stats.driver, sys; jaxetc.simulate; jaxetc.monte_carlo('paper-21b', "
+            "samples=4, horizon=0.1); print('cvxpy' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.stdout.strip() == "False", r.stderr
 
@@ -303,7 +316,7 @@ def _hump_design(w, dc, gamma=2.0, a=3.0, T=0.01):
 @pytest.mark.parametrize("dc", [1e-6, 1e-8])
 def test_short_excursion_inside_a_step_is_found(w, dc):
     doc, z0, s_e = _hump_design(w, dc)
-    sysm = S.HybridSystem.from_design(doc)
+    sysm = HybridSystem.from_design(doc)
     assert 2 * np.sqrt(2 * dc) / w < sysm.h  # the excursion is shorter than a step
     r = simulate(doc, z0, horizon=s_e + 0.05)
     assert r.n_events >= 1 and r.unresolved_scans == 0
@@ -313,10 +326,10 @@ def test_short_excursion_inside_a_step_is_found(w, dc):
 def test_trigger_polynomial_matches_the_exact_flow():
     import scipy.linalg
 
-    from jaxetc._model import closed_loop
+    from jaxetc.model import closed_loop
 
     d = design("paper-21b")
-    sysm = S.HybridSystem.from_design(d)
+    sysm = HybridSystem.from_design(d)
     F = closed_loop(d.plant, d.controller).flow_matrix
     Q = sysm.params["Q"][0]
     deg, nz = sysm.degree, sysm.nz
@@ -340,7 +353,7 @@ def test_bernstein_and_shift_matrices():
 
     rng = np.random.default_rng(1)
     n = 12
-    B = S._bernstein_matrix(n)
+    B = tables.bernstein_matrix(n)
     for _ in range(5):
         p = rng.normal(size=n + 1)
         b = B @ p
@@ -353,5 +366,5 @@ def test_bernstein_and_shift_matrices():
         assert b.min() - 1e-12 <= v.min() and v.max() <= b.max() + 1e-12
         assert b[0] == pytest.approx(p[0]) and b[-1] == pytest.approx(p.sum())
         a, w = 0.3125, 0.0625
-        q = S._shift_matrix(n, a, w) @ p
+        q = tables.shift_matrix(n, a, w) @ p
         np.testing.assert_allclose(Pn.polyval(s, q), Pn.polyval(a + w * s, p), rtol=0, atol=1e-12 * np.abs(p).sum())

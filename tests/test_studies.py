@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import jaxetc
-from jaxetc import _sweep
-from jaxetc._examples import paper_design
-from jaxetc._tune import parse_grid, tune
+from jaxetc.studies import sweep as _sweep
+from jaxetc.examples import paper_design
+from jaxetc.studies.tune import parse_grid, tune
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -167,21 +167,23 @@ def test_sweep_refuses_other_arguments_in_the_same_dir(tmp_path):
 
 
 def test_bench_check_fails_below_the_floor(monkeypatch, capsys):
-    from jaxetc import _bench
+    from jaxetc.cli import studies as _cli
+    from jaxetc.studies import bench as _bench
 
     fake = {"quick": True, "workload": "w", "horizon": 5.0, "device": "cpu", "jaxetc": [{"samples": 1, "wall_s": 1, "compile_s": 1,
             "ic_s_per_s": 10.0}], "peers": {"numpy": {"samples": 1, "wall_s": 1, "ic_s_per_s": 10.0}}, "skipped": {},
             "design_sweep": {"points": 1, "certified": 1, "wall_s": 1, "solves_per_s": 1}, "ratio_vs_numpy": 1.0,
             "target_ic_s_per_s": 1e5}
     monkeypatch.setattr(_bench, "bench", lambda **kw: fake)
+    monkeypatch.setattr(_bench, "table", lambda res: "table")
 
     class A:
-        quick, peers, quiet, out, json, check = True, "numpy", True, None, False, True
+        quick, peers, quiet, out, json, check, no_startup, cluster, force = True, "numpy", True, None, False, True, True, None, False
 
-    assert _bench.cmd_bench(A()) == 1
+    assert _cli.cmd_bench(A()) == 1
     assert "performance regression" in capsys.readouterr().err
     fake["ratio_vs_numpy"] = 100.0
-    assert _bench.cmd_bench(A()) == 0
+    assert _cli.cmd_bench(A()) == 0
 
 
 @pytest.mark.parametrize("script", ["table1.py", "figure2.py", "lambda_sweep.py", "bench_design.py", "bench_sim.py", "profile_sim.py"])

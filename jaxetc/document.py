@@ -16,18 +16,18 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from ._errors import InputError
-from ._model import Controller, Plant, closed_loop, dwell_time, masp
+from .checks import MODES
+from .errors import InputError
+from .model import Controller, Plant, closed_loop, dwell_time, masp
+from .outputs import jsonable, read_json, write_text
 
-__all__ = ["Design", "load_design", "atomic_write_text", "read_json"]
+__all__ = ["Design", "load_design", "load_plant", "load_controller", "design_from_dict", "plant_from_dict"]
 
-TRIGGER_KINDS = ("continuous", "periodic", "petc", "decentralized")
+TRIGGER_KINDS = MODES
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -46,6 +46,7 @@ class Design:
     trigger_codesign: dict | None = None
     method: str = "given"
     info: dict = dataclasses.field(default_factory=dict)
+    cost: dict | None = None  # {"Q": n x n, "R": nu x nu}: the weights of the control cost (checked)
 
     @property
     def mu(self) -> float:
@@ -95,13 +96,15 @@ class Design:
             d["trigger_codesign"] = self.trigger_codesign
         if self.info:
             d["info"] = self.info
-        return _jsonable(d)
+        if self.cost is not None:
+            d["cost"] = {k: np.asarray(v).tolist() for k, v in self.cost.items()}
+        return jsonable(d)
 
     def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2)
+        return json.dumps(self.to_dict(), indent=2, allow_nan=False)
 
     def save(self, path, overwrite: bool = True) -> None:
-        atomic_write_text(path, self.to_json() + "\n", overwrite=overwrite)
+        write_text(path, self.to_json() + "\n", overwrite=overwrite)
 
     def with_trigger(self, **kw) -> "Design":
         """A copy with trigger fields replaced (`gamma`, `eps1`, `T`, or extras such as `kind`)."""
@@ -110,10 +113,55 @@ class Design:
         extra.update(kw)
         return dataclasses.replace(self, **base, trigger_extra=extra)
 
+    def guarantee(self, mode: str | None = None, h: float | None = None) -> dict:
+        """What the design's guarantee rests on, re-checked now in float64 (NumPy; no solver).
+
+        For the rule (14): `A1` Hurwitz, `0 < T < MASP(gamma, L)` (15), and, where the document carries
+        a certificate with its Lyapunov matrix, condition (8) with that `P` (`design.certificate`).
+        Time-triggered sampling (`periodic`): `A1` Hurwitz and `h < MASP`. PETC and the decentralised
+        rule are not covered by Theorem 1: only `A1` Hurwitz is checked, and `covered` is False.
+        Returns `{"holds", "covered", "checked", "reasons", "certificate"}`.
+        """
+        from .design.certificate import check_certificate
+
+        kind = mode or self.trigger_extra.get("kind", "continuous")
+        cl = self.closed_loop
+        reasons, checked = [], ["A1 Hurwitz"]
+        with np.errstate(all="ignore"):
+            eig = np.linalg.eigvals(cl.A1)
+        if not np.max(eig.real) < 0:
+            reasons.append(f"the closed loop is not stable: A1 has an eigenvalue with real part {np.max(eig.real):.4g}")
+        covered = kind in ("continuous", "periodic")
+        cert_state = "absent"
+        m = masp(self.gamma, cl.L) if self.gamma > 0 else math.inf
+        if kind == "continuous":
+            checked.append("T < MASP (15)")
+            if not (0 < self.T < m):
+                reasons.append(f"T = {self.T:.6g} is not in (0, MASP = {m:.6g}) of (15) for gamma = {self.gamma:.6g}, L = {cl.L:.6g}")
+            c = self.certificate
+            cd = c if isinstance(c, dict) else (c.to_dict() if c is not None else None)
+            if cd and cd.get("P") is not None:
+                checked.append("condition (8) with the document's P")
+                try:
+                    cert = check_certificate(cl, np.asarray(cd["P"], float), self.mu, self.eps1, self.T,
+                                             state_scaling=cd.get("state_scaling"))
+                except Exception as exc:  # a malformed P
+                    reasons.append(f"the certificate could not be checked ({type(exc).__name__})")
+                    cert_state = "failed"
+                else:
+                    cert_state = "verified" if cert.certified else "failed"
+                    reasons += [f"certificate: {r}" for r in cert.reasons]
+        elif kind == "periodic":
+            checked.append("h < MASP (15)")
+            hh = h if h is not None else self.trigger_extra.get("h", self.T)
+            if hh is None or not (0 < float(hh) < m):
+                reasons.append(f"the period h = {hh} is not in (0, MASP = {m:.6g})")
+        return {"holds": not reasons, "covered": covered, "checked": checked, "reasons": reasons,
+                "certificate": cert_state}
+
     def summary(self) -> str:
         lines = [f"jaxetc design ({self.method})"]
         lines.append(f"  plant: n = {self.plant.n}, nu = {self.plant.nu}, ny = {self.plant.ny}")
-        np.set_printoptions(precision=5, suppress=False)
         for k in ("A", "B", "C"):
             lines.append(f"  controller {k}c = {np.array2string(getattr(self.controller, k), precision=5, separator=', ')}")
         lines.append(
@@ -142,93 +190,41 @@ class Design:
         return "\n".join(lines)
 
 
-def _jsonable(o):
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _jsonable(o.tolist())
-    if isinstance(o, (np.floating,)):
-        o = float(o)
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.bool_,)):
-        return bool(o)
-    if isinstance(o, float) and not math.isfinite(o):
-        return None if math.isnan(o) else ("inf" if o > 0 else "-inf")
-    return o
-
-
-def atomic_write_text(path, text: str, overwrite: bool = True) -> None:
-    """Write a file through a temporary file and a rename: never half-written."""
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise InputError(f"{path}: exists already; refusing to overwrite it")
-    if path.exists() and path.is_dir():
-        raise InputError(f"{path}: is a directory, expected a file path")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.exists():
-        raise InputError(f"{path}: the directory {parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
-    try:
-        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp creates 0600; a written file keeps the umask's mode
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def read_json(path, what: str) -> dict:
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"{what}: no such file {path}")
-    if p.is_dir():
-        raise InputError(f"{what}: {path} is a directory, expected a JSON file")
-    try:
-        with open(p) as f:
-            d = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{what}: {path} is not valid JSON ({exc})") from None
-    if not isinstance(d, dict):
-        raise InputError(f"{what}: {path} must hold a JSON object")
-    return d
-
-
 def _num(d, key, where, positive=False, nonneg=False):
+    """A numeric field of a JSON object (a JSON number: not a string, not a boolean), checked by the
+    one validation layer."""
+    from . import checks
+
     if key not in d:
         raise InputError(f"{where}: missing field '{key}'")
     v = d[key]
-    if isinstance(v, str) and v in ("inf", "-inf"):
-        v = float(v)
+    what = f"{where}.{key}"
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise InputError(f"{where}.{key}: expected a number, got {v!r}")
-    v = float(v)
-    if not math.isfinite(v):
-        raise InputError(f"{where}.{key}: expected a finite number, got {v}")
-    if positive and not v > 0:
-        raise InputError(f"{where}.{key}: expected a positive number, got {v}")
-    if nonneg and not v >= 0:
-        raise InputError(f"{where}.{key}: expected a number >= 0, got {v}")
-    return v
+        raise InputError(f"{what}: expected a number, got {v!r}")
+    if positive:
+        return checks.positive_number(v, what)
+    if nonneg:
+        return checks.nonneg_number(v, what)
+    return checks.finite_number(v, what)
 
 
 def _abc(d, where, cls):
     if not isinstance(d, dict) or not all(k in d for k in "ABC"):
         raise InputError(f"{where}: expected an object with matrices 'A', 'B', 'C'")
+    unknown = sorted(set(d) - {"A", "B", "C", "D", "dt"})
+    if unknown:
+        raise InputError(f"{where}: unexpected field(s) {', '.join(map(repr, unknown))} (expected 'A', 'B', 'C')")
+    if "dt" in d and d["dt"] not in (0, None) or isinstance(d.get("dt"), bool):
+        raise InputError(f"{where}.dt: a discrete-time system (dt = {d['dt']!r}) is not supported; the paper's model is continuous-time")
+    if "D" in d:
+        D = d["D"]
+        if isinstance(D, (int, float)) and not isinstance(D, bool):
+            D = [[D]]
+        from .checks import matrix
+
+        Dm = matrix(D, f"{where}.D")
+        if np.any(Dm != 0):
+            raise InputError(f"{where}.D: a nonzero feedthrough D is not supported (the paper's model (2) has D = 0)")
     return cls(d["A"], d["B"], d["C"])
 
 
@@ -256,6 +252,8 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
     if not isinstance(tr, dict):
         raise InputError(f"{where}.trigger: expected an object")
     kind = tr.get("kind", "continuous")
+    if not isinstance(kind, str):
+        raise InputError(f"{where}.trigger.kind: expected one of {', '.join(TRIGGER_KINDS)}, got {kind!r}")
     if kind not in TRIGGER_KINDS:
         raise InputError(f"{where}.trigger.kind: expected one of {', '.join(TRIGGER_KINDS)}, got {kind!r}")
     extra = {k: v for k, v in tr.items() if k not in ("gamma", "eps1", "T", "mu")}
@@ -276,11 +274,28 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
         T = dwell_time(gamma, cl.L)
     else:
         T = 0.0
+    cost = check_cost(d.get("cost"), plant, where=f"{where}.cost") if d.get("cost") is not None else None
     return Design(
         plant=plant, controller=controller, gamma=gamma, eps1=eps1, T=T, trigger_extra=extra,
         lmi=d.get("lmi"), certificate=d.get("certificate"), polish=d.get("polish"),
         trigger_codesign=d.get("trigger_codesign"), method=d.get("method", "given"), info=d.get("info") or {},
+        cost=cost,
     )
+
+
+def check_cost(cost, plant: Plant, where: str = "cost") -> dict:
+    """The weights of the control cost `J = int x_p' Q x_p + uhat' R uhat dt`: `{"Q", "R"}` (either may
+    be absent: Q = I, R = 0), each symmetric positive semidefinite of the plant's sizes."""
+    from . import checks
+
+    if not isinstance(cost, dict):
+        raise InputError(f"{where}: expected an object {{'Q': [[...]], 'R': [[...]]}}")
+    unknown = sorted(set(cost) - {"Q", "R"})
+    if unknown:
+        raise InputError(f"{where}: unexpected field(s) {', '.join(map(repr, unknown))} (expected 'Q', 'R')")
+    Q = checks.psd_matrix(cost.get("Q", 1.0), f"{where}.Q", plant.n)
+    R = checks.psd_matrix(cost.get("R", 0.0), f"{where}.R", plant.nu)
+    return {"Q": Q, "R": R}
 
 
 def load_design(src, require_trigger: bool = True) -> Design:
@@ -289,10 +304,10 @@ def load_design(src, require_trigger: bool = True) -> Design:
         return src
     if isinstance(src, dict):
         return design_from_dict(src, require_trigger=require_trigger)
-    from . import _examples
+    from . import examples
 
-    if isinstance(src, str) and src in _examples.DESIGNS:
-        return design_from_dict(_examples.DESIGNS[src](), where=src, require_trigger=require_trigger)
+    if isinstance(src, str) and src in examples.DESIGNS:
+        return design_from_dict(examples.DESIGNS[src](), where=src, require_trigger=require_trigger)
     return design_from_dict(read_json(src, "DESIGN"), where=str(src), require_trigger=require_trigger)
 
 
@@ -300,12 +315,15 @@ def load_plant(src) -> Plant:
     """A Plant from a Plant, a dict, a JSON path (a plant or a design document), or an example name."""
     if isinstance(src, Plant):
         return src
-    from . import _examples
+    from . import examples
+    from .model import is_state_space
 
-    if isinstance(src, str) and src in _examples.PLANTS:
-        return _examples.PLANTS[src]()
-    if isinstance(src, str) and src in _examples.DESIGNS:
-        return plant_from_dict(_examples.DESIGNS[src]()["plant"], src)
+    if is_state_space(src):
+        return Plant(src)
+    if isinstance(src, str) and src in examples.PLANTS:
+        return examples.PLANTS[src]()
+    if isinstance(src, str) and src in examples.DESIGNS:
+        return plant_from_dict(examples.DESIGNS[src]()["plant"], src)
     d = src if isinstance(src, dict) else read_json(src, "PLANT")
     if "plant" in d and isinstance(d["plant"], dict):
         d = d["plant"]
@@ -314,8 +332,12 @@ def load_plant(src) -> Plant:
 
 def load_controller(src, plant: Plant | None = None) -> Controller:
     """A Controller from `{"A","B","C"}` or a design document (its controller)."""
+    from .model import is_state_space
+
     if isinstance(src, Controller):
         c = src
+    elif is_state_space(src):
+        c = Controller(src)
     else:
         d = src if isinstance(src, dict) else read_json(src, "--controller")
         if "controller" in d and isinstance(d["controller"], dict):

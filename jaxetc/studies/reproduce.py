@@ -1,7 +1,9 @@
-"""`jaxetc reproduce`: the paper's example end to end, and what each of jaxetc's knobs buys.
+"""`reproduce`: the paper's example end to end, and what each of jaxetc's knobs buys.
 
-Table I's protocol: initial conditions uniform in the ball of radius 25 in `(x, e)`, `tau(0) = 0`,
-20 s; 100 conditions as in the paper, and a large sample (10,000 by default) with the same seed.
+Table I's protocol: initial conditions uniform in the ball of radius 25 in `(x, e)`, `tau(0) = 0`, 20 s;
+100 conditions as in the paper, and a large sample (10,000 by default) with the same seed. Every row also
+gets its control performance: the cost `J = int xp' Q xp + uhat' R uhat` (default Q = I, R = 0), `J / J_cont`
+against the same controller with continuous feedback, and the decay rate over the second half.
 """
 
 from __future__ import annotations
@@ -17,17 +19,18 @@ import time
 from pathlib import Path
 
 
-from ._document import atomic_write_text
-from ._errors import InputError
+from .. import checks
+from ..outputs import OutputDir, write_text
 
-__all__ = ["reproduce"]
+__all__ = ["reproduce", "build_rows", "CSV_COLUMNS"]
 
 WEIGHTS = {"19": (1.0, 1.0, 1.0, 0.0), "21a": (1.0, 1.0, 1.0, 1.0), "21b": (1.0, 0.0, 0.0, 1e4)}
 LABEL = {"19": "(19), l = 1,1,1", "21a": "(21), l = 1,1,1,1", "21b": "(21), l = 1,0,0,1e4"}
 CSV_COLUMNS = ["row", "description", "mode", "certified", "T", "mu", "eps", "L", "alpha", "beta", "eps_mu",
                "tau_min_100", "tau_avg_100", "tau_avg_100_lo", "tau_avg_100_hi", "samples_large", "tau_min_large",
-               "tau_avg_large", "tau_avg_large_lo", "tau_avg_large_hi", "events_per_ic_large", "paper_T", "paper_mu",
-               "paper_eps", "paper_L", "paper_tau_min", "paper_tau_avg"]
+               "tau_avg_large", "tau_avg_large_lo", "tau_avg_large_hi", "events_per_ic_large", "cost", "cost_lo", "cost_hi",
+               "cost_ratio", "decay_rate", "guarantee", "paper_T", "paper_mu", "paper_eps", "paper_L", "paper_tau_min",
+               "paper_tau_avg"]
 
 
 @dataclasses.dataclass
@@ -48,12 +51,14 @@ def _say(msg, quiet):
         sys.stderr.flush()
 
 
-def build_rows(quick: bool, quiet: bool, tune_samples: int):
-    from ._baselines import observer_based_controller
-    from ._design import codesign, emulate, polish
-    from ._document import load_design
-    from ._examples import PAPER_ROWS, donkers2012, paper_design
-    from ._tune import tune
+def build_rows(quick: bool, quiet: bool, tune_samples: int, cost_q=None, cost_r=None):
+    from ..design.baselines import observer_based_controller
+    from ..design.codesign import codesign
+    from ..design.emulation import emulate
+    from ..design.trigger import polish
+    from ..document import load_design
+    from ..examples import PAPER_ROWS, donkers2012, paper_design
+    from .tune import tune
 
     plant = donkers2012()
     rows = []
@@ -67,7 +72,7 @@ def build_rows(quick: bool, quiet: bool, tune_samples: int):
         rows.append(Row(f"ours_{k}", f"ours {LABEL[k]}, time scale 1", ours, paper=paper))
         rows.append(Row(f"ours_{k}_polish", f"ours {LABEL[k]} + polished trigger (8)", polish(ours)))
         _say(f"  tuning the trigger of ours {LABEL[k]} ...", quiet)
-        tuned = tune(ours, eps1_grid=grid, samples=tune_samples).best
+        tuned = tune(ours, eps1_grid=grid, samples=tune_samples, cost_q=cost_q, cost_r=cost_r).best
         rows.append(Row(f"ours_{k}_tuned", f"ours {LABEL[k]} + trigger tuned by measured tau_avg", tuned))
         auto = codesign(plant, w, time_scale="auto", polish=True)
         rows.append(Row(f"ours_{k}_auto", f"ours {LABEL[k]} at time scale {auto.lmi['time_scale']:.3g} (auto) + polish", auto))
@@ -87,16 +92,17 @@ def build_rows(quick: bool, quiet: bool, tune_samples: int):
     return rows
 
 
-def _evaluate(row: Row, samples_large: int, quiet: bool):
-    from ._montecarlo import monte_carlo
-    from ._sim import HybridSystem
+def _evaluate(row: Row, samples_large: int, quiet: bool, cost_q=None, cost_r=None, executor=None):
+    from ..sim.system import HybridSystem
+    from ..stats.driver import monte_carlo
 
-    system = HybridSystem.from_design(row.design, mode=row.mode, h=row.h)
-    r100 = monte_carlo(system, samples=100, radius=25.0, horizon=20.0, seed=0, histogram=True)
+    system = HybridSystem.from_design(row.design, mode=row.mode, h=row.h, cost_q=cost_q, cost_r=cost_r)
+    r100 = monte_carlo(system, samples=100, radius=25.0, horizon=20.0, seed=0, histogram=True, keep_rows=False)
     n = samples_large if row.large_cap is None else min(samples_large, row.large_cap)
     rl = r100 if n == 100 else monte_carlo(system, samples=n, radius=25.0, horizon=20.0, seed=0, progress=not quiet,
-                                           histogram=True)
-    row.results = {"r100": r100, "rl": rl, "system": system}
+                                           histogram=True, keep_rows=False, executor=executor)
+    row.results = {"r100": r100, "rl": rl, "system": system,
+                   "guarantee": row.design.guarantee(row.mode, row.h)}
     return row
 
 
@@ -123,6 +129,10 @@ def _row_values(row: Row) -> dict:
         "tau_avg_100_hi": r100.tau_avg_ci[1], "samples_large": rl.samples, "tau_min_large": rl.tau_min,
         "tau_avg_large": rl.tau_avg, "tau_avg_large_lo": rl.tau_avg_ci[0], "tau_avg_large_hi": rl.tau_avg_ci[1],
         "events_per_ic_large": rl.events_per_ic,
+        "cost": rl.summary("cost")["mean"], "cost_lo": rl.summary("cost")["ci"][0], "cost_hi": rl.summary("cost")["ci"][1],
+        "cost_ratio": rl.summary("cost_ratio")["mean"], "decay_rate": rl.summary("decay_rate")["mean"],
+        "guarantee": ("holds" if row.results["guarantee"]["holds"] else "fails") if row.results["guarantee"]["covered"]
+        else "not covered by Theorem 1",
     }
     p = row.paper or {}
     for k in ("T", "mu", "eps", "L", "tau_min", "tau_avg"):
@@ -136,35 +146,56 @@ def _write_csv(path, values):
     w.writerow(CSV_COLUMNS)
     for v in values:
         w.writerow(["" if v[c] is None else (repr(v[c]) if isinstance(v[c], float) else v[c]) for c in CSV_COLUMNS])
-    atomic_write_text(path, buf.getvalue())
+    write_text(path, buf.getvalue())
 
 
 def _report(values, rows, args_d, wall, out: Path) -> str:
+    from .. import __version__
+
     L = []
     L.append("# jaxetc reproduce: Abdelrahim, Postoyan, Daafouz, Nešić (CDC 2014), example (20)\n")
-    L.append(f"Generated by `jaxetc reproduce` (jaxetc 0.1.0) on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+    L.append(f"Generated by `jaxetc reproduce` (jaxetc {__version__}) on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
              f"{platform.machine()}, Python {platform.python_version()}; wall time {wall:.0f} s. Arguments: `{json.dumps(args_d)}`.\n")
     L.append("Protocol of Table I: initial conditions uniform in the ball of radius 25 in (x, e), tau(0) = 0, 20 s of "
              "simulated time, seed 0. `tau_avg` pools all inter-transmission intervals (sum of (t_n - t_1) over sum of "
              "(n - 1)); the interval is a 95% CI of that ratio estimator. `T` is the guaranteed dwell time (for PETC and "
              "time-triggered rows: the period). Every co-designed, polished, tuned and emulation trigger below is "
              "certified in float64 (condition (8) with a Lyapunov matrix, A1 Hurwitz, T < MASP); the paper's printed "
-             "rows are evaluated as printed (4 digits; their T is slightly above the MASP (15) of the printed gamma and L), not certified.\n")
+             "rows are evaluated as printed (4 digits; the T of (19) is slightly above the MASP (15) of its printed "
+             "gamma and L, so its guarantee fails), not certified.\n")
+    L.append("Control performance beside the transmissions (large sample): `J` the mean cost int_0^20 |x_p|^2 dt "
+             f"(Q = {args_d.get('cost_q', 1)} I, R = {args_d.get('cost_r', 0)} I), `J / J_cont` the mean ratio to the same controller "
+             "with continuous feedback from the same x(0), and the decay rate (ln|x(20)| - ln|x(10)|) / 10 (negative: "
+             "converging). Fewer transmissions from a controller that barely moves the state is no progress.\n")
     L.append("## Table I, ours beside the paper's\n")
-    L.append("| row | T | mu | eps | L | eps·mu | tau_min (100) | tau_avg (100) [95% CI] | tau_avg (large) [95% CI] | paper: T / mu / eps / L | paper: tau_min / tau_avg |")
-    L.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    L.append("| row | T | mu | eps | L | eps·mu | tau_min (100) | tau_avg (100) [95% CI] | tau_avg (large) [95% CI] | J | J / J_cont | decay rate | paper: T / mu / eps / L | paper: tau_min / tau_avg |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for v in values:
         paper_a = " / ".join(_num(v[f"paper_{k}"]) for k in ("T", "mu", "eps", "L")) if any(v[f"paper_{k}"] is not None for k in ("T", "mu", "eps", "L")) else ""
         paper_b = " / ".join(_num(v[f"paper_{k}"]) for k in ("tau_min", "tau_avg")) if any(v[f"paper_{k}"] is not None for k in ("tau_min", "tau_avg")) else ""
         L.append(f"| {v['description']} | {_num(v['T'])} | {_num(v['mu'])} | {_num(v['eps'])} | {_num(v['L'])} | {_num(v['eps_mu'])} | "
                  f"{_num(v['tau_min_100'])} | {_num(v['tau_avg_100'])} [{_num(v['tau_avg_100_lo'])}, {_num(v['tau_avg_100_hi'])}] | "
-                 f"{_num(v['tau_avg_large'])} [{_num(v['tau_avg_large_lo'])}, {_num(v['tau_avg_large_hi'])}] (n = {v['samples_large']}) | {paper_a} | {paper_b} |")
+                 f"{_num(v['tau_avg_large'])} [{_num(v['tau_avg_large_lo'])}, {_num(v['tau_avg_large_hi'])}] (n = {v['samples_large']}) | "
+                 f"{_num(v['cost'])} | {_num(v['cost_ratio'], '{:.3g}')} | {_num(v['decay_rate'], '{:.3g}')} | {paper_a} | {paper_b} |")
     L.append("")
-    best = max((v for v in values if v["mode"] == "continuous" and v["certified"]), key=lambda v: v["tau_avg_large"])
+    cert = [v for v in values if v["mode"] == "continuous" and v["certified"]]
+    best = max(cert, key=lambda v: v["tau_avg_large"])
     p21b = next(v for v in values if v["row"] == "paper_21b")
     L.append(f"Fewest transmissions with the same guarantee (global asymptotic stability and a certified dwell time): "
              f"**{best['description']}**, tau_avg = {best['tau_avg_large']:.4g} s, {best['tau_avg_large'] / p21b['tau_avg_large']:.1f} times the "
-             f"paper's best row evaluated by the same engine ({p21b['tau_avg_large']:.4g} s), with T = {best['T']:.4g} s.\n")
+             f"paper's best row evaluated by the same engine ({p21b['tau_avg_large']:.4g} s), with T = {best['T']:.4g} s; its cost "
+             f"J = {best['cost']:.4g} ({best['cost_ratio']:.3g} x continuous feedback, the paper's row: J = {p21b['cost']:.4g}, "
+             f"{p21b['cost_ratio']:.3g} x), decay rate {best['decay_rate']:.3g} /s (paper's row {p21b['decay_rate']:.3g} /s).\n")
+    better = [v for v in cert if v["tau_avg_large"] > p21b["tau_avg_large"] and v["cost"] <= p21b["cost"]
+              and v["decay_rate"] <= p21b["decay_rate"]]
+    if better:
+        b2 = max(better, key=lambda v: v["tau_avg_large"])
+        L.append(f"Better than the paper's best row on all three (more time between transmissions, lower cost, faster decay): "
+                 f"**{b2['description']}**, tau_avg = {b2['tau_avg_large']:.4g} s, J = {b2['cost']:.4g}, decay rate "
+                 f"{b2['decay_rate']:.3g} /s. `tradeoff.png` shows every row.\n")
+    else:
+        L.append("No certified row beats the paper's best on transmissions, cost and decay rate at once; `tradeoff.png` "
+                 "shows the trade-off.\n")
     L.append("## Notes\n")
     L.append("- Our LMI values differ from the paper's by a few percent (SeDuMi versus Clarabel near the boundary of a strict "
              "LMI set); (19) leaves eps out of its objective, so its value is arbitrary. alpha and beta are shown in table1.csv.")
@@ -173,60 +204,47 @@ def _report(values, rows, args_d, wall, out: Path) -> str:
              "theirs, 6.5e-9 s) and gives practical stability only.")
     L.append("- The PETC and Donkers & Heemels rows are evaluated on at most 1000 conditions in the large sample (their "
              "inter-transmission times are short, so each condition costs many steps).")
-    L.append("- Figures: `fig2_<row>.png` (inter-transmission times for (x(0), e(0)) = (10, -10, 0, 0, 0, 0), Figure 2) "
-             "and `hist_<row>.png` (histograms of the large sample) for every row; `table1.csv` has every column.")
+    L.append("- Figures: `fig2_<row>.png` (the plant state, the held input and the inter-transmission times for "
+             "(x(0), e(0)) = (10, -10, 0, 0, 0, 0), Figure 2), `hist_<row>.png` (histograms of the large sample) for "
+             "every row, `tradeoff.png` (tau_avg against J, every row); `table1.csv` has every column.")
     return "\n".join(L) + "\n"
 
 
-def reproduce(out="reproduce_out", samples: int = 10_000, quick: bool = False, quiet: bool = False, force: bool = False):
-    from ._sim import simulate
+NAMES = ["report.md", "table1.csv", "tradeoff.png"]
+
+
+def reproduce(out="reproduce_out", samples: int = 10_000, quick: bool = False, quiet: bool = False, force: bool = False,
+              cost_q=None, cost_r=None, executor=None):
+    """The paper's example end to end into the folder `out` (written whole at the end: a killed run leaves
+    the previous report as it was)."""
+    from ..plots import tradeoff
+    from ..sim.simulate import simulate
 
     t0 = time.perf_counter()
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out: {out} exists and is not a directory")
-    if out.exists() and (out / "report.md").exists() and not force:
-        raise InputError(f"--out: {out} already holds a report; pass --force to overwrite it")
-    out.mkdir(parents=True, exist_ok=True)
+    samples = checks.positive_int(samples, "--samples")
+    od = OutputDir(out, NAMES, force)
+    out_p = od.staging
     if quick:
         # one batch shape for every evaluation (100 conditions): one compilation per scheme
         samples = 100
     _say(f"jaxetc reproduce: designs (quick = {quick}) ...", quiet)
-    rows = build_rows(quick, quiet, tune_samples=100)
+    rows = build_rows(quick, quiet, tune_samples=100, cost_q=cost_q, cost_r=cost_r)
     _say(f"  evaluating {len(rows)} rows: 100 conditions and {samples} ...", quiet)
     for i, row in enumerate(rows):
         _say(f"  [{i + 1}/{len(rows)}] {row.description}", quiet)
-        _evaluate(row, samples, quiet)
-        fig = simulate(row.results["system"], [10, -10, 0, 0, 0, 0], horizon=20.0)
-        fig.plot(out / f"fig2_{row.slug}.png", title=f"Figure 2: {row.description}"[:110])
-        row.results["rl"].plot_histogram(out / f"hist_{row.slug}.png", title=row.description[:110])
+        _evaluate(row, samples, quiet, cost_q, cost_r, executor)
+        fig = simulate(row.results["system"], [10, -10, 0, 0, 0, 0], horizon=20.0, dt=0.01)
+        fig.plot(out_p / f"fig2_{row.slug}.png", title=f"Figure 2: {row.description}"[:110])
+        row.results["rl"].plot_histogram(out_p / f"hist_{row.slug}.png", title=row.description[:110])
     values = [_row_values(r) for r in rows]
-    _write_csv(out / "table1.csv", values)
+    _write_csv(out_p / "table1.csv", values)
+    pts = [(v["row"], v["tau_avg_large"], v["cost"]) for v in values if not v["row"].startswith("paper_")]
+    ref = [(v["row"], v["tau_avg_large"], v["cost"]) for v in values if v["row"].startswith("paper_")]
+    tradeoff(pts, out_p / "tradeoff.png", reference=ref,
+             title="Table I's rows: transmissions against control cost (non-dominated rows marked)")
     wall = time.perf_counter() - t0
-    report = _report(values, rows, {"samples": samples, "quick": quick}, wall, out)
-    atomic_write_text(out / "report.md", report)
+    args_d = {"samples": samples, "quick": quick, "cost_q": 1 if cost_q is None else cost_q, "cost_r": 0 if cost_r is None else cost_r}
+    report = _report(values, rows, args_d, wall, out_p)
+    write_text(out_p / "report.md", report)
+    od.commit()
     return values, report
-
-
-def cmd_reproduce(args):
-    from ._cli_sim import _pos_int
-
-    values, report = reproduce(out=args.out, samples=_pos_int(args.samples, "--samples"), quick=args.quick,
-                               quiet=args.quiet, force=args.force)
-    if args.json:
-        print(json.dumps(values))
-    else:
-        print(report)
-        print(f"written: {args.out}/report.md, table1.csv, fig2_*.png, hist_*.png")
-    return 0
-
-
-def add_parser(sub):
-    p = sub.add_parser("reproduce", help="the paper's example end to end: Table I, Figure 2, and beyond (the main job)")
-    p.add_argument("--out", default="reproduce_out", help="output directory (default reproduce_out)")
-    p.add_argument("--samples", default="10000", help="size of the large sample (default 10000)")
-    p.add_argument("--quick", action="store_true", help="a reduced run for CI (100 conditions only, coarse tuning grid)")
-    p.add_argument("--force", action="store_true", help="overwrite a previous report in --out")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=cmd_reproduce)

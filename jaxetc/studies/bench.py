@@ -1,9 +1,11 @@
-"""`jaxetc bench`: jaxetc against what users would pick instead, measured side by side in one run.
+"""`bench`: jaxetc against what users would pick instead, measured side by side in one run.
 
-Workload: the paper's third design (weights 1,0,0,1e4, the printed controller), about 750
-transmissions per initial condition in 20 s; initial conditions uniform in the ball of radius 25,
-float64. Figure of merit: initial-condition-seconds simulated per wall second (ICs x horizon / wall),
-compile time apart, with the largest difference of transmission times to the NumPy reference.
+Workload: the paper's third design (weights 1,0,0,1e4, the printed controller), about 750 transmissions per
+initial condition in 20 s; initial conditions uniform in the ball of radius 25, float64. Figure of merit:
+initial-condition-seconds simulated per wall second (ICs x horizon / wall), compile time apart, with the
+largest difference of transmission times to the NumPy reference. Also measured: the price of the control
+figures (cost, decay rate) against the same run without them, and the fixed overhead of a repeated
+`jaxetc evaluate` (imports, the persistent compilation cache, host work).
 """
 
 from __future__ import annotations
@@ -18,24 +20,21 @@ from pathlib import Path
 
 import numpy as np
 
-from ._document import atomic_write_text
-from ._errors import InputError
+__all__ = ["bench", "table", "FLOOR_FILE"]
 
-__all__ = ["bench"]
-
-FLOOR_FILE = Path(__file__).with_name("bench_floor.json")
+FLOOR_FILE = Path(__file__).resolve().parents[1] / "bench_floor.json"
 
 
 KEEP = 50  # transmission times kept per condition where jaxetc is compared with the peers
 
 
-def _jaxetc(design, z, horizon, devices=None, keep=KEEP, repeat=2):
+def _jaxetc(design, z, horizon, devices=None, keep=KEEP, repeat=2, cost=True):
     """Best of `repeat` runs (the first run after compilation also warms up the thread pools)."""
-    from ._montecarlo import monte_carlo
+    from ..stats.driver import monte_carlo
 
     best = None
     for _ in range(repeat):
-        r = monte_carlo(design, z0=z, horizon=horizon, devices=devices, first_events=keep)
+        r = monte_carlo(design, z0=z, horizon=horizon, devices=devices, first_events=keep, cost=cost, keep_rows=keep > 0)
         if best is None or r.wall_s < best.wall_s:
             comp = best.compile_s if best is not None else r.compile_s
             best = r
@@ -53,9 +52,9 @@ def _device_kind():
 def _rss_million(horizon):
     code = (
         "import resource, time, jaxetc\n"
-        "from jaxetc._montecarlo import monte_carlo\n"
+        "from jaxetc.stats.driver import monte_carlo\n"
         "d = jaxetc.load_design('paper-21b')\n"
-        f"r = monte_carlo(d, samples=1_000_000, radius=25.0, horizon={horizon}, seed=0)\n"
+        f"r = monte_carlo(d, samples=1_000_000, radius=25.0, horizon={horizon}, seed=0, keep_rows=False)\n"
         "import json; print(json.dumps({'wall_s': r.wall_s, 'compile_s': r.compile_s, 'ic_s_per_s': r.ic_seconds_per_s,"
         " 'tau_avg': r.tau_avg, 'rss_mib': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))\n"
     )
@@ -65,9 +64,26 @@ def _rss_million(horizon):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _startup():
+    """The fixed overhead of a repeated `jaxetc evaluate paper-21b --json` (the second of two runs, so that
+    JAX's persistent compilation cache is warm): the process's wall time minus the simulation's own."""
+    out = {}
+    for i in range(2):
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--json", "--quiet"],
+                           capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if r.returncode != 0:
+            return {"error": (r.stderr.strip().splitlines() or ["failed"])[-1]}
+        d = json.loads(r.stdout)
+        out = {"process_wall_s": wall, "simulation_wall_s": d["wall_s"], "compile_s": d["compile_s"],
+               "fixed_overhead_s": wall - d["wall_s"], "run": i + 1}
+    return out
+
+
 def _design_sweep(n_points):
-    from ._design import codesign
-    from ._examples import donkers2012
+    from ..design.codesign import codesign
+    from ..examples import donkers2012
 
     plant = donkers2012()
     codesign(plant, (1, 1, 1, 1))  # compile the cvxpy problem once
@@ -83,10 +99,10 @@ def _design_sweep(n_points):
     return {"points": n_points, "certified": int(ok), "wall_s": dt, "solves_per_s": n_points / dt}
 
 
-def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True):
-    from ._document import load_design
-    from ._montecarlo import sample_ball
-    from . import _peers
+def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True, startup=True, cluster=None):
+    from ..document import load_design
+    from ..stats.sampling import sample_ball
+    from . import peers as _peers
 
     design = load_design("paper-21b")
     say = (lambda m: (sys.stderr.write(m + "\n"), sys.stderr.flush())) if progress else (lambda m: None)
@@ -103,6 +119,18 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True):
         r = _jaxetc(design, z, horizon, keep=0)
         res["jaxetc"].append({"samples": n, "wall_s": r.wall_s, "compile_s": r.compile_s, "ic_s_per_s": r.ic_seconds_per_s,
                               "events_per_ic": r.events_per_ic, "devices": r.devices})
+    # the control figures (cost, continuous baseline, decay rate): on (the default, above) against off,
+    # side by side, alternating
+    nc = 2000 if quick else 10_000
+    zc = sample_ball(nc, 6, 25.0, seed=0)
+    say(f"  jaxetc: {nc} initial conditions with and without the control figures, alternating ...")
+    on, off = [], []
+    for _ in range(2 if quick else 4):
+        on.append(_jaxetc(design, zc, horizon, keep=0, repeat=1, cost=True).wall_s)
+        off.append(_jaxetc(design, zc, horizon, keep=0, repeat=1, cost=False).wall_s)
+    res["control_figures"] = {"samples": nc, "wall_on_s": min(on), "wall_off_s": min(off),
+                              "overhead": min(on) / min(off) - 1.0,
+                              "overhead_paired_median": float(np.median(np.array(on) / np.array(off)) - 1.0)}
     # and with the first KEEP transmission times of every condition kept, as the peers keep them: the
     # run compared with the peers (times, ratios)
     z_ref = sample_ball(ref_n, 6, 25.0, seed=0)
@@ -169,6 +197,14 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True):
     if not quick:
         say(f"  one million initial conditions (horizon {horizon:g} s; a few minutes), in a child process for its peak memory ...")
         res["million"] = {"horizon": horizon, **_rss_million(horizon)}
+    if startup:
+        say("  the fixed overhead of a repeated `jaxetc evaluate paper-21b --json` ...")
+        res["startup"] = _startup()
+    if cluster:
+        from .cluster import bench_cluster
+
+        say(f"  the same 1e5 conditions on a Dask cluster ({cluster}) against this process ...")
+        res["cluster"] = bench_cluster(cluster, design, quick=quick, say=say)
     say("  design sweep (reusing the compiled problem) ...")
     res["design_sweep"] = _design_sweep(10 if quick else 100)
     r_np = res["peers"].get("numpy")
@@ -193,7 +229,7 @@ def _maxdiff(a, b):
     return float(np.max(np.abs(a[m] - b[m])))
 
 
-def _table(res) -> str:
+def table(res) -> str:
     L = [f"jaxetc bench ({'quick' if res['quick'] else 'full'}): {res['workload']}, horizon {res['horizon']:g} s, {res['device']}"]
     L.append(f"  {'what':<34} {'ICs':>8} {'wall s':>8} {'compile s':>9} {'IC-s/s':>10} {'max |dt| s':>11}")
     for r in res["jaxetc"]:
@@ -223,6 +259,25 @@ def _table(res) -> str:
         else:
             L.append(f"  1e6 initial conditions, {m['horizon']:g} s: {m['wall_s']:.1f} s, {m['ic_s_per_s']:.0f} IC-s/s, "
                      f"peak RSS {m['rss_mib']:.0f} MiB")
+    if "control_figures" in res:
+        c = res["control_figures"]
+        L.append(f"  control figures (cost, continuous baseline, decay rate), {c['samples']} conditions: "
+                 f"{100 * c['overhead']:+.0f}% wall time (best of each; paired median {100 * c['overhead_paired_median']:+.0f}%)")
+    if "startup" in res:
+        st = res["startup"]
+        if "error" in st:
+            L.append(f"  fixed overhead of a repeated evaluate: failed ({st['error']})")
+        else:
+            L.append(f"  fixed overhead of a repeated `jaxetc evaluate paper-21b --json`: {st['fixed_overhead_s']:.2f} s "
+                     f"(process {st['process_wall_s']:.2f} s, simulation {st['simulation_wall_s']:.2f} s, compile {st['compile_s']:.2f} s)")
+    if "cluster" in res:
+        c = res["cluster"]
+        if "error" in c:
+            L.append(f"  cluster: failed ({c['error']})")
+        else:
+            L.append(f"  cluster {c['address']}: {c['samples']} conditions in {c['wall_s']:.1f} s = {c['ic_s_per_s']:.0f} IC-s/s "
+                     f"against {c['local_ic_s_per_s']:.0f} in one process ({100 * (c['ratio'] - 1):+.0f}%); {c['chunks']} chunks, "
+                     f"{1e3 * c['overhead_per_chunk_s']:.0f} ms overhead per chunk")
     ds = res["design_sweep"]
     L.append(f"  design sweep: {ds['points']} co-designs (certified {ds['certified']}) in {ds['wall_s']:.1f} s = "
              f"{ds['solves_per_s']:.1f} solves/s")
@@ -238,74 +293,3 @@ def _table(res) -> str:
         parts = [f"{n:.0e}: {v:.0f} ({'reached' if v >= tgt else f'{tgt / v:.2f}x short'})" for n, v in pts]
         L.append("  target 1e5 IC-s/s for 1e4 to 1e6 conditions: " + ", ".join(parts))
     return "\n".join(L)
-
-
-def plot(res, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    ax = axes[0]
-    x = [r["samples"] for r in res["jaxetc"]]
-    y = [r["ic_s_per_s"] for r in res["jaxetc"]]
-    ax.loglog(x, y, "o-", label="jaxetc")
-    for k, r in res["peers"].items():
-        ax.loglog([r["samples"]], [r["ic_s_per_s"]], "s", label=k)
-    if "million" in res and "ic_s_per_s" in res["million"]:
-        ax.loglog([1e6], [res["million"]["ic_s_per_s"]], "o", color="C0", mfc="none", label=f"jaxetc 1e6 ({res['million']['horizon']:g} s horizon)")
-    ax.axhline(res["target_ic_s_per_s"], color="k", ls=":", label="target 1e5")
-    ax.set_xlabel("initial conditions")
-    ax.set_ylabel("IC-seconds per second")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    ax = axes[1]
-    if "cores" in res:
-        c = res["cores"]
-        ax.bar(["1 device", f"{c['devices']} devices"], [c["one_device_ic_s_per_s"], c["all_devices_ic_s_per_s"]])
-        ax.set_ylabel("IC-seconds per second")
-        ax.set_title(f"{c['samples']} initial conditions")
-    fig.suptitle(res["device"], fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def cmd_bench(args):
-    peers = tuple(p.strip() for p in args.peers.split(",") if p.strip())
-    bad = [p for p in peers if p not in ("scipy", "diffrax", "numpy")]
-    if bad:
-        raise InputError(f"--peers: expected a subset of scipy,diffrax,numpy, got {','.join(bad)}")
-    res = bench(quick=args.quick, peers=peers, progress=not args.quiet)
-    if args.out:
-        d = Path(args.out)
-        d.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(d / "bench.json", json.dumps(res, indent=2) + "\n")
-        plot(res, d / "bench.png")
-    if args.json:
-        print(json.dumps(res))
-    else:
-        print(_table(res))
-    if args.check:
-        floor = json.loads(FLOOR_FILE.read_text())["ratio_vs_numpy_quick"]
-        ratio = res.get("ratio_vs_numpy")
-        if ratio is None:
-            raise InputError("--check needs the numpy peer")
-        if ratio < floor:
-            print(f"jaxetc: error: performance regression: jaxetc / NumPy = {ratio:.2f}x, below the floor {floor}x "
-                  f"({FLOOR_FILE.name})", file=sys.stderr)
-            return 1
-        print(f"performance check passed: jaxetc / NumPy = {ratio:.1f}x >= floor {floor}x")
-    return 0
-
-
-def add_parser(sub):
-    p = sub.add_parser("bench", help="throughput against SciPy, diffrax and a NumPy reference, side by side")
-    p.add_argument("--quick", action="store_true", help="a short run for CI (tens of seconds)")
-    p.add_argument("--peers", default="scipy,diffrax,numpy")
-    p.add_argument("--check", action="store_true", help="fail when the ratio to NumPy falls below the stored floor")
-    p.add_argument("--out", default=None, help="directory for bench.json and bench.png")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=cmd_bench)

@@ -1,7 +1,8 @@
 """The LMIs of the paper in cvxpy, solved with Clarabel.
 
 - `CodesignLMI`: Theorem 1, LMIs (9) and (10), with Claim 1's LMI (17), objective of (19)/(21).
-- `EmulationLMI`: condition (8) for a given controller (Proposition 1 of Abdelrahim et al. 2014),
+- `EmulationLMI`: condition (8) for a given controller (the emulation condition the paper's proof of
+  Theorem 1 establishes),
   in Schur form in `(P, mu, eps)`, or at fixed `eps1` in `(P, mu)` (trigger polishing).
 - `find_lyapunov`: for a fixed controller and trigger, the `P` of (8) with the largest margin.
 
@@ -18,8 +19,8 @@ import warnings
 import cvxpy as cp
 import numpy as np
 
-from ._errors import InfeasibleError, SolverError
-from ._model import ClosedLoop, Controller, Plant
+from ..errors import InfeasibleError, SolverError
+from ..model import ClosedLoop, Controller, Plant
 
 __all__ = ["CodesignLMI", "LMISolution", "reconstruct_controller", "EmulationLMI", "find_lyapunov"]
 
@@ -47,10 +48,12 @@ def _solve(prob: cp.Problem, what: str):
                 warnings.simplefilter("ignore")
                 prob.solve(solver=cp.CLARABEL, **opts)
         except cp.error.SolverError as exc:
-            last = f"solver error: {exc}"
+            last = f"solver error: {str(exc).splitlines()[0] if str(exc) else exc!r}"
             continue
-        except Exception as exc:  # pragma: no cover - defensive
-            last = f"{type(exc).__name__}: {exc}"
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException as exc:  # Clarabel's Rust panics arrive as a BaseException (pyo3 PanicException)
+            last = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
             continue
         if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
             return prob.status

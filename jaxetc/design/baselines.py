@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
-from ._model import Controller, Plant
+from ..model import Controller, Plant
 
 __all__ = ["observer_based_controller"]
 

@@ -17,7 +17,7 @@ import dataclasses
 
 import numpy as np
 
-from ._model import ClosedLoop, masp
+from ..model import ClosedLoop, masp
 
 __all__ = ["Certificate", "emulation_lhs", "check_certificate", "CERT_TOL", "default_tol", "formation_scale"]
 

@@ -18,7 +18,7 @@ import numpy as np
 import scipy.integrate
 import scipy.linalg
 
-from ._model import closed_loop
+from ..model import closed_loop
 
 __all__ = ["numpy_lockstep", "scipy_events", "diffrax_events", "forms"]
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from ._model import Plant
+from .model import Plant
 
 __all__ = ["donkers2012", "PAPER_ROWS", "paper_design", "PLANTS", "DESIGNS"]
 

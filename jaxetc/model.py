@@ -10,7 +10,8 @@ import math
 
 import numpy as np
 
-from ._errors import InputError, NotStabilizableError
+from .checks import MAX_ORDER, fraction, matrix
+from .errors import InputError, NotStabilizableError
 
 __all__ = [
     "Plant",
@@ -26,42 +27,26 @@ __all__ = [
 DEFAULT_T_SAFETY = 1e-3
 
 
-def as_matrix(value, name: str) -> np.ndarray:
-    """Validate one real, finite, non-empty 2-D matrix and return it as float64."""
-    if hasattr(value, "tolist") and not isinstance(value, np.ndarray):
-        value = np.asarray(value)
-    try:
-        arr = np.asarray(value)
-    except Exception as exc:  # ragged lists and the like
-        raise InputError(f"{name}: expected a 2-D array of real numbers ({exc})") from None
-    if arr.dtype == object:
-        raise InputError(f"{name}: expected a 2-D array of real numbers, got ragged or non-numeric entries")
-    if np.iscomplexobj(arr):
-        if np.any(np.imag(arr) != 0):
-            raise InputError(f"{name}: expected real entries, got complex values")
-        arr = np.real(arr)
-    if arr.dtype.kind not in "biuf":
-        raise InputError(f"{name}: expected real numbers, got dtype {arr.dtype}")
-    if arr.ndim != 2:
-        raise InputError(f"{name}: expected a 2-D matrix, got an array of shape {arr.shape}")
-    if arr.size == 0:
-        raise InputError(f"{name}: expected a non-empty matrix, got shape {arr.shape}")
-    arr = arr.astype(np.float64)
-    if not np.all(np.isfinite(arr)):
-        raise InputError(f"{name}: expected finite entries, got NaN or inf")
-    return arr
-
-
 def _from_state_space(obj, cls_name):
-    """Accept a python-control StateSpace (or anything with A, B, C, D) without importing it."""
-    D = np.asarray(getattr(obj, "D"))
+    """A python-control `StateSpace` (or anything with A, B, C, D and dt) without importing it:
+    continuous time and D = 0 only (the model (2)-(3) of the paper)."""
+    dt = getattr(obj, "dt", 0)
+    if dt not in (0, None) and not (isinstance(dt, (int, float)) and dt == 0):
+        raise InputError(f"{cls_name}: a discrete-time system (dt = {dt!r}) is not supported; the paper's model is continuous-time")
+    D = np.asarray(getattr(obj, "D", 0))
     if D.size and np.any(D != 0):
-        raise InputError(f"{cls_name}: a state-space model with nonzero D is not supported (the paper's model has D = 0)")
+        raise InputError(f"{cls_name}: a state-space model with nonzero D is not supported (the paper's model (2) has D = 0)")
     return obj.A, obj.B, obj.C
+
+
+def is_state_space(obj) -> bool:
+    return all(hasattr(obj, k) for k in ("A", "B", "C", "D")) and not isinstance(obj, (Plant, Controller))
 
 
 def _check_shapes(A, B, C, cls_name):
     n = A.shape[0]
+    if n > MAX_ORDER:
+        raise InputError(f"{cls_name}.A: order {n} is above the supported maximum of {MAX_ORDER} (jaxetc.checks.MAX_ORDER)")
     if A.shape[1] != n:
         raise InputError(f"{cls_name}.A: expected a square matrix, got shape {A.shape}")
     if B.shape[0] != n:
@@ -74,8 +59,8 @@ def _check_shapes(A, B, C, cls_name):
 class Plant:
     """Linear plant (2): `xp' = A xp + B u`, `y = C xp`.
 
-    Arguments may be nested lists, NumPy arrays, or a python-control `StateSpace`
-    with zero `D` passed as `Plant.from_state_space(sys)` (or as the only argument).
+    Arguments may be nested lists, NumPy arrays, or a continuous-time python-control `StateSpace`
+    with zero `D`, passed as `Plant.from_state_space(sys)` or as the only argument.
     """
 
     A: np.ndarray
@@ -83,13 +68,13 @@ class Plant:
     C: np.ndarray
 
     def __init__(self, A, B=None, C=None):
-        if B is None and C is None and hasattr(A, "A") and hasattr(A, "D"):
+        if B is None and C is None and is_state_space(A):
             A, B, C = _from_state_space(A, "Plant")
         if B is None or C is None:
             raise InputError("Plant: expected matrices A, B and C")
-        A = as_matrix(A, "Plant.A")
-        B = as_matrix(B, "Plant.B")
-        C = as_matrix(C, "Plant.C")
+        A = matrix(A, "Plant.A")
+        B = matrix(B, "Plant.B")
+        C = matrix(C, "Plant.C")
         _check_shapes(A, B, C, "Plant")
         for k, v in (("A", A), ("B", B), ("C", C)):
             v.setflags(write=False)
@@ -180,13 +165,13 @@ class Controller:
     C: np.ndarray
 
     def __init__(self, A, B=None, C=None):
-        if B is None and C is None and hasattr(A, "A") and hasattr(A, "D"):
+        if B is None and C is None and is_state_space(A):
             A, B, C = _from_state_space(A, "Controller")
         if B is None or C is None:
             raise InputError("Controller: expected matrices A, B and C")
-        A = as_matrix(A, "Controller.A")
-        B = as_matrix(B, "Controller.B")
-        C = as_matrix(C, "Controller.C")
+        A = matrix(A, "Controller.A")
+        B = matrix(B, "Controller.B")
+        C = matrix(C, "Controller.C")
         _check_shapes(A, B, C, "Controller")
         for k, v in (("A", A), ("B", B), ("C", C)):
             v.setflags(write=False)
@@ -266,7 +251,11 @@ def masp(gamma: float, L: float) -> float:
     if L == 0.0:
         # e' does not depend on e: the MASP bound of (15) tends to 1/gamma * pi/2
         return math.inf if gamma == 0 else math.pi / (2 * gamma)
-    q = (gamma / L) ** 2 - 1.0
+    ratio = gamma / L
+    if ratio > 1e8:  # r = sqrt(ratio^2 - 1) without overflowing ratio^2
+        r = ratio * math.sqrt(1.0 - (1.0 / ratio) ** 2)
+        return math.atan(r) / (L * r)  # (15), gamma > L
+    q = ratio * ratio - 1.0
     r = math.sqrt(abs(q))
     if r < 1e-4:
         # arctan(r)/r = 1 - r^2/3 + ..., arctanh(r)/r = 1 + r^2/3 + ...
@@ -280,17 +269,5 @@ def masp(gamma: float, L: float) -> float:
 
 def dwell_time(gamma: float, L: float, safety: float = DEFAULT_T_SAFETY) -> float:
     """`T = (1 - safety) * MASP(gamma, L)`: strictly below the MASP as (14)-(15) require."""
-    if not (0.0 < safety < 1.0):
-        raise InputError(f"safety: expected a relative safety factor in (0, 1), got {safety}")
+    safety = fraction(safety, "t_safety")
     return (1.0 - safety) * masp(gamma, L)
-
-
-def positive_number(value, what: str) -> float:
-    """`value` as a finite float > 0, else an InputError naming `what`."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{what}: expected a positive number, got {value!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise InputError(f"{what}: expected a positive number, got {value!r}")
-    return v

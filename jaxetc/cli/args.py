@@ -1,0 +1,115 @@
+"""Argument types and shared option groups of the command line, built on `jaxetc.checks`.
+
+Every `type=` here is a thin wrapper around a check of the library, so that an option is validated the same
+way the API validates the argument it feeds; argparse turns the InputError into one line (see
+`cli._Parser`). One meaning per flag name across commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .. import checks
+from ..errors import InputError
+
+__all__ = ["typed", "add_sim_options", "add_cost_options", "add_output_file", "add_cluster_option", "deprecated"]
+
+
+class _Typed:
+    """An argparse `type=` that runs a check and keeps its one-line message."""
+
+    def __init__(self, fn, name, **kw):
+        self.fn, self.kw = fn, kw
+        self.__name__ = name  # argparse names the type in its messages
+
+    def __call__(self, text):
+        try:
+            return self.fn(text, **self.kw)
+        except InputError as exc:
+            raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[-1]) from None
+
+
+def typed(fn, name, **kw):
+    return _Typed(fn, name, **kw)
+
+
+positive_number = typed(checks.positive_number, "number", what="value")
+nonneg_number = typed(checks.nonneg_number, "number", what="value")
+finite_number = typed(checks.finite_number, "number", what="value")
+positive_int = typed(checks.positive_int, "integer", what="value")
+nonneg_int = typed(checks.nonneg_int, "integer", what="value")
+seed = typed(checks.seed, "seed", what="value")
+fraction = typed(checks.fraction, "fraction", what="value")
+pair = typed(checks.pair, "numbers", what="value")
+time_scale = typed(checks.time_scale, "time scale", what="value")
+time_scale_number = typed(checks.time_scale, "time scale", what="value", allow_auto=False)
+
+
+def _bounded(maximum):
+    return typed(checks.positive_int, "integer", what="value", maximum=maximum)
+
+
+def _bounded0(maximum):
+    return typed(checks.nonneg_int, "integer", what="value", maximum=maximum)
+
+
+class deprecated(argparse.Action):
+    """An old spelling of an option: accepted with a note on stderr, stored under the new one."""
+
+    def __init__(self, option_strings, dest, new=None, **kw):
+        self.new = new
+        super().__init__(option_strings, dest, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        sys.stderr.write(f"jaxetc: note: {option_string} is deprecated, use {self.new}\n")
+        setattr(namespace, self.dest, values)
+
+
+def add_sim_options(p, samples: bool = False):
+    """The simulator's options (simulate, evaluate)."""
+    p.add_argument("design", metavar="DESIGN",
+                   help="design document (JSON) or a shipped design: paper-19, paper-21a, paper-21b (the paper's printed rows)")
+    p.add_argument("--horizon", type=positive_number, default=20.0, help="simulated time in seconds (default 20)")
+    p.add_argument("--mode", choices=checks.MODES, default=None,
+                   help="triggering scheme (default: the design's trigger.kind, else continuous: the rule (14))")
+    p.add_argument("--h", type=positive_number, default=None,
+                   help="seconds: the step (continuous, decentralized) or the sampling period (periodic, petc); default from the design")
+    p.add_argument("--dh-sigma", type=pair, default=None,
+                   help="decentralized (Donkers & Heemels): sigma_y[,sigma_u], relative thresholds (default 1e-3)")
+    p.add_argument("--dh-eps", type=pair, default=None,
+                   help="decentralized: eps_y[,eps_u], absolute thresholds (default 1e-3)")
+    p.add_argument("--sigma", dest="dh_sigma", type=pair, action=deprecated, new="--dh-sigma", help=argparse.SUPPRESS)
+    p.add_argument("--eps", dest="dh_eps", type=pair, action=deprecated, new="--dh-eps", help=argparse.SUPPRESS)
+    p.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="arithmetic of the kernel (default float64)")
+    p.add_argument("--max-steps", type=_bounded(checks.MAX_STEPS), default=None,
+                   help="iterations per condition before it is stopped with a status (default from the horizon)")
+    p.add_argument("--allow-uncertified", action="store_true",
+                   help="simulate a design whose guarantee does not hold (A1 not Hurwitz, T >= MASP, a failing certificate)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--force", action="store_true", help="overwrite existing output files")
+
+
+def add_cost_options(p):
+    p.add_argument("--cost-q", type=nonneg_number, default=None,
+                   help="weight q of the cost int xp' (q I) xp + uhat' (r I) uhat dt (default 1, or the design's cost.Q)")
+    p.add_argument("--cost-r", type=nonneg_number, default=None, help="weight r of the held input in the cost (default 0, or the design's cost.R)")
+
+
+def add_cluster_option(p):
+    p.add_argument("--cluster", default=None, metavar="ADDRESS",
+                   help="run on a Dask cluster: tcp://host:8786 (a running scheduler) or local:N (N worker processes "
+                        "started here); needs jaxetc[cluster]")
+
+
+def add_output_file(p, what="the result", name="--out"):
+    p.add_argument(name, default=None, metavar="FILE", help=f"write {what} to FILE (refused if it exists, unless --force)")
+
+
+max_events = _bounded(checks.MAX_FIRST_EVENTS)
+first_events = _bounded0(checks.MAX_FIRST_EVENTS)
+samples = positive_int
+lanes = _bounded(1 << 20)
+chunk_size = _bounded(1 << 26)
+workers = _bounded(1024)
+trials = _bounded(100_000)

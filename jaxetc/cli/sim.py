@@ -1,0 +1,192 @@
+"""`jaxetc simulate` (one trajectory) and `jaxetc evaluate` (Monte Carlo)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .. import checks
+from ..errors import InputError
+from ..outputs import OutputDir, check_output_file, dumps, write_text
+from . import args as A
+
+EVALUATE_FILES = ["summary.json", "per_ic.csv", "histogram.png"]
+
+
+def load_z0_file(path) -> np.ndarray:
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"--z0-file: no such file {path}")
+    if p.stat().st_size == 0:
+        raise InputError(f"--z0-file: {path} is empty")
+    try:
+        if p.suffix == ".npy":
+            a = np.load(p, allow_pickle=False)
+        else:
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                a = np.loadtxt(p, delimiter="," if p.suffix == ".csv" else None, ndmin=2)
+    except Exception as exc:
+        raise InputError(f"--z0-file: cannot read {path} as .npy or CSV ({type(exc).__name__})") from None
+    a = np.asarray(a)
+    if a.size == 0:
+        raise InputError(f"--z0-file: {path} holds no initial condition")
+    if a.dtype.kind not in "iuf":
+        raise InputError(f"--z0-file: {path} must hold numbers")
+    return np.atleast_2d(a.astype(float))
+
+
+def design_and_system(a):
+    """The design, its guarantee for the chosen scheme (refused unless --allow-uncertified when it does not
+    hold), and the simulator's system."""
+    from ..document import load_design
+    from ..sim.system import HybridSystem
+
+    design = load_design(a.design)
+    g = design.guarantee(a.mode, a.h)
+    if not g["holds"] and not a.allow_uncertified:
+        raise InputError(f"DESIGN {a.design}: the guarantee does not hold ({'; '.join(g['reasons'])}); "
+                         "pass --allow-uncertified to simulate it anyway")
+    cq = getattr(a, "cost_q", None)
+    cr = getattr(a, "cost_r", None)
+    system = HybridSystem.from_design(design, mode=a.mode, h=a.h, sigma=a.dh_sigma, eps=a.dh_eps, cost_q=cq, cost_r=cr)
+    return design, g, system
+
+
+def cmd_simulate(a):
+    from ..sim.simulate import simulate
+
+    plot = check_output_file(a.plot, a.force, "--plot") if a.plot is not None else None
+    csvp = check_output_file(a.csv, a.force, "--csv") if a.csv is not None else None
+    if plot is not None and csvp is not None and plot.resolve() == csvp.resolve():
+        raise InputError("--csv: the same file as --plot")
+    design, g, system = design_and_system(a)
+    z0 = checks.numbers_list(a.z0, "--z0")
+    if len(z0) != system.nz:
+        raise InputError(f"--z0: expected {system.nz} values (x: {system.nx}, then e: {system.nz - system.nx}), got {len(z0)}")
+    dt = a.dt
+    if dt is None and (plot is not None or csvp is not None):
+        dt = a.horizon / 2000.0
+    res = simulate(system, z0, horizon=a.horizon, dtype=a.dtype, max_events=a.max_events, max_steps=a.max_steps, dt=dt)
+    res = res.__class__(**{**res.__dict__, "guarantee": g})
+    if csvp is not None:
+        res.to_csv(csvp)
+    if plot is not None:
+        res.plot(plot)
+    if a.json:
+        d = res.to_dict()
+        if a.dt is None:
+            d.pop("trajectory", None)
+        print(dumps(d))
+    else:
+        iet = res.inter_event_times
+        print(f"jaxetc simulate ({res.mode}): {res.n_events} transmissions in {a.horizon:g} s, status {res.status}")
+        print(f"  guarantee: {'holds' if g['holds'] else 'DOES NOT HOLD: ' + '; '.join(g['reasons'])}"
+              + ("" if g["covered"] else " (the scheme is not covered by Theorem 1)"))
+        if res.n_events:
+            print(f"  first transmission at {res.event_times[0]:.6g} s")
+        if iet.size:
+            print(f"  inter-transmission times: min {iet.min():.6g}, mean {iet.mean():.6g}, max {iet.max():.6g} s")
+        print(f"  cost {res.cost:.6g} (continuous feedback {res.cost_continuous:.6g}, ratio {res.cost_ratio:.4g}), "
+              f"decay rate {res.decay_rate:.4g} /s")
+        for what, p in (("plot", plot), ("trajectory", csvp)):
+            if p is not None:
+                print(f"  {what} written to {p}")
+    return 0 if res.status == "ok" else 1
+
+
+def cmd_evaluate(a):
+    from ..stats.driver import monte_carlo
+    from ..stats.export import CsvWriter
+
+    od = None
+    design, g, system = design_and_system(a)
+    z0 = load_z0_file(a.z0_file) if a.z0_file else None
+    if z0 is not None and z0.shape[1] != system.nz:
+        raise InputError(f"--z0-file: expected {system.nz} columns (x then e), got {z0.shape[1]}")
+    spec_key = {"design": design.to_dict(), "mode": system.kind, "h": system.h, "samples": a.samples, "radius": a.radius,
+                "horizon": a.horizon, "seed": a.seed, "z0_file": str(a.z0_file), "dtype": a.dtype, "cost": not a.no_cost,
+                "cost_q": a.cost_q, "cost_r": a.cost_r, "first_events": a.first_events, "chunk_size": a.chunk_size}
+    if a.out is not None:
+        od = OutputDir(a.out, EVALUATE_FILES, a.force, key=spec_key)
+    client, owned = None, None
+    if a.cluster:
+        from ..studies.cluster import connect
+
+        client, owned = connect(a.cluster)
+    csvw = CsvWriter(od.path("per_ic.csv")) if od is not None else None
+    try:
+        res = monte_carlo(system, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed, z0=z0,
+                          chunk=a.chunk, chunk_size=a.chunk_size, devices=a.devices, dtype=a.dtype,
+                          progress=not a.quiet, first_events=a.first_events, histogram=od is not None,
+                          max_steps=a.max_steps, cost=not a.no_cost, keep_rows=od is None,
+                          store=od.path("chunks") if od is not None else None, client=client,
+                          rows_sink=(lambda r: csvw.write(r["rows"], r["start"])) if csvw is not None else None)
+        if csvw is not None:
+            csvw.close()
+            csvw = None
+    finally:
+        if csvw is not None:
+            csvw.abort()
+        if owned is not None:
+            owned.close()
+    summary = res.to_dict()
+    summary["design_T"] = design.T
+    summary["guarantee"] = g
+    if od is not None:
+        write_text(od.path("summary.json"), dumps(summary, indent=2) + "\n")
+        res.plot_histogram(od.path("histogram.png"), title=f"{a.design}: {res.mode}, {res.samples} initial conditions, {a.horizon:g} s")
+        od.commit()
+    if a.json:
+        print(dumps(summary))
+    else:
+        lo, hi = res.tau_avg_ci
+        print(f"jaxetc evaluate ({res.mode}): {res.samples} initial conditions, radius {a.radius:g}, {a.horizon:g} s")
+        print(f"  guarantee: {'holds' if g['holds'] else 'DOES NOT HOLD: ' + '; '.join(g['reasons'])}"
+              + ("" if g["covered"] else " (the scheme is not covered by Theorem 1)"))
+        print(f"  tau_min = {res.tau_min:.6g} s   tau_avg = {res.tau_avg:.6g} s  (95% CI {lo:.6g} .. {hi:.6g})")
+        print(f"  mean of per-condition averages = {res.tau_avg_per_ic:.6g} s; {res.events_per_ic:.1f} transmissions per condition")
+        if not a.no_cost:
+            c, r, d = res.summary("cost"), res.summary("cost_ratio"), res.summary("decay_rate")
+            print(f"  cost = {c['mean']:.6g} (95% CI {c['ci'][0]:.6g} .. {c['ci'][1]:.6g}), cost / continuous feedback = "
+                  f"{r['mean']:.4g}, decay rate = {d['mean']:.4g} /s")
+        print(f"  status: {res.status_counts}; wall {res.wall_s:.2f} s + compilation {res.compile_s:.2f} s, "
+              f"{res.ic_seconds_per_s:.0f} IC-s/s on {res.devices} device(s)")
+        if od is not None:
+            print(f"  written: {od.target}/summary.json, per_ic.csv, histogram.png")
+    return 0
+
+
+def add_parsers(sub):
+    p = sub.add_parser("simulate", help="simulate one trajectory of the hybrid model (5)-(6) under a trigger")
+    A.add_sim_options(p)
+    A.add_cost_options(p)
+    p.add_argument("--z0", required=True, help="x(0) then e(0), comma-separated (tau(0) = 0)")
+    p.add_argument("--max-events", type=A.max_events, default=200_000, help="transmissions kept (default 200000)")
+    p.add_argument("--dt", type=A.positive_number, default=None,
+                   help="seconds: sample x_p, x_c, y, uhat, e, |z| on this grid (and at each transmission), in the JSON")
+    A.add_output_file(p, "the sampled trajectory as CSV (default grid: horizon / 2000)", "--csv")
+    A.add_output_file(p, "a plot: plant state, held input, transmissions, inter-transmission times (PNG)", "--plot")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("evaluate", help="Monte Carlo statistics of inter-transmission times and control performance")
+    A.add_sim_options(p)
+    A.add_cost_options(p)
+    p.add_argument("--samples", type=A.samples, default=10_000, help="initial conditions (default 10000)")
+    p.add_argument("--radius", type=A.positive_number, default=25.0, help="radius of the ball of initial conditions in (x, e) (default 25)")
+    p.add_argument("--seed", type=A.seed, default=0, help="seed of the initial conditions (default 0)")
+    p.add_argument("--z0-file", default=None, help="initial conditions from a .npy or CSV file (one per row), instead of the ball")
+    p.add_argument("--chunk", type=A.lanes, default=None, help="lanes per device (default 1024, fewer for small batches)")
+    p.add_argument("--chunk-size", type=A.chunk_size, default=None,
+                   help="conditions per chunk (the unit of resuming and of work on a cluster; default: one launch of all devices)")
+    p.add_argument("--devices", type=A.positive_int, default=None, help="XLA devices to shard over (default all)")
+    p.add_argument("--first-events", type=A.first_events, default=0, help="keep the first K transmission times per condition")
+    p.add_argument("--no-cost", action="store_true", help="skip the control figures (cost, continuous baseline, decay rate)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="folder for summary.json, per_ic.csv and histogram.png, written whole; a killed run resumes from its finished chunks")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    A.add_cluster_option(p)
+    p.set_defaults(func=cmd_evaluate)

@@ -1,0 +1,251 @@
+"""Everything jaxetc writes goes through here: whole files or nothing, never a device replaced.
+
+- `check_output_file(path, force, what)`: before any work, refuse what could not or must not be
+  written: an empty path, a path ending in `/`, a missing directory, an existing directory, device
+  or FIFO, and an existing regular file unless `force`.
+- `write_text`, `write_bytes`, `save_figure`: through a temporary file in the same directory and a
+  rename (a kill leaves the old file or the new one; the temporary file is removed on any exception,
+  Ctrl-C and SIGTERM included). The new file gets the mode the umask gives (not mkstemp's 0600).
+- `OutputDir`: a set of files written into a staging folder beside the target and swapped in whole
+  (`renameat2(RENAME_EXCHANGE)` where the kernel has it), so that a reader sees the old set or the
+  new one, never a mix. The staging folder is also where a resumable run keeps its finished chunks:
+  a killed run leaves it, and a rerun with the same arguments picks it up.
+- `dumps`: JSON with `null` for NaN and infinities (`NaN` is not JSON).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import io
+import json
+import math
+import os
+import shutil
+import stat
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["check_output_file", "write_text", "write_bytes", "save_figure", "OutputDir", "dumps", "jsonable",
+           "read_json"]
+
+MARK = ".jaxetc.json"  # written into every output folder jaxetc owns
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def check_output_file(path, force: bool, what: str = "--out") -> Path:
+    """The path of an output file, checked before any work is done."""
+    if path is None or str(path) == "":
+        raise InputError(f"{what}: expected a file path, got an empty string")
+    text = str(path)
+    if text.endswith(os.sep) or text.endswith("/"):
+        raise InputError(f"{what}: expected a file path, got a directory path {text!r}")
+    p = Path(text)
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"{what}: the directory {parent} does not exist")
+    if os.path.lexists(p):
+        st = os.stat(p) if p.exists() else os.lstat(p)
+        if stat.S_ISDIR(st.st_mode):
+            raise InputError(f"{what}: {p} is a directory, expected a file path")
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError(f"{what}: {p} exists and is not a regular file (a device, FIFO or socket); refusing to replace it")
+        if not force:
+            raise InputError(f"{what}: {p} exists already; pass --force to overwrite it")
+    return p
+
+
+def _atomic(path, write, overwrite: bool = True) -> None:
+    path = Path(path)
+    if os.path.lexists(path):
+        st = os.stat(path) if path.exists() else os.lstat(path)
+        if stat.S_ISDIR(st.st_mode):
+            raise InputError(f"{path}: is a directory, expected a file path")
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError(f"{path}: exists and is not a regular file; refusing to replace it")
+        if not overwrite:
+            raise InputError(f"{path}: exists already; refusing to overwrite it")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"{path}: the directory {parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".jaxetc-tmp", dir=parent)
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp creates 0600; a written file keeps the umask's mode
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def write_bytes(path, data: bytes, overwrite: bool = True) -> None:
+    _atomic(path, lambda f: f.write(data), overwrite)
+
+
+def write_text(path, text: str, overwrite: bool = True) -> None:
+    write_bytes(path, text.encode(), overwrite)
+
+
+def save_figure(fig, path, dpi: int = 120, overwrite: bool = True) -> None:
+    """Save a matplotlib figure to exactly `path` (the format from its suffix, PNG when it has none
+    that matplotlib knows), through a temporary file, and close it."""
+    import matplotlib.pyplot as plt
+
+    suffix = Path(path).suffix.lower().lstrip(".")
+    fmt = suffix if suffix in fig.canvas.get_supported_filetypes() else "png"
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format=fmt, dpi=dpi)
+    finally:
+        plt.close(fig)
+    write_bytes(path, buf.getvalue(), overwrite)
+
+
+def jsonable(o):
+    """Plain JSON values: NumPy scalars and arrays converted, NaN and infinities as None."""
+    if isinstance(o, dict):
+        return {str(k): jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return jsonable(o.tolist())
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        o = float(o)
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def dumps(obj, indent=None) -> str:
+    return json.dumps(jsonable(obj), indent=indent, allow_nan=False)
+
+
+def read_json(path, what: str) -> dict:
+    """A JSON object from a file, or a one-line InputError naming `what`."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{what}: no such file {path}")
+    if p.is_dir():
+        raise InputError(f"{what}: {path} is a directory, expected a JSON file")
+    try:
+        size = p.stat().st_size
+        if size > 64 * 2**20:
+            raise InputError(f"{what}: {path} is {size / 2**20:.0f} MiB, too large for a jaxetc document")
+        with open(p, "rb") as f:
+            d = json.loads(f.read().decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise InputError(f"{what}: {path} is not valid JSON ({type(exc).__name__}: {str(exc)[:80]})") from None
+    except OSError as exc:
+        raise InputError(f"{what}: cannot read {path} ({exc.strerror})") from None
+    if not isinstance(d, dict):
+        raise InputError(f"{what}: {path} must hold a JSON object")
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# output folders
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2); False where that is not available."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    rc = fn(_AT_FDCWD, os.fsencode(str(a)), _AT_FDCWD, os.fsencode(str(b)), _RENAME_EXCHANGE)
+    return rc == 0
+
+
+class OutputDir:
+    """A set of result files for a folder that jaxetc owns, committed whole.
+
+    `OutputDir(target, names, force, key)` checks the target before any work: it must be a folder
+    jaxetc wrote (it holds `.jaxetc.json`), or empty, or absent; a folder that already holds one of
+    `names` needs `force`. Files are written into `staging` (a sibling folder `.NAME.jaxetc-partial`)
+    and `commit()` swaps it in. `key` identifies the arguments of a resumable run: a staging folder
+    left by a killed run with the same key is reused (its chunks are kept), one with another key is
+    refused unless `force`, which discards it.
+    """
+
+    def __init__(self, target, names, force: bool, key: dict | None = None, what: str = "--out"):
+        if target is None or str(target) == "":
+            raise InputError(f"{what}: expected a directory path, got an empty string")
+        self.target = Path(str(target).rstrip("/") or "/")
+        self.what = what
+        t = self.target
+        if os.path.lexists(t) and not t.is_dir():
+            raise InputError(f"{what}: {t} exists and is not a directory")
+        if not t.parent.is_dir():
+            raise InputError(f"{what}: the directory {t.parent} does not exist")
+        if t.is_dir():
+            entries = [e for e in os.listdir(t)]
+            if entries and MARK not in entries:
+                raise InputError(f"{what}: {t} holds files jaxetc did not write; choose a new or empty folder")
+            clash = [n for n in names if (t / n).exists()]
+            if clash and not force:
+                raise InputError(f"{what}: {t} already holds {', '.join(clash)}; pass --force to overwrite")
+        self.staging = t.parent / f".{t.name}.jaxetc-partial"
+        self.key = key or {}
+        mark = self.staging / MARK
+        if self.staging.exists():
+            old = None
+            try:
+                old = json.loads(mark.read_text()).get("key")
+            except (OSError, ValueError):
+                pass
+            if old != jsonable(self.key):
+                if not force:
+                    raise InputError(f"{what}: {self.staging} holds an unfinished run with other arguments; "
+                                     "rerun with those, or pass --force to discard it")
+                shutil.rmtree(self.staging)
+        self.resumed = self.staging.exists()
+        self.staging.mkdir(exist_ok=True)
+        write_text(mark, dumps({"jaxetc": "output folder", "key": self.key}, indent=2) + "\n")
+
+    def path(self, name: str) -> Path:
+        return self.staging / name
+
+    def commit(self, drop=("chunks",)) -> Path:
+        """Swap the staging folder in as the target (the old target's files are removed)."""
+        for d in drop:
+            p = self.staging / d
+            if p.exists():
+                shutil.rmtree(p)
+        write_text(self.staging / MARK, dumps({"jaxetc": "output folder", "key": self.key}, indent=2) + "\n")
+        t = self.target
+        if not t.exists():
+            os.rename(self.staging, t)
+        elif _exchange(self.staging, t):
+            shutil.rmtree(self.staging)  # now holds the old set
+        else:  # no atomic exchange here: move the old set aside first
+            old = t.parent / f".{t.name}.jaxetc-old"
+            if old.exists():
+                shutil.rmtree(old)
+            os.rename(t, old)
+            os.rename(self.staging, t)
+            shutil.rmtree(old)
+        return t

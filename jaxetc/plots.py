@@ -1,0 +1,280 @@
+"""Every plot jaxetc draws, in one style: units on every axis, log axes where values span decades, files
+written whole (`outputs.save_figure`). Results hold data; this module draws them. matplotlib is imported
+lazily, with the non-interactive Agg back end where a file is written.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["figure", "montecarlo_histograms", "trajectory", "tune_family", "sweep_front", "tradeoff", "bench",
+           "pareto_mask"]
+
+
+def _plt():
+    import matplotlib
+
+    if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg", "ps", "cairo"):
+        try:
+            matplotlib.use("Agg", force=False)
+        except Exception:  # an interactive session keeps its own back end
+            pass
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def figure(*args, **kw):
+    plt = _plt()
+    fig, axes = plt.subplots(*args, **kw)
+    return fig, axes
+
+
+def _finish(fig, path):
+    fig.tight_layout()
+    if path is not None:
+        from .outputs import save_figure
+
+        save_figure(fig, path)
+    return fig
+
+
+def pareto_mask(x, y, maximize=(True, False)) -> np.ndarray:
+    """Points not dominated in (x, y): each coordinate maximised or minimised as `maximize` says; NaN points
+    are never on the front."""
+    x = np.asarray(x, float) * (1 if maximize[0] else -1)
+    y = np.asarray(y, float) * (1 if maximize[1] else -1)
+    ok = np.isfinite(x) & np.isfinite(y)
+    front = np.zeros(x.size, bool)
+    for i in np.nonzero(ok)[0]:
+        dom = ok & (x >= x[i]) & (y >= y[i]) & ((x > x[i]) | (y > y[i]))
+        front[i] = not dom.any()
+    return front
+
+
+def montecarlo_histograms(res, path=None, title=None):
+    """Histograms of a Monte Carlo result: the pooled inter-transmission times (when computed), the
+    per-condition average inter-transmission times, and the cost ratio and decay rate (when computed),
+    from the merged histograms (no per-condition rows needed)."""
+    from .stats import summaries as S
+    from .sim.accumulators import hist_edges
+
+    panels = [("iet_mean", "average inter-transmission time per condition (s)", res.partial["transmissions"]["iet_mean"])]
+    if "cost" in res.partial:
+        panels.append(("cost_ratio", "cost / continuous-feedback cost", res.partial["cost"]["cost_ratio"]))
+        panels.append(("decay_rate", "decay rate, second half (1/s)", res.partial["decay"]["decay_rate"]))
+    fig, axes = figure(1, 1 + len(panels), figsize=(4.6 * (1 + len(panels)), 3.6), squeeze=False)
+    axes = axes[0]
+    ax = axes[0]
+    if res.hist is not None and np.any(res.hist):
+        edges = hist_edges()
+        nz = np.nonzero(res.hist)[0]
+        lo, hi = max(nz[0] - 2, 0), min(nz[-1] + 3, res.hist.size)
+        ax.stairs(res.hist[lo:hi], edges[lo:hi + 1], fill=True, alpha=0.7)
+        ax.set_xscale("log")
+    else:
+        ax.text(0.5, 0.5, "pooled histogram not computed\n(monte_carlo(..., histogram=True))", ha="center",
+                va="center", transform=ax.transAxes)
+    if res.T > 0:
+        ax.axvline(res.T, color="C3", ls="--", lw=1, label=f"T = {res.T:.4g} s")
+    if math.isfinite(res.tau_avg):
+        ax.axvline(res.tau_avg, color="k", lw=1, label=f"tau_avg = {res.tau_avg:.4g} s")
+    ax.set_xlabel("inter-transmission time (s)")
+    ax.set_ylabel("intervals (all conditions pooled)")
+    ax.legend(fontsize=8)
+    for ax, (name, label, part) in zip(axes[1:], panels):
+        h = part["hist"][:-1]
+        nzb = np.nonzero(h)[0]
+        if nzb.size:
+            centers = np.array([np.mean(S._edges(i)) for i in nzb])
+            ax.bar(np.arange(nzb.size), h[nzb], width=1.0, color="C1", alpha=0.7)
+            ticks = np.unique(np.linspace(0, nzb.size - 1, min(6, nzb.size)).astype(int))
+            ax.set_xticks(ticks, [f"{centers[i]:.3g}" for i in ticks], fontsize=7)
+        ax.set_xlabel(label + " (log-binned)")
+        ax.set_ylabel("initial conditions")
+    fig.suptitle(title or f"{res.mode}: {res.samples} initial conditions, {res.horizon:g} s", fontsize=10)
+    return _finish(fig, path)
+
+
+def trajectory(res, path=None, title=None):
+    """One trajectory: plant state and held input (staircase) with the transmission instants, and the
+    inter-transmission times against time (the paper's Figure 2)."""
+    ev = res.event_times
+    if res.trajectory is not None:
+        fig, axes = figure(3, 1, figsize=(8, 8.2), sharex=True)
+        tr = res.trajectory
+        t = np.asarray(tr["t"])
+        ax = axes[0]
+        xp = np.asarray(tr["xp"])
+        for j in range(xp.shape[1]):
+            ax.plot(t, xp[:, j], lw=1, label=f"x_p,{j + 1}")
+        ax.set_ylabel("plant state x_p")
+        ax.legend(fontsize=7, loc="upper right")
+        ax = axes[1]
+        u = np.asarray(tr["uhat"])
+        for j in range(u.shape[1]):
+            ax.step(t, u[:, j], where="post", lw=1, label=f"held input u_hat,{j + 1}")
+        if ev.size:
+            lo, hi = ax.get_ylim()
+            ax.vlines(ev, lo, lo + 0.04 * (hi - lo), color="k", lw=0.4, label="transmissions")
+        ax.set_ylabel("input to the plant")
+        ax.legend(fontsize=7, loc="upper right")
+        ax_iet = axes[2]
+    else:
+        fig, ax_iet = figure(figsize=(7, 3.5))
+    ax = ax_iet
+    ax.plot(ev[1:], np.diff(ev), ".", ms=3, label="inter-transmission time")
+    if res.T > 0:
+        ax.axhline(res.T, color="C3", lw=1, ls="--", label=f"T = {res.T:.4g} s")
+    ax.set_xlabel("time t of the transmission (s)")
+    ax.set_ylabel("t_i - t_(i-1) (s)")
+    ax.legend(loc="upper right", fontsize=8)
+    for a in np.atleast_1d(fig.axes):
+        a.grid(alpha=0.3)
+    fig.suptitle(title or f"{res.mode}: {res.n_events} transmissions in {res.horizon:g} s; "
+                 f"cost {res.cost:.4g} ({res.cost_ratio:.3g} x continuous), decay rate {res.decay_rate:.3g} /s",
+                 fontsize=9)
+    return _finish(fig, path)
+
+
+def tune_family(res, path=None):
+    """`tune`: the guaranteed T and the measured tau_avg along the certified family of (8), against eps1."""
+    ok = [r for r in res.rows if r["certified"]]
+    e = np.array([r["eps1"] for r in ok])
+    fig, axes = figure(1, 2 if any(r.get("cost_ratio") is not None for r in ok) else 1, figsize=(11, 4), squeeze=False)
+    ax = axes[0][0]
+    ax.plot(e, [r["T"] for r in ok], "o-", color="C3", label="guaranteed T (certified)")
+    ax.plot(e, [r["tau_avg"] for r in ok], "s-", color="C0", label="measured tau_avg")
+    lo = [r["tau_avg_ci"][0] for r in ok]
+    hi = [r["tau_avg_ci"][1] for r in ok]
+    ax.fill_between(e, lo, hi, color="C0", alpha=0.2, label="95% CI of tau_avg")
+    ax.axvline(res.best.eps1, color="k", ls=":", label=f"chosen eps1 = {res.best.eps1:.3g}")
+    ax.set_xscale("log")
+    ax.set_xlabel("eps1 (trigger parameter of (14))")
+    ax.set_ylabel("time (s)")
+    ax.legend(fontsize=8)
+    if axes.shape[1] > 1:
+        ax = axes[0][1]
+        ax.plot(e, [r.get("cost_ratio") for r in ok], "o-", color="C2", label="cost / continuous cost")
+        ax.set_xscale("log")
+        ax.set_xlabel("eps1")
+        ax.set_ylabel("cost ratio (-)")
+        ax2 = ax.twinx()
+        ax2.plot(e, [r.get("decay_rate") for r in ok], "s--", color="C4", label="decay rate")
+        ax2.set_ylabel("decay rate, second half (1/s)")
+        ax.legend(fontsize=8, loc="upper left")
+        ax2.legend(fontsize=8, loc="upper right")
+    for a in fig.axes:
+        a.grid(alpha=0.3)
+    fig.suptitle(f"certified trigger family of (8): {res.samples} initial conditions, {res.horizon:g} s", fontsize=10)
+    return _finish(fig, path)
+
+
+def tradeoff(points, path=None, title=None, reference=None, xlabel="measured tau_avg (s)", ylabel="mean cost J"):
+    """tau_avg against cost for labelled points (`[(label, tau_avg, cost)]`), the non-dominated ones
+    (largest tau_avg, smallest cost) marked; `reference` points (the paper's rows) drawn apart."""
+    fig, ax = figure(figsize=(7.5, 5))
+    lab = [p[0] for p in points]
+    x = np.array([p[1] for p in points], float)
+    y = np.array([p[2] for p in points], float)
+    front = pareto_mask(x, y)
+    ax.scatter(x[~front], y[~front], s=22, color="C0", alpha=0.6, label="designs")
+    ax.scatter(x[front], y[front], s=46, facecolors="none", edgecolors="C3", label="non-dominated")
+    o = np.argsort(x[front])
+    ax.plot(x[front][o], y[front][o], "-", color="C3", lw=0.8)
+    for i, name in enumerate(lab):
+        if name and (front[i] or len(points) <= 24):
+            ax.annotate(name, (x[i], y[i]), fontsize=6, xytext=(3, 3), textcoords="offset points")
+    if reference:
+        rx = [r[1] for r in reference]
+        ry = [r[2] for r in reference]
+        ax.scatter(rx, ry, marker="s", s=40, color="k", label="the paper's printed designs")
+        for r in reference:
+            ax.annotate(r[0], (r[1], r[2]), fontsize=6, xytext=(3, -9), textcoords="offset points")
+    if np.nanmax(np.r_[x, 1e-300]) / max(np.nanmin(np.r_[x[x > 0], np.inf]), 1e-300) > 20:
+        ax.set_xscale("log")
+    if np.nanmax(np.r_[y, 1e-300]) / max(np.nanmin(np.r_[y[y > 0], np.inf]), 1e-300) > 20:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title or "transmissions against control performance", fontsize=10)
+    return _finish(fig, path)
+
+
+def sweep_front(rows, path):
+    """`sweep`: tau_avg against the guaranteed T and against the cost (non-dominated points marked),
+    coloured by the time scale; and tau_avg against eps*mu and L (the paper's proxies)."""
+    def f(r, k):
+        try:
+            return float(r[k])
+        except (TypeError, ValueError, KeyError):
+            return math.nan
+
+    ok = [r for r in rows if str(r["certified"]) == "True" and math.isfinite(f(r, "tau_avg"))]
+    fig, axes = figure(1, 3, figsize=(15, 4.2), squeeze=False)
+    axes = axes[0]
+    if ok:
+        T = np.array([f(r, "T") for r in ok])
+        tau = np.array([f(r, "tau_avg") for r in ok])
+        cost = np.array([f(r, "cost") for r in ok])
+        s = np.log10(np.array([f(r, "time_scale") for r in ok]))
+        ax = axes[0]
+        sc = ax.scatter(T, tau, c=s, cmap="viridis", s=25)
+        pf = pareto_mask(T, tau, (True, True))
+        o = np.argsort(T[pf])
+        ax.plot(T[pf][o], tau[pf][o], "r-o", mfc="none", ms=9, label="non-dominated (T, tau_avg)")
+        ax.set_xlabel("guaranteed T (s)")
+        ax.set_ylabel("measured tau_avg (s)")
+        ax.legend(fontsize=8)
+        fig.colorbar(sc, ax=ax, label="log10 time scale")
+        ax = axes[1]
+        if np.any(np.isfinite(cost)):
+            ax.scatter(tau, cost, c=s, cmap="viridis", s=25)
+            pf = pareto_mask(tau, cost)
+            o = np.argsort(tau[pf])
+            ax.plot(tau[pf][o], cost[pf][o], "r-o", mfc="none", ms=9, label="non-dominated (tau_avg, cost)")
+            if np.nanmax(cost) / max(np.nanmin(cost[cost > 0]) if np.any(cost > 0) else 1, 1e-300) > 20:
+                ax.set_yscale("log")
+            ax.legend(fontsize=8)
+        ax.set_xlabel("measured tau_avg (s)")
+        ax.set_ylabel("mean cost J")
+        ax = axes[2]
+        v = np.array([f(r, "eps_mu") for r in ok])
+        ax.scatter(v, tau, c=s, cmap="viridis", s=25)
+        ax.set_xscale("log")
+        ax.set_xlabel("eps * mu (the paper's proxy)")
+        ax.set_ylabel("measured tau_avg (s)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"weight sweep: {len(ok)} certified points of {len(rows)}", fontsize=10)
+    return _finish(fig, path)
+
+
+def bench(res, path):
+    fig, axes = figure(1, 2, figsize=(11, 4))
+    ax = axes[0]
+    x = [r["samples"] for r in res["jaxetc"]]
+    y = [r["ic_s_per_s"] for r in res["jaxetc"]]
+    ax.loglog(x, y, "o-", label="jaxetc")
+    for k, r in res["peers"].items():
+        ax.loglog([r["samples"]], [r["ic_s_per_s"]], "s", label=k)
+    if "million" in res and "ic_s_per_s" in res["million"]:
+        ax.loglog([1e6], [res["million"]["ic_s_per_s"]], "o", color="C0", mfc="none",
+                  label=f"jaxetc 1e6 ({res['million']['horizon']:g} s horizon)")
+    ax.axhline(res["target_ic_s_per_s"], color="k", ls=":", label="target 1e5")
+    ax.set_xlabel("initial conditions")
+    ax.set_ylabel("IC-seconds simulated per wall second")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, which="both")
+    ax = axes[1]
+    if "cores" in res:
+        c = res["cores"]
+        ax.bar(["1 device", f"{c['devices']} devices"], [c["one_device_ic_s_per_s"], c["all_devices_ic_s_per_s"]])
+        ax.set_ylabel("IC-seconds per second")
+        ax.set_title(f"{c['samples']} initial conditions")
+    fig.suptitle(res["device"], fontsize=9)
+    return _finish(fig, path)

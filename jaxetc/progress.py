@@ -1,0 +1,49 @@
+"""Progress on stderr (tqdm), from the first second: a status line while kernels compile, then a bar."""
+
+from __future__ import annotations
+
+import sys
+
+__all__ = ["Progress", "say"]
+
+
+def say(msg: str, enabled: bool = True) -> None:
+    if enabled:
+        sys.stderr.write(msg + "\n")
+        sys.stderr.flush()
+
+
+class Progress:
+    """A bar over `total` items (`unit`), or nothing when not `enabled`. `status(text)` shows what is
+    happening before the first item (compiling, designing)."""
+
+    def __init__(self, total: int, desc: str, enabled: bool = True, unit: str = "IC"):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, unit=unit, unit_scale=True, file=sys.stderr, dynamic_ncols=True,
+                            mininterval=0.5, leave=True)
+        self.n = 0
+
+    def status(self, text: str) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str(text, refresh=True)
+
+    def update_to(self, n: int) -> None:
+        if self.bar is not None and n > self.n:
+            self.bar.update(n - self.n)
+        self.n = max(self.n, n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str("", refresh=False)
+            self.bar.close()
+            self.bar = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False

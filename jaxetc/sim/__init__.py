@@ -1,0 +1,21 @@
+"""The JAX hybrid simulator (never imports cvxpy).
+
+- `schemes`: rule (14), periodic, PETC, decentralised: each owns its trigger's quadratic forms, its reset
+  mask, its default step, its homogeneity;
+- `tables`: host-side tables (the series of the flow, the trigger's polynomial, Bernstein and shift
+  matrices, Van Loan integrals);
+- `system`: `HybridSystem`, the one NumPy -> JAX crossing;
+- `parts`: the jittable pieces (Horner, Newton, Bernstein exclusion, fast and slow localisation, the
+  state inside a step, the jump);
+- `accumulators`: the figures computed as the simulation runs (transmission statistics, histograms,
+  the first-K buffer, cost, decay rate), each with its host-side merge;
+- `loop`: the kernel that assembles them over a typed lane state; `run`: compilation, devices, slices;
+- `simulate`: one trajectory, with its transmissions, figures and sampled states.
+
+Importing this package configures JAX once (`jaxconf`): float64, one XLA host device per CPU core (set
+before JAX loads), and the persistent compilation cache.
+"""
+
+from . import jaxconf as _jaxconf
+
+_jaxconf.configure()

@@ -1,0 +1,501 @@
+"""Figures computed as the simulation runs: one accumulator a figure.
+
+Every accumulator has two halves.
+
+In the kernel (JAX, per lane; `loop` calls them):
+- `init(N, dt, cfg)`: its lane state, of fixed shape (a dict of arrays whose last axis is the lane); `pooled_init(dt)`:
+  what it pools over all lanes (e.g. a histogram), or `{}`;
+- `on_step(st, pooled, c)`: one iteration of every lane (`c`: a `FlowStep` or a `SampledStep`, the piece
+  of trajectory each lane covered);
+- `on_transmission(st, pooled, c)`: the transmissions of this iteration (`c`: a `Transmission`);
+- `write_out(vals, lane)`: what lanes hand in for their conditions when they take the next one;
+  `refill(st, mask, fresh)`: lanes starting a new condition; `finish(res, p, cfg, horizon)`: the per-condition
+  results once the kernel is done (vectorised over conditions).
+
+On the host (NumPy, per chunk of initial conditions; `stats` calls them):
+- `rows(out, info)`: the per-condition figures (arrays) from the kernel's outputs;
+- `summarize(rows, pooled)`: a partial result of fixed size; `merge(a, b)`: two partial results, exact
+  and associative (counts, sums, minima, maxima, fixed histograms, Chan's moments), which is what lets
+  chunks from different machines combine; `finalize(partial)`: the reported numbers.
+
+Adding a figure is adding one class here and listing it in `accumulators_for`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..stats import summaries as S
+from .parts import packed_products, rows_sum, small_matmul
+
+__all__ = ["FlowStep", "SampledStep", "Transmission", "Accumulator", "Transmissions", "Diagnostics",
+           "PooledHistogram", "FirstEvents", "Probes", "Cost", "Decay", "accumulators_for", "HIST_BINS", "hist_edges",
+           "QUANTILES", "STATUS"]
+
+QUANTILES = (0.0, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 1.0)
+# status codes, one per condition
+STATUS = {0: "ok", 1: "non-finite state", 2: "maximum number of steps reached; increase max_steps",
+          3: "event buffer full; increase max_events (statistics are still complete)",
+          4: "cost beyond float64 at this initial size (reported as inf); transmissions unaffected"}
+# the pooled histogram of every inter-transmission time (kernel side: a scatter per step)
+HIST_LO, HIST_HI, HIST_PER_DECADE = -8.0, 3.0, 20
+HIST_BINS = int((HIST_HI - HIST_LO) * HIST_PER_DECADE)
+
+
+def hist_edges() -> np.ndarray:
+    return 10.0 ** np.linspace(HIST_LO, HIST_HI, HIST_BINS + 1)
+
+
+class FlowStep(NamedTuple):
+    """One iteration of the continuous-time kernel (rule (14), decentralised), per lane: the piece of
+    trajectory from `t0` (where the state is `z0`) through the dwell time, if any, to `ta` (state `za`)
+    and on to `ta + sig_hi h`."""
+
+    covered: jax.Array  # the lane covered a piece of its trajectory (active, not deferred)
+    t0: jax.Array  # the piece's start (before the dwell time, if any)
+    z0: jax.Array  # (nz, N) the state there
+    dwell: jax.Array  # the piece starts with the dwell time [t0, t0 + T]
+    ta: jax.Array  # the step's start (after the dwell)
+    za: jax.Array  # (nz, N) the state there
+    sig_hi: jax.Array  # the piece ends at ta + sig_hi h (0 <= sig_hi <= 1)
+    t_end: jax.Array  # = ta + sig_hi h
+    final: jax.Array  # the piece reaches the horizon: the lane's last
+    scale: jax.Array | None  # (2, N): the square of the state's scale (the renormalisation, a power of two)
+    # and its exponent
+    horizon: jax.Array
+    unresolved: jax.Array  # sub-intervals the slow path could not settle in this step
+    loc_err: jax.Array  # the error estimate of this step's localisation (0 where none)
+    found: jax.Array  # a crossing was localised in this step (within the horizon)
+    params: dict  # the kernel's traced inputs (HybridSystem.params)
+
+
+class SampledStep(NamedTuple):
+    """One period `[t0, t0 + h]` of a sampled scheme (periodic, PETC), per lane."""
+
+    covered: jax.Array
+    t0: jax.Array
+    z0: jax.Array  # (nz, N) the state at t0 (after the transmission there, if any)
+    t_end: jax.Array
+    final: jax.Array
+    scale: jax.Array | None
+    horizon: jax.Array
+    params: dict
+
+
+class Transmission(NamedTuple):
+    ev: jax.Array  # (N,) a transmission within the horizon in this iteration
+    t_ev: jax.Array  # (N,) its time
+    nodes: jax.Array  # (nn, N) which nodes transmit
+    n_before: jax.Array  # (N,) transmissions of the lane's condition before this one
+    t_last: jax.Array  # (N,) the time of the previous one (NaN: none)
+
+
+class Accumulator:
+    name = ""
+    control = False  # needs the state's scale and the probes at H / 2 and H
+
+    def init(self, N, dt, cfg):
+        return {}
+
+    def pooled_init(self, dt):
+        return {}
+
+    def on_step(self, st, pooled, c):
+        return st, pooled
+
+    def on_transmission(self, st, pooled, c):
+        return st, pooled
+
+    def write_out(self, vals, lane):
+        """What lanes hand in for their conditions: `vals` their leaves (lane axis last); `lane` their
+        count of transmissions `n_ev` and their final `z`, `t` and `scale`."""
+        return vals
+
+    def refill(self, st, mask, fresh):
+        """Lanes `mask` (N,) start a new condition with the state `fresh` (that of init)."""
+        return {k: jnp.where(mask, fresh[k], st[k]) for k in st}
+
+    def finish(self, res, p, cfg, horizon):
+        """Per-condition results once the kernel is done (JAX, vectorised over conditions)."""
+        return res
+
+    # host
+    def rows(self, out: dict, info: dict) -> dict:
+        return {}
+
+    def summarize(self, rows: dict, pooled: dict) -> dict:
+        return {}
+
+    def merge(self, a: dict, b: dict) -> dict:
+        return {}
+
+    def finalize(self, p: dict) -> dict:
+        return {}
+
+
+def _figure_partial(v):
+    return {"m": S.moments(v), "hist": S.histogram(v)}
+
+
+def _figure_merge(a, b):
+    return {"m": S.merge_moments(a["m"], b["m"]), "hist": a["hist"] + b["hist"]}
+
+
+def _figure_final(p, ci=True):
+    m = p["m"]
+    out = {"mean": m["mean"] if m["n"] else math.nan, "n": m["n"],
+           "quantiles": {f"{q:g}": S.quantile(p["hist"], m, q) for q in QUANTILES}}
+    if ci:
+        out["ci"] = list(S.t_interval(m))
+    return out
+
+
+class Transmissions(Accumulator):
+    """Transmission counts and times per condition: `n_events`, `t_first`, `t_last`, `iet_min`, `iet_max`;
+    pooled: `tau_min`, `tau_max`, `tau_avg` (all intervals pooled, `sum (t_n - t_1) / sum (n - 1)`, with
+    its 95% delta-method interval), `tau_avg_per_ic` (the mean of per-condition averages, t interval),
+    `events_per_ic`, quantiles."""
+
+    name = "transmissions"
+
+    def init(self, N, dt, cfg):
+        return dict(n_ev=jnp.zeros((N,), jnp.int64), t_first=jnp.full((N,), jnp.inf, dt),
+                    t_last=jnp.full((N,), jnp.nan, dt), iet_min=jnp.full((N,), jnp.inf, dt),
+                    iet_max=jnp.zeros((N,), dt))
+
+    def on_transmission(self, st, pooled, c):
+        ev, t_ev = c.ev, c.t_ev
+        iet = t_ev - st["t_last"]
+        has_iet = ev & (st["n_ev"] >= 1)
+        return dict(
+            n_ev=st["n_ev"] + ev,
+            t_first=jnp.where(ev & (st["n_ev"] == 0), t_ev, st["t_first"]),
+            t_last=jnp.where(ev, t_ev, st["t_last"]),
+            iet_min=jnp.where(has_iet, jnp.minimum(st["iet_min"], iet), st["iet_min"]),
+            iet_max=jnp.where(has_iet, jnp.maximum(st["iet_max"], iet), st["iet_max"]),
+        ), pooled
+
+    def rows(self, out, info):
+        n = np.asarray(out["n_ev"], np.int64)
+        t_first, t_last = np.asarray(out["t_first"], float), np.asarray(out["t_last"], float)
+        two = n >= 2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.where(two, (t_last - t_first) / np.maximum(n - 1, 1), np.nan)
+        return {"n_events": n, "t_first": np.where(n >= 1, t_first, np.nan), "t_last": np.where(n >= 1, t_last, np.nan),
+                "iet_min": np.where(two, np.asarray(out["iet_min"], float), np.nan),
+                "iet_max": np.where(two, np.asarray(out["iet_max"], float), np.nan), "iet_mean": mean}
+
+    def summarize(self, rows, pooled):
+        n = rows["n_events"]
+        two = n >= 2
+        S_ = np.where(two, rows["t_last"] - rows["t_first"], 0.0)
+        M_ = np.where(two, n - 1, 0).astype(float)
+        return {"samples": int(n.size), "transmissions": int(n.sum()), "pairs": S.comoments(S_, M_),
+                "iet_min": _figure_partial(rows["iet_min"]), "iet_max": S.moments(rows["iet_max"]),
+                "iet_mean": _figure_partial(rows["iet_mean"]), "events": _figure_partial(n.astype(float)),
+                "t_first": _figure_partial(rows["t_first"])}
+
+    def merge(self, a, b):
+        return {"samples": a["samples"] + b["samples"], "transmissions": a["transmissions"] + b["transmissions"],
+                "pairs": S.merge_comoments(a["pairs"], b["pairs"]),
+                "iet_min": _figure_merge(a["iet_min"], b["iet_min"]),
+                "iet_max": S.merge_moments(a["iet_max"], b["iet_max"]),
+                "iet_mean": _figure_merge(a["iet_mean"], b["iet_mean"]),
+                "events": _figure_merge(a["events"], b["events"]), "t_first": _figure_merge(a["t_first"], b["t_first"])}
+
+    def finalize(self, p):
+        tau_avg, ci = S.ratio_interval(p["pairs"])
+        mean = p["iet_mean"]["m"]
+        q = {k: _figure_final(p[k], ci=False)["quantiles"] for k in ("iet_mean", "iet_min", "events", "t_first")}
+        return {"samples": p["samples"], "tau_min": p["iet_min"]["m"]["min"] if p["iet_min"]["m"]["n"] else math.nan,
+                "tau_max": p["iet_max"]["max"] if p["iet_max"]["n"] else math.nan,
+                "tau_avg": tau_avg, "tau_avg_ci": list(ci),
+                "tau_avg_per_ic": mean["mean"] if mean["n"] else math.nan, "tau_avg_per_ic_ci": list(S.t_interval(mean)),
+                "events_per_ic": p["transmissions"] / p["samples"] if p["samples"] else math.nan,
+                "transmissions": p["transmissions"], "quantiles": q}
+
+
+class Diagnostics(Accumulator):
+    """What the engine could not settle: slow-path sub-intervals left unresolved, the largest error
+    estimate of a localisation, and the status of each condition."""
+
+    name = "diagnostics"
+
+    def init(self, N, dt, cfg):
+        return dict(unresolved=jnp.zeros((N,), jnp.int64), loc_err=jnp.zeros((N,), dt))
+
+    def on_step(self, st, pooled, c):
+        if not isinstance(c, FlowStep):
+            return st, pooled
+        return dict(unresolved=st["unresolved"] + c.unresolved,
+                    loc_err=jnp.maximum(st["loc_err"], jnp.where(c.found, c.loc_err, 0.0))), pooled
+
+    def rows(self, out, info):
+        return {"unresolved_scans": np.asarray(out["unresolved"], np.int64),
+                "loc_err": np.asarray(out["loc_err"], float), "status": np.asarray(out["status"], np.int64)}
+
+    def summarize(self, rows, pooled):
+        st = rows["status"]
+        return {"unresolved_scans": int(rows["unresolved_scans"].sum()), "loc_err_max": float(np.max(rows["loc_err"], initial=0.0)),
+                "status": np.bincount(st, minlength=len(STATUS)).astype(np.int64)}
+
+    def merge(self, a, b):
+        return {"unresolved_scans": a["unresolved_scans"] + b["unresolved_scans"],
+                "loc_err_max": max(a["loc_err_max"], b["loc_err_max"]), "status": a["status"] + b["status"]}
+
+    def finalize(self, p):
+        return {"unresolved_scans": p["unresolved_scans"], "loc_err_max": p["loc_err_max"],
+                "status_counts": {STATUS[i]: int(c) for i, c in enumerate(p["status"]) if c}}
+
+
+class PooledHistogram(Accumulator):
+    """Every inter-transmission time of every condition in a log-binned histogram (HIST_PER_DECADE bins a
+    decade from 10^HIST_LO to 10^HIST_HI s): a scatter per iteration, so optional."""
+
+    name = "pooled_histogram"
+
+    def pooled_init(self, dt):
+        return {"hist": jnp.zeros((HIST_BINS,), jnp.int64)}
+
+    def on_transmission(self, st, pooled, c):
+        has_iet = c.ev & (c.n_before >= 1)
+        iet_safe = jnp.where(has_iet, c.t_ev - c.t_last, 1.0)
+        b = jnp.clip(jnp.floor((jnp.log10(iet_safe) - HIST_LO) * HIST_PER_DECADE), 0, HIST_BINS - 1).astype(jnp.int32)
+        return st, {"hist": pooled["hist"].at[b].add(has_iet.astype(jnp.int64))}
+
+    def summarize(self, rows, pooled):
+        return {"hist": np.asarray(pooled["hist"], np.int64).reshape(-1, HIST_BINS).sum(axis=0)}
+
+    def merge(self, a, b):
+        return {"hist": a["hist"] + b["hist"]}
+
+    def finalize(self, p):
+        return {}
+
+
+class FirstEvents(Accumulator):
+    """The first K transmission times of every condition (and, for several nodes, which transmitted)."""
+
+    name = "first_events"
+
+    def __init__(self, K: int, nodes: int):
+        self.K = int(K)
+        self.nodes = int(nodes)
+
+    def init(self, N, dt, cfg):
+        st = {"buf": jnp.full((self.K, N), jnp.inf, dt)}
+        if self.nodes > 1:
+            st["node_buf"] = jnp.zeros((self.K, N), jnp.int8)
+        return st
+
+    def on_transmission(self, st, pooled, c):
+        K = self.K
+        N = c.ev.shape[0]
+        # a scatter that never reads the buffer (lanes that do not record write out of range, dropped), so
+        # that XLA updates it in place instead of copying it every iteration
+        lanes = jnp.where(c.ev & (c.n_before < K), jnp.arange(N), N)
+        slot = jnp.minimum(c.n_before, K - 1)
+        out = {"buf": st["buf"].at[slot, lanes].set(c.t_ev, mode="drop")}
+        if self.nodes > 1:
+            bits = sum((c.nodes[q].astype(jnp.int8) << q) for q in range(self.nodes)).astype(jnp.int8)
+            out["node_buf"] = st["node_buf"].at[slot, lanes].set(bits, mode="drop")
+        return out, pooled
+
+    def write_out(self, vals, lane):
+        # the slots past a lane's count of transmissions are left from its previous condition (a lane's
+        # buffer is not reset when it takes a new one): masked here
+        kept = jnp.arange(self.K)[:, None] < lane["n_ev"][None, :]
+        out = {"buf": jnp.where(kept, vals["buf"], jnp.inf)}
+        if self.nodes > 1:
+            out["node_buf"] = jnp.where(kept, vals["node_buf"], 0)
+        return out
+
+    def refill(self, st, mask, fresh):
+        return st  # see write_out
+
+    def rows(self, out, info):
+        r = {"first_events": np.asarray(out["buf"], float)}
+        if self.nodes > 1:
+            r["first_nodes"] = np.asarray(out["node_buf"], np.int8)
+        return r
+
+
+def _poly_integral(C, x):
+    """`x * sum_m C[m] x^m` for coefficients C (D1, N) at x (N,)."""
+    v = C[C.shape[0] - 1]
+    for m in range(C.shape[0] - 2, -1, -1):
+        v = v * x + C[m]
+    return v * x
+
+
+def _cost_poly(p, z):
+    """The coefficients (D1, M) of the cost's integral over a piece of a step from states z (nz, M): forms
+    of the plant's `w = (xp, uhat)` (`tables.cost_rows`), far fewer products than of z."""
+    prods, _ = packed_products(small_matmul(p["Cw"], z))
+    return small_matmul(p["cost_rows"], jnp.stack(prods))
+
+
+def _packed_dot(w, z):
+    prods, _ = packed_products(z)
+    return rows_sum(jnp.stack(prods) * w[:, None], 0)
+
+
+class Probes(Accumulator):
+    """The state at H / 2 and at H, exactly, and the cost of the last piece to the horizon.
+
+    In the loop only the start of the piece that holds H / 2 is recorded (its state `z0`, the offset `r`
+    of H / 2 from it, the exponent of the state's scale): two selects per lane. The piece
+    that reaches the horizon is the lane's last: the loop leaves the lane's state at its start, so it is
+    read when the lane hands its condition in. The evaluation runs once per condition when the kernel
+    finishes (`finish`), vectorised over conditions: for the continuous-time schemes `k = floor(r / h)`
+    periods `exp(F h)` and the series of the flow for the rest (`parts.state_at`; the cost over the same
+    pieces: `K(h)` and the integral's polynomial); for the sampled schemes, whose probes all sit at the
+    same offset from a sampling instant, `exp(F r)` and `K(r)` computed on the host."""
+
+    name = "probes"
+    control = True
+
+    def init(self, N, dt, cfg):
+        return {"zh": jnp.zeros((cfg.nz, N), dt), "sh": jnp.stack([jnp.full((N,), jnp.nan, dt), jnp.zeros((N,), dt)])}
+
+    def on_step(self, st, pooled, c):
+        half_t = 0.5 * c.horizon
+        if isinstance(c, FlowStep):  # the piece (t0, t_end]
+            half = c.covered & (c.t0 < half_t) & (half_t <= c.t_end)
+        else:  # the period [t0, t0 + h): the probe's offset from t0 is the host's (run.kernel_params)
+            half = c.covered & (c.t0 <= half_t) & (half_t < c.t_end)
+        sh = jnp.stack([half_t - c.t0, c.scale[1]])
+        return {"zh": jnp.where(half[None], c.z0, st["zh"]), "sh": jnp.where(half[None], sh, st["sh"])}, pooled
+
+    def write_out(self, vals, lane):
+        return {**vals, "ze": lane["z"], "se": jnp.concatenate([lane["t"][None], lane["scale"]])}
+
+    def finish(self, res, p, cfg, horizon):
+        """`lnx_half`, `lnx_end` (log |x| with the state's scale) and `cost_end` (the cost over the last piece,
+        in the initial state's scale) from the recorded pieces (res: per-condition arrays)."""
+        zh, ze = res.pop("zh"), res.pop("ze")  # (nz, Nq)
+        sh, se = res.pop("sh"), res.pop("se")
+        rh, re = sh[0], horizon - se[0]
+        nx = cfg.nx
+        if cfg.sampled:
+            xh = p["Phi_half"][:nx] @ zh
+            xe = p["Phi_end"][:nx] @ ze
+            ce = _packed_dot(p["K_end"], ze)
+        else:
+            xh, _ = _advance(p, cfg, zh, jnp.nan_to_num(rh), cost=False)
+            xe, ce = _advance(p, cfg, ze, jnp.nan_to_num(re), cost=True)
+        ln2 = float(np.log(2.0))
+        res["lnx_half"] = 0.5 * ln2 * sh[1] + 0.5 * jnp.log(rows_sum(xh * xh, 0))
+        res["lnx_end"] = 0.5 * ln2 * se[2] + 0.5 * jnp.log(rows_sum(xe * xe, 0))
+        res["cost_end"] = se[1] * ce
+        return res
+
+
+def _advance(p, cfg, z, r, cost):
+    """`x(r)` from states `z` (nz, M) flowing for `r` (M,) seconds without a transmission: `k = floor(r / h)`
+    periods of `exp(F h)` (with `K(h)` for the cost), then the series of the flow over the rest; and the
+    cost integral over `[0, r]`."""
+    from .parts import state_at
+
+    h = p["h"]
+    k = jnp.floor(r / h).astype(jnp.int64)
+    zero = jnp.zeros_like(r)
+
+    def body(j, s):
+        zz, cc = s
+        go = j < k
+        if cost:
+            cc = cc + jnp.where(go, _packed_dot(p["K_h"], zz), 0.0)
+        return jnp.where(go[None], p["Phi_h"] @ zz, zz), cc
+
+    z, c = jax.lax.fori_loop(0, jnp.max(k, initial=0), body, (z, zero))
+    rho = jnp.clip(r - k.astype(r.dtype) * h, 0.0, h)
+    zr = state_at(p["Wt"], p["R"], z, rho, cfg.taylor)
+    if cost:
+        c = c + _poly_integral(_cost_poly(p, z), rho / h)
+    return zr[: cfg.nx], c
+
+
+class Cost(Accumulator):
+    """`cost = int_0^H (xp' Q xp + uhat' R uhat) dt` per condition, `uhat = Cc xc + e_u` the input the
+    plant receives; exact for the linear flow. Between transmissions `uhat` is held, so the integrand is a
+    quadratic form of the plant's `w = (xp, uhat)` alone (3 numbers for the paper's plant): over a piece of
+    a step, the integral's polynomial in sigma (`tables.cost_rows`); over the dwell time, a form of `w` after
+    it (Van Loan); over a sampling period, `z' K(h) z`; over the last piece to the
+    horizon, the probe (`Probes`). Accumulated in the scale of the renormalised state (`scale[0]`), multiplied
+    by `|z(0)|^2` on the host (the kernel starts from `z(0) / |z(0)|`). With `cost_continuous` (the same
+    controller with `e = 0`, a closed form, `HybridSystem.cost_continuous`) and
+    `cost_ratio = cost / cost_continuous`."""
+
+    name = "cost"
+    control = True
+
+    def init(self, N, dt, cfg):
+        return {"cost": jnp.zeros((N,), dt)}
+
+    def on_step(self, st, pooled, c):
+        if isinstance(c, FlowStep):
+            prods, _ = packed_products(small_matmul(c.params["Cw"], c.za))
+            ww = jnp.stack(prods)
+            dwell = small_matmul(c.params["cost_dwell_row"][None], ww)[0]
+            piece = _poly_integral(small_matmul(c.params["cost_rows"], ww), c.sig_hi) + jnp.where(c.dwell, dwell, 0.0)
+        else:
+            piece = _packed_dot(c.params["K_h"], c.z0)
+        # the last piece, to the horizon, comes from the probe
+        return {"cost": st["cost"] + jnp.where(c.covered & ~c.final, c.scale[0] * piece, 0.0)}, pooled
+
+    def rows(self, out, info):
+        with np.errstate(over="ignore", invalid="ignore"):
+            cost = (np.asarray(out["cost"], float) + np.asarray(out["cost_end"], float)) * info["z0_norm2"]
+        cc = info["cost_continuous"]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(cc > 0, cost / np.where(cc > 0, cc, 1.0), np.nan)
+        return {"cost": cost, "cost_continuous": cc, "cost_ratio": ratio}
+
+    def summarize(self, rows, pooled):
+        return {k: _figure_partial(rows[k]) for k in ("cost", "cost_continuous", "cost_ratio")}
+
+    def merge(self, a, b):
+        return {k: _figure_merge(a[k], b[k]) for k in a}
+
+    def finalize(self, p):
+        return {k: _figure_final(p[k]) for k in p}
+
+
+class Decay(Accumulator):
+    """`decay_rate = (ln|x(H)| - ln|x(H/2)|) / (H/2)`, `x = (xp, xc)`: the convergence rate once the
+    transient is over (negative: converging). `|x|` at H / 2 and H exactly (`Probes`), kept as logarithms
+    (with the log-scale of the renormalised state), so no size of state overflows it."""
+
+    name = "decay"
+    control = True
+
+    def rows(self, out, info):
+        H = info["horizon"]
+        return {"decay_rate": (np.asarray(out["lnx_end"], float) - np.asarray(out["lnx_half"], float)) / (H / 2)}
+
+    def summarize(self, rows, pooled):
+        return {"decay_rate": _figure_partial(rows["decay_rate"])}
+
+    def merge(self, a, b):
+        return {"decay_rate": _figure_merge(a["decay_rate"], b["decay_rate"])}
+
+    def finalize(self, p):
+        return {"decay_rate": _figure_final(p["decay_rate"])}
+
+
+def accumulators_for(first_events: int, histogram: bool, control: bool, nodes: int) -> list:
+    """The accumulators of a run, in the kernel's order (`Transmissions` first: the others read its count)."""
+    accs = [Transmissions(), Diagnostics()]
+    if histogram:
+        accs.append(PooledHistogram())
+    if first_events:
+        accs.append(FirstEvents(first_events, nodes))
+    if control:
+        accs += [Probes(), Cost(), Decay()]
+    return accs

@@ -1,0 +1,49 @@
+"""JAX's configuration for jaxetc, applied once when `jaxetc.sim` is imported.
+
+- float64 (`jax_enable_x64`); kernels may still run in float32 (`dtype="float32"`);
+- one XLA host device per CPU core, so that Monte Carlo batches are sharded over all cores; this has to
+  be set before JAX is first imported (`XLA_FLAGS`), so it does not apply when the caller imported JAX
+  first; `JAXETC_NO_HOST_DEVICES=1` keeps JAX's default (one device);
+- JAX's persistent compilation cache in a per-user folder, so that a repeated run does not compile its
+  kernels again: `$JAXETC_CACHE_DIR`, else `$XDG_CACHE_HOME/jaxetc/jax`, else `~/.cache/jaxetc/jax`.
+  `JAXETC_NO_CACHE=1` turns it off.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+_DONE = {"configured": False}
+
+
+def cache_dir() -> Path | None:
+    if os.environ.get("JAXETC_NO_CACHE"):
+        return None
+    if os.environ.get("JAXETC_CACHE_DIR"):
+        return Path(os.environ["JAXETC_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "jaxetc" / "jax"
+
+
+def configure() -> None:
+    if _DONE["configured"]:
+        return
+    if "jax" not in sys.modules and not os.environ.get("JAXETC_NO_HOST_DEVICES"):
+        flag = "--xla_force_host_platform_device_count"
+        if flag not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {flag}={os.cpu_count() or 1}").strip()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    d = cache_dir()
+    if d is not None:
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            jax.config.update("jax_compilation_cache_dir", str(d))
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+            jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        except (OSError, AttributeError):  # a read-only home, an older JAX: run without the cache
+            pass
+    _DONE["configured"] = True

@@ -1,0 +1,410 @@
+"""The kernel: lanes of the hybrid model (5)-(6) advanced in lockstep, each with its own clock.
+
+Rule (14) (`continuous`), jump priority on the boundary: no transmission while `tau < T`; at `tau = T` a
+transmission at once if `phi = gamma^2 |e|^2 - eps1 |y|^2 >= 0`; otherwise at the first instant after
+`T` where `phi >= 0`. After a transmission a lane makes one iteration that applies `exp(F T)` (so
+`tau = T` is always on a step) and checks the step `[T, T + h]`; later iterations check steps
+`[tau, tau + h]` with `exp(F h)`. The decentralised rule has no dwell time and resets per node.
+
+Inside a step, between transmissions, `z(s) = sum_k s^k E_k z(0)` (`tables`), so the trigger function is
+a power series in `sigma = s / h` whose coefficients are quadratic forms of the state at the step's start.
+The kernel takes the polynomial of degree `degree` (the smallest of DEGREE_CHOICES whose tail is below
+1e-15 of the series' size) and `delta`, a bound on `|phi - p|` on the step from that tail and from the
+rounding of the coefficients. From one matrix product per step (`parts.trigger_poly`) it gets `p` in the
+monomial and in the Bernstein basis:
+- no crossing in the step where every Bernstein coefficient but the last is below `-delta` and the last,
+  `p(1)`, is below 0 (`parts.bernstein_clear`);
+- a crossing where `p(1) >= 0`: if the Bernstein coefficients change sign once, none within `delta` of 0,
+  the step holds exactly one root (Descartes' rule for the Bernstein basis), found by safeguarded Newton
+  (`parts.fast_roots`, error below 1e-12 s).
+Any other step (a possible excursion above 0 between the ends, several roots, no convergence) goes to the
+slow path (`parts.slow_roots`), on lanes compacted into a buffer of `capacity` lanes (a lane beyond it
+waits one iteration, its state unchanged, no event lost or moved). What it cannot settle is counted in
+`unresolved_scans`. The state at the transmission is the series of the flow (`parts.state_at`).
+
+The trigger and the flow are homogeneous of degree 2 and 1: the host starts every lane from
+`z(0) / |z(0)|` and the kernel renormalises a lane by a power of two (exact) when `|z|^2` leaves
+[RESCALE_LO, RESCALE_HI] (`parts.rescale`, rare), which changes no event time and keeps numbers in range
+for any horizon and any initial size (not for `decentralized`, whose absolute thresholds are not
+homogeneous). The square of the state's scale, a power of two, is kept for the figures that need it
+(cost, decay rate) in one (2, N) array `scale`: as a float (`scale[0]`: the cost's contributions, which
+underflow harmlessly) and as its exponent (`scale[1]`: its logarithm for the decay rate, for any
+horizon). Lane states are kept in few arrays: on XLA CPU each carried array costs a kernel of its own per
+iteration.
+
+A queue of `Nq` initial conditions runs on `N` lanes: a lane whose trajectory is finished writes its
+figures out and takes the next condition (at most `refill` lanes per iteration), so that lanes do not wait
+for the slowest of their batch. The kernel runs in slices (`step(..., it_end)`): the host calls it until
+every condition is done, reports progress and checks for Ctrl-C between slices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import parts
+from .accumulators import FlowStep, SampledStep, Transmission, accumulators_for
+
+__all__ = ["Cfg", "Lanes", "Carry", "make_kernel", "TRACE_COUNT"]
+
+TRACE_COUNT = {"n": 0}  # incremented each time a kernel step is traced (tests check no recompilation)
+
+
+@dataclasses.dataclass(frozen=True)
+class Cfg:
+    """The static configuration of a kernel (one compilation each)."""
+
+    kind: str
+    nz: int
+    nx: int
+    n_nodes: int
+    taylor: int
+    degree: int
+    homogeneous: bool
+    sampled: bool
+    capacity: int  # lanes of the slow path's buffer
+    max_events: int  # 0: no buffer of transmission times
+    histogram: bool  # pool all inter-transmission times into a log-binned histogram (a scatter per step)
+    control: bool  # cost and decay rate (the state's scale, the probes at H / 2 and H)
+    dtype: str
+    lanes: int = 0  # lanes that run a longer queue of initial conditions (0: one lane per condition)
+    refill: int = 16  # at most this many lanes take a new condition per iteration
+
+    def accumulators(self):
+        return accumulators_for(self.max_events, self.histogram, self.control, self.n_nodes)
+
+
+class Lanes(NamedTuple):
+    """The evolving state of the lanes."""
+
+    z: jax.Array  # (nz, N): the state (x, e), lane-minor, renormalised
+    t: jax.Array  # (N,): its time
+    k: jax.Array  # (N,): sampled schemes: t = k h exactly
+    dwell: jax.Array  # (N,) bool: the next iteration first applies the dwell time T
+    done: jax.Array  # (N,) bool: the lane's trajectory is finished
+    status: jax.Array  # (N,) int32
+    scale: jax.Array | None  # (2, N): the square of the state's scale (a power of two) and its exponent (control only)
+    steps: jax.Array | None  # (N,): iterations of the current condition (queue only)
+    ic: jax.Array | None  # (N,): the condition each lane runs (queue only)
+
+
+class Carry(NamedTuple):
+    lanes: Lanes
+    acc: tuple  # one lane state (dict) per accumulator
+    pooled: tuple  # one pooled state (dict) per accumulator
+    results: dict | None  # per-condition results (queue only): one (rows, Nq) buffer per dtype
+    next: jax.Array | None  # the next condition of the queue
+    finished: jax.Array  # conditions finished (progress)
+    it: jax.Array  # iterations
+
+
+def make_kernel(cfg: Cfg):
+    """`(init, step, finish)` for one configuration:
+    - `init(p, z0, valid) -> carry` (z0: (Nq, nz) the queue, renormalised by the host);
+    - `step(p, carry, z0, valid, horizon, max_steps, it_end) -> carry`: iterations until every condition
+      is done or the iteration count reaches `it_end`;
+    - `finish(p, carry, z0, horizon) -> outputs`: the per-condition figures (dict of (Nq, ...) arrays) and the pooled ones.
+    """
+    dt = jnp.dtype(cfg.dtype)
+    kind = cfg.kind
+    nz, nx = cfg.nz, cfg.nx
+    cap = cfg.capacity
+    deg = cfg.degree
+    D1 = deg + 1
+    accs = cfg.accumulators()
+    nsym = nz * (nz + 1) // 2
+    rnd = 4 * (nsym + D1) * jnp.finfo(dt).eps  # relative rounding of a Bernstein coefficient
+
+    def sizes(z0):
+        Nq = z0.shape[0]
+        N = min(cfg.lanes, Nq) if cfg.lanes else Nq
+        return Nq, N, N < Nq
+
+    def init(p, z0, valid):
+        Nq, N, refill = sizes(z0)
+        zeros = jnp.zeros((N,), dt)
+        lanes = Lanes(
+            z=z0[:N].astype(dt).T, t=zeros, k=jnp.zeros((N,), jnp.int64),
+            dwell=jnp.full((N,), kind == "continuous"), done=~valid[:N], status=jnp.zeros((N,), jnp.int32),
+            scale=jnp.stack([zeros + 1.0, zeros]) if cfg.control else None,
+            steps=jnp.zeros((N,), jnp.int64) if refill else None, ic=jnp.arange(N) if refill else None,
+        )
+        acc = tuple(a.init(N, dt, cfg) for a in accs)
+        pooled = tuple(a.pooled_init(dt) for a in accs)
+        c = Carry(lanes=lanes, acc=acc, pooled=pooled, results=None, next=jnp.asarray(N, jnp.int64) if refill else None,
+                  finished=jnp.asarray(0, jnp.int64), it=jnp.asarray(0, jnp.int64))
+        if refill:
+            _, rows = layout(gathered(c, jnp.arange(N)))
+            c = c._replace(results={g: jnp.zeros((r, Nq), jnp.dtype(g)) for g, r in rows.items()})
+        return c
+
+    def layout(vals):
+        """The static layout of the per-condition results (`vals`: what the accumulators hand in): for each
+        dtype one (rows, Nq) buffer, and where each leaf sits in it (lane axis last everywhere)."""
+        lay, rows = [], {}
+        for i, st in enumerate(vals):
+            for k, v in sorted(st.items()):  # sorted: the same whatever the order the dicts were built in
+                g = jnp.dtype(v.dtype).name
+                r = int(np.prod(v.shape[:-1], dtype=int))
+                lay.append((i, k, g, rows.get(g, 0), r, v.shape[:-1]))
+                rows[g] = rows.get(g, 0) + r
+        rows["int32"] = rows.get("int32", 0) + 1  # the status, last row of the int32 buffer
+        return lay, rows
+
+    def gathered(c: Carry, lanes_idx):
+        """Each accumulator's leaves at the lanes `lanes_idx`, as it hands them in (`write_out`), with the
+        lanes' count of transmissions and their final state (a lane's last iteration leaves its state at
+        the start of the piece that reaches the horizon)."""
+        L = c.lanes
+        lane = {"n_ev": c.acc[0]["n_ev"][lanes_idx], "z": L.z[:, lanes_idx], "t": L.t[lanes_idx],
+                "scale": None if L.scale is None else L.scale[:, lanes_idx]}
+        return [a.write_out({k: v[..., lanes_idx] for k, v in s.items()}, lane) for a, s in zip(accs, c.acc)]
+
+    def flush(c: Carry, lanes_idx, ics) -> Carry:
+        """Write the figures of the lanes `lanes_idx` to the results of the conditions `ics` (an index Nq
+        is dropped): one scatter per dtype."""
+        L = c.lanes
+        n = lanes_idx.shape[0]
+        st = jnp.where(~L.done[lanes_idx], 2, L.status[lanes_idx])  # still running: step limit
+        vals = gathered(c, lanes_idx)
+        lay, rows = layout(vals)
+        blocks = {g: [] for g in rows}
+        for i, k, g, off, r, shp in lay:
+            blocks[g].append(vals[i][k].reshape(r, n))
+        blocks["int32"].append(st.astype(jnp.int32)[None])
+        res = {g: c.results[g].at[:, ics].set(jnp.concatenate(b), mode="drop") for g, b in blocks.items()}
+        return c._replace(results=res)
+
+    def take_next(c: Carry, z0, valid, fresh_lanes, fresh_acc) -> Carry:
+        """Lanes whose condition is finished (at most n_take of them) write it out and start the next one.
+        Their fresh state is set by selects against a mask (no scatter per field)."""
+        L = c.lanes
+        Nq = z0.shape[0]
+        N = L.t.shape[0]
+        n_take = max(1, min(N, cfg.refill))
+        fin = L.done & (L.ic < Nq)
+        ridx = jnp.nonzero(fin, size=n_take, fill_value=N)[0]
+        rv = ridx < N
+        gi = jnp.minimum(ridx, N - 1)
+        c = flush(c, gi, jnp.where(rv, L.ic[gi], Nq))
+        new_ic = c.next + jnp.arange(n_take)
+        has_new = rv & (new_ic < Nq)
+        nic = jnp.where(has_new, new_ic, Nq)
+        src = jnp.minimum(nic, Nq - 1)
+        mask = jnp.zeros((N,), bool).at[ridx].set(True, mode="drop")
+        upd = {f: jnp.where(mask, getattr(fresh_lanes, f), getattr(L, f))
+               for f in ("t", "k", "dwell", "status", "steps", "scale") if getattr(L, f) is not None}
+        lanes = L._replace(
+            ic=L.ic.at[ridx].set(nic, mode="drop"),
+            z=L.z.at[:, ridx].set(z0[src].astype(dt).T, mode="drop"),
+            done=L.done.at[ridx].set(~(has_new & valid[src]), mode="drop"), **upd)
+        acc = tuple(a.refill(s, mask, f) for a, s, f in zip(accs, c.acc, fresh_acc))
+        return c._replace(lanes=lanes, acc=acc, next=c.next + jnp.sum(rv), finished=c.finished + jnp.sum(rv))
+
+    lo, hi = (2.0**-200, 2.0**200) if cfg.dtype == "float64" else (2.0**-20, 2.0**20)
+
+    def renormalised(L: Lanes, z, active):
+        if not cfg.homogeneous:
+            return dict(z=z)
+        z, scale = parts.rescale(z, L.scale, active, lo, hi)
+        return dict(z=z, scale=scale)
+
+    def apply(c: Carry, step_ctx, tr_ctx):
+        acc, pooled = list(c.acc), list(c.pooled)
+        for i, a in enumerate(accs):
+            acc[i], pooled[i] = a.on_step(acc[i], pooled[i], step_ctx)
+        tr = tr_ctx._replace(n_before=acc[0]["n_ev"], t_last=acc[0]["t_last"])
+        for i, a in enumerate(accs):
+            acc[i], pooled[i] = a.on_transmission(acc[i], pooled[i], tr)
+        return tuple(acc), tuple(pooled)
+
+    def sampled_body(p, c: Carry, horizon, k_last):
+        """Periodic and PETC: one period per iteration; `t = k h` exactly, the last sampling instant within
+        the horizon `k_last h` (computed on the host)."""
+        L = c.lanes
+        N = L.t.shape[0]
+        h = p["h"]
+        keep = 1.0 - p["reset"]
+        active = ~L.done
+        z = L.z
+        z1 = p["Phi_h"] @ z
+        k1 = L.k + 1
+        t1 = k1.astype(dt) * h
+        inside = active & (k1 <= k_last)
+        if kind == "periodic":
+            nodes = jnp.ones((1, N), bool)
+            fire = inside
+        else:
+            nodes = parts.phi_at(p["Q"], p["off"][:, None], z1) >= 0
+            fire = inside & jnp.any(nodes, axis=0)
+        zn = jnp.where(fire[None], parts.jump(z1, nodes, keep), z1)
+        final = active & (k1 >= k_last + 1)  # this period holds the horizon (k_last h <= H < k1 h)
+        ctx = SampledStep(covered=active, t0=L.t, z0=z, t_end=t1, final=final, scale=L.scale, horizon=horizon,
+                          params=p)
+        acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=t1, nodes=nodes, n_before=None, t_last=None))
+        done = L.done | (active & (k1 >= k_last))
+        if cfg.control:
+            done = L.done | final  # the last period to the horizon is covered for the cost and decay rate
+        move = active & ~final if cfg.control else active  # a lane's last period leaves its state at its start
+        lanes = L._replace(k=jnp.where(move, k1, L.k), t=jnp.where(move, t1, L.t), done=done,
+                           **renormalised(L, jnp.where(move[None], zn, z), move))
+        return c._replace(lanes=lanes, acc=acc, pooled=pooled), active
+
+    def flow_body(p, c: Carry, horizon):
+        """Rule (14) and the decentralised rule: one step (after the dwell time, if due) per iteration."""
+        L = c.lanes
+        N = L.t.shape[0]
+        Q = p["Q"]
+        nn = Q.shape[0]
+        off = p["off"][:, None]
+        h = p["h"]
+        T = p["T"]
+        keep = 1.0 - p["reset"]
+        # convergence of the localisation: 1e-12 s in float64 (the contract is 1e-10 s)
+        tol = jnp.maximum(jnp.asarray(1e-12, dt), 64 * jnp.finfo(dt).eps * h)
+        active = ~L.done
+        z, t = L.z, L.t
+        dwell = L.dwell & active
+        za = jnp.where(dwell[None], p["Phi_T"] @ z, z)  # start of the step to check
+        zb = p["Phi_h"] @ za  # its end, h later
+        ta = jnp.where(dwell, t + T, t)
+        P, Bc, nrm2 = parts.trigger_poly(p["WB"], off, p["off_basis"], za, nn, D1)
+        pa = Bc[:, 0]
+        pb = Bc[:, deg]
+        # at tau = T (dwell lanes), or at the start of a regular step: transmit at once if phi >= 0 (jump
+        # priority on the boundary)
+        at_a = active & parts.rows_any(pa >= 0, 0)
+        stepl = active & ~at_a
+        cross = pb >= 0  # (nn, N)
+        # |phi_q - p_q| <= delta on the step: the series' tail and the rounding of the coefficients
+        delta = (p["tail"][:, None] + rnd * p["rsum"][:, None]) * nrm2[None] + rnd * off
+        clear = parts.bernstein_clear(Bc, delta)
+        # a crossing step with one sign change of the Bernstein coefficients, none of them within delta of
+        # 0: exactly one root in the step, found by Newton from the false position
+        sgn = Bc >= 0
+        simple = (parts.rows_sum((sgn[:, 1:] != sgn[:, :-1]).astype(jnp.int32), 1) == 1) & \
+            ~parts.rows_any(jnp.abs(Bc[:, 1:deg]) <= delta[:, None], 1)
+        sg, err_m = parts.fast_roots(P, pa, pb, h)
+        s_m = jnp.where(cross, sg, jnp.inf)
+        # slow path, on compacted lanes: a step where a crossing cannot be excluded, or whose crossing is
+        # not simple or not converged
+        slow = stepl & parts.rows_any((~cross & ~clear) | (cross & ~(simple & (err_m <= tol))), 0)
+        idx = jnp.nonzero(slow, size=cap, fill_value=N)[0]
+
+        def fast_path(_):
+            return (jnp.full((nn, N), jnp.inf, dt), jnp.zeros((nn, N), dt), jnp.zeros((N,), bool),
+                    jnp.zeros((N,), jnp.int64))
+
+        s_sl, e_sl, proc, nofound = jax.lax.cond(
+            jnp.any(slow), lambda _: parts.slow_roots(P, delta, p["SB"], idx, N, h, tol), fast_path, None)
+        deferred = slow & ~proc
+        use_sl = proc[None]
+        s_node = jnp.where(use_sl, s_sl, s_m)  # in units of h
+        e_node = jnp.where(use_sl, e_sl, jnp.where(cross, err_m, 0.0))
+        s_ev = parts.rows_min(s_node, 0)
+        found = stepl & ~deferred & jnp.isfinite(s_ev)
+        s_safe = jnp.where(found, s_ev, 0.0) * h
+        first_node = s_node <= s_ev[None]
+        fire = at_a | found
+        fire_t = jnp.where(at_a, ta, ta + s_safe)
+        nodes = jnp.where(at_a[None], pa >= 0, first_node)
+        adv = stepl & ~deferred & ~found
+        zj = parts.jump(jnp.where(at_a[None], za, parts.state_at(p["Wt"], p["R"], za, s_safe, cfg.taylor)), nodes, keep)
+        in_h = fire_t <= horizon
+        z_next = jnp.where(fire[None], zj, jnp.where(adv[None], zb, z))
+        t_next = jnp.where(fire, fire_t, jnp.where(adv, ta + h, t))
+        covered = active & ~deferred
+        final = covered & ((fire & ~in_h) | (t_next >= horizon))
+        le = parts.rows_min(jnp.where(first_node, e_node, jnp.inf), 0)
+        sig_hi = jnp.where(fire, jnp.where(at_a, 0.0, s_ev), 1.0)
+        t_end = jnp.where(fire, fire_t, ta + h)
+        ctx = FlowStep(covered=covered, t0=t, z0=z, dwell=dwell & covered, ta=ta, za=za,
+                       sig_hi=jnp.where(covered, sig_hi, 0.0), t_end=t_end, final=final, scale=L.scale,
+                       horizon=horizon, unresolved=nofound, loc_err=le, found=found & in_h, params=p)
+        ev = fire & in_h
+        acc, pooled = apply(c, ctx, Transmission(ev=ev, t_ev=fire_t, nodes=nodes, n_before=None, t_last=None))
+        move = active & ~final if cfg.control else active  # a lane's last piece leaves its state at its start
+        lanes = L._replace(
+            t=jnp.where(move, t_next, t),
+            dwell=jnp.where(active, (fire & (kind == "continuous")) | (dwell & deferred), L.dwell),
+            done=L.done | (active & ((fire & ~in_h) | (t_next >= horizon))),
+            **renormalised(L, jnp.where(move[None], z_next, z), move))
+        return c._replace(lanes=lanes, acc=acc, pooled=pooled), active
+
+    def step(p, c: Carry, z0, valid, horizon, max_steps, it_end, k_last):
+        TRACE_COUNT["n"] += 1
+        Nq, N, refill = sizes(z0)
+        fresh = None
+        if refill:  # what a lane starts a new condition with
+            fresh = init(p, z0[:N], jnp.ones((N,), bool))
+            fresh = fresh._replace(lanes=fresh.lanes._replace(steps=jnp.zeros((N,), jnp.int64)))
+
+        def body(c):
+            if refill:
+                # lanes whose condition ended in the last iteration hand it in and take the next one first:
+                # the figures are read from the carried buffers, so XLA does not fuse (and recompute) this
+                # iteration's updates into the hand-in
+                c = take_next(c, z0, valid, fresh.lanes, fresh.acc)
+            if cfg.sampled:
+                c, active = sampled_body(p, c, horizon, k_last)
+            else:
+                c, active = flow_body(p, c, horizon)
+            L = c.lanes
+            bad = active & ~parts.rows_all(jnp.isfinite(L.z), 0)
+            status = jnp.where(bad, 1, L.status)
+            done = L.done | bad
+            if refill:
+                steps = L.steps + active
+                over = active & ~done & (steps >= max_steps)  # status 2 when written out
+                L = L._replace(status=jnp.where(over, 2, status), done=done | over, steps=steps)
+                return c._replace(lanes=L, it=c.it + 1)
+            return c._replace(lanes=L._replace(status=status, done=done), it=c.it + 1)
+
+        def cond(c):
+            if refill:
+                more = jnp.any(~c.lanes.done | (c.lanes.ic < Nq)) & (c.it < (Nq // N + 2) * max_steps)
+            else:
+                more = jnp.any(~c.lanes.done) & (c.it < max_steps)
+            return more & (c.it < it_end)
+
+        return jax.lax.while_loop(cond, body, c)
+
+    def pending(c: Carry, z0, max_steps):
+        """Whether the kernel has more to do (the host's loop over slices), and how many conditions are
+        finished (lanes that are done, padding included, without a queue)."""
+        Nq, N, refill = sizes(z0)
+        if refill:
+            more = jnp.any(~c.lanes.done | (c.lanes.ic < Nq)) & (c.it < (Nq // N + 2) * max_steps)
+            return more, c.finished + jnp.sum(c.lanes.done & (c.lanes.ic < Nq))
+        return jnp.any(~c.lanes.done) & (c.it < max_steps), jnp.sum(c.lanes.done)
+
+    def finish(p, c: Carry, z0, horizon):
+        Nq, N, refill = sizes(z0)
+        per = {}
+        if refill:
+            c = flush(c, jnp.arange(N), c.lanes.ic)  # anything left (only after the step limit)
+            lay, rows = layout(gathered(c, jnp.arange(N)))
+            for i, k, g, off, r, shp in lay:
+                per[k] = c.results[g][off:off + r].reshape(shp + (Nq,))
+            status = c.results["int32"][rows["int32"] - 1]
+        else:
+            for v in gathered(c, jnp.arange(N)):
+                per.update(v)
+            status = jnp.where(~c.lanes.done, 2, c.lanes.status)
+        if cfg.max_events:
+            status = jnp.where((status == 0) & (per["n_ev"] > cfg.max_events), 3, status)
+        per["status"] = status
+        for a in accs:
+            per = a.finish(per, p, cfg, horizon)
+        per = {k: (v.T if v.ndim == 2 else v) for k, v in per.items()}  # conditions first, for the host
+        pooled = {}
+        for pl in c.pooled:
+            pooled.update(pl)
+        return {"per": per, "pooled": pooled, "iterations": c.it}
+
+    return init, step, pending, finish

@@ -1,0 +1,137 @@
+"""Running the kernel: configuration, compilation (cached, ahead of time), devices, slices.
+
+A batch of initial conditions is one launch: on `ndev` devices (`jax.pmap`, one XLA host device per
+core, or the GPUs), each running `lanes` lanes over a queue of conditions. The launch runs in slices of
+iterations (about `SLICE_S` seconds each), so that progress is reported from the first second and Ctrl-C
+stops a run within a slice: the host checks for it between slices.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import checks
+from ..errors import InputError
+from .loop import Cfg, make_kernel
+from .system import HybridSystem
+
+__all__ = ["make_cfg", "kernel_params", "default_max_steps", "sampling_instants", "compiled", "run_batch", "SLICE_S"]
+
+SLICE_S = 0.5  # target wall time of one slice of iterations
+_COMPILED: dict = {}
+
+
+def make_cfg(system: HybridSystem, capacity: int, max_events: int, dtype: str, histogram: bool = False,
+             lanes: int = 0, control: bool = True) -> Cfg:
+    return Cfg(kind=system.kind, nz=system.nz, nx=system.nx, n_nodes=system.n_nodes, taylor=system.taylor,
+               degree=system.degree, homogeneous=system.homogeneous, sampled=system.sampled,
+               capacity=int(capacity), max_events=int(max_events), histogram=bool(histogram), control=bool(control),
+               dtype=dtype, lanes=int(lanes))
+
+
+def kernel_params(system: HybridSystem, cfg: Cfg, horizon: float) -> dict:
+    """The kernel's traced inputs: the system's tables, and what depends on the horizon (the sampled
+    schemes' probes at H / 2 and H sit at one offset from a sampling instant for every lane)."""
+    p = dict(system.params)
+    p["reset"] = system.reset_mask()
+    if cfg.sampled:
+        from . import tables
+
+        F, Qc = system.params["F"], system.params["Qc"]
+        h = system.h
+        kh = sampling_instants(h, 0.5 * horizon)
+        p["Phi_half"] = tables.expm(F * max(0.5 * horizon - kh * h, 0.0))
+        ke = sampling_instants(h, horizon)
+        Phi_end, K_end = tables.van_loan(F, Qc, max(horizon - ke * h, 0.0))
+        p["Phi_end"], p["K_end"] = Phi_end, tables.pack_upper(K_end)
+    return {k: np.asarray(v, dtype=cfg.dtype) for k, v in p.items()}
+
+
+def sampling_instants(h: float, horizon: float) -> int:
+    """The number of sampling instants `k h` (k >= 1) within `(0, horizon]`, with the float64 product
+    the kernel forms."""
+    k = int(math.floor(horizon / h))
+    while k > 0 and k * h > horizon:
+        k -= 1
+    while (k + 1) * h <= horizon:
+        k += 1
+    return k
+
+
+def default_max_steps(system: HybridSystem, horizon: float) -> int:
+    """Iterations one condition may take: each pair of iterations advances a lane by at least min(T, h)
+    unless it waits for the slow path's buffer. Refused beyond `checks.MAX_STEPS`."""
+    est = system.steps_for(horizon)
+    if not (math.isfinite(est) and est <= checks.MAX_STEPS):
+        raise InputError(
+            f"horizon: {horizon:g} s is about {est:.3g} steps of the simulator per condition (step {system.h:.3g} s"
+            + (f", dwell time {system.T:.3g} s" if system.kind == "continuous" else "")
+            + f"); at most {checks.MAX_STEPS:.0e} are allowed (a shorter horizon, or a larger --h)")
+    return int(4 * est + 1000)
+
+
+def compiled(cfg: Cfg, ndev: int, p: dict, z0, valid):
+    """`(init, step, pending, finish)` compiled ahead of time for these shapes, and the compile time
+    (0 when they were compiled before in this process; JAX's persistent cache serves later processes)."""
+    key = (cfg, ndev, z0.shape)
+    if key in _COMPILED:
+        return _COMPILED[key], 0.0
+    t0 = time.perf_counter()
+    init, step, pending, finish = make_kernel(cfg)
+    f_step = lambda p, c, z, v, hz, ms, it, kl: step(p, c, z, v, hz, ms, it, kl)  # noqa: E731
+    if ndev > 1:
+        j_init = jax.pmap(init, in_axes=(None, 0, 0))
+        j_step = jax.pmap(f_step, in_axes=(None, 0, 0, 0, None, None, None, None), donate_argnums=(1,))
+        j_pend = jax.pmap(pending, in_axes=(0, 0, None))
+        j_fin = jax.pmap(finish, in_axes=(None, 0, 0, None))
+    else:
+        j_init, j_step = jax.jit(init), jax.jit(f_step, donate_argnums=(1,))
+        j_pend, j_fin = jax.jit(pending), jax.jit(finish)
+    dt = cfg.dtype
+    hz = jnp.asarray(1.0, dt)
+    ms = jnp.asarray(1, jnp.int64)
+    carry = jax.eval_shape(j_init, p, z0, valid)
+    c_init = j_init.lower(p, z0, valid).compile()
+    c_step = j_step.lower(p, carry, z0, valid, hz, ms, ms, ms).compile()
+    c_pend = j_pend.lower(carry, z0, ms).compile()
+    c_fin = j_fin.lower(p, carry, z0, hz).compile()
+    exe = (c_init, c_step, c_pend, c_fin)
+    _COMPILED[key] = exe
+    return exe, time.perf_counter() - t0
+
+
+def run_batch(system: HybridSystem, cfg: Cfg, z0: np.ndarray, valid: np.ndarray, horizon: float, max_steps: int,
+              ndev: int, on_progress=None, p=None):
+    """Run one launch: `z0` (ndev, per, nz) or (per, nz), already renormalised. Returns the kernel's
+    outputs as NumPy arrays (per-condition arrays flattened over devices) and the compile time."""
+    if p is None:
+        p = kernel_params(system, cfg, horizon)
+    zj = jnp.asarray(z0.astype(cfg.dtype))
+    vj = jnp.asarray(valid)
+    (c_init, c_step, c_pend, c_fin), compile_s = compiled(cfg, ndev, p, zj, vj)
+    dt = cfg.dtype
+    hz = jnp.asarray(horizon, dt)
+    ms = jnp.asarray(max_steps, jnp.int64)
+    kl = jnp.asarray(sampling_instants(system.h, horizon) if system.sampled else 0, jnp.int64)
+    carry = c_init(p, zj, vj)
+    n_slice, it_end = 64, 0
+    while True:
+        it_end += n_slice
+        t0 = time.perf_counter()
+        carry = c_step(p, carry, zj, vj, hz, ms, jnp.asarray(it_end, jnp.int64), kl)
+        more, fin = jax.device_get(c_pend(carry, zj, ms))
+        el = time.perf_counter() - t0
+        if on_progress is not None:
+            on_progress(int(np.sum(fin)))
+        if not np.any(more):
+            break
+        n_slice = int(min(max(n_slice * SLICE_S / max(el, 1e-3), 16), 1 << 22))
+    out = jax.device_get(c_fin(p, carry, zj, hz))
+    per = {k: np.asarray(v).reshape((-1,) + np.asarray(v).shape[2 if ndev > 1 else 1:]) for k, v in out["per"].items()}
+    pooled = {k: np.asarray(v) for k, v in out["pooled"].items()}
+    return {"per": per, "pooled": pooled, "iterations": int(np.max(out["iterations"]))}, compile_s

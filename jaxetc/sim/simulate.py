@@ -1,0 +1,194 @@
+"""One trajectory: its transmissions, its control figures, and its states sampled on a grid.
+
+`simulate(design, z0)` runs the kernel on one lane (the same engine as the Monte Carlo runs) and returns
+the transmission times, the status, the cost, its continuous-feedback baseline and the decay rate. With
+`dt`, the states are also reconstructed on a uniform grid and at every transmission, exactly, on the host:
+`z(t) = expm(F (t - t_k)) z_k+` from the state after the last transmission `t_k` (`scipy.linalg.expm`),
+with the reset of each transmission (for the decentralised rule, of the node that transmitted).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .. import checks
+from ..errors import InputError
+from .accumulators import STATUS
+from .system import HybridSystem
+
+__all__ = ["simulate", "SimulationResult", "check_z0", "TRAJECTORY_COLUMNS"]
+
+MAX_GRID_POINTS = 10_000_000
+
+
+def check_z0(z0, nz: int, what: str = "z0") -> np.ndarray:
+    if isinstance(z0, (list, tuple)) and any(isinstance(v, bool) for v in np.ravel(np.asarray(z0, dtype=object))):
+        raise InputError(f"{what}: expected numbers, got booleans")
+    try:
+        a = np.asarray(z0, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"{what}: expected numbers, got {z0!r}"[:200]) from None
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] != nz or a.shape[0] == 0:
+        raise InputError(f"{what}: expected {nz} values (x then e, as in (5)) per initial condition, got shape {np.shape(z0)}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{what}: expected finite values, got NaN or inf")
+    return a
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulationResult:
+    """One trajectory: transmission times within the horizon, a status, the control figures and, when
+    asked for, the sampled states (`trajectory`: dict of arrays, columns `TRAJECTORY_COLUMNS`)."""
+
+    event_times: np.ndarray
+    status: str
+    horizon: float
+    mode: str
+    T: float
+    n_events: int
+    unresolved_scans: int
+    cost: float = math.nan
+    cost_continuous: float = math.nan
+    decay_rate: float = math.nan
+    trajectory: dict | None = None
+    guarantee: dict | None = None
+
+    @property
+    def inter_event_times(self) -> np.ndarray:
+        return np.diff(self.event_times)
+
+    @property
+    def cost_ratio(self) -> float:
+        return self.cost / self.cost_continuous if self.cost_continuous > 0 else math.nan
+
+    def to_dict(self) -> dict:
+        d = {"event_times": self.event_times.tolist(), "inter_event_times": self.inter_event_times.tolist(),
+             "status": self.status, "horizon": self.horizon, "mode": self.mode, "T": self.T,
+             "n_events": self.n_events, "unresolved_scans": self.unresolved_scans, "cost": self.cost,
+             "cost_continuous": self.cost_continuous, "cost_ratio": self.cost_ratio, "decay_rate": self.decay_rate}
+        if self.guarantee is not None:
+            d["guarantee"] = self.guarantee
+        if self.trajectory is not None:
+            d["trajectory"] = {k: np.asarray(v).tolist() for k, v in self.trajectory.items()}
+        return d
+
+    def to_csv(self, path) -> None:
+        """The sampled trajectory as CSV (one row a time point; `transmission` = 1 at a transmission)."""
+        import csv
+        import io
+
+        from ..outputs import write_text
+
+        if self.trajectory is None:
+            raise InputError("csv: this trajectory was not sampled (pass dt)")
+        tr = self.trajectory
+        cols = [k for k in tr if k != "columns"]
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        head = []
+        for k in cols:
+            v = np.asarray(tr[k])
+            head += [k] if v.ndim == 1 else [f"{k}_{j}" for j in range(v.shape[1])]
+        w.writerow(head)
+        n = len(tr["t"])
+        for i in range(n):
+            row = []
+            for k in cols:
+                v = np.asarray(tr[k])[i]
+                row += [repr(float(v))] if np.ndim(v) == 0 else [repr(float(x)) for x in v]
+            w.writerow(row)
+        write_text(path, buf.getvalue())
+
+    def plot(self, path=None, title=None):
+        """The plant state, the held input and the transmission instants, beside the inter-transmission
+        times (the paper's Figure 2)."""
+        from ..plots import trajectory
+
+        return trajectory(self, path, title)
+
+
+TRAJECTORY_COLUMNS = ("t", "transmission", "xp", "xc", "y", "uhat", "e", "norm_z")
+
+
+def _sample(system: HybridSystem, z0, events, nodes, horizon, dt):
+    """The states on the grid 0, dt, 2 dt, ... <= horizon and at each transmission (after its reset)."""
+    import scipy.linalg
+
+    from ..model import closed_loop
+
+    design = system.design
+    cl = closed_loop(design.plant, design.controller)
+    F = cl.flow_matrix
+    nx, ny, nu = system.nx, system.ny, system.nu
+    n = nx // 2
+    mask = system.reset_mask()  # (nodes, nz)
+    grid = np.arange(0.0, horizon + 0.5 * dt, dt)
+    grid = grid[grid <= horizon * (1 + 1e-12)]
+    times = np.concatenate([grid, events])
+    is_ev = np.concatenate([np.zeros(grid.size, bool), np.ones(events.size, bool)])
+    order = np.lexsort((~is_ev, times))  # at a tie the transmission first (both rows: the state after it)
+    times, is_ev = times[order], is_ev[order]
+    ev_index = np.searchsorted(events, times, side="right")  # transmissions at or before each point
+    # the states after each transmission
+    zk = [np.asarray(z0, float)]
+    tk = [0.0]
+    z = zk[0]
+    for i, te in enumerate(events):
+        z = scipy.linalg.expm(F * (te - tk[-1])) @ z
+        bits = int(nodes[i]) if nodes is not None else 1
+        for q in range(mask.shape[0]):
+            if bits >> q & 1:
+                z = z * (1 - mask[q])
+        zk.append(z)
+        tk.append(te)
+    Z = np.empty((times.size, system.nz))
+    for j, (t, k) in enumerate(zip(times, ev_index)):
+        s = t - tk[k]
+        Z[j] = zk[k] if s == 0 else scipy.linalg.expm(F * s) @ zk[k]
+    xp, xc = Z[:, :n], Z[:, n:nx]
+    e = Z[:, nx:]
+    y = xp @ design.plant.C.T
+    uhat = xc @ design.controller.C.T + e[:, ny:]
+    return {"t": times, "transmission": is_ev.astype(int), "xp": xp, "xc": xc, "y": y, "uhat": uhat, "e": e,
+            "norm_z": np.linalg.norm(Z, axis=1)}
+
+
+def simulate(design, z0, horizon: float = 20.0, mode: str | None = None, h: float | None = None, sigma=None,
+             eps=None, max_events: int = 200_000, dtype: str = "float64", max_steps: int | None = None,
+             dt: float | None = None, cost_q=None, cost_r=None) -> SimulationResult:
+    """Simulate one trajectory from `z0 = (x(0), e(0))`, `tau(0) = 0`: its transmissions, its cost (`cost_q`,
+    `cost_r` as in `monte_carlo`), decay rate and, with `dt`, its states on a grid of step `dt` seconds."""
+    from ..stats.driver import monte_carlo
+
+    system = design if isinstance(design, HybridSystem) else HybridSystem.from_design(design, mode, h, sigma, eps,
+                                                                                      cost_q=cost_q, cost_r=cost_r)
+    horizon = checks.positive_number(horizon, "horizon", unit=" (seconds)")
+    z = check_z0(z0, system.nz)
+    if z.shape[0] != 1:
+        raise InputError(f"z0: expected one initial condition, got {z.shape[0]}")
+    max_events = checks.positive_int(max_events, "max_events", maximum=checks.MAX_FIRST_EVENTS)
+    if dt is not None:
+        dt = checks.positive_number(dt, "dt", unit=" (seconds)")
+        if horizon / dt > MAX_GRID_POINTS:
+            raise InputError(f"dt: {horizon / dt:.3g} grid points over {horizon:g} s; at most {MAX_GRID_POINTS:,} (a larger dt)")
+    r = monte_carlo(system, z0=z, horizon=horizon, dtype=dtype, first_events=max_events, max_steps=max_steps,
+                    devices=1, cost=True)
+    rows = r.rows
+    n = int(rows["n_events"][0])
+    ev = np.asarray(rows["first_events"][0, : min(n, max_events)], dtype=np.float64)
+    nodes = rows.get("first_nodes")
+    traj = None
+    if dt is not None:
+        if n > max_events:
+            raise InputError(f"dt: the trajectory has {n} transmissions, more than max_events = {max_events}; raise it")
+        traj = _sample(system, z[0], ev, None if nodes is None else nodes[0, : ev.size], horizon, dt)
+    T = system.T if system.kind == "continuous" else (system.h if system.kind == "periodic" else 0.0)
+    return SimulationResult(event_times=ev, status=STATUS[int(rows["status"][0])], horizon=horizon, mode=system.kind,
+                            T=T, n_events=n, unresolved_scans=int(rows["unresolved_scans"][0]),
+                            cost=float(rows["cost"][0]), cost_continuous=float(rows["cost_continuous"][0]),
+                            decay_rate=float(rows["decay_rate"][0]), trajectory=traj)

@@ -1,0 +1,247 @@
+"""`HybridSystem`: the one NumPy -> JAX crossing. Everything the kernel needs, computed once on the host.
+
+The hybrid model (5)-(6) of the paper: `z = (x, e)`, `z' = F z` with `F = [[A1, B1], [A2, B2]]`
+between transmissions (propagated exactly with matrix exponentials, never an ODE integrator), `e+ = 0`
+at a transmission (for the decentralised rule, the transmitting node's part of `e`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .. import checks
+from ..document import Design, load_design
+from ..errors import InputError
+from ..model import closed_loop
+from . import tables
+from .schemes import Scheme, scheme_for
+from .tables import N_SUB
+
+__all__ = ["HybridSystem", "cost_form"]
+
+
+def cost_form(design: Design, nz: int, Q=None, R=None) -> np.ndarray:
+    """The integrand of the control cost as a quadratic form of `z = (xp, xc, e_y, e_u)`:
+    `xp' Q xp + uhat' R uhat`, `uhat = Cc xc + e_u` the input the plant receives (held between
+    transmissions). Defaults: `Q = I`, `R = 0`, or the design document's `cost`."""
+    plant, ctrl = design.plant, design.controller
+    n, nu, ny = plant.n, plant.nu, plant.ny
+    base = design.cost or {}
+    Q = checks.psd_matrix(base.get("Q", 1.0) if Q is None else Q, "cost Q", n)
+    R = checks.psd_matrix(base.get("R", 0.0) if R is None else R, "cost R", nu)
+    Sx = np.zeros((n, nz))
+    Sx[:, :n] = np.eye(n)
+    Su = np.zeros((nu, nz))
+    Su[:, n:2 * n] = ctrl.C
+    Su[:, 2 * n + ny:] = np.eye(nu)
+    Qc = Sx.T @ Q @ Sx + Su.T @ R @ Su
+    return 0.5 * (Qc + Qc.T), Q, R
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class HybridSystem:
+    """The simulator's inputs for one design and scheme.
+
+    Static (shape-defining, compiled into the kernel): `nz`, `kind`, `taylor`, `degree`, the number of
+    nodes. Traced (a sweep over designs of one size does not recompile): every matrix and threshold in
+    `params`.
+    """
+
+    kind: str
+    scheme: Scheme
+    nx: int
+    ny: int
+    nu: int
+    T: float
+    h: float
+    params: dict  # name -> np.ndarray, the traced inputs of the kernel
+    taylor: int = 14
+    degree: int = 12
+    design: Design | None = None
+    cost_Q: np.ndarray | None = None
+    cost_R: np.ndarray | None = None
+
+    @property
+    def nz(self) -> int:
+        return self.nx + self.ny + self.nu
+
+    @property
+    def homogeneous(self) -> bool:
+        return self.scheme.homogeneous
+
+    @property
+    def sampled(self) -> bool:
+        return self.scheme.sampled
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.params["Q"].shape[0])
+
+    def reset_mask(self) -> np.ndarray:
+        return self.scheme.reset_mask(self.nx, self.ny, self.nu)
+
+    def steps_for(self, horizon: float) -> float:
+        """An upper estimate of the iterations one condition takes over `horizon` (float: may be huge)."""
+        base = horizon / self.h
+        if self.kind == "continuous":
+            base += 2 * horizon / max(self.T, 1e-300)
+        return base
+
+    def cost_continuous(self, z0: np.ndarray, horizon: float) -> np.ndarray:
+        """The cost of the same controller from the same `x(0) = (xp, xc)(0)` with continuous feedback
+        (`e = 0` throughout): `x(0)' W(H) x(0)`, `W` the finite-horizon Gramian of `A1` for
+        `diag(Q, Cc' R Cc)` (`tables.finite_horizon_gramian`)."""
+        cl = closed_loop(self.design.plant, self.design.controller)
+        n = self.design.plant.n
+        Qx = np.zeros((self.nx, self.nx))
+        Qx[:n, :n] = self.cost_Q
+        C = self.design.controller.C
+        Qx[n:, n:] = C.T @ self.cost_R @ C
+        W = tables.finite_horizon_gramian(cl.A1, Qx, horizon)
+        x0 = np.asarray(z0, float)[:, : self.nx]
+        return np.einsum("ni,ij,nj->n", x0, W, x0)
+
+    @classmethod
+    def from_design(cls, design, mode: str | None = None, h: float | None = None, sigma=None, eps=None,
+                    T: float | None = None, cost_q=None, cost_r=None) -> "HybridSystem":
+        """Build the simulator's matrices for a design.
+
+        - `mode`: `continuous` (rule (14)), `periodic`, `petc`, `decentralized` (`schemes`). Default:
+          the design's `trigger.kind`, else continuous.
+        - `h`: the step (continuous, decentralized) or the period (periodic, petc). Default for
+          continuous: `min(H_PER_T T, 0.15 / lambda)`, `lambda` the largest modulus of the eigenvalues
+          of `A1` and of the open-loop `diag(Ap, Ac)` (the flow's fastest time scale), and at most
+          `1 / |diag(Ap, Ac)|`; decentralized: `min(0.05 / lambda, 1 / |diag(Ap, Ac)|)`; periodic: `T`.
+          Continuous and decentralized: shortened (by factors 0.8) until the trigger's series is
+          below 1e-15 of its size past degree DEGREE_CHOICES[-1]; a given `h` that needs it is refused.
+        - `cost_q`, `cost_r`: the weights of the control cost (scalars times identity or matrices;
+          default the design's `cost`, else `Q = I`, `R = 0`).
+        """
+        design = load_design(design)
+        tr = design.trigger_extra
+        kind = checks.mode(mode or tr.get("kind", "continuous"))
+        scheme = scheme_for(kind, tr, sigma, eps)
+        cl = closed_loop(design.plant, design.controller)
+        nx, ny, nu = cl.A1.shape[0], cl.ny, cl.nu
+        ne = ny + nu
+        F = cl.flow_matrix
+        nz = nx + ne
+        Tdw = float(design.T if T is None else T)
+        if h is None:
+            h = tr.get("h")
+        user_h = h is not None
+        n = nx // 2
+        Mopen = np.block([[design.plant.A, np.zeros((n, n))], [np.zeros((n, n)), design.controller.A]])
+        with np.errstate(all="ignore"):
+            lam = max(np.max(np.abs(np.linalg.eigvals(cl.A1))), np.max(np.abs(np.linalg.eigvals(Mopen))), 1e-12)
+        if not math.isfinite(lam):
+            raise InputError("design: the closed loop's matrices are too large to simulate (non-finite eigenvalues)")
+        if h is None:
+            h = scheme.default_step(design, Tdw, lam)
+        h = checks.positive_number(h, "--h", unit=" (seconds)")
+        if kind == "continuous" and not (math.isfinite(Tdw) and Tdw > 0):
+            raise InputError(f"trigger.T: expected a positive dwell time for the rule (14), got {Tdw}")
+        Qs, offsets = scheme.forms(design, cl, nz)
+        Qc, cost_Q, cost_R = cost_form(design, nz, cost_q, cost_r)
+        # the series of the flow inside a step needs |M| h <= 1
+        G = np.zeros((ne, nx))
+        G[:ny, :n] = -design.plant.C
+        G[ny:, n:] = -design.controller.C
+        M = cl.A1 + cl.B1 @ G  # = diag(Ap, Ac): x flows open-loop between transmissions
+        Mn = float(np.linalg.norm(M, 2))
+        if not scheme.sampled and Mn * h > 1.0:
+            if user_h:
+                raise InputError(f"--h: a step of {h:g} s is too long for the flow's time scale (at most {1.0 / Mn:.4g} s)")
+            h = 1.0 / Mn
+        AB = np.hstack([cl.A1, cl.B1])
+        R = np.vstack([np.eye(nx), G])  # z(s) = z(0) + R d(s)
+        if not scheme.sampled:
+            # the trigger functions as polynomials in sigma = s / h on the step: the step is shortened
+            # until the tail of their series past the largest degree is below 1e-15 of their size
+            while True:
+                W, tail = tables.trigger_polynomials(Qs, M, AB, R, h)
+                size = float(np.max(np.linalg.norm(W, 2, axis=(2, 3))))
+                ok = [d for d in tables.DEGREE_CHOICES if np.max(tail[:, d]) <= 1e-15 * size]
+                if ok:
+                    degree = ok[0]
+                    break
+                if user_h:
+                    raise InputError(f"--h: a step of {h:g} s is too long for the flow's time scale "
+                                     f"(the trigger's series needs more than {tables.DEGREE_CHOICES[-1]} terms)")
+                h *= 0.8
+                if h < 1e-300:
+                    raise InputError("design: the flow's time scale is too short to simulate")
+        else:  # not used by the sampled schemes' kernel, kept for a uniform set of inputs
+            W, tail = tables.trigger_polynomials(Qs, M, AB, R, min(h, 1.0 / max(Mn, 1e-300)))
+            degree = tables.DEGREE_CHOICES[0]
+        W, tail = W[:, : degree + 1], tail[:, degree]
+        taylor = tables.series_terms(Mn, h)
+        iu, ju = np.triu_indices(nz)
+        # p_q,m = za' W_q,m za and the Bernstein coefficients b_q = B p_q, both as one product with the
+        # packed upper triangle of za za'
+        Wsym = tables.pack_upper(W)  # (nn, D + 1, nsym)
+        B = tables.bernstein_matrix(degree)
+        BW = np.einsum("jm,qmk->qjk", B, Wsym)
+        SB = np.stack([B @ tables.shift_matrix(degree, j / N_SUB, 1.0 / N_SUB) for j in range(N_SUB)])
+        # rounding of the Bernstein coefficients, relative to |za|^2 and the unit roundoff
+        rsum = np.max(np.sum(np.abs(BW), axis=2), axis=1)
+        # the control cost: over a step, the integral of its integrand as a polynomial in sigma (not for
+        # the sampled schemes, whose steps may exceed the series' range); over the dwell time and over a
+        # sampling period, K(T) and K(h) exactly (Van Loan); the generator of Van Loan's block exponential
+        # for the exact evaluation at the probes (H / 2, H)
+        K_h = tables.van_loan(F, Qc, h)[1]
+        K_T = tables.van_loan(F, Qc, Tdw)[1] if kind == "continuous" else np.zeros((nz, nz))
+        Phi_h = tables.expm(F * h)
+        Phi_T = tables.expm(F * Tdw) if kind == "continuous" else np.eye(nz)
+        # the cost in the plant's own w = (xp, uhat), uhat = Cc xc + e_u (held between transmissions): its
+        # integral over a piece of a step as a polynomial in sigma, and over the dwell time [ta - T, ta] as a
+        # form of w at ta (Van Loan, exact)
+        n_p, n_u = design.plant.n, design.plant.nu
+        Fw = tables.input_held_flow(design.plant.A, design.plant.B)
+        Qw = np.zeros((n_p + n_u, n_p + n_u))
+        Qw[:n_p, :n_p] = cost_Q
+        Qw[n_p:, n_p:] = cost_R
+        Cw = np.zeros((n_p + n_u, nz))
+        Cw[:n_p, :n_p] = np.eye(n_p)
+        Cw[n_p:, n_p:nx] = design.controller.C
+        Cw[n_p:, nx + ny:] = np.eye(n_u)
+        c_rows, cost_tail, cost_degree_needed = tables.cost_rows(Fw, Qw, h if not scheme.sampled else min(h, 1.0 / max(Mn, 1e-300)),
+                                                          degree)
+        if kind == "continuous":
+            Einv = tables.expm(-Fw * Tdw)
+            dwell_row = tables.pack_upper(Einv.T @ tables.van_loan(Fw, Qw, Tdw)[1] @ Einv)
+        else:
+            dwell_row = np.zeros(c_rows.shape[1])
+        params = {
+            "Phi_h": Phi_h,
+            "Phi_T": Phi_T,
+            "Q": np.stack(Qs),
+            "off": np.asarray(offsets, float),
+            "h": np.float64(h),
+            "T": np.float64(Tdw if kind == "continuous" else 0.0),
+            "Wt": tables.state_series(M, AB, taylor),
+            "R": R,
+            "WB": np.concatenate([Wsym.reshape(-1, iu.size), BW.reshape(-1, iu.size)]),
+            "off_basis": np.stack([np.eye(1, degree + 1)[0], np.ones(degree + 1)]),  # where -off enters P and b
+            "SB": SB,
+            "tail": np.asarray(tail),
+            "rsum": rsum,
+            # control cost and decay rate
+            "Cw": Cw,
+            "cost_rows": c_rows,
+            "cost_dwell_row": dwell_row,
+            "cost_tail": np.float64(cost_tail),
+            "cost_degree_needed": np.float64(cost_degree_needed),
+            "K_T": tables.pack_upper(K_T),
+            "K_h": tables.pack_upper(K_h),
+            "F": F,
+            "Qc": Qc,
+        }
+        for k, v in params.items():
+            if not np.all(np.isfinite(v)):
+                raise InputError(f"design: the simulator's table {k} is not finite (matrices too large for float64)")
+        return cls(kind=kind, scheme=scheme, nx=nx, ny=ny, nu=nu, T=Tdw, h=h, params=params, taylor=taylor,
+                   degree=degree, design=design, cost_Q=cost_Q, cost_R=cost_R)

@@ -1,0 +1,179 @@
+"""Host-side tables of the simulator (NumPy, float64), computed once per system.
+
+Between two transmissions the plant and the controller flow open-loop while the transmitted values
+are held: with `z = (x, e)`, `e = (e_y, e_u)`, `x' = M x + N_h` where `M = diag(Ap, Ac)` and the
+held values enter through `[A1 B1]`, so the state `s` after a step's start is the exact series
+`z(s) = z + R d(s)`, `d(s) = sum_k s^k M^(k-1) [A1 B1] z / k!`, `R = [I; G]`, `G = diag(-Cp, -Cc)`
+(the error follows from `e = yhat - y`). Every quadratic form of `z(s)` is then a power series in
+`sigma = s / h` whose coefficients are quadratic forms of `z`:
+- `trigger_polynomials`: the trigger functions of a scheme (`phi = z' Q z - offset`);
+- `cost_rows`: the running cost as a polynomial in `sigma`, in the plant's own `w = (xp, uhat)`;
+- `bernstein_matrix`, `shift_matrix`: the Bernstein coefficients of a polynomial on [0, 1] and of its
+  pieces (the simulator's exclusion and root-count tests);
+- `state_series`: the rows that give `d(s)` by Horner's rule;
+- `van_loan`: `expm(F s)` and `K(s) = int_0^s expm(F r)' Qc expm(F r) dr` in one block exponential;
+- `finite_horizon_gramian`: `int_0^H expm(A r)' Q expm(A r) dr`, well conditioned for long horizons.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.linalg
+
+__all__ = ["N_SUB", "TAYLOR_CHOICES", "DEGREE_CHOICES", "expm", "flow_series", "trigger_polynomials", "bernstein_matrix",
+           "shift_matrix", "series_terms", "state_series", "pack_upper", "input_held_flow", "cost_rows", "van_loan",
+           "finite_horizon_gramian"]
+
+N_SUB = 16  # sub-intervals of the slow path's scan of a step (the shift matrices below, the kernel's slow path)
+# terms of the series of the flow inside a step: the smallest of these whose truncation bound
+# (|M| h)^K / (K+1)! is below 1e-15 (a static shape: few values, few compilations); |M| h <= 1
+TAYLOR_CHOICES = (4, 6, 8, 10, 12, 14, 16, 18)
+# degree of the trigger's polynomial on a step: the smallest of these whose tail is below 1e-15 of its
+# size (static, like the number of terms of the series of the flow)
+DEGREE_CHOICES = (8, 10, 12, 14, 16, 18, 20)
+EXTRA_TERMS = 40  # terms past the largest degree summed for the tail bound (they decay like 1/m!)
+
+
+def expm(M):
+    return scipy.linalg.expm(M)
+
+
+def flow_series(M, AB, R, h, n):
+    """`E_k`, k = 0..n, with `z(sigma h) = sum_k sigma^k E_k z`: `E_0 = I`, `E_k = R M^(k-1) [A1 B1] h^k / k!`."""
+    nz = R.shape[0]
+    E = [np.eye(nz)]
+    Mk = np.eye(M.shape[0])
+    for k in range(1, n + 1):
+        E.append(R @ (Mk @ AB) * (h**k / math.factorial(k)))
+        Mk = M @ Mk
+    return E
+
+
+def _forms(Q, E):
+    """`W_m = sum_(i+j=m) E_i' Q E_j` (symmetric): `z(sigma h)' Q z(sigma h) = sum_m sigma^m z' W_m z`."""
+    W = []
+    for m in range(len(E)):
+        acc = sum(E[i].T @ Q @ E[m - i] for i in range(m + 1))
+        W.append(0.5 * (acc + acc.T))
+    return W
+
+
+def trigger_polynomials(Qs, M, AB, R, h, extra=EXTRA_TERMS):
+    """The Taylor coefficients of the quadratic forms `Qs` on a step, in sigma = s / h.
+
+    Returns the coefficients up to the largest degree of DEGREE_CHOICES, shape (nq, D + 1, nz, nz), and
+    `tail[q, m] >= sum_(m' > m) |W_q,m'|_2` (twice the sum of its `extra` next terms)."""
+    n = DEGREE_CHOICES[-1] + extra
+    E = flow_series(M, AB, R, h, n)
+    W, tail = [], []
+    for Q in Qs:
+        Wm = _forms(Q, E)
+        norms = np.array([np.linalg.norm(w, 2) for w in Wm])
+        W.append(np.stack(Wm[: DEGREE_CHOICES[-1] + 1]))
+        tail.append(2.0 * np.array([norms[m + 1:].sum() for m in range(DEGREE_CHOICES[-1] + 1)]))
+    return np.stack(W), np.stack(tail)
+
+
+def bernstein_matrix(n):
+    """b = B p: the Bernstein coefficients on [0, 1] of the polynomial sum_m p_m sigma^m of degree n;
+    min b <= p(sigma) <= max b on [0, 1], and p has at most as many roots in (0, 1) as b has sign changes."""
+    B = np.zeros((n + 1, n + 1))
+    for j in range(n + 1):
+        for m in range(j + 1):
+            B[j, m] = math.comb(j, m) / math.comb(n, m)
+    return B
+
+
+def shift_matrix(n, a, w):
+    """q = S p: the coefficients of q(tau) = p(a + w tau)."""
+    S = np.zeros((n + 1, n + 1))
+    for m in range(n + 1):
+        for k in range(m + 1):
+            S[k, m] = math.comb(m, k) * a ** (m - k) * w**k
+    return S
+
+
+def series_terms(Mn, h) -> int:
+    """Terms of the series of the flow over a step h: the smallest of TAYLOR_CHOICES with
+    `(|M| h)^K / (K+1)! <= 1e-15`."""
+    return next((k for k in TAYLOR_CHOICES if (Mn * h) ** k / math.factorial(k + 1) <= 1e-15), TAYLOR_CHOICES[-1])
+
+
+def state_series(M, AB, taylor):
+    """Rows `Wt` with `(Wt z)` = the coefficients of `d(s) = sum_k s^k M^(k-1) [A1 B1] z / k!`."""
+    Wt = []
+    Mk = np.eye(M.shape[0])
+    for k in range(1, taylor + 1):
+        Wt.append((Mk @ AB).T / math.factorial(k))
+        Mk = M @ Mk
+    return np.hstack(Wt).T.copy()
+
+
+def pack_upper(W):
+    """`z' W z = w . (z_i z_j)_(i <= j)`: the packed upper triangle, off-diagonal entries doubled."""
+    nz = W.shape[-1]
+    iu, ju = np.triu_indices(nz)
+    return W[..., iu, ju] * np.where(iu == ju, 1.0, 2.0)
+
+
+COST_RTOL = 1e-13  # truncation of the cost's polynomial on a step, relative to the integrand's size
+
+
+def input_held_flow(Ap, Bp):
+    """`Fw = [[Ap, Bp], [0, 0]]`: between two transmissions the plant is driven by the held input, so
+    `w = (xp, uhat)` flows on its own, `w' = Fw w` (the cost's integrand is a form of w alone)."""
+    n, nu = Bp.shape
+    Fw = np.zeros((n + nu, n + nu))
+    Fw[:n, :n] = Ap
+    Fw[:n, n:] = Bp
+    return Fw
+
+
+def cost_rows(Fw, Qw, h, degree):
+    """Packed rows `c_m`, m = 0..degree (the trigger's degree: a static shape shared by every design of one
+    size), with `int_0^(sigma h) w(r)' Qw w(r) dr = sigma sum_m sigma^m (c_m . ww)` (`ww` the packed products
+    of `w`, `w(r) = expm(Fw r) w`); the bound `|rest| <= tail |w|^2` (|sigma| <= 1) and the smallest degree
+    whose truncation is below COST_RTOL of the integrand's size (for the record)."""
+    n = DEGREE_CHOICES[-1] + EXTRA_TERMS
+    E = [np.eye(Fw.shape[0])]
+    for k in range(1, n + 1):
+        E.append(E[-1] @ Fw * (h / k))
+    W = _forms(Qw, E)
+    norms = np.array([np.linalg.norm(w, 2) for w in W])
+    tail = np.array([2.0 * norms[m + 1:].sum() for m in range(n + 1)])
+    size = max(norms[0], 1e-300)
+    d = next((m for m in range(2, degree + 1) if tail[m] <= COST_RTOL * size), degree)
+    m = np.arange(degree + 1)
+    rows = pack_upper(np.stack(W[: degree + 1])) * (h / (m + 1.0))[:, None]
+    return rows, float(h * tail[degree]), d
+
+
+def van_loan(F, Qc, s):
+    """`(expm(F s), K(s))` with `K(s) = int_0^s expm(F r)' Qc expm(F r) dr`, from one block exponential
+    (Van Loan 1978): `expm([[-F', Qc], [0, F]] s) = [[., E12], [0, E22]]`, `E22 = expm(F s)`, `K = E22' E12`."""
+    n = F.shape[0]
+    blk = np.zeros((2 * n, 2 * n))
+    blk[:n, :n] = -F.T
+    blk[:n, n:] = Qc
+    blk[n:, n:] = F
+    E = expm(blk * s)
+    E22 = E[n:, n:]
+    K = E22.T @ E[:n, n:]
+    return E22, 0.5 * (K + K.T)
+
+
+def finite_horizon_gramian(A, Q, H):
+    """`W(H) = int_0^H expm(A r)' Q expm(A r) dr`.
+
+    For Hurwitz `A`: `W = P - expm(A H)' P expm(A H)` with `A' P + P A + Q = 0`, which stays well
+    conditioned however long the horizon; otherwise Van Loan's block exponential."""
+    ev = np.linalg.eigvals(A)
+    if np.max(ev.real) < 0:
+        P = scipy.linalg.solve_continuous_lyapunov(A.T, -Q)
+        E = expm(A * H)
+        W = P - E.T @ P @ E
+    else:
+        _, W = van_loan(A, Q, H)
+    return 0.5 * (W + W.T)

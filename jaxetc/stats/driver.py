@@ -1,0 +1,402 @@
+"""The Monte Carlo driver: sampling, chunks, devices, the lane queue, and the merge of partial results.
+
+A run is a list of chunks of initial conditions (point `i` is determined by `(seed, i)` alone). Each chunk
+is one launch of the kernel (`sim.run.run_batch`) on the devices of the process that runs it, and returns
+its per-condition rows and a partial result per accumulator (`sim.accumulators`); partial results merge
+exactly (counts, sums, minima, maxima, fixed histograms, Chan's moments), in chunk order, so the result is
+the same whatever the chunking, the number of workers or the order in which chunks finish (integer figures
+identical, floating ones to rounding). The same `run_chunk` runs here, in a process pool or on a Dask
+cluster (`executor=`, `jaxetc.studies.cluster`), and a `store` keeps finished chunks on disk so that a
+killed run resumes with only the missing ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import checks
+from ..errors import InputError
+from ..outputs import write_bytes
+from .sampling import normalise, sample_ball
+
+__all__ = ["monte_carlo", "plan", "run_chunk", "ChunkStore", "DEFAULT_LANES", "QUEUE_ROUNDS"]
+
+DEFAULT_LANES = 1024  # lanes per device (the kernel's working set is O(lanes): 1024 keeps it in cache)
+MIN_LANES = 256  # fewer lanes than this per device do not amortise the cost of an iteration
+QUEUE_ROUNDS = 32  # a launch runs up to this many conditions per lane (memory O(lanes * QUEUE_ROUNDS))
+ROW_BYTES = 12 * 8  # memory of one condition's row of figures
+CLUSTER_CHUNK = 8192  # default conditions per chunk where chunks run on other processes or machines
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    n: int  # conditions
+    chunk: int  # conditions per chunk (the last one padded)
+    per: int  # conditions per device of a chunk
+    lanes: int  # lanes per device
+    ndev: int
+
+    @property
+    def chunks(self) -> int:
+        return -(-self.n // self.chunk)
+
+
+def plan(n: int, ndev: int, lanes: int | None = None, chunk_size: int | None = None) -> Plan:
+    """Chunks of equal size (one compilation), as full as possible: by default at most
+    `DEFAULT_LANES * QUEUE_ROUNDS` conditions per device, with at least about 6 conditions per lane (a short
+    tail at the end of the queue)."""
+    base = int(lanes) if lanes else DEFAULT_LANES
+    if chunk_size:
+        per = max(1, -(-int(chunk_size) // ndev))
+    else:
+        launches = -(-n // (base * QUEUE_ROUNDS * ndev))
+        per = max(1, -(-n // (launches * ndev)))
+    ln = base
+    if not lanes:
+        ln = min(ln, max(MIN_LANES, -(-per // 6)))
+    ln = min(ln, per)
+    return Plan(n=n, chunk=per * ndev, per=per, lanes=ln, ndev=ndev)
+
+
+# --------------------------------------------------------------------------------------------------
+# one chunk (runs in this process, a worker process or on a cluster)
+
+_SYSTEMS: dict = {}
+
+
+def _system_of(spec):
+    from ..sim.system import HybridSystem
+
+    key = spec["key"]
+    if key not in _SYSTEMS:
+        if len(_SYSTEMS) > 8:
+            _SYSTEMS.clear()
+        s = spec.get("system")
+        _SYSTEMS[key] = s if s is not None else HybridSystem.from_design(
+            spec["design"], spec["mode"], spec["h"], spec["sigma"], spec["eps"], cost_q=spec["cost_q"], cost_r=spec["cost_r"])
+    return _SYSTEMS[key]
+
+
+def _devices(spec) -> int:
+    import jax
+
+    n = len(jax.devices())
+    d = spec.get("devices")
+    return n if d is None else min(int(d), n)
+
+
+def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
+    """Run chunk `index` of a run described by `spec` (built by `monte_carlo`; plain data, picklable).
+    Returns its rows (per-condition figures), its pooled kernel outputs, and timings."""
+    from ..sim.run import kernel_params, make_cfg, run_batch
+
+    system = _system_of(spec)
+    ndev = _devices(spec)
+    chunk = spec["chunk_size_eff"]
+    per_dev = -(-chunk // ndev)
+    lanes = int(spec["lanes"]) if spec["lanes"] else min(DEFAULT_LANES, max(MIN_LANES, -(-per_dev // 6)))
+    lanes = min(lanes, per_dev)
+    pl = Plan(n=spec["n"], chunk=chunk, per=per_dev, lanes=lanes, ndev=ndev)
+    start = index * pl.chunk
+    cnt = min(pl.chunk, spec["n"] - start)
+    if spec.get("z0") is not None:
+        zc = np.asarray(spec["z0"][start:start + cnt], float)
+    else:
+        zc = sample_ball(cnt, system.nz, spec["radius"], spec["seed"], start=start)
+    zn0, norm2 = normalise(zc) if system.homogeneous else (zc, np.ones(cnt))
+    zn = zn0
+    launch = pl.per * ndev
+    valid = np.arange(launch) < cnt
+    if cnt < launch:  # padding lanes start finished: they contribute nothing
+        zn = np.concatenate([zn, np.zeros((launch - cnt, system.nz))])
+    if ndev > 1:
+        zn = zn.reshape(ndev, pl.per, system.nz)
+        valid = valid.reshape(ndev, pl.per)
+    cap = max(min(lanes, 16), min(lanes, int(math.ceil(lanes * spec["capacity_fraction"]))))
+    cfg = make_cfg(system, capacity=cap, max_events=spec["first_events"], dtype=spec["dtype"],
+                   histogram=spec["histogram"], lanes=lanes if lanes < pl.per else 0, control=spec["control"])
+    pad = launch - cnt
+
+    def prog(k):
+        if on_progress is not None:
+            on_progress(start + max(0, min(cnt, k - (pad if cfg.lanes == 0 else 0))))
+
+    t0 = time.perf_counter()
+    out, compile_s = run_batch(system, cfg, zn, valid, spec["horizon"], spec["max_steps"], ndev, prog,
+                               p=kernel_params(system, cfg, spec["horizon"]))
+    wall = time.perf_counter() - t0 - compile_s
+    per = {k: v[:cnt] for k, v in out["per"].items()}
+    info = {"horizon": spec["horizon"], "z0_norm2": norm2}
+    if spec["control"]:
+        with np.errstate(over="ignore", invalid="ignore"):
+            info["cost_continuous"] = norm2 * system.cost_continuous(zn0, spec["horizon"])
+    rows = {}
+    for a in cfg.accumulators():
+        rows.update(a.rows(per, info))
+    if "cost" in rows:
+        over = (rows["status"] == 0) & ~np.isfinite(rows["cost"])
+        rows["status"] = np.where(over, 4, rows["status"])
+    if spec.get("keep_z0"):
+        rows["z0"] = zc
+    return {"index": index, "start": start, "count": cnt, "rows": rows, "pooled": out["pooled"], "wall_s": wall,
+            "compile_s": compile_s, "iterations": out["iterations"], "devices": ndev,
+            "lanes": lanes, "queue": pl.per, "capacity": cap}
+
+
+def summarize_chunk(spec: dict, res: dict) -> dict:
+    """The partial result of one chunk: one summary per accumulator (`sim.accumulators`)."""
+    from ..sim.accumulators import accumulators_for
+
+    accs = accumulators_for(spec["first_events"], spec["histogram"], spec["control"], 1)
+    return {a.name: a.summarize(res["rows"], res["pooled"]) for a in accs}
+
+
+def merge_partials(spec: dict, a: dict | None, b: dict) -> dict:
+    from ..sim.accumulators import accumulators_for
+
+    if a is None:
+        return b
+    accs = accumulators_for(spec["first_events"], spec["histogram"], spec["control"], 1)
+    return {x.name: x.merge(a[x.name], b[x.name]) for x in accs}
+
+
+def finalize(spec: dict, partial: dict) -> dict:
+    from ..sim.accumulators import accumulators_for
+
+    figs = {}
+    for a in accumulators_for(spec["first_events"], spec["histogram"], spec["control"], 1):
+        figs.update(a.finalize(partial[a.name]))
+    return figs
+
+
+# --------------------------------------------------------------------------------------------------
+# the chunk store
+
+
+class ChunkStore:
+    """Finished chunks on disk (`chunk_000012.npz`, written atomically), for a run identified by `key`."""
+
+    def __init__(self, folder, key: str):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.key = key
+        kf = self.folder / "key.json"
+        if kf.exists():
+            old = json.loads(kf.read_text()).get("key")
+            if old != key:
+                raise InputError(f"--out: the chunk store {self.folder} belongs to a run with other arguments; "
+                                 "rerun with those, or pass --force to start anew")
+        else:
+            write_bytes(kf, json.dumps({"key": key}).encode())
+
+    def path(self, i: int) -> Path:
+        return self.folder / f"chunk_{i:06d}.npz"
+
+    def has(self, i: int) -> bool:
+        return self.path(i).exists()
+
+    def save(self, res: dict) -> None:
+        buf = io.BytesIO()
+        arrays = {f"rows.{k}": v for k, v in res["rows"].items()}
+        arrays.update({f"pooled.{k}": v for k, v in res["pooled"].items()})
+        meta = {k: res[k] for k in ("index", "start", "count", "wall_s", "compile_s", "iterations", "devices", "lanes",
+                                    "queue", "capacity")}
+        arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+        np.savez(buf, **arrays)
+        write_bytes(self.path(res["index"]), buf.getvalue())
+
+    def load(self, i: int) -> dict:
+        with np.load(self.path(i), allow_pickle=False) as f:
+            meta = json.loads(bytes(f["meta"]).decode())
+            rows = {k[5:]: f[k] for k in f.files if k.startswith("rows.")}
+            pooled = {k[7:]: f[k] for k in f.files if k.startswith("pooled.")}
+        return {**meta, "rows": rows, "pooled": pooled, "wall_s": 0.0, "compile_s": 0.0}
+
+
+# --------------------------------------------------------------------------------------------------
+# the run
+
+
+def run_key(spec: dict) -> str:
+    """A hash of everything that determines a run's results (not how it is executed)."""
+    blob = {k: spec[k] for k in ("design", "mode", "h", "sigma", "eps", "cost_q", "cost_r", "horizon", "seed", "radius",
+                                 "dtype", "first_events", "histogram", "control", "n", "chunk_size_eff", "capacity_fraction",
+                                 "max_steps")}
+    if spec.get("z0") is not None:
+        blob["z0"] = hashlib.sha256(np.ascontiguousarray(spec["z0"], float).tobytes()).hexdigest()
+    from ..outputs import dumps
+
+    return hashlib.sha256(dumps(blob).encode()).hexdigest()[:20]
+
+
+def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: float = 20.0, seed: int = 0,
+                mode: str | None = None, h: float | None = None, sigma=None, eps=None, z0=None,
+                chunk: int | None = None, devices: int | None = None, dtype: str = "float64",
+                first_events: int = 0, progress: bool = False, max_steps: int | None = None,
+                capacity_fraction: float = 1 / 32, histogram: bool = False, cost: bool = True,
+                cost_q=None, cost_r=None, keep_rows: bool = True, chunk_size: int | None = None,
+                store=None, executor=None, client=None, rows_sink=None):
+    """Monte Carlo evaluation: `samples` initial conditions uniform in the ball of `radius` in `(x, e)`
+    space with `tau(0) = 0` (Table I's protocol), or the given `z0` (array (N, nz)).
+
+    - Each device runs `chunk` lanes (default 1024, fewer for small batches) over a queue of conditions:
+      a lane whose trajectory is finished takes the next condition (memory O(lanes * QUEUE_ROUNDS)). Chunks
+      of `chunk_size` conditions (default: as large as a launch of all devices allows) are sharded over
+      the XLA devices (`devices`, default all: one per CPU core, or the GPUs).
+    - `first_events = K` keeps the first K transmission times of every condition; `histogram=True` pools
+      every inter-transmission time into a log-binned histogram (a scatter per step, about 15% of the time).
+    - `cost` (default on): the control cost `int xp' Q xp + uhat' R uhat dt` (`cost_q`, `cost_r`: scalars
+      times identity or matrices; default the design's `cost`, else Q = I, R = 0), its continuous-feedback
+      baseline and their ratio, and the decay rate, per condition.
+    - `keep_rows=False` keeps no per-condition rows in memory (the figures come from the merged partial
+      results); `rows_sink(chunk_result)` receives each chunk's rows as it finishes (in chunk order).
+    - `store`: a folder (or `ChunkStore`) where finished chunks are kept; a rerun with the same arguments
+      computes only the missing ones. `executor` (a `concurrent.futures.Executor`) or `client` (a
+      `dask.distributed.Client`) runs chunks elsewhere.
+    """
+    from ..sim.run import default_max_steps
+    from ..sim.system import HybridSystem
+    from .result import MonteCarloResult
+
+    if isinstance(design, HybridSystem):
+        system = design
+        if cost_q is not None or cost_r is not None:
+            system = HybridSystem.from_design(system.design, system.kind, system.h, cost_q=cost_q, cost_r=cost_r)
+    else:
+        system = HybridSystem.from_design(design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r)
+    horizon = checks.positive_number(horizon, "horizon", unit=" (seconds)")
+    if dtype not in ("float64", "float32"):
+        raise InputError(f"dtype: expected 'float64' or 'float32', got {dtype!r}")
+    first_events = checks.nonneg_int(first_events, "first_events", maximum=checks.MAX_FIRST_EVENTS)
+    capacity_fraction = checks.finite_number(capacity_fraction, "capacity_fraction")
+    if not 0 < capacity_fraction <= 1:
+        raise InputError(f"capacity_fraction: expected a number in (0, 1], got {capacity_fraction}")
+    if z0 is None:
+        samples = checks.positive_int(samples, "samples")
+        radius = checks.positive_number(radius, "radius")
+        seed = checks.seed(seed)
+        Z = None
+        n = samples
+    else:
+        from ..sim.simulate import check_z0
+
+        Z = check_z0(z0, system.nz)
+        n = Z.shape[0]
+    ms = checks.positive_int(max_steps, "max_steps") if max_steps else default_max_steps(system, horizon)
+    if chunk is not None:
+        chunk = checks.positive_int(chunk, "chunk (lanes per device)", maximum=1 << 20)
+    if chunk_size is not None:
+        chunk_size = checks.positive_int(chunk_size, "chunk_size", maximum=1 << 26)
+    import jax
+
+    all_dev = len(jax.devices()) if executor is None and client is None else 1
+    ndev = all_dev if devices is None else checks.positive_int(devices, "devices")
+    if executor is None and client is None and not 1 <= ndev <= all_dev:
+        raise InputError(f"devices: expected 1..{all_dev}, got {devices!r}")
+    if (executor is not None or client is not None) and chunk_size is None:
+        chunk_size = CLUSTER_CHUNK
+    pl = plan(n, ndev, chunk, chunk_size)
+    # memory that grows with the run: the rows kept, the transmission times kept
+    row_bytes = ROW_BYTES + 8 * first_events + (8 * system.nz if Z is None and keep_rows else 0)
+    if keep_rows and n * row_bytes > checks.MAX_BUFFER_BYTES:
+        raise InputError(
+            f"samples: {n:,} conditions need about {n * row_bytes / 2**30:.1f} GiB for their per-condition rows "
+            f"(at most {checks.MAX_BUFFER_BYTES // row_bytes:,} fit); stream them to disk (evaluate --out DIR) or pass "
+            "keep_rows=False")
+    if first_events and (pl.chunk + pl.lanes * ndev) * first_events * 8 > checks.MAX_BUFFER_BYTES:
+        raise InputError(f"first_events: {first_events:,} times for each of {pl.chunk:,} conditions of a chunk exceed "
+                         f"{checks.MAX_BUFFER_BYTES / 2**30:.0f} GiB; keep fewer, or use a smaller chunk_size")
+    spec = {
+        "design": system.design.to_dict(), "mode": system.kind, "h": system.h,
+        "sigma": list(getattr(system.scheme, "sigma", ())) or None, "eps": list(getattr(system.scheme, "eps", ())) or None,
+        "cost_q": system.cost_Q.tolist(), "cost_r": system.cost_R.tolist(), "horizon": horizon,
+        "seed": seed if Z is None else None, "radius": radius if Z is None else None, "dtype": dtype,
+        "first_events": first_events, "histogram": bool(histogram), "control": bool(cost), "n": n,
+        "lanes": chunk, "chunk_size": chunk_size, "chunk_size_eff": pl.chunk, "capacity_fraction": capacity_fraction,
+        "max_steps": ms, "z0": Z, "devices": devices, "keep_z0": bool(keep_rows),
+    }
+    spec["key"] = run_key(spec)
+    _SYSTEMS[spec["key"]] = system  # this process builds nothing again
+    if isinstance(store, (str, Path)):
+        store = ChunkStore(store, spec["key"])
+    from ..progress import Progress
+
+    bar = Progress(n, f"{system.kind}: {n:,} conditions", enabled=progress)
+    partial, rows_acc, meta_runs = None, [], []
+    t_start = time.perf_counter()
+    compile_s = 0.0
+    results = {}
+    nxt = 0
+
+    def take(res):
+        nonlocal partial, compile_s
+        compile_s = max(compile_s, res["compile_s"])
+        partial = merge_partials(spec, partial, summarize_chunk(spec, res))
+        meta_runs.append({k: res[k] for k in ("lanes", "queue", "capacity", "devices", "iterations")})
+        if rows_sink is not None:
+            rows_sink(res)
+        if keep_rows:
+            rows_acc.append(res["rows"])
+
+    def arrive(res):
+        # merge in chunk order, whatever the order of completion
+        nonlocal nxt
+        results[res["index"]] = res
+        while nxt in results:
+            take(results.pop(nxt))
+            nxt += 1
+
+    try:
+        todo = []
+        for i in range(pl.chunks):
+            if store is not None and store.has(i):
+                arrive(store.load(i))
+                bar.update_to(min(n, (i + 1) * pl.chunk))
+            else:
+                todo.append(i)
+        if executor is None and client is None:
+            for i in todo:
+                bar.status("compiling the kernel" if i == todo[0] else "")
+                res = run_chunk(spec, i, on_progress=bar.update_to)
+                if i == todo[0]:
+                    t_start = time.perf_counter() - res["wall_s"]  # wall time excludes compilation
+                if store is not None:
+                    store.save(res)
+                arrive(res)
+                bar.update_to(min(n, res["start"] + res["count"]))
+        else:
+            from ..studies.cluster import map_chunks
+
+            bar.status("running on the workers")
+            for res in map_chunks(executor or client, spec, todo):
+                if store is not None:
+                    store.save(res)
+                arrive(res)
+                bar.update_to(bar.n + res["count"])
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t_start
+    figures = finalize(spec, partial)
+    rows = None
+    if keep_rows:
+        rows = {k: np.concatenate([r[k] for r in rows_acc]) for k in rows_acc[0]}
+    pooled_hist = partial.get("pooled_histogram", {}).get("hist") if histogram else None
+    m0 = meta_runs[0] if meta_runs else {}
+    return MonteCarloResult(
+        rows=rows, partial=partial, figures=figures, horizon=horizon, mode=system.kind,
+        T=system.T if system.kind == "continuous" else 0.0, h=system.h, wall_s=wall, compile_s=compile_s,
+        devices=m0.get("devices", ndev), hist=pooled_hist,
+        meta={"seed": spec["seed"], "radius": spec["radius"], "chunk": m0.get("lanes"), "queue": m0.get("queue"),
+              "capacity": m0.get("capacity"), "dtype": dtype, "pooled_histogram": bool(histogram), "chunks": pl.chunks,
+              "chunk_size": pl.chunk, "cost": bool(cost), "cost_Q": system.cost_Q.tolist(), "cost_R": system.cost_R.tolist(),
+              "resumed_chunks": pl.chunks - len(todo) if store is not None else 0, "run_key": spec["key"]},
+        system=system,
+    )

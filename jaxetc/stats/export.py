@@ -1,0 +1,89 @@
+"""Export of Monte Carlo results: the per-condition table as CSV (the `csv` module, written chunk by chunk so
+that a million rows are never held twice), and the summary as JSON (`null` for NaN)."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import tempfile
+from pathlib import Path
+
+
+from ..sim.accumulators import STATUS
+
+__all__ = ["CSV_COLUMNS", "CsvWriter", "write_rows_csv"]
+
+CSV_COLUMNS = ["ic", "n_events", "t_first", "iet_min", "iet_mean", "iet_max", "status", "unresolved_scans",
+               "cost", "cost_continuous", "cost_ratio", "decay_rate"]
+
+
+def _num(v):
+    v = float(v)
+    return repr(v) if math.isfinite(v) else ("" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+
+
+class CsvWriter:
+    """`per_ic.csv` written through a temporary file and renamed on `close()` (a kill leaves no half table)."""
+
+    def __init__(self, path, nz: int | None = None):
+        self.path = Path(path)
+        self.cols = None
+        self.nz = nz
+        fd, self.tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".jaxetc-tmp", dir=self.path.parent)
+        from ..outputs import _umask
+
+        os.fchmod(fd, 0o666 & ~_umask())
+        self.f = os.fdopen(fd, "w", newline="")
+        self.w = csv.writer(self.f, lineterminator="\n")
+
+    def write(self, rows: dict, start: int) -> None:
+        if self.cols is None:
+            self.cols = [c for c in CSV_COLUMNS if c == "ic" or c in rows]
+            nz = rows["z0"].shape[1] if "z0" in rows else 0
+            self.w.writerow(self.cols + [f"z0_{j}" for j in range(nz)])
+        n = rows["n_events"].size
+        z0 = rows.get("z0")
+        for i in range(n):
+            out = []
+            for c in self.cols:
+                if c == "ic":
+                    out.append(str(start + i))
+                elif c == "status":
+                    out.append(STATUS[int(rows[c][i])].split(";")[0])
+                elif c in ("n_events", "unresolved_scans"):
+                    out.append(str(int(rows[c][i])))
+                else:
+                    out.append(_num(rows[c][i]))
+            if z0 is not None:
+                out += [_num(v) for v in z0[i]]
+            self.w.writerow(out)
+
+    def close(self) -> None:
+        self.f.flush()
+        os.fsync(self.f.fileno())
+        self.f.close()
+        os.replace(self.tmp, self.path)
+
+    def abort(self) -> None:
+        try:
+            self.f.close()
+            os.unlink(self.tmp)
+        except OSError:
+            pass
+
+
+def write_rows_csv(path, chunks, start: int = 0) -> None:
+    w = CsvWriter(path)
+    try:
+        for rows in chunks:
+            w.write(rows, start)
+            start += rows["n_events"].size
+        if w.cols is None:
+            w.w.writerow(CSV_COLUMNS)
+        w.close()
+    except BaseException:
+        w.abort()
+        raise
+
+

@@ -1,0 +1,147 @@
+"""Summaries that merge exactly (NumPy): what a chunk of initial conditions returns, and how two combine.
+
+- `moments`: count, mean and centred second moment (Welford), minimum and maximum; `merge_moments` is
+  Chan's pairwise formula (exact for counts, minima and maxima; to rounding for the mean and variance);
+- `comoments`: the same for a pair `(S, M)`, with the centred cross moment (the pooled ratio estimator
+  `sum S / sum M` and its delta-method interval);
+- `histogram`: a fixed signed log-binned histogram (`PER_DECADE` bins per decade over
+  `10^LO..10^HI` on either side of 0); merging adds counts; `quantile` reads a quantile from it
+  (within one bin, `10^(1/PER_DECADE) - 1` = 2.3% relative; exact at 0 and 1 from the minimum and maximum).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["moments", "merge_moments", "t_interval", "comoments", "merge_comoments", "histogram", "quantile",
+           "merge_sum", "Z95"]
+
+Z95 = 1.959963984540054
+LO, HI, PER_DECADE = -15.0, 15.0, 100
+NB = int((HI - LO) * PER_DECADE)  # bins on each side of 0
+
+
+def moments(v) -> dict:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    n = int(v.size)
+    if n == 0:
+        return {"n": 0, "mean": 0.0, "m2": 0.0, "min": math.inf, "max": -math.inf}
+    mean = float(v.mean())
+    return {"n": n, "mean": mean, "m2": float(np.sum((v - mean) ** 2)), "min": float(v.min()), "max": float(v.max())}
+
+
+def merge_moments(a: dict, b: dict) -> dict:
+    if a["n"] == 0:
+        return dict(b)
+    if b["n"] == 0:
+        return dict(a)
+    n = a["n"] + b["n"]
+    d = b["mean"] - a["mean"]
+    return {"n": n, "mean": a["mean"] + d * b["n"] / n, "m2": a["m2"] + b["m2"] + d * d * a["n"] * b["n"] / n,
+            "min": min(a["min"], b["min"]), "max": max(a["max"], b["max"])}
+
+
+def t_interval(m: dict, level: float = 0.95) -> tuple:
+    """Student-t interval of the mean (NaN with fewer than two values)."""
+    n = m["n"]
+    if n < 2:
+        return (math.nan, math.nan)
+    from scipy.special import stdtrit  # scipy.special, not scipy.stats: a tenth of the import time
+
+    q = float(stdtrit(n - 1, 0.5 + level / 2))
+    se = math.sqrt(max(m["m2"], 0.0) / (n - 1)) / math.sqrt(n)
+    return (m["mean"] - q * se, m["mean"] + q * se)
+
+
+def comoments(S, M) -> dict:
+    S = np.asarray(S, float)
+    M = np.asarray(M, float)
+    n = int(S.size)
+    if n == 0:
+        return {"n": 0, "ms": 0.0, "mm": 0.0, "css": 0.0, "cmm": 0.0, "csm": 0.0}
+    ms, mm = float(S.mean()), float(M.mean())
+    dS, dM = S - ms, M - mm
+    return {"n": n, "ms": ms, "mm": mm, "css": float(dS @ dS), "cmm": float(dM @ dM), "csm": float(dS @ dM)}
+
+
+def merge_comoments(a: dict, b: dict) -> dict:
+    if a["n"] == 0:
+        return dict(b)
+    if b["n"] == 0:
+        return dict(a)
+    n = a["n"] + b["n"]
+    f = a["n"] * b["n"] / n
+    dS = b["ms"] - a["ms"]
+    dM = b["mm"] - a["mm"]
+    return {"n": n, "ms": a["ms"] + dS * b["n"] / n, "mm": a["mm"] + dM * b["n"] / n,
+            "css": a["css"] + b["css"] + dS * dS * f, "cmm": a["cmm"] + b["cmm"] + dM * dM * f,
+            "csm": a["csm"] + b["csm"] + dS * dM * f}
+
+
+def ratio_interval(c: dict) -> tuple:
+    """The pooled ratio `r = sum S / sum M` and its 95% delta-method interval (i.i.d. conditions):
+    `se^2 = sum (S - r M)^2 / (n (n - 1)) / mean(M)^2`, from the centred moments."""
+    n = c["n"]
+    if n == 0 or c["mm"] <= 0:
+        return math.nan, (math.nan, math.nan)
+    r = c["ms"] / c["mm"]
+    if n < 2:
+        return r, (math.nan, math.nan)
+    d2 = max(c["css"] - 2 * r * c["csm"] + r * r * c["cmm"], 0.0)
+    se = math.sqrt(d2 / (n * (n - 1))) / c["mm"]
+    return r, (r - Z95 * se, r + Z95 * se)
+
+
+def histogram(v) -> np.ndarray:
+    """Counts of `v` in the signed log bins: index NB - 1 - b for v < 0, NB for 0, NB + 1 + b for v > 0,
+    `b` the bin of log10|v| (clipped to the range); the last entry counts NaN and infinities."""
+    v = np.asarray(v, float).ravel()
+    out = np.zeros(2 * NB + 2, np.int64)
+    fin = np.isfinite(v)
+    out[-1] = int(np.sum(~fin))
+    v = v[fin]
+    with np.errstate(divide="ignore"):
+        b = np.clip(np.floor((np.log10(np.abs(v)) - LO) * PER_DECADE), 0, NB - 1)
+    b = np.where(np.isfinite(b), b, 0).astype(np.int64)
+    idx = np.where(v > 0, NB + 1 + b, np.where(v < 0, NB - 1 - b, NB))
+    np.add.at(out, idx, 1)
+    return out
+
+
+def merge_sum(a, b):
+    return np.asarray(a) + np.asarray(b)
+
+
+def _edges(i: int) -> tuple:
+    if i == NB:
+        return 0.0, 0.0
+    if i > NB:
+        b = i - NB - 1
+        return 10.0 ** (LO + b / PER_DECADE), 10.0 ** (LO + (b + 1) / PER_DECADE)
+    b = NB - 1 - i
+    return -(10.0 ** (LO + (b + 1) / PER_DECADE)), -(10.0 ** (LO + b / PER_DECADE))
+
+
+def quantile(hist: np.ndarray, m: dict, q: float):
+    """The q-quantile of the values counted in `hist` (finite ones), with the exact minimum and maximum of
+    their `moments` at q = 0 and 1; linear in the value inside a bin (`np.quantile`'s rank q (n - 1))."""
+    n = m["n"]
+    if n == 0:
+        return None
+    if q <= 0:
+        return m["min"]
+    if q >= 1:
+        return m["max"]
+    counts = np.asarray(hist[:-1])
+    rank = q * (n - 1)
+    cum = np.cumsum(counts)
+    i = int(np.searchsorted(cum, rank, side="right"))
+    i = min(i, counts.size - 1)
+    below = cum[i] - counts[i]
+    lo, hi = _edges(i)
+    frac = (rank - below + 0.5) / counts[i] if counts[i] else 0.5
+    v = lo + (hi - lo) * min(max(frac, 0.0), 1.0)
+    return float(min(max(v, m["min"]), m["max"]))

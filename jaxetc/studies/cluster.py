@@ -1,0 +1,142 @@
+"""Scale out on a Dask cluster (the optional extra `jaxetc[cluster]`: dask.distributed).
+
+Nothing of the kernel is rewritten for the cluster: each worker process runs the same JAX engine on its own
+devices (its cores or its GPUs) for the chunks it is given (`stats.driver.run_chunk`), and the client merges
+their partial results exactly, in chunk order (`stats.driver`). Fault tolerance is the engine's: the
+scheduler recomputes the chunks of a worker that dies.
+
+- `connect("tcp://host:8786")`: a running scheduler (any Dask deployment: `dask scheduler` and `dask worker`
+  on each machine, dask-jobqueue on SLURM, dask-kubernetes); `connect("local:N")`: a `LocalCluster` of N
+  worker processes started here (one XLA host device each) and stopped at the end.
+- `map_chunks(client_or_executor, spec, indices)`: the chunks' results as they finish.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from ..errors import InputError
+
+__all__ = ["connect", "map_chunks", "bench_cluster", "require"]
+
+
+def require(what: str = "--cluster"):
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        raise InputError(f"{what}: needs the optional extra jaxetc[cluster] (pip install 'jaxetc[cluster]')") from None
+
+
+def _worker_env(n: int) -> dict:
+    cores = os.cpu_count() or 1
+    per = max(1, cores // max(n, 1))
+    return {"XLA_FLAGS": f"--xla_force_host_platform_device_count={per}", "OMP_NUM_THREADS": str(per),
+            "JAXETC_WORKER": "1"}
+
+
+class _Local:
+    """A LocalCluster and its client, closed together."""
+
+    def __init__(self, n: int):
+        from distributed import Client, LocalCluster
+
+        self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                    env=_worker_env(n), silence_logs=40)
+        self.client = Client(self.cluster)
+
+    def close(self):
+        try:
+            self.client.close()
+        finally:
+            self.cluster.close()
+
+
+def connect(address: str):
+    """`(client, owned)`: a Dask client for `address`, and what to close afterwards (None for a cluster that
+    was already running)."""
+    require()
+    if not isinstance(address, str) or not address:
+        raise InputError(f"--cluster: expected tcp://HOST:PORT or local:N, got {address!r}")
+    if address.startswith("local:"):
+        from .. import checks
+
+        n = checks.positive_int(address.split(":", 1)[1], "--cluster local:N", maximum=256)
+        loc = _Local(n)
+        return loc.client, loc
+    if "://" not in address:
+        raise InputError(f"--cluster: expected tcp://HOST:PORT or local:N, got {address!r}")
+    from distributed import Client
+
+    try:
+        return Client(address, timeout="20s"), None
+    except (OSError, TimeoutError) as exc:
+        raise InputError(f"--cluster: cannot reach the scheduler at {address} ({type(exc).__name__})") from None
+
+
+def _is_dask(x) -> bool:
+    return type(x).__module__.startswith("distributed")
+
+
+def map_chunks(target, spec: dict, indices):
+    """Run `stats.driver.run_chunk(spec, i)` for each i on a Dask client or a `concurrent.futures` executor;
+    yield the results as they finish (the caller merges them in chunk order)."""
+    from ..stats.driver import run_chunk
+
+    spec = {k: v for k, v in spec.items() if k != "system"}
+    if not indices:
+        return
+    if _is_dask(target) and hasattr(target, "scatter"):
+        from distributed import as_completed
+
+        remote = target.scatter(spec, broadcast=True)
+        futs = target.map(run_chunk, [remote] * len(indices), list(indices), pure=False, retries=3,
+                          key=[f"jaxetc-chunk-{spec['key']}-{i}" for i in indices])
+        try:
+            for f in as_completed(futs):
+                yield f.result()
+        finally:
+            for f in futs:
+                f.cancel()
+    else:
+        from concurrent.futures import as_completed
+
+        futs = [target.submit(run_chunk, spec, i) for i in indices]
+        try:
+            for f in as_completed(futs):
+                yield f.result()
+        finally:
+            for f in futs:
+                f.cancel()
+
+
+def bench_cluster(address: str, design, quick: bool = False, say=print) -> dict:
+    """The same conditions on the cluster and in this process: throughput, ratio, overhead per chunk. The
+    workers compile first (a small warm-up run), so both sides are measured without compilation."""
+    from ..stats.driver import monte_carlo
+
+    n = 20_000 if quick else 100_000
+    horizon = 5.0 if quick else 20.0
+    try:
+        client, owned = connect(address)
+    except InputError as exc:
+        return {"error": str(exc)}
+    try:
+        chunk = 8192
+        monte_carlo(design, samples=chunk, horizon=horizon, client=client, chunk_size=chunk, keep_rows=False)  # warm-up
+        t0 = time.perf_counter()
+        rc = monte_carlo(design, samples=n, horizon=horizon, client=client, chunk_size=chunk, keep_rows=False)
+        wall_c = time.perf_counter() - t0
+        workers = len(client.scheduler_info().get("workers", {}))
+    finally:
+        if owned is not None:
+            owned.close()
+    rl = monte_carlo(design, samples=n, horizon=horizon, keep_rows=False)
+    chunks = rc.meta["chunks"]
+    per_chunk_compute = sum(1 for _ in range(chunks))
+    ideal = rl.wall_s  # the same work on all local devices in one process
+    return {"address": address, "samples": n, "horizon": horizon, "workers": workers, "chunks": chunks,
+            "wall_s": wall_c, "ic_s_per_s": n * horizon / wall_c, "local_wall_s": rl.wall_s,
+            "local_ic_s_per_s": rl.ic_seconds_per_s, "ratio": wall_c / rl.wall_s,
+            "overhead_per_chunk_s": max(wall_c - ideal, 0.0) / max(per_chunk_compute, 1),
+            "same_tau_avg": abs(rc.tau_avg - rl.tau_avg) <= 1e-12 * abs(rl.tau_avg)}
