@@ -396,7 +396,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         devices=m0.get("devices", ndev), hist=pooled_hist,
         meta={"seed": spec["seed"], "radius": spec["radius"], "chunk": m0.get("lanes"), "queue": m0.get("queue"),
               "capacity": m0.get("capacity"), "dtype": dtype, "pooled_histogram": bool(histogram), "chunks": pl.chunks,
-              "chunk_size": pl.chunk, "cost": bool(cost), "cost_Q": system.cost_Q.tolist(), "cost_R": system.cost_R.tolist(),
+              "chunk_size": pl.chunk, "control_figures": bool(cost), "cost_Q": system.cost_Q.tolist(), "cost_R": system.cost_R.tolist(),
               "resumed_chunks": pl.chunks - len(todo) if store is not None else 0, "run_key": spec["key"]},
         system=system,
     )

@@ -1,0 +1,211 @@
+"""Control performance beside the transmissions (issue: cost, continuous baseline, decay rate, trajectories).
+
+The kernel's figures against an independent reference (`reference_cost.py`: fresh `expm` between the
+reference's own transmission times, Van Loan per interval, adaptive quadrature), against closed forms, and
+against themselves under chunking, devices and the lane queue.
+"""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jaxetc
+from jaxetc import monte_carlo, simulate
+from jaxetc.examples import paper_design
+from jaxetc.sim.system import HybridSystem
+
+from .conftest import random_plant
+from .reference import reference_events
+from .reference_cost import continuous_cost, dense_cost, replay
+
+Z0S = [[10, -10, 0, 0, 0, 0], [3, 1, -2, 5, 0.5, -1], [-7, 2, 4, -1, 0, 3]]
+# The reference localises each transmission to ~1e-14 s and the kernel to 1e-12 s (its convergence
+# tolerance); a time error dt moves the cost by at most |integrand| dt at each of the n transmissions, a
+# relative error of about n dt / H (n ~ 700, H = 20: ~4e-11). The issue's contract is 1e-8.
+COST_RTOL = 1e-8
+CONT_RTOL = 1e-10
+DECAY_ATOL = 1e-8
+
+
+def design(name):
+    return jaxetc.load_design(paper_design(name))
+
+
+@pytest.mark.parametrize("name,R", [("paper-21b", 0.0), ("paper-21a", 0.5)])
+def test_cost_and_decay_against_the_reference(name, R):
+    d = design(name)
+    for z0 in Z0S[:2]:
+        ev = reference_events(d, z0, 100_000, horizon=20.0)
+        cost, decay = replay(d, z0, ev, 20.0, R=R)
+        r = simulate(d, z0, horizon=20.0, cost_r=R)
+        assert r.n_events == ev.size
+        assert abs(r.cost - cost) <= COST_RTOL * cost
+        assert abs(r.decay_rate - decay) <= DECAY_ATOL
+        assert abs(r.cost_continuous - continuous_cost(d, z0, 20.0, R=R)) <= CONT_RTOL * r.cost_continuous
+
+
+def test_the_reference_itself_by_quadrature():
+    d = design("paper-21b")
+    z0 = Z0S[2]
+    ev = reference_events(d, z0, 40, horizon=1.0)
+    a, _ = replay(d, z0, ev, 1.0)
+    b = dense_cost(d, z0, ev, 1.0)
+    assert abs(a - b) <= 1e-11 * b
+
+
+def test_mimo_plant_with_input_weight():
+    rng = np.random.default_rng(7)
+    for _ in range(4):
+        p = random_plant(rng, 2, 2, 2)
+        try:
+            d = jaxetc.codesign(p, (1, 1, 1, 1))
+        except jaxetc.InfeasibleError:
+            continue
+        Q = np.array([[2.0, 0.3], [0.3, 1.0]])
+        R = np.array([[0.5, 0.1], [0.1, 0.7]])
+        doc = d.to_dict()
+        doc["cost"] = {"Q": Q.tolist(), "R": R.tolist()}
+        dd = jaxetc.load_design(doc)
+        z0 = np.array([1.0, -2.0, 0.5, 0.3, 0.0, 0.0, 0.0, 0.0])
+        horizon = 3.0
+        ev = reference_events(dd, z0, 100_000, horizon=horizon)
+        cost, decay = replay(dd, z0, ev, horizon, Q=Q, R=R)
+        r = simulate(dd, z0, horizon=horizon)
+        assert r.n_events == ev.size
+        assert abs(r.cost - cost) <= COST_RTOL * cost
+        assert abs(r.decay_rate - decay) <= DECAY_ATOL
+        assert abs(r.cost_continuous - continuous_cost(dd, z0, horizon, Q=Q, R=R)) <= CONT_RTOL * r.cost_continuous
+        return
+    pytest.fail("no random MIMO plant gave a certified design")
+
+
+def test_closed_form_integrator_loop():
+    # xp' = u, y = xp; xc' = 0, u = xc = 1: uhat = 1 throughout, so xp(t) = 1 + t whatever the
+    # transmissions: J = int_0^H (1 + t)^2 + r dt = ((1 + H)^3 - 1) / 3 + r H, the same with continuous
+    # feedback, and |x(t)| = sqrt((1 + t)^2 + 1)
+    doc = {"plant": {"A": [[0.0]], "B": [[1.0]], "C": [[1.0]]},
+           "controller": {"A": [[0.0]], "B": [[0.0]], "C": [[1.0]]},
+           "trigger": {"gamma": 2.0, "eps1": 1.0, "T": 0.01}}
+    H, rr = 40.0, 0.25
+    r = simulate(doc, [1.0, 1.0, 0.0, 0.0], horizon=H, cost_r=rr)
+    np.testing.assert_allclose(r.event_times, [1, 3, 7, 15, 31], rtol=0, atol=1e-10)
+    J = ((1 + H) ** 3 - 1) / 3 + rr * H
+    assert r.cost == pytest.approx(J, rel=1e-12)
+    assert r.cost_continuous == pytest.approx(J, rel=1e-12)
+    x = lambda t: math.sqrt((1 + t) ** 2 + 1)  # noqa: E731
+    assert r.decay_rate == pytest.approx((math.log(x(H)) - math.log(x(H / 2))) / (H / 2), abs=1e-12)
+
+
+@pytest.mark.parametrize("mode,h", [("periodic", 0.01), ("petc", 2e-3)])
+def test_sampled_schemes_against_the_reference(mode, h):
+    d = design("paper-21b")
+    z0 = Z0S[1]
+    horizon = 2.003  # not a multiple of h: the last piece is a part of a period
+    r = simulate(d, z0, horizon=horizon, mode=mode, h=h)
+    cost, decay = replay(d, z0, r.event_times, horizon)
+    assert abs(r.cost - cost) <= COST_RTOL * cost
+    assert abs(r.decay_rate - decay) <= DECAY_ATOL
+
+
+def test_decentralized_against_the_reference():
+    from .reference import reference_decentralized
+
+    d = design("paper-19")
+    z0 = [1, -1, 0.5, 0.2, 0, 0]
+    ev = reference_decentralized(d, z0, n_events=30)
+    horizon = float(ev[-1]) + 1e-6
+    r = simulate(d, z0, horizon=horizon, mode="decentralized")
+    sysm = HybridSystem.from_design(d, mode="decentralized")
+    rows = monte_carlo(sysm, z0=np.array([z0]), horizon=horizon, first_events=100).rows
+    nodes = rows["first_nodes"][0, : r.n_events]
+    np.testing.assert_allclose(r.event_times[:30], ev, rtol=0, atol=1e-8)
+    cost, decay = replay(d, z0, r.event_times, horizon, nodes=nodes)
+    assert abs(r.cost - cost) <= COST_RTOL * cost
+    assert abs(r.decay_rate - decay) <= 1e-6  # a short horizon: the logs of |x| differ by little
+
+
+def test_chunks_devices_and_the_queue_change_no_figure():
+    d = design("paper-21b")
+    z = jaxetc.sample_ball(37, 6, 25.0, seed=4)
+    a = monte_carlo(d, z0=z, horizon=3.0, chunk=3, devices=1)  # 3 lanes, a queue of 37
+    b = monte_carlo(d, z0=z, horizon=3.0, chunk=64, devices=1)  # one lane per condition
+    c = monte_carlo(d, z0=z, horizon=3.0, chunk_size=8)  # chunks of 8 on all devices
+    assert a.meta["queue"] > a.meta["chunk"] and c.meta["chunks"] == 5
+    # the same arithmetic per lane, up to the order XLA picks for a batch of another width: a few units of
+    # rounding (u = 1.1e-16) in the cost, and in the logarithms of |x| that the decay rate divides by H / 2
+    for k in ("cost", "cost_continuous"):
+        np.testing.assert_allclose(a.row(k), b.row(k), rtol=1e-12, atol=0)
+        np.testing.assert_allclose(c.row(k), b.row(k), rtol=1e-12, atol=0)
+    ln = np.abs(np.log(np.linalg.norm(z[:, :4], axis=1))) + 10
+    for x in (a, c):
+        assert np.all(np.abs(x.row("decay_rate") - b.row("decay_rate")) <= 1e-13 * ln / 1.5)
+    assert a.summary("cost")["mean"] == pytest.approx(b.summary("cost")["mean"], rel=1e-12)
+
+
+def test_float32_accuracy():
+    # float32 localises transmissions to ~64 u h (u = 6e-8) and accumulates ~700 of them: measured
+    # relative cost differences below 1e-3 on these conditions (README)
+    d = design("paper-21b")
+    for z0 in Z0S:
+        a = simulate(d, z0, horizon=5.0)
+        b = simulate(d, z0, horizon=5.0, dtype="float32")
+        assert abs(b.cost - a.cost) <= 1e-3 * a.cost
+        assert abs(b.decay_rate - a.decay_rate) <= 1e-2
+
+
+@pytest.mark.parametrize("cost,match", [
+    ({"Q": [[1.0]], "R": [[0.0]]}, "2 x 2"),
+    ({"Q": [[1.0, 2.0], [0.0, 1.0]]}, "symmetric"),
+    ({"Q": [[-1.0, 0.0], [0.0, 1.0]]}, "semidefinite"),
+    ({"Q": [[float("nan"), 0.0], [0.0, 1.0]]}, "finite"),
+    ({"R": [[-0.5]]}, "semidefinite"),
+    ({"S": [[1.0]]}, "unexpected"),
+    ([1, 2], "object"),
+])
+def test_bad_cost_weights_are_one_line_errors(cost, match, tmp_path):
+    doc = paper_design("paper-21b")
+    doc["cost"] = cost
+    with pytest.raises(jaxetc.InputError, match=match):
+        jaxetc.load_design(doc)
+    f = tmp_path / "d.json"
+    f.write_text(json.dumps(doc).replace("NaN", "NaN"))
+    r = subprocess.run([sys.executable, "-m", "jaxetc", "evaluate", str(f), "--samples", "5"], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    with pytest.raises(jaxetc.InputError, match="cost Q"):
+        monte_carlo("paper-21b", samples=4, horizon=0.1, cost_q=-1.0)
+
+
+def test_cli_figures_and_trajectory(tmp_path):
+    run = lambda *a: subprocess.run([sys.executable, "-m", "jaxetc", *a], capture_output=True, text=True, cwd=tmp_path)  # noqa: E731
+    r = run("simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--horizon", "2", "--dt", "0.05", "--json",
+            "--csv", "traj.csv", "--plot", "traj.png", "--cost-r", "0.1")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    for k in ("cost", "cost_continuous", "cost_ratio", "decay_rate", "trajectory", "guarantee"):
+        assert k in d
+    tr = d["trajectory"]
+    grid = int(round(2 / 0.05)) + 1
+    assert len(tr["t"]) == grid + len(d["event_times"])  # the grid and every transmission
+    assert sum(tr["transmission"]) == len(d["event_times"])
+    # at a transmission the error is reset and the held input is the controller's output
+    i = tr["transmission"].index(1)
+    assert tr["e"][i] == [0.0, 0.0] and tr["uhat"][i][0] == pytest.approx(
+        float(np.dot(jaxetc.load_design("paper-21b").controller.C[0], tr["xc"][i])), abs=1e-12)
+    lines = (tmp_path / "traj.csv").read_text().splitlines()
+    assert lines[0].startswith("t,transmission,xp_0,xp_1,xc_0,xc_1,y_0,uhat_0,e_0,e_1,norm_z") and len(lines) == len(tr["t"]) + 1
+    assert (tmp_path / "traj.png").stat().st_size > 20_000
+    r = run("evaluate", "paper-21b", "--samples", "40", "--horizon", "2", "--json", "--out", "ev", "--quiet")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    for k in ("cost", "cost_ratio", "decay_rate"):
+        assert set(s[k]) >= {"mean", "ci", "quantiles"}
+        lo, hi = s[k]["ci"]
+        assert lo <= s[k]["mean"] <= hi
+    head = (tmp_path / "ev" / "per_ic.csv").read_text().splitlines()[0].split(",")
+    for k in ("cost", "cost_continuous", "cost_ratio", "decay_rate"):
+        assert k in head
