@@ -117,7 +117,7 @@ def cmd_evaluate(a):
         from ..studies.cluster import connect
 
         client, owned = connect(a.cluster)
-    csvw = CsvWriter(od.path("per_ic.csv")) if od is not None else None
+    csvw = CsvWriter(od.path("per_ic.csv"), atomic=False) if od is not None else None
     try:
         res = monte_carlo(system, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed, z0=z0,
                           chunk=a.chunk, chunk_size=a.chunk_size, devices=a.devices, dtype=a.dtype,

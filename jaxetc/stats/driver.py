@@ -303,6 +303,10 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         raise InputError(f"devices: expected 1..{all_dev}, got {devices!r}")
     if (executor is not None or client is not None) and chunk_size is None:
         chunk_size = CLUSTER_CHUNK
+    if client is not None and devices is None:
+        from ..studies.cluster import devices_per_worker
+
+        devices = devices_per_worker(client)
     pl = plan(n, ndev, chunk, chunk_size)
     # memory that grows with the run: the rows kept, the transmission times kept
     row_bytes = ROW_BYTES + 8 * first_events + (8 * system.nz if Z is None and keep_rows else 0)

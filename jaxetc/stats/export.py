@@ -24,17 +24,22 @@ def _num(v):
 
 
 class CsvWriter:
-    """`per_ic.csv` written through a temporary file and renamed on `close()` (a kill leaves no half table)."""
+    """`per_ic.csv` written through a temporary file and renamed on `close()` (a kill leaves no half table);
+    with `atomic=False` written in place (for a file inside a staging folder that is swapped in whole, see
+    `outputs.OutputDir`: a rerun rewrites it from the start)."""
 
-    def __init__(self, path, nz: int | None = None):
+    def __init__(self, path, atomic: bool = True):
         self.path = Path(path)
         self.cols = None
-        self.nz = nz
-        fd, self.tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".jaxetc-tmp", dir=self.path.parent)
-        from ..outputs import _umask
+        if atomic:
+            fd, self.tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".jaxetc-tmp", dir=self.path.parent)
+            from ..outputs import _umask
 
-        os.fchmod(fd, 0o666 & ~_umask())
-        self.f = os.fdopen(fd, "w", newline="")
+            os.fchmod(fd, 0o666 & ~_umask())
+            self.f = os.fdopen(fd, "w", newline="")
+        else:
+            self.tmp = None
+            self.f = open(self.path, "w", newline="")
         self.w = csv.writer(self.f, lineterminator="\n")
 
     def write(self, rows: dict, start: int) -> None:
@@ -63,12 +68,14 @@ class CsvWriter:
         self.f.flush()
         os.fsync(self.f.fileno())
         self.f.close()
-        os.replace(self.tmp, self.path)
+        if self.tmp is not None:
+            os.replace(self.tmp, self.path)
 
     def abort(self) -> None:
         try:
             self.f.close()
-            os.unlink(self.tmp)
+            if self.tmp is not None:
+                os.unlink(self.tmp)
         except OSError:
             pass
 

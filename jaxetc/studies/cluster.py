@@ -29,10 +29,18 @@ def require(what: str = "--cluster"):
 
 
 def _worker_env(n: int) -> dict:
-    cores = os.cpu_count() or 1
-    per = max(1, cores // max(n, 1))
-    return {"XLA_FLAGS": f"--xla_force_host_platform_device_count={per}", "OMP_NUM_THREADS": str(per),
-            "JAXETC_WORKER": "1"}
+    """The workers of a local cluster see the same XLA host devices as this process (the same XLA flags, so
+    that they share JAX's persistent compilation cache with it: the flags are part of its key) and each uses
+    `cores // n` of them (`devices_per_worker`)."""
+    from ..sim import jaxconf
+
+    jaxconf.configure()
+    return {"XLA_FLAGS": os.environ.get("XLA_FLAGS", ""), "JAXETC_WORKER": "1"}
+
+
+def devices_per_worker(client) -> int | None:
+    """For a local cluster, the devices each worker uses (None: all of a worker's own)."""
+    return getattr(client, "_jaxetc_devices", None)
 
 
 class _Local:
@@ -44,6 +52,7 @@ class _Local:
         self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                                     env=_worker_env(n), silence_logs=40)
         self.client = Client(self.cluster)
+        self.client._jaxetc_devices = max(1, (os.cpu_count() or 1) // n)
 
     def close(self):
         try:

@@ -1,0 +1,128 @@
+"""Scale out: Monte Carlo and sweeps on a real Dask LocalCluster (2 worker processes), a worker killed in the
+middle of a run, and a killed and resumed `evaluate --out`."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import jaxetc
+
+distributed = pytest.importorskip("distributed")
+
+CHUNK = 500
+HORIZON = 3.0
+
+
+@pytest.fixture(scope="module")
+def client():
+    from jaxetc.studies.cluster import connect
+
+    c, owned = connect("local:2")
+    yield c
+    owned.close()
+
+
+@pytest.fixture(scope="module")
+def local():
+    # the same run in this process, on one device per chunk as the workers (and so with the same compiled
+    # kernel, which the workers then find in the persistent compilation cache)
+    return jaxetc.monte_carlo("paper-21b", samples=4 * CHUNK, horizon=HORIZON, chunk_size=CHUNK, devices=1)
+
+
+def _same(a, b):
+    """Integer figures identical, floating ones to 1e-12 relative (the chunks merge in the same order, so in
+    practice to the last bit)."""
+    np.testing.assert_array_equal(a.n_events, b.n_events)
+    np.testing.assert_array_equal(a.status, b.status)
+    for k in ("t_first", "t_last", "iet_min", "cost", "decay_rate"):
+        np.testing.assert_allclose(a.row(k), b.row(k), rtol=1e-12, atol=1e-300)
+    for k in ("tau_avg", "tau_min", "events_per_ic"):
+        assert getattr(a, k) == pytest.approx(getattr(b, k), rel=1e-12)
+    assert a.tau_avg_ci == pytest.approx(b.tau_avg_ci, rel=1e-12)
+    for k in ("cost", "cost_ratio", "decay_rate"):
+        assert a.summary(k)["mean"] == pytest.approx(b.summary(k)["mean"], rel=1e-12, abs=1e-15)
+        assert a.summary(k)["quantiles"] == b.summary(k)["quantiles"]
+
+
+def test_monte_carlo_on_a_cluster_equals_one_machine(client, local):
+    r = jaxetc.monte_carlo("paper-21b", samples=4 * CHUNK, horizon=HORIZON, client=client, chunk_size=CHUNK)
+    assert r.meta["chunks"] == 4
+    _same(r, local)
+    # and a different chunking on one machine: the same figures (chunks merge exactly)
+    other = jaxetc.monte_carlo("paper-21b", samples=4 * CHUNK, horizon=HORIZON)
+    np.testing.assert_array_equal(other.n_events, local.n_events)
+    assert other.tau_avg == pytest.approx(local.tau_avg, rel=1e-12)
+
+
+def test_a_worker_killed_mid_run_loses_nothing(client, local):
+    pids = client.run(os.getpid)
+    killed = []
+
+    def kill_one(res):
+        if not killed:  # after the first chunk has come back, one worker dies
+            victim = sorted(pids.values())[0]
+            os.kill(victim, signal.SIGKILL)
+            killed.append(victim)
+
+    r = jaxetc.monte_carlo("paper-21b", samples=4 * CHUNK, horizon=HORIZON, client=client, chunk_size=CHUNK,
+                           rows_sink=kill_one)
+    assert killed
+    _same(r, local)
+    client.wait_for_workers(2, timeout=60)  # the nanny restarts the worker
+
+
+def test_sweep_on_a_cluster_equals_serial(client):
+    from jaxetc.studies.sweep import parse_weights, sweep
+
+    w = parse_weights(weights="1,1,1,0;1,0,0,1e4")
+    kw = dict(samples=20, horizon=1.0, seed=3)
+    serial = sweep("donkers2012", w, workers=1, **kw)
+    remote = sweep("donkers2012", w, executor=client.get_executor(), **kw)
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
+    assert strip(remote) == strip(serial)
+
+
+def _evaluate(out, samples=4 * CHUNK, extra=()):
+    return [sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--samples", str(samples), "--horizon",
+            str(HORIZON), "--chunk-size", str(CHUNK), "--devices", "1", "--out", str(out), "--quiet", "--json", *extra]
+
+
+def test_evaluate_killed_and_resumed(tmp_path):
+    out = tmp_path / "ev"
+    staging = tmp_path / ".ev.jaxetc-partial" / "chunks"
+    p = subprocess.Popen(_evaluate(out, samples=8 * CHUNK), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while time.time() - t0 < 240:
+        if staging.exists() and len(list(staging.glob("chunk_*.npz"))) >= 2:
+            break
+        if p.poll() is not None:
+            break
+        time.sleep(0.1)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    done = sorted(staging.glob("chunk_*.npz"))
+    assert 2 <= len(done) < 8, "the run was not killed in the middle"
+    assert not out.exists()  # nothing but the staging folder: the old set (none) is intact
+    # other arguments do not mix with the unfinished run
+    r = subprocess.run(_evaluate(out, samples=6 * CHUNK), capture_output=True, text=True)
+    assert r.returncode == 2 and "other arguments" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    # the same arguments: only the missing chunks are computed
+    r = subprocess.run(_evaluate(out, samples=8 * CHUNK), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    resumed = json.loads(r.stdout)
+    assert resumed["resumed_chunks"] == len(done)
+    assert not (tmp_path / ".ev.jaxetc-partial").exists() and sorted(os.listdir(out)) == sorted(
+        [".jaxetc.json", "summary.json", "per_ic.csv", "histogram.png"])
+    r = subprocess.run(_evaluate(tmp_path / "whole", samples=8 * CHUNK), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    whole = json.loads(r.stdout)
+    for k in ("tau_avg", "tau_min", "tau_avg_ci", "events_per_ic", "transmissions", "quantiles", "status_counts",
+              "cost", "decay_rate"):
+        assert resumed[k] == whole[k], k
+    assert (out / "per_ic.csv").read_text() == (tmp_path / "whole" / "per_ic.csv").read_text()
