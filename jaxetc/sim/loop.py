@@ -106,8 +106,9 @@ class Carry(NamedTuple):
 def make_kernel(cfg: Cfg):
     """`(init, step, finish)` for one configuration:
     - `init(p, z0, valid) -> carry` (z0: (Nq, nz) the queue, renormalised by the host);
-    - `step(p, carry, z0, valid, horizon, max_steps, it_end) -> carry`: iterations until every condition
-      is done or the iteration count reaches `it_end`;
+    - `step(p, carry, z0, valid, horizon, max_steps, it_end, k_last) -> (carry, more, finished)`: iterations
+      until every condition is done or the iteration count reaches `it_end`; whether there is more to do, and
+      how many conditions are finished (for the host's loop over slices and its progress);
     - `finish(p, carry, z0, horizon) -> outputs`: the per-condition figures (dict of (Nq, ...) arrays) and the pooled ones.
     """
     dt = jnp.dtype(cfg.dtype)
@@ -372,7 +373,8 @@ def make_kernel(cfg: Cfg):
                 more = jnp.any(~c.lanes.done) & (c.it < max_steps)
             return more & (c.it < it_end)
 
-        return jax.lax.while_loop(cond, body, c)
+        c = jax.lax.while_loop(cond, body, c)
+        return (c,) + pending(c, z0, max_steps)
 
     def pending(c: Carry, z0, max_steps):
         """Whether the kernel has more to do (the host's loop over slices), and how many conditions are
@@ -407,4 +409,4 @@ def make_kernel(cfg: Cfg):
             pooled.update(pl)
         return {"per": per, "pooled": pooled, "iterations": c.it}
 
-    return init, step, pending, finish
+    return init, step, finish

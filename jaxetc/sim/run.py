@@ -76,31 +76,29 @@ def default_max_steps(system: HybridSystem, horizon: float) -> int:
 
 
 def compiled(cfg: Cfg, ndev: int, p: dict, z0, valid):
-    """`(init, step, pending, finish)` compiled ahead of time for these shapes, and the compile time
+    """`(init, step, finish)` compiled ahead of time for these shapes, and the compile time
     (0 when they were compiled before in this process; JAX's persistent cache serves later processes)."""
     key = (cfg, ndev, z0.shape)
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     t0 = time.perf_counter()
-    init, step, pending, finish = make_kernel(cfg)
+    init, step, finish = make_kernel(cfg)
     f_step = lambda p, c, z, v, hz, ms, it, kl: step(p, c, z, v, hz, ms, it, kl)  # noqa: E731
     if ndev > 1:
         j_init = jax.pmap(init, in_axes=(None, 0, 0))
         j_step = jax.pmap(f_step, in_axes=(None, 0, 0, 0, None, None, None, None), donate_argnums=(1,))
-        j_pend = jax.pmap(pending, in_axes=(0, 0, None))
         j_fin = jax.pmap(finish, in_axes=(None, 0, 0, None))
     else:
         j_init, j_step = jax.jit(init), jax.jit(f_step, donate_argnums=(1,))
-        j_pend, j_fin = jax.jit(pending), jax.jit(finish)
+        j_fin = jax.jit(finish)
     dt = cfg.dtype
     hz = jnp.asarray(1.0, dt)
     ms = jnp.asarray(1, jnp.int64)
     carry = jax.eval_shape(j_init, p, z0, valid)
     c_init = j_init.lower(p, z0, valid).compile()
     c_step = j_step.lower(p, carry, z0, valid, hz, ms, ms, ms).compile()
-    c_pend = j_pend.lower(carry, z0, ms).compile()
     c_fin = j_fin.lower(p, carry, z0, hz).compile()
-    exe = (c_init, c_step, c_pend, c_fin)
+    exe = (c_init, c_step, c_fin)
     _COMPILED[key] = exe
     return exe, time.perf_counter() - t0
 
@@ -113,7 +111,7 @@ def run_batch(system: HybridSystem, cfg: Cfg, z0: np.ndarray, valid: np.ndarray,
         p = kernel_params(system, cfg, horizon)
     zj = jnp.asarray(z0.astype(cfg.dtype))
     vj = jnp.asarray(valid)
-    (c_init, c_step, c_pend, c_fin), compile_s = compiled(cfg, ndev, p, zj, vj)
+    (c_init, c_step, c_fin), compile_s = compiled(cfg, ndev, p, zj, vj)
     dt = cfg.dtype
     hz = jnp.asarray(horizon, dt)
     ms = jnp.asarray(max_steps, jnp.int64)
@@ -123,8 +121,8 @@ def run_batch(system: HybridSystem, cfg: Cfg, z0: np.ndarray, valid: np.ndarray,
     while True:
         it_end += n_slice
         t0 = time.perf_counter()
-        carry = c_step(p, carry, zj, vj, hz, ms, jnp.asarray(it_end, jnp.int64), kl)
-        more, fin = jax.device_get(c_pend(carry, zj, ms))
+        carry, more, fin = c_step(p, carry, zj, vj, hz, ms, jnp.asarray(it_end, jnp.int64), kl)
+        more, fin = jax.device_get((more, fin))
         el = time.perf_counter() - t0
         if on_progress is not None:
             on_progress(int(np.sum(fin)))
