@@ -192,3 +192,14 @@ def test_experiments_run_in_reduced_size(script, tmp_path):
                        cwd=tmp_path, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip()
+
+
+def test_bench_sees_one_device_per_core():
+    # the bench names its devices before it runs anything: JAX must not be loaded before jaxetc configures
+    # one XLA host device per core (it ran on one device when it was)
+    import os
+
+    code = "from jaxetc.studies.bench import _device_kind; print(_device_kind())"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().startswith(f"{os.cpu_count()} x"), r.stdout

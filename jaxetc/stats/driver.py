@@ -295,6 +295,9 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         chunk = checks.positive_int(chunk, "chunk (lanes per device)", maximum=1 << 20)
     if chunk_size is not None:
         chunk_size = checks.positive_int(chunk_size, "chunk_size", maximum=1 << 26)
+    from ..sim import jaxconf
+
+    jaxconf.configure()
     import jax
 
     all_dev = len(jax.devices()) if executor is None and client is None else 1

@@ -43,6 +43,9 @@ def _jaxetc(design, z, horizon, devices=None, keep=KEEP, repeat=2, cost=True):
 
 
 def _device_kind():
+    from ..sim import jaxconf
+
+    jaxconf.configure()  # before JAX loads: one XLA host device per core
     import jax
 
     d = jax.devices()
