@@ -149,15 +149,20 @@ def cmd_bench(a):
     return 0
 
 
+def _add_common_sample(p):
+    """The initial conditions of a study's evaluations: the same for every point (common random numbers)."""
+    p.add_argument("--samples", type=A.samples, default=100, help="initial conditions per point, the same for all (default 100)")
+    p.add_argument("--radius", type=A.positive_number, default=25.0, help="radius of the ball of initial conditions (default 25)")
+    p.add_argument("--horizon", type=A.positive_number, default=20.0, help="simulated time in seconds (default 20)")
+    p.add_argument("--seed", type=A.seed, default=0, help="seed of the initial conditions (default 0)")
+
+
 def add_parsers(sub):
     p = sub.add_parser("tune", help="choose the certified trigger of (8) with the largest measured tau_avg")
     p.add_argument("design", metavar="DESIGN", help="design document (JSON) or a shipped design: its controller is kept")
     p.add_argument("--eps1-grid", default=None,
                    help="a,b,c | log:LO:HI:N | rel:LO:HI:N, relative to the design's eps1 (default rel:1e-3:1e2:26)")
-    p.add_argument("--samples", type=A.samples, default=100, help="initial conditions per point, the same for all (default 100)")
-    p.add_argument("--radius", type=A.positive_number, default=25.0, help="radius of the ball of initial conditions (default 25)")
-    p.add_argument("--horizon", type=A.positive_number, default=20.0, help="simulated time in seconds (default 20)")
-    p.add_argument("--seed", type=A.seed, default=0, help="seed of the initial conditions (default 0)")
+    _add_common_sample(p)
     p.add_argument("--criterion", choices=("tau_avg", "T"), default="tau_avg", help="what the chosen trigger maximises (default tau_avg)")
     p.add_argument("--max-cost-ratio", type=A.positive_number, default=None,
                    help="only triggers whose mean cost / continuous-feedback cost is at most R")
@@ -178,10 +183,7 @@ def add_parsers(sub):
     p.add_argument("--weights", default=None, help='LMI weights "l1,l2,l3,l4;l1,l2,l3,l4;..."')
     p.add_argument("--grid", default=None, help='a template with one log range, e.g. "1,0,0,{1e-2..1e4:7}"')
     p.add_argument("--time-scales", default="1", help="comma-separated time scales (relative to the plant's) crossed with the weights (default 1)")
-    p.add_argument("--samples", type=A.samples, default=100, help="initial conditions per point, the same for all (default 100)")
-    p.add_argument("--radius", type=A.positive_number, default=25.0, help="radius of the ball of initial conditions (default 25)")
-    p.add_argument("--horizon", type=A.positive_number, default=20.0, help="simulated time in seconds (default 20)")
-    p.add_argument("--seed", type=A.seed, default=0, help="seed of the initial conditions (default 0)")
+    _add_common_sample(p)
     p.add_argument("--polish", action="store_true", help="polish each co-designed trigger through (8)")
     A.add_cost_options(p)
     p.add_argument("--out", default=None, metavar="DIR", help="output folder, resumable (default sweep_out)")

@@ -101,22 +101,16 @@ def map_chunks(target, spec: dict, indices):
         remote = target.scatter(spec, broadcast=True)
         futs = target.map(run_chunk, [remote] * len(indices), list(indices), pure=False, retries=3,
                           key=[f"jaxetc-chunk-{spec['key']}-{i}" for i in indices])
-        try:
-            for f in as_completed(futs):
-                yield f.result()
-        finally:
-            for f in futs:
-                f.cancel()
     else:
         from concurrent.futures import as_completed
 
         futs = [target.submit(run_chunk, spec, i) for i in indices]
-        try:
-            for f in as_completed(futs):
-                yield f.result()
-        finally:
-            for f in futs:
-                f.cancel()
+    try:
+        for f in as_completed(futs):
+            yield f.result()
+    finally:
+        for f in futs:
+            f.cancel()
 
 
 def bench_cluster(address: str, design, quick: bool = False, say=print) -> dict:
