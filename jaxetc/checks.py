@@ -18,9 +18,11 @@ import numpy as np
 from .errors import InputError
 
 __all__ = [
-    "MODES", "MAX_ORDER", "MAX_STEPS", "MAX_GRID", "MAX_FIRST_EVENTS", "MAX_BUFFER_BYTES",
+    "MODES", "MAX_ORDER", "MAX_IO", "MAX_GAMMA", "MAX_SAMPLES", "MAX_STATE_NOT_HOMOGENEOUS", "MAX_STEPS", "MAX_GRID",
+    "MAX_FIRST_EVENTS", "MAX_BUFFER_BYTES",
     "finite_number", "positive_number", "nonneg_number", "fraction", "positive_int", "nonneg_int", "seed",
-    "numbers_list", "pair", "mode", "time_scale", "weights", "matrix", "psd_matrix", "cost_weight",
+    "numbers_list", "pair", "mode", "time_scale", "weights", "matrix", "psd_matrix", "cost_weight", "continuous_time",
+    "zero_feedthrough", "initial_size",
 ]
 
 # the triggering schemes of the simulator: the paper's rule (14) and the ones it compares with
@@ -28,6 +30,15 @@ MODES = ("continuous", "periodic", "petc", "decentralized")
 # plant order: the LMIs grow as (4 n)^2 and the simulator's quadratic forms as n^4 (a 200-state plant
 # took 12.5 GB in cvxpy's canonicalisation); above this, refuse before building anything
 MAX_ORDER = 24
+# inputs and outputs of a plant: they enter the LMIs' blocks as the order does
+MAX_IO = MAX_ORDER
+# the trigger's gain: gamma^2 = mu must be finite in float64, with room for the products the simulator forms
+MAX_GAMMA = 1e150
+# initial conditions of a Monte Carlo run (each is a row of figures, kept or streamed)
+MAX_SAMPLES = 10**12
+# size of an initial condition for a scheme that is not homogeneous (absolute thresholds: the state cannot be
+# renormalised): its squares must stay finite in float64
+MAX_STATE_NOT_HOMOGENEOUS = 1e150
 # steps of the simulator per initial condition (horizon / step): beyond this a run would not end
 MAX_STEPS = 10**9
 # points of a tune or sweep grid
@@ -256,6 +267,43 @@ def psd_matrix(value, name: str, n: int) -> np.ndarray:
     if lam < -1e-12 * scale:
         raise InputError(f"{name}: expected a positive semidefinite matrix, got an eigenvalue {lam:.3g}")
     return M
+
+
+def continuous_time(dt, what: str) -> None:
+    """The `dt` of a state-space model: 0 or None (continuous time). A positive `dt` or `True` (python-control's
+    discrete time), a boolean, a string or NaN is refused."""
+    if dt is None:
+        return
+    if _is_bool(dt) or not isinstance(dt, numbers.Real) or not dt == 0:
+        raise InputError(f"{what}: a discrete-time system (dt = {dt!r}) is not supported; the paper's model is "
+                         "continuous-time (dt = 0 or null)")
+
+
+def zero_feedthrough(D, ny: int, nu: int, what: str) -> None:
+    """The `D` of a state-space model: absent, the number 0, or a zero `ny x nu` matrix (the paper's model
+    (2) has no feedthrough)."""
+    if D is None:
+        return
+    if isinstance(D, numbers.Real) and not _is_bool(D):
+        if finite_number(D, what) != 0:
+            raise InputError(f"{what}: a nonzero feedthrough D is not supported (the paper's model (2) has D = 0)")
+        return
+    M = matrix(D, what)
+    if np.any(M != 0):
+        raise InputError(f"{what}: a nonzero feedthrough D is not supported (the paper's model (2) has D = 0)")
+    if M.shape != (ny, nu):
+        raise InputError(f"{what}: expected a {ny} x {nu} matrix (outputs x inputs), got shape {M.shape}")
+
+
+def initial_size(size: float, homogeneous: bool, kind: str, what: str, dtype: str = "float64") -> None:
+    """The size of initial conditions (a radius, or the largest |entry| of z(0)). A homogeneous scheme takes any
+    finite size (the simulator renormalises by powers of two); one with absolute thresholds (the decentralised
+    rule) works with the state itself, whose squares overflow above `MAX_STATE_NOT_HOMOGENEOUS` in float64
+    (1e18 in float32)."""
+    bound = MAX_STATE_NOT_HOMOGENEOUS if dtype == "float64" else 1e18
+    if not homogeneous and size > bound:
+        raise InputError(f"{what}: initial size {size:.3g} is above {bound:g}, where the {kind} rule's trigger "
+                         f"(absolute thresholds, not homogeneous) overflows {dtype}; rescale the problem")
 
 
 def cost_weight(value, what: str) -> float:

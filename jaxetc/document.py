@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .checks import MODES
+from .checks import MAX_GAMMA, MODES
 from .errors import InputError
 from .model import Controller, Plant, closed_loop, dwell_time, masp
 from .outputs import jsonable, read_json, write_text
@@ -190,7 +190,7 @@ class Design:
         return "\n".join(lines)
 
 
-def _num(d, key, where, positive=False, nonneg=False):
+def _num(d, key, where, positive=False, nonneg=False, maximum=None):
     """A numeric field of a JSON object (a JSON number: not a string, not a boolean), checked by the
     one validation layer."""
     from . import checks
@@ -202,30 +202,53 @@ def _num(d, key, where, positive=False, nonneg=False):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise InputError(f"{what}: expected a number, got {v!r}")
     if positive:
-        return checks.positive_number(v, what)
-    if nonneg:
-        return checks.nonneg_number(v, what)
-    return checks.finite_number(v, what)
+        v = checks.positive_number(v, what)
+    elif nonneg:
+        v = checks.nonneg_number(v, what)
+    else:
+        v = checks.finite_number(v, what)
+    if maximum is not None and v > maximum:
+        raise InputError(f"{what}: expected a number of at most {maximum:g}, got {v!r}")
+    return v
+
+
+def _trigger_extras(tr: dict, where: str) -> dict:
+    """The scheme's parameters in a trigger section, checked where they are read (so that an error names
+    the document's field, not the command line's option): `h` a positive number, `sigma` and `eps` one or
+    two numbers >= 0 (JSON numbers, not strings or booleans)."""
+    from . import checks
+
+    out = {}
+    if "h" in tr and tr["h"] is not None:
+        out["h"] = _num(tr, "h", where, positive=True)
+    for k in ("sigma", "eps"):
+        if k in tr and tr[k] is not None:
+            v = tr[k]
+            items = v if isinstance(v, list) else [v]
+            if not items or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in items):
+                raise InputError(f"{where}.{k}: expected one or two numbers >= 0 (y node, u node), got {v!r}")
+            out[k] = checks.pair(items, f"{where}.{k}")
+    return out
 
 
 def _abc(d, where, cls):
+    from . import checks
+
     if not isinstance(d, dict) or not all(k in d for k in "ABC"):
         raise InputError(f"{where}: expected an object with matrices 'A', 'B', 'C'")
     unknown = sorted(set(d) - {"A", "B", "C", "D", "dt"})
     if unknown:
         raise InputError(f"{where}: unexpected field(s) {', '.join(map(repr, unknown))} (expected 'A', 'B', 'C')")
-    if "dt" in d and d["dt"] not in (0, None) or isinstance(d.get("dt"), bool):
-        raise InputError(f"{where}.dt: a discrete-time system (dt = {d['dt']!r}) is not supported; the paper's model is continuous-time")
-    if "D" in d:
-        D = d["D"]
-        if isinstance(D, (int, float)) and not isinstance(D, bool):
-            D = [[D]]
-        from .checks import matrix
-
-        Dm = matrix(D, f"{where}.D")
-        if np.any(Dm != 0):
-            raise InputError(f"{where}.D: a nonzero feedthrough D is not supported (the paper's model (2) has D = 0)")
-    return cls(d["A"], d["B"], d["C"])
+    checks.continuous_time(d.get("dt"), f"{where}.dt")
+    try:
+        obj = cls(checks.matrix(d["A"], f"{where}.A"), checks.matrix(d["B"], f"{where}.B"), checks.matrix(d["C"], f"{where}.C"))
+    except InputError as exc:  # the shapes, the order: named as the document's fields
+        text, prefix = str(exc), f"{cls.__name__}."
+        if text.startswith(prefix):
+            raise InputError(f"{where}.{text[len(prefix):]}") from None
+        raise
+    checks.zero_feedthrough(d.get("D"), obj.C.shape[0], obj.B.shape[1], f"{where}.D")
+    return obj
 
 
 def plant_from_dict(d, where="plant") -> Plant:
@@ -257,11 +280,16 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
     if kind not in TRIGGER_KINDS:
         raise InputError(f"{where}.trigger.kind: expected one of {', '.join(TRIGGER_KINDS)}, got {kind!r}")
     extra = {k: v for k, v in tr.items() if k not in ("gamma", "eps1", "T", "mu")}
+    extra.update(_trigger_extras(tr, f"{where}.trigger"))
     if kind in ("continuous", "petc") or "gamma" in tr or "mu" in tr:
         if "gamma" in tr:
-            gamma = _num(tr, "gamma", f"{where}.trigger", nonneg=True)
+            gamma = _num(tr, "gamma", f"{where}.trigger", nonneg=True, maximum=MAX_GAMMA)
+            if "mu" in tr:  # written beside gamma by every jaxetc document: an edit of one of them only is refused
+                mu = _num(tr, "mu", f"{where}.trigger", nonneg=True)
+                if not abs(mu - gamma * gamma) <= 4 * np.finfo(float).eps * max(mu, gamma * gamma):
+                    raise InputError(f"{where}.trigger: mu = {mu!r} is not gamma^2 = {gamma * gamma!r}; give one of them")
         elif "mu" in tr:
-            gamma = math.sqrt(_num(tr, "mu", f"{where}.trigger", nonneg=True))
+            gamma = math.sqrt(_num(tr, "mu", f"{where}.trigger", nonneg=True, maximum=1e300))
         else:
             raise InputError(f"{where}.trigger: missing field 'gamma' (or 'mu')")
         eps1 = _num(tr, "eps1", f"{where}.trigger", positive=True)
@@ -275,6 +303,14 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
     else:
         T = 0.0
     cost = check_cost(d.get("cost"), plant, where=f"{where}.cost") if d.get("cost") is not None else None
+    for k in ("lmi", "certificate", "polish", "trigger_codesign", "info"):
+        if d.get(k) is not None and not isinstance(d[k], dict):
+            raise InputError(f"{where}.{k}: expected an object, got {type(d[k]).__name__}")
+    c = d.get("certificate")
+    if c is not None and not isinstance(c.get("certified"), bool):
+        raise InputError(f"{where}.certificate.certified: expected true or false, got {c.get('certified')!r}")
+    if not isinstance(d.get("method", "given"), str):
+        raise InputError(f"{where}.method: expected a string, got {d['method']!r}")
     return Design(
         plant=plant, controller=controller, gamma=gamma, eps1=eps1, T=T, trigger_extra=extra,
         lmi=d.get("lmi"), certificate=d.get("certificate"), polish=d.get("polish"),
@@ -331,13 +367,16 @@ def load_plant(src) -> Plant:
 
 
 def load_controller(src, plant: Plant | None = None) -> Controller:
-    """A Controller from `{"A","B","C"}` or a design document (its controller)."""
+    """A Controller from `{"A","B","C"}`, a design document (its controller), or a shipped design's name."""
+    from . import examples
     from .model import is_state_space
 
     if isinstance(src, Controller):
         c = src
     elif is_state_space(src):
         c = Controller(src)
+    elif isinstance(src, str) and src in examples.DESIGNS:
+        c = controller_from_dict(examples.DESIGNS[src]()["controller"], src)
     else:
         d = src if isinstance(src, dict) else read_json(src, "--controller")
         if "controller" in d and isinstance(d["controller"], dict):

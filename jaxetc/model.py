@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from .checks import MAX_ORDER, fraction, matrix
+from .checks import MAX_IO, MAX_ORDER, fraction, matrix
 from .errors import InputError, NotStabilizableError
 
 __all__ = [
@@ -29,14 +29,19 @@ DEFAULT_T_SAFETY = 1e-3
 
 def _from_state_space(obj, cls_name):
     """A python-control `StateSpace` (or anything with A, B, C, D and dt) without importing it:
-    continuous time and D = 0 only (the model (2)-(3) of the paper)."""
-    dt = getattr(obj, "dt", 0)
-    if dt not in (0, None) and not (isinstance(dt, (int, float)) and dt == 0):
-        raise InputError(f"{cls_name}: a discrete-time system (dt = {dt!r}) is not supported; the paper's model is continuous-time")
-    D = np.asarray(getattr(obj, "D", 0))
-    if D.size and np.any(D != 0):
-        raise InputError(f"{cls_name}: a state-space model with nonzero D is not supported (the paper's model (2) has D = 0)")
-    return obj.A, obj.B, obj.C
+    continuous time and D = 0 only (the model (2)-(3) of the paper), checked as a JSON document is."""
+    from .checks import continuous_time, zero_feedthrough
+
+    continuous_time(getattr(obj, "dt", None), f"{cls_name}.dt")
+    A, B, C = (matrix(getattr(obj, k), f"{cls_name}.{k}") for k in "ABC")
+    try:
+        zero_feedthrough(getattr(obj, "D", None), C.shape[0], B.shape[1], f"{cls_name}.D")
+    except InputError as exc:
+        if "nonzero" in str(exc):
+            raise InputError(f"{cls_name}: a state-space model with nonzero D is not supported (the paper's model (2) "
+                             "has D = 0)") from None
+        raise
+    return A, B, C
 
 
 def is_state_space(obj) -> bool:
@@ -47,6 +52,10 @@ def _check_shapes(A, B, C, cls_name):
     n = A.shape[0]
     if n > MAX_ORDER:
         raise InputError(f"{cls_name}.A: order {n} is above the supported maximum of {MAX_ORDER} (jaxetc.checks.MAX_ORDER)")
+    if B.shape[1] > MAX_IO:
+        raise InputError(f"{cls_name}.B: {B.shape[1]} inputs, above the supported maximum of {MAX_IO} (jaxetc.checks.MAX_IO)")
+    if C.shape[0] > MAX_IO:
+        raise InputError(f"{cls_name}.C: {C.shape[0]} outputs, above the supported maximum of {MAX_IO} (jaxetc.checks.MAX_IO)")
     if A.shape[1] != n:
         raise InputError(f"{cls_name}.A: expected a square matrix, got shape {A.shape}")
     if B.shape[0] != n:

@@ -2,7 +2,8 @@
 
 - `check_output_file(path, force, what)`: before any work, refuse what could not or must not be
   written: an empty path, a path ending in `/`, a missing directory, an existing directory, device
-  or FIFO, and an existing regular file unless `force`.
+  or FIFO, anything in /dev, /proc or /sys, and an existing regular file unless `force`. A symbolic
+  link is written through (its target is checked and replaced; the link stays).
 - `write_text`, `write_bytes`, `save_figure`: through a temporary file in the same directory and a
   rename (a kill leaves the old file or the new one; the temporary file is removed on any exception,
   Ctrl-C and SIGTERM included). The new file gets the mode the umask gives (not mkstemp's 0600).
@@ -42,14 +43,32 @@ def _umask() -> int:
     return mask
 
 
+_SPECIAL = ("/dev/", "/proc/", "/sys/")
+
+
+def _real_target(path, what: str) -> Path:
+    """Where a write to `path` lands: the path itself, or the file a symbolic link names (a rename onto the
+    link would replace the link, not write its file; `/dev/stdout` was replaced by a regular file that way).
+    Paths in /dev (but /dev/shm), /proc and /sys, given or reached through links, are refused: nothing there is
+    a file jaxetc may create or replace."""
+    p = Path(path)
+    for q in {os.path.abspath(p), os.path.realpath(p)}:
+        if (q + "/").startswith(_SPECIAL) and not q.startswith("/dev/shm/"):
+            raise InputError(f"{what}: {path} is in /{q.split('/')[1]}, where jaxetc creates or replaces nothing (devices, "
+                             "terminals, pipes); give the path of a file")
+    if os.path.islink(p):
+        return Path(os.path.realpath(p))
+    return p
+
+
 def check_output_file(path, force: bool, what: str = "--out") -> Path:
-    """The path of an output file, checked before any work is done."""
+    """The path of an output file, checked before any work is done (a symbolic link: its target's)."""
     if path is None or str(path) == "":
         raise InputError(f"{what}: expected a file path, got an empty string")
     text = str(path)
     if text.endswith(os.sep) or text.endswith("/"):
         raise InputError(f"{what}: expected a file path, got a directory path {text!r}")
-    p = Path(text)
+    p = _real_target(text, what)
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise InputError(f"{what}: the directory {parent} does not exist")
@@ -65,7 +84,7 @@ def check_output_file(path, force: bool, what: str = "--out") -> Path:
 
 
 def _atomic(path, write, overwrite: bool = True) -> None:
-    path = Path(path)
+    path = _real_target(path, str(path))
     if os.path.lexists(path):
         st = os.stat(path) if path.exists() else os.lstat(path)
         if stat.S_ISDIR(st.st_mode):
@@ -184,19 +203,28 @@ class OutputDir:
     """A set of result files for a folder that jaxetc owns, committed whole.
 
     `OutputDir(target, names, force, key)` checks the target before any work: it must be a folder
-    jaxetc wrote (it holds `.jaxetc.json`), or empty, or absent; a folder that already holds one of
-    `names` needs `force`. Files are written into `staging` (a sibling folder `.NAME.jaxetc-partial`)
-    and `commit()` swaps it in. `key` identifies the arguments of a resumable run: a staging folder
+    jaxetc wrote (it holds `.jaxetc.json`), or empty, or absent; a folder that already holds files (one of
+    `names`, or another command's: the commit replaces the folder whole) needs `force`. Files are written
+    into `staging` (a sibling folder `.NAME.jaxetc-partial`) and `commit()` swaps it in. `key` identifies the arguments of a resumable run: a staging folder
     left by a killed run with the same key is reused (its chunks are kept), one with another key is
     refused unless `force`, which discards it.
     """
 
-    def __init__(self, target, names, force: bool, key: dict | None = None, what: str = "--out"):
+    @staticmethod
+    def check(target, names, force: bool, what: str = "--out") -> Path:
+        """The checks of the target folder, creating nothing (call it before any work); returns the folder
+        (the one a symbolic link names: the swap must not replace the link)."""
         if target is None or str(target) == "":
             raise InputError(f"{what}: expected a directory path, got an empty string")
-        self.target = Path(str(target).rstrip("/") or "/")
-        self.what = what
-        t = self.target
+        t = Path(str(target).rstrip("/") or "/")
+        if os.path.islink(t) or (os.path.abspath(t) + "/").startswith(_SPECIAL):
+            t = _real_target(t, what)
+        here = os.path.realpath(os.getcwd())
+        real = os.path.realpath(t)
+        if here == real or here.startswith(real.rstrip("/") + "/"):
+            # the swap of the committed set would move the folder this process (and the user's shell) is in
+            raise InputError(f"{what}: {target} is the current folder or one above it; give the name of a folder for "
+                             "the results")
         if os.path.lexists(t) and not t.is_dir():
             raise InputError(f"{what}: {t} exists and is not a directory")
         if not t.parent.is_dir():
@@ -205,9 +233,16 @@ class OutputDir:
             entries = [e for e in os.listdir(t)]
             if entries and MARK not in entries:
                 raise InputError(f"{what}: {t} holds files jaxetc did not write; choose a new or empty folder")
-            clash = [n for n in names if (t / n).exists()]
+            # the new set replaces the folder whole: whatever it holds (another command's results too) needs --force
+            clash = [n for n in names if (t / n).exists()] + sorted(e for e in entries if e != MARK and e not in names)
             if clash and not force:
-                raise InputError(f"{what}: {t} already holds {', '.join(clash)}; pass --force to overwrite")
+                shown = ", ".join(clash[:5]) + (f" and {len(clash) - 5} more" if len(clash) > 5 else "")
+                raise InputError(f"{what}: {t} already holds {shown}; pass --force to overwrite")
+        return t
+
+    def __init__(self, target, names, force: bool, key: dict | None = None, what: str = "--out"):
+        self.target = t = self.check(target, names, force, what)
+        self.what = what
         self.staging = t.parent / f".{t.name}.jaxetc-partial"
         self.key = key or {}
         mark = self.staging / MARK
@@ -228,6 +263,14 @@ class OutputDir:
 
     def path(self, name: str) -> Path:
         return self.staging / name
+
+    def discard(self) -> None:
+        """Remove the staging folder of a run refused after it was set up, when it holds no finished chunk (a
+        refused run changes nothing on disk); one with chunks, of this run or an earlier one, is kept."""
+        chunks = self.staging / "chunks"
+        if chunks.is_dir() and any(p.name.startswith("chunk_") for p in chunks.iterdir()):
+            return
+        shutil.rmtree(self.staging, ignore_errors=True)
 
     def commit(self, drop=("chunks",)) -> Path:
         """Swap the staging folder in as the target (the old target's files are removed)."""

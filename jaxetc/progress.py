@@ -15,7 +15,8 @@ def say(msg: str, enabled: bool = True) -> None:
 
 class Progress:
     """A bar over `total` items (`unit`), or nothing when not `enabled`. `status(text)` shows what is
-    happening before the first item (compiling, designing)."""
+    happening until the bar next moves (compiling, designing; the last item's result): a status that outlived
+    its stage ("compiling the kernel" while the kernel ran) is cleared by the first progress after it."""
 
     def __init__(self, total: int, desc: str, enabled: bool = True, unit: str = "IC"):
         self.bar = None
@@ -25,13 +26,18 @@ class Progress:
             self.bar = tqdm(total=total, desc=desc, unit=unit, unit_scale=True, file=sys.stderr, dynamic_ncols=True,
                             mininterval=0.5, leave=True)
         self.n = 0
+        self.shown = ""
 
     def status(self, text: str) -> None:
         if self.bar is not None:
             self.bar.set_postfix_str(text, refresh=True)
+            self.shown = text
 
     def update_to(self, n: int) -> None:
         if self.bar is not None and n > self.n:
+            if self.shown:
+                self.bar.set_postfix_str("", refresh=False)
+                self.shown = ""
             self.bar.update(n - self.n)
         self.n = max(self.n, n)
 

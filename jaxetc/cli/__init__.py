@@ -5,9 +5,12 @@ is lost or half-written (`jaxetc.outputs`)."""
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
+import re
 import signal
 import sys
+import threading
 import warnings
 
 from ..errors import InputError, JaxetcError
@@ -17,7 +20,17 @@ EXIT_ERROR = 2
 __all__ = ["main", "build_parser"]
 
 
+# a value that starts with "-" but is a number or a list of numbers (`--z0 -1,0.5e-3,...`,
+# `--max-decay-rate -1e-2`) is a value, not an option (argparse's own test knows only "-1" and "-.5")
+_NUMBER = r"(\d+\.?\d*|\.\d+)(e[-+]?\d+)?"
+_NEGATIVE_NUMBERS = re.compile(rf"^-{_NUMBER}(\s*,\s*-?{_NUMBER})*,?$", re.IGNORECASE)
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self._negative_number_matcher = _NEGATIVE_NUMBERS
+
     def error(self, message):  # one line, no usage dump
         raise InputError(f"{self.prog}: {message}")
 
@@ -54,30 +67,125 @@ def _on_sigterm(signum, frame):
     raise _Terminated()
 
 
+def _redeliver(unraisable) -> None:
+    """`sys.unraisablehook` while a command runs. A Ctrl-C or SIGTERM whose handler ran inside a garbage
+    collector callback (JAX registers one) or a `__del__` is swallowed there ("Exception ignored in ...",
+    with a traceback); the signal is sent again from a helper thread, so that it is raised in the main
+    thread once it is out of there. Other unraisable exceptions are not for the user's terminal."""
+    exc = unraisable.exc_value
+    sig = signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM if isinstance(exc, _Terminated) else None
+    if sig is not None:
+        t = threading.Timer(0.02, os.kill, (os.getpid(), sig))
+        t.daemon = True
+        _REDELIVERIES.append(t)
+        t.start()
+
+
+_REDELIVERIES: list = []
+
+
+# the heavy libraries (jaxlib, cvxpy) are imported with Ctrl-C and SIGTERM held back: an exception raised in
+# the middle of their initialisation can crash the interpreter (a segmentation fault) or leave a half-imported
+# module; the signal is raised once the imports are done. design, emulate, simulate and evaluate import them
+# themselves once their cheap checks have passed (a bad argument is refused in a fraction of a second); the
+# other commands before they start
+DESIGN_LIBS = ("scipy.linalg", "cvxpy")
+SIM_LIBS = ("scipy.linalg", "jaxetc.sim.run")
+_SELF_IMPORTING = ("design", "emulate", "simulate", "evaluate")
+
+
+class _Held:
+    """A signal handler that only records the first signal."""
+
+    def __init__(self):
+        self.signum = None
+
+    def __call__(self, signum, frame):
+        if self.signum is None:
+            self.signum = signum
+
+
+def shielded_import(*names: str) -> None:
+    """Import modules with SIGINT and SIGTERM held until the imports are done (then raised)."""
+    held = _Held()
+    try:
+        old = {s: signal.signal(s, held) for s in (signal.SIGINT, signal.SIGTERM)}
+    except ValueError:  # not the main thread: signals are not ours to handle
+        old = {}
+    try:
+        for name in names:
+            try:
+                importlib.import_module(name)
+            except ImportError:  # reported, in one line, where the command uses it
+                pass
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if held.signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    if held.signum == signal.SIGTERM:
+        raise _Terminated()
+
+
+def _exit_now(code: int) -> None:
+    """End this process at once after an interrupt: no interpreter finalisation while XLA's compiler threads
+    may still run (that crashes with a segmentation fault). Only where `main` is the process's command line."""
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except Exception:  # a closed pipe
+            pass
+    os._exit(code)
+
+
 def main(argv=None) -> int:
-    warnings.simplefilter("ignore")  # NumPy/SciPy/cvxpy warnings are not for the user's terminal
+    """The command line. `argv=None`: this process's arguments (the console script, `python -m jaxetc`); an
+    interrupted run then ends the process at once (exit 130 or 143). With a list, always returns the code."""
+    with warnings.catch_warnings():  # NumPy/SciPy/cvxpy warnings are not for the user's terminal (nor, in a
+        warnings.simplefilter("ignore")  # caller's process, is this filter left behind)
+        return _main(argv)
+
+
+def _main(argv) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    old = None
+    own_process = argv is None
+    old = old_hook = None
     try:
         old = signal.signal(signal.SIGTERM, _on_sigterm)
     except ValueError:  # not the main thread
         pass
+    old_hook, sys.unraisablehook = sys.unraisablehook, _redeliver
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
         if not getattr(args, "command", None):
             parser.print_help()
             return EXIT_ERROR
+        if args.command not in _SELF_IMPORTING:
+            shielded_import(*DESIGN_LIBS, *SIM_LIBS)
         return int(args.func(args) or 0)
     except JaxetcError as exc:
         print(f"jaxetc: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
         print("jaxetc: interrupted", file=sys.stderr)
+        if own_process:
+            _exit_now(130)
         return 130
     except _Terminated:
         print("jaxetc: terminated", file=sys.stderr)
+        if own_process:
+            _exit_now(143)
         return 143
+    except BrokenPipeError:  # the reader of our output went away (`| head`): nothing to say to anyone
+        if own_process:
+            try:
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+            except OSError:
+                pass
+            return 141
+        print("jaxetc: error: the output pipe was closed", file=sys.stderr)
+        return EXIT_ERROR
     except MemoryError:
         print("jaxetc: error: out of memory (a smaller --samples, --chunk-size or --first-events)", file=sys.stderr)
         return EXIT_ERROR
@@ -90,6 +198,9 @@ def main(argv=None) -> int:
         print(f"jaxetc: error: unexpected {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR
     finally:
+        while _REDELIVERIES:  # the run is over: a signal not yet raised again is not raised after it
+            _REDELIVERIES.pop().cancel()
+        sys.unraisablehook = old_hook
         if old is not None:
             try:
                 signal.signal(signal.SIGTERM, old)

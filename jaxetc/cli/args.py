@@ -108,7 +108,7 @@ def add_output_file(p, what="the result", name="--out"):
 
 max_events = _bounded(checks.MAX_FIRST_EVENTS)
 first_events = _bounded0(checks.MAX_FIRST_EVENTS)
-samples = positive_int
+samples = _bounded(checks.MAX_SAMPLES)
 lanes = _bounded(1 << 20)
 chunk_size = _bounded(1 << 26)
 workers = _bounded(1024)

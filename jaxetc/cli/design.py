@@ -21,12 +21,15 @@ def _emit(design, a, out):
 
 
 def cmd_design(a):
-    from ..design.codesign import codesign
     from ..document import load_plant
+    from . import DESIGN_LIBS, shielded_import
 
     out = check_output_file(a.out, a.force) if a.out is not None else None
     plant = load_plant(a.plant)
     weights = checks.weights(a.weights, what="--weights")
+    shielded_import(*DESIGN_LIBS)
+    from ..design.codesign import codesign
+
     design = codesign(plant, weights, time_scale=a.time_scale, polish=a.polish, t_safety=a.t_safety,
                       allow_uncertified=a.allow_uncertified)
     _emit(design, a, out)
@@ -34,13 +37,16 @@ def cmd_design(a):
 
 
 def cmd_emulate(a):
-    from ..design.emulation import emulate
     from ..document import load_controller, load_plant
+    from . import DESIGN_LIBS, shielded_import
 
     out = check_output_file(a.out, a.force) if a.out is not None else None
     plant = load_plant(a.plant)
     controller = load_controller(a.controller, plant)
     w = checks.weights(a.emulation_weights, n=2, what="--emulation-weights")
+    shielded_import(*DESIGN_LIBS)
+    from ..design.emulation import emulate
+
     design = emulate(plant, controller, weights=w, eps1=a.eps1, time_scale=a.time_scale, t_safety=a.t_safety,
                      allow_uncertified=a.allow_uncertified)
     _emit(design, a, out)

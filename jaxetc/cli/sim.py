@@ -12,23 +12,37 @@ from ..outputs import OutputDir, check_output_file, dumps, write_text
 from . import args as A
 
 EVALUATE_FILES = ["summary.json", "per_ic.csv", "histogram.png"]
+MAX_SAMPLED_POINTS = 100_000  # points of simulate's sampled trajectory (--dt, --csv, --plot)
+MAX_TEXT_BYTES = 1 << 30  # a CSV of initial conditions larger than this is parsed slowly and into much more memory
 
 
 def load_z0_file(path) -> np.ndarray:
+    if str(path) == "":
+        raise InputError("--z0-file: expected a file path, got an empty string")
     p = Path(path)
     if not p.is_file():
         raise InputError(f"--z0-file: no such file {path}")
-    if p.stat().st_size == 0:
+    size = p.stat().st_size
+    if size == 0:
         raise InputError(f"--z0-file: {path} is empty")
+    if p.suffix != ".npy" and size > MAX_TEXT_BYTES:
+        raise InputError(f"--z0-file: {path} is {size / 2**20:.0f} MiB of text, more than {MAX_TEXT_BYTES >> 20} MiB; "
+                         "give the initial conditions as .npy")
     try:
         if p.suffix == ".npy":
-            a = np.load(p, allow_pickle=False)
+            a = np.load(p, allow_pickle=False, mmap_mode="r")
+            if a.size * 8 > checks.MAX_BUFFER_BYTES:
+                raise InputError(f"--z0-file: {path} holds {a.size:,} numbers, more than "
+                                 f"{checks.MAX_BUFFER_BYTES // 8:,} (8 bytes each) fit")
+            a = np.array(a)
         else:
             import warnings
 
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 a = np.loadtxt(p, delimiter="," if p.suffix == ".csv" else None, ndmin=2)
+    except InputError:
+        raise
     except Exception as exc:
         raise InputError(f"--z0-file: cannot read {path} as .npy or CSV ({type(exc).__name__})") from None
     a = np.asarray(a)
@@ -36,40 +50,60 @@ def load_z0_file(path) -> np.ndarray:
         raise InputError(f"--z0-file: {path} holds no initial condition")
     if a.dtype.kind not in "iuf":
         raise InputError(f"--z0-file: {path} must hold numbers")
-    return np.atleast_2d(a.astype(float))
+    if a.ndim > 2:
+        raise InputError(f"--z0-file: {path} holds an array of shape {a.shape}; expected one initial condition a row")
+    a = np.atleast_2d(a.astype(float))
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"--z0-file: {path} holds NaN or infinite values")
+    return a
 
 
 def design_and_system(a):
     """The design, its guarantee for the chosen scheme (refused unless --allow-uncertified when it does not
     hold), and the simulator's system."""
     from ..document import load_design
-    from ..sim.system import HybridSystem
+    from . import SIM_LIBS, shielded_import
 
     design = load_design(a.design)
     g = design.guarantee(a.mode, a.h)
     if not g["holds"] and not a.allow_uncertified:
         raise InputError(f"DESIGN {a.design}: the guarantee does not hold ({'; '.join(g['reasons'])}); "
                          "pass --allow-uncertified to simulate it anyway")
+    shielded_import(*SIM_LIBS)
+    from ..sim.system import HybridSystem
+
     cq = getattr(a, "cost_q", None)
     cr = getattr(a, "cost_r", None)
-    system = HybridSystem.from_design(design, mode=a.mode, h=a.h, sigma=a.dh_sigma, eps=a.dh_eps, cost_q=cq, cost_r=cr)
+    try:
+        system = HybridSystem.from_design(design, mode=a.mode, h=a.h, sigma=a.dh_sigma, eps=a.dh_eps, cost_q=cq, cost_r=cr)
+    except (OverflowError, ZeroDivisionError) as exc:  # a table of the simulator beyond float64
+        kind = a.mode or design.trigger_extra.get("kind", "continuous")
+        h = a.h if a.h is not None else design.trigger_extra.get("h")
+        raise InputError(f"DESIGN {a.design}: the simulator's tables are beyond float64 ({type(exc).__name__}) for "
+                         f"mode {kind}, gamma = {design.gamma:.3g}, T = {design.T:.3g}"
+                         + (f", --h {h:.3g}" if h is not None else "") + "; a smaller --h or T") from None
     return design, g, system
 
 
 def cmd_simulate(a):
-    from ..sim.simulate import simulate
-
     plot = check_output_file(a.plot, a.force, "--plot") if a.plot is not None else None
     csvp = check_output_file(a.csv, a.force, "--csv") if a.csv is not None else None
     if plot is not None and csvp is not None and plot.resolve() == csvp.resolve():
         raise InputError("--csv: the same file as --plot")
     design, g, system = design_and_system(a)
+    from ..sim.simulate import simulate
+
     z0 = checks.numbers_list(a.z0, "--z0")
     if len(z0) != system.nz:
         raise InputError(f"--z0: expected {system.nz} values (x: {system.nx}, then e: {system.nz - system.nx}), got {len(z0)}")
+    checks.initial_size(max(abs(v) for v in z0), system.homogeneous, system.kind, "--z0", a.dtype)
     dt = a.dt
     if dt is None and (plot is not None or csvp is not None):
         dt = a.horizon / 2000.0
+    if dt is not None and a.horizon / dt > MAX_SAMPLED_POINTS:
+        # the states are reconstructed on the host point by point (a matrix exponential each, about a millisecond)
+        raise InputError(f"--dt: {a.horizon / dt:.3g} points on the grid over {a.horizon:g} s; at most "
+                         f"{MAX_SAMPLED_POINTS:,} (a larger --dt or a shorter --horizon)")
     res = simulate(system, z0, horizon=a.horizon, dtype=a.dtype, max_events=a.max_events, max_steps=a.max_steps, dt=dt)
     res = res.__class__(**{**res.__dict__, "guarantee": g})
     if csvp is not None:
@@ -99,26 +133,32 @@ def cmd_simulate(a):
 
 
 def cmd_evaluate(a):
+    od = None
+    if a.out is not None:
+        OutputDir.check(a.out, EVALUATE_FILES, a.force)  # before any work
+    design, g, system = design_and_system(a)
     from ..stats.driver import monte_carlo
     from ..stats.export import CsvWriter
 
-    od = None
-    design, g, system = design_and_system(a)
-    z0 = load_z0_file(a.z0_file) if a.z0_file else None
+    z0 = load_z0_file(a.z0_file) if a.z0_file is not None else None
     if z0 is not None and z0.shape[1] != system.nz:
         raise InputError(f"--z0-file: expected {system.nz} columns (x then e), got {z0.shape[1]}")
+    if z0 is not None:
+        checks.initial_size(float(np.max(np.abs(z0))), system.homogeneous, system.kind, "--z0-file", a.dtype)
+    else:
+        checks.initial_size(a.radius, system.homogeneous, system.kind, "--radius", a.dtype)
     spec_key = {"design": design.to_dict(), "mode": system.kind, "h": system.h, "samples": a.samples, "radius": a.radius,
                 "horizon": a.horizon, "seed": a.seed, "z0_file": str(a.z0_file), "dtype": a.dtype, "cost": not a.no_cost,
                 "cost_q": a.cost_q, "cost_r": a.cost_r, "first_events": a.first_events, "chunk_size": a.chunk_size}
     if a.out is not None:
         od = OutputDir(a.out, EVALUATE_FILES, a.force, key=spec_key)
-    client, owned = None, None
-    if a.cluster:
-        from ..studies.cluster import connect
-
-        client, owned = connect(a.cluster)
-    csvw = CsvWriter(od.path("per_ic.csv"), atomic=False) if od is not None else None
+    client = owned = csvw = None
     try:
+        if a.cluster:
+            from ..studies.cluster import connect
+
+            client, owned = connect(a.cluster)
+        csvw = CsvWriter(od.path("per_ic.csv"), atomic=False) if od is not None else None
         res = monte_carlo(system, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed, z0=z0,
                           chunk=a.chunk, chunk_size=a.chunk_size, devices=a.devices, dtype=a.dtype,
                           progress=not a.quiet, first_events=a.first_events, histogram=od is not None,
@@ -128,6 +168,13 @@ def cmd_evaluate(a):
         if csvw is not None:
             csvw.close()
             csvw = None
+    except InputError:
+        if csvw is not None:
+            csvw.abort()
+            csvw = None
+        if od is not None:  # refused (a size, a cluster's address): no staging folder left behind
+            od.discard()
+        raise
     finally:
         if csvw is not None:
             csvw.abort()

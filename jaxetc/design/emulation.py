@@ -57,7 +57,11 @@ def emulate(
     prob = emulation_lmi(nx, ne, ny)
     if eps1 is not None:
         eps1 = checks.positive_number(eps1, "eps1")
-        P_w, mu_w, status = prob.solve_fixed_eps1(cl_w, eps1 * s**2)
+        try:
+            P_w, mu_w, status = prob.solve_fixed_eps1(cl_w, eps1 * s**2)
+        except InfeasibleError:  # its message has the working frame's eps1
+            raise InfeasibleError(f"condition (8) is infeasible at eps1 = {eps1:.6g} for this controller"
+                                  + (f" (solved at time scale {S:g})" if S != 1 else "")) from None
         eps1_w = eps1 * s**2
     else:
         P_w, mu_w, eps1_w, status = prob.solve_free(cl_w, w)

@@ -43,10 +43,18 @@ def _solve(prob: cp.Problem, what: str):
     ]
     last = None
     for opts in attempts:
+        # the problems are cached and re-solved: values left by an earlier solve must not pass for this one's
+        # when this one fails (a panic, an error): a stale design would be certified as the answer
+        for v in prob.variables():
+            v.value = None
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                prob.solve(solver=cp.CLARABEL, **opts)
+                # warm_start=False: cvxpy's default reuses the Clarabel solver of the previous solve through
+                # its data update, which keeps that solve's equilibration; the result then depended on what
+                # was solved before in the process (T differed at 4e-9 relative between a fresh process and
+                # one that had solved another candidate first)
+                prob.solve(solver=cp.CLARABEL, warm_start=False, **opts)
         except cp.error.SolverError as exc:
             last = f"solver error: {str(exc).splitlines()[0] if str(exc) else exc!r}"
             continue
@@ -63,6 +71,38 @@ def _solve(prob: cp.Problem, what: str):
     if _has_values(prob):
         return prob.status
     raise SolverError(f"{what}: Clarabel did not return a solution ({last})")
+
+
+def canonical_weights(weights) -> np.ndarray:
+    """The weights of an objective scaled so that the largest is 1. Weights that differ by a factor are the
+    same problem, but the solver's tolerances are partly absolute: unscaled, `(k, k, k, k)` gave another design
+    for every `k` (and an "unbounded" or "infeasible" status at `k = 1e12`, a point at its iteration limit at
+    `k = 1e3`). At this scale every weight vector the paper uses, and ratios up to 1e9, solve to "optimal"."""
+    w = np.asarray(weights, dtype=float)
+    return w / np.max(w)
+
+
+def _infeasible_or_numerical(prob: cp.Problem, param, w: np.ndarray, what: str) -> None:
+    """The feasibility of the LMIs does not depend on the objective's weights: where the solver reports
+    infeasibility at other weights than all equal, the problem is solved again with equal ones. If that finds a
+    solution, the report was a numerical failure at these weights, and is raised as such (SolverError), not as
+    an infeasibility of the LMIs."""
+    if np.all(w == w[0]):
+        return
+    param.value = np.ones_like(w)
+    try:
+        status = _solve(prob, what)
+    except SolverError:
+        return
+    finally:
+        param.value = w
+    if status not in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+        pos = w[w > 0]
+        ratio = float(np.max(pos) / np.min(pos))
+        raise SolverError(f"{what}: the solver reported them infeasible at the weights {', '.join(f'{x:g}' for x in w)} "
+                          f"(largest / smallest positive = {ratio:.3g}), but solved them with equal weights, so they are "
+                          "feasible: a numerical failure at these weights (try weights closer together, or another "
+                          "--time-scale)")
 
 
 def _has_values(prob):
@@ -168,11 +208,13 @@ class CodesignLMI:
         self.Ap.value = plant.A
         self.Bp.value = plant.B
         self.Cp.value = plant.C
-        self.w.value = np.asarray(weights, dtype=float)
+        w = canonical_weights(weights)
+        self.w.value = w
         t0 = time.perf_counter()
         status = _solve(self.problem, "co-design LMIs (9), (10), (17)")
         dt = time.perf_counter() - t0
         if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+            _infeasible_or_numerical(self.problem, self.w, w, "co-design LMIs (9), (10), (17)")
             raise InfeasibleError(
                 "the LMIs (9)-(10) of Theorem 1 are infeasible for this plant; the condition is only sufficient "
                 "(try another --time-scale, or an emulation design for a given controller)"
@@ -273,9 +315,11 @@ class EmulationLMI:
 
     def solve_free(self, cl: ClosedLoop, weights=(1.0, 1.0)):
         self._set(cl)
-        self.w.value = np.asarray(weights, dtype=float)
+        w = canonical_weights(weights)
+        self.w.value = w
         status = _solve(self.free, "emulation LMI (8)")
         if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+            _infeasible_or_numerical(self.free, self.w, w, "emulation LMI (8)")
             raise InfeasibleError(
                 "the emulation condition (8) is infeasible for this controller (is the closed loop A1 Hurwitz? "
                 "the condition is only sufficient)"

@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from ..document import Design
-from ..errors import CertificationError, InfeasibleError, SolverError
+from ..errors import CertificationError, InfeasibleError, InputError, SolverError
 from ..model import DEFAULT_T_SAFETY, Controller, Plant, balancing_scale, closed_loop, dwell_time, masp
 from .certificate import Certificate, check_certificate
 from .lmi import CodesignLMI, EmulationLMI, find_lyapunov
@@ -43,11 +43,17 @@ def emulation_lmi(nx, ne, ny) -> EmulationLMI:
 
 
 def working_plant(plant: Plant, d: np.ndarray, s: float) -> Plant:
-    """The plant in balanced coordinates `xp = diag(d) xt`, on the time scale `s`."""
-    A = (plant.A * d[None, :]) / d[:, None]
-    B = plant.B / d[:, None]
-    C = plant.C * d[None, :]
-    return Plant(s * A, s * B, C)
+    """The plant in balanced coordinates `xp = diag(d) xt`, on the time scale `s` (scaled before it is
+    balanced, so that a plant of large entries with a short time scale does not overflow on the way)."""
+    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+        A = (s * plant.A) * (d[None, :] / d[:, None])
+        B = (s * plant.B) / d[:, None]
+        C = plant.C * d[None, :]
+    if not all(np.all(np.isfinite(M)) for M in (A, B, C)):
+        big = max(float(np.max(np.abs(M))) for M in (plant.A, plant.B, plant.C))
+        raise InputError(f"plant: its matrices (entries up to {big:.3g}) overflow float64 once balanced and on the "
+                         "time scale of the LMIs; express the plant in other units of its states, inputs or outputs")
+    return Plant(A, B, C)
 
 
 def own_balancing(plant: Plant) -> np.ndarray:

@@ -450,11 +450,15 @@ class Cost(Accumulator):
         return {"cost": st["cost"] + jnp.where(c.covered & ~c.final, c.scale[0] * piece, 0.0)}, pooled
 
     def rows(self, out, info):
-        with np.errstate(over="ignore", invalid="ignore"):
-            cost = (np.asarray(out["cost"], float) + np.asarray(out["cost_end"], float)) * info["z0_norm2"]
-        cc = info["cost_continuous"]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(cc > 0, cost / np.where(cc > 0, cc, 1.0), np.nan)
+        # the kernel's cost and the continuous baseline are both of the normalised condition z(0) / |z(0)|:
+        # the ratio is formed from them (scale invariant: a condition of size 2^-996, whose cost underflows to
+        # 0 in float64, keeps its ratio), the costs are then scaled by |z(0)|^2
+        cn = np.asarray(out["cost"], float) + np.asarray(out["cost_end"], float)
+        ccn = np.asarray(info["cost_continuous_normalised"], float)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            ratio = np.where(ccn > 0, cn / np.where(ccn > 0, ccn, 1.0), np.nan)
+            cost = cn * info["z0_norm2"]
+            cc = ccn * info["z0_norm2"]
         return {"cost": cost, "cost_continuous": cc, "cost_ratio": ratio}
 
     def summarize(self, rows, pooled):

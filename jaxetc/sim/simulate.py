@@ -55,6 +55,7 @@ class SimulationResult:
     cost: float = math.nan
     cost_continuous: float = math.nan
     decay_rate: float = math.nan
+    cost_ratio: float = math.nan  # cost / cost_continuous, formed scale free (see sim.accumulators.Cost)
     trajectory: dict | None = None
     guarantee: dict | None = None
 
@@ -62,9 +63,6 @@ class SimulationResult:
     def inter_event_times(self) -> np.ndarray:
         return np.diff(self.event_times)
 
-    @property
-    def cost_ratio(self) -> float:
-        return self.cost / self.cost_continuous if self.cost_continuous > 0 else math.nan
 
     def to_dict(self) -> dict:
         d = {"event_times": self.event_times.tolist(), "inter_event_times": self.inter_event_times.tolist(),
@@ -191,4 +189,5 @@ def simulate(design, z0, horizon: float = 20.0, mode: str | None = None, h: floa
     return SimulationResult(event_times=ev, status=STATUS[int(rows["status"][0])], horizon=horizon, mode=system.kind,
                             T=T, n_events=n, unresolved_scans=int(rows["unresolved_scans"][0]),
                             cost=float(rows["cost"][0]), cost_continuous=float(rows["cost_continuous"][0]),
+                            cost_ratio=float(rows["cost_ratio"][0]),
                             decay_rate=float(rows["decay_rate"][0]), trajectory=traj)

@@ -215,6 +215,12 @@ class HybridSystem:
             dwell_row = tables.pack_upper(Einv.T @ tables.van_loan(Fw, Qw, Tdw)[1] @ Einv)
         else:
             dwell_row = np.zeros(c_rows.shape[1])
+        with np.errstate(all="ignore"):
+            finite = all(np.all(np.isfinite(M_)) for M_ in (Phi_h, K_h, Phi_T, K_T, dwell_row, c_rows))
+        if not finite:  # the flow over one step (a sampling period) or over the dwell time beyond float64
+            what = (f"--h: the flow over a step of {h:.3g} s" if kind != "continuous" or user_h
+                    else f"trigger.T: the flow over the dwell time T = {Tdw:.3g} s")
+            raise InputError(f"{what} overflows float64 (the closed loop's fastest mode is {lam:.3g} /s); a shorter one")
         params = {
             "Phi_h": Phi_h,
             "Phi_T": Phi_T,

@@ -98,7 +98,12 @@ def shift_matrix(n, a, w):
 def series_terms(Mn, h) -> int:
     """Terms of the series of the flow over a step h: the smallest of TAYLOR_CHOICES with
     `(|M| h)^K / (K+1)! <= 1e-15`."""
-    return next((k for k in TAYLOR_CHOICES if (Mn * h) ** k / math.factorial(k + 1) <= 1e-15), TAYLOR_CHOICES[-1])
+    # in logarithms: (|M| h)^k overflows a Python float for a long sampling period (h = 1e300)
+    x = Mn * h
+    if x <= 0:
+        return TAYLOR_CHOICES[0]
+    lx = math.log(x)
+    return next((k for k in TAYLOR_CHOICES if k * lx - math.lgamma(k + 2) <= math.log(1e-15)), TAYLOR_CHOICES[-1])
 
 
 def state_series(M, AB, taylor):

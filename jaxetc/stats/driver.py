@@ -136,8 +136,7 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     per = {k: v[:cnt] for k, v in out["per"].items()}
     info = {"horizon": spec["horizon"], "z0_norm2": norm2}
     if spec["control"]:
-        with np.errstate(over="ignore", invalid="ignore"):
-            info["cost_continuous"] = norm2 * system.cost_continuous(zn0, spec["horizon"])
+        info["cost_continuous_normalised"] = system.cost_continuous(zn0, spec["horizon"])
     rows = {}
     for a in cfg.accumulators():
         rows.update(a.rows(per, info))
@@ -290,6 +289,9 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
 
         Z = check_z0(z0, system.nz)
         n = Z.shape[0]
+    # a scheme with absolute thresholds is not renormalised: refuse sizes whose squares overflow (checks)
+    size = radius if Z is None else float(np.max(np.abs(Z)))
+    checks.initial_size(size, system.homogeneous, system.kind, "radius" if Z is None else "z0", dtype)
     ms = checks.positive_int(max_steps, "max_steps") if max_steps else default_max_steps(system, horizon)
     if chunk is not None:
         chunk = checks.positive_int(chunk, "chunk (lanes per device)", maximum=1 << 20)

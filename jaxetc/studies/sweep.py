@@ -102,6 +102,8 @@ def _point(args):
                    decay_rate=r.summary("decay_rate")["mean"])
         if r.status_counts.get("ok", 0) != r.samples:
             row["reason"] = f"simulation status {r.status_counts}"
+        elif not math.isfinite(r.tau_avg):
+            row["reason"] = "no inter-transmission time within the horizon (fewer than two transmissions per condition)"
     except JaxetcError as exc:
         row.update(certified=False, reason=str(exc).replace("\n", " "))
     except Exception as exc:  # a row with its reason, the sweep goes on; never certified=True beside it
@@ -146,17 +148,37 @@ def _worker_init():
 def local_executor(workers: int):
     """A pool of `workers` processes (spawned: each its own JAX, on one XLA device)."""
     import multiprocessing as mp
+    import sys
     from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import resource_tracker
 
+    # the pool's queues are semaphores, which the resource tracker (a process of its own) cleans up after a
+    # run cut short by Ctrl-C, with a warning on stderr: it is started with warnings off
+    sys.warnoptions.append("ignore")
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        sys.warnoptions.remove("ignore")
     return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init)
 
 
 def _stop(executor):
-    """Cancel what has not started and end the worker processes (Ctrl-C must not leave them running)."""
+    """Cancel what has not started and end the worker processes (Ctrl-C must not leave them running, nor
+    make the exit wait for the points they are solving). The processes are taken before `shutdown`, which
+    forgets them."""
+    procs = list((getattr(executor, "_processes", None) or {}).values())
     executor.shutdown(wait=False, cancel_futures=True)
-    for p in list(getattr(executor, "_processes", {}).values() or []):
+    for p in procs:
         try:
             p.terminate()
+        except Exception:  # already gone
+            pass
+    for p in procs:
+        try:
+            p.join(timeout=2.0)
+            if p.is_alive():
+                p.kill()
+                p.join(timeout=1.0)
         except Exception:  # already gone
             pass
 
@@ -173,6 +195,14 @@ def sweep(plant, weights_list, time_scales=(1.0,), samples=100, radius=25.0, hor
     horizon = checks.positive_number(horizon, "--horizon", unit=" (seconds)")
     seed = checks.seed(seed, "--seed")
     time_scales = [checks.time_scale(v, "--time-scales", allow_auto=False) for v in time_scales]
+    if isinstance(weights_list, (str, bytes)) or not hasattr(weights_list, "__len__"):
+        raise InputError(f"weights_list: expected a list of weight vectors (see parse_weights), got {weights_list!r}"[:200])
+    if len(weights_list) * len(time_scales) > checks.MAX_GRID:
+        raise InputError(f"sweep: {len(weights_list):,} weight vectors x {len(time_scales):,} time scales; at most "
+                         f"{checks.MAX_GRID:,} points")
+    weights_list = [checks.weights(w, what=f"weights_list[{i}]") for i, w in enumerate(weights_list)]
+    if not weights_list or not time_scales:
+        raise InputError("sweep: expected at least one weight vector and one time scale")
     opts = {"samples": samples, "radius": radius, "horizon": horizon, "seed": seed, "polish": bool(polish),
             "cost_q": cost_q, "cost_r": cost_r}
     pts = [(w, s) for s in time_scales for w in weights_list]

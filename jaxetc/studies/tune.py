@@ -149,8 +149,8 @@ def tune(design, eps1_grid=None, samples: int = 100, radius: float = 25.0, horiz
                                  + f", decay rate {dr:.4g}" + (f" > {max_decay_rate:g}" if max_decay_rate is not None and dr > max_decay_rate else ""))
             rows.append(row)
             designs.append(d)
-            bar.status(f"eps1 = {e1:.3g}: T = {d.T:.4g}, tau_avg = {r.tau_avg:.4g}")
             bar.update_to(len(rows))
+            bar.status(f"eps1 = {e1:.3g}: T = {d.T:.4g}, tau_avg = {r.tau_avg:.4g}")
     finally:
         bar.close()
     cert = [i for i, r in enumerate(rows) if r["certified"]]
@@ -161,6 +161,14 @@ def tune(design, eps1_grid=None, samples: int = 100, radius: float = 25.0, horiz
     if not ok:
         raise InputError(f"tune: none of the {len(cert)} certified triggers meets the constraints "
                          f"({_cause([rows[i] for i in cert])}); relax --max-cost-ratio / --max-decay-rate")
+    if criterion == "tau_avg":
+        # a point without an average (fewer than two transmissions per condition within the horizon) cannot be
+        # ranked by it (max() over NaN keys depends on the order of the grid)
+        ranked = [i for i in ok if rows[i]["tau_avg"] is not None and math.isfinite(rows[i]["tau_avg"])]
+        if not ranked:
+            raise InputError(f"tune: none of the {len(ok)} certified triggers has two transmissions within the horizon "
+                             f"of {horizon:g} s, so tau_avg is undefined for all; a longer --horizon, or --criterion T")
+        ok = ranked
     key = (lambda i: rows[i]["tau_avg"]) if criterion == "tau_avg" else (lambda i: rows[i]["T"])
     b = max(ok, key=key)
     best = designs[b]
