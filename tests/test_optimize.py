@@ -1,0 +1,380 @@
+"""`optimize` (issue 12): the design search with the simulator in the loop, and its CLI.
+
+The studies here are small (a few dozen trials of 40 initial conditions) so that the file runs in
+about two minutes; the target study of the issue runs under `-m slow` (and in experiments/optimize_target.py).
+"""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+import jaxetc
+from jaxetc.cli import main
+from jaxetc.studies import optimize as O
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = dict(samples=40, horizon=20.0)  # one kernel shape for all the studies of this file
+
+
+def _url(path):
+    return "sqlite:///" + str(path)
+
+
+def _study(url, name="optimize"):
+    import optuna
+
+    return optuna.load_study(study_name=name, storage=url)
+
+
+def _counted(study):
+    return sorted((t for t in study.get_trials() if O._counted(t)), key=lambda t: t.number)
+
+
+def _signature(t):
+    """What a finished trial is: its parameters, state, values and figures (not its number or times)."""
+    figs = t.user_attrs.get("figures") or {}
+    return (tuple(sorted(t.params.items())), t.state.name, tuple(t.values or ()),
+            tuple(sorted((k, v) for k, v in figs.items() if k in O.FIGURES)))
+
+
+# --------------------------------------------------------------------------------------------------
+# arguments
+
+
+def test_parse_constraint_and_violation():
+    c = O.parse_constraint("T>=0.07")
+    assert (c.name, c.op, c.bound) == ("T", ">=", 0.07)
+    assert c.holds(0.07) and not c.holds(0.069)
+    assert c.violation(0.08) < 0 and c.violation(0.035) == pytest.approx(0.5)  # slack <= 0: met
+    c = O.parse_constraint(" decay_rate <= -0.2 ")
+    assert c.holds(-0.3) and not c.holds(-0.1) and c.violation(-0.1) == pytest.approx(0.5)
+    c = O.parse_constraint("cost<3700")
+    assert not c.holds(3700.0) and c.violation(3700.0) > 0  # strict: equality is a violation
+    assert str(O.parse_constraint("cost_ratio<=1.5")) == "cost_ratio<=1.5"
+    for bad, match in [("T=0.07", "expected NAME<=VALUE"), ("speed<=3", "unknown figure 'speed'"),
+                       ("T>=abc", "finite number"), ("T>=nan", "finite number"), ("<=3", "expected NAME")]:
+        with pytest.raises(jaxetc.InputError, match=match):
+            O.parse_constraint(bad)
+    assert O.parse_pareto("tau_avg,cost") == ("tau_avg", "cost")
+    for bad in ("tau_avg", "tau_avg,tau_avg", "tau_avg,speed", "a,b,c"):
+        with pytest.raises(jaxetc.InputError, match="--pareto"):
+            O.parse_pareto(bad)
+
+
+@pytest.mark.parametrize("args,match", [
+    (["--constraint", "T=0.07"], "--constraint: expected NAME<=VALUE"),
+    (["--constraint", "speed<=3"], "--constraint: unknown figure 'speed'"),
+    (["--pareto", "tau_avg"], "--pareto: expected two figures"),
+    (["--pareto", "tau_avg,speed"], "--pareto: unknown figure"),
+    (["--maximize", "cost"], "--maximize: expected one of"),
+    (["--pareto", "tau_avg,cost", "--maximize", "tau_avg"], "--pareto: give either"),
+    (["--trials", "0"], "--trials"),
+    (["--storage", "nonsense"], "--storage: expected a database URL"),
+    (["--storage", "sqlite:////no/such/dir/x.db"], "--storage: the directory"),
+])
+def test_cli_errors_are_one_line(tmp_path, capsys, args, match):
+    rc = main(["optimize", "donkers2012", "--out", str(tmp_path / "d.json"), "--quiet"] + args)
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert match in err
+
+
+def test_cli_error_in_a_real_process_has_no_traceback(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--constraint", "cost<>3"],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [r.stderr.strip()] and "Traceback" not in r.stderr
+    assert r.stderr.startswith("jaxetc: error: --constraint:")
+    assert not list(tmp_path.iterdir())  # refused before any work: no storage, no file
+
+
+def test_missing_optuna_is_one_line(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "optuna", None)  # import optuna -> ImportError
+    with pytest.raises(jaxetc.InputError, match=r"needs the optional extra jaxetc\[search\] \(pip install 'jaxetc\[search\]'\)"):
+        O.optimize("donkers2012", trials=1, storage=_url(tmp_path / "s.db"))
+    assert main(["optimize", "donkers2012", "--out", str(tmp_path / "d.json")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "jaxetc[search]" in err
+
+
+# --------------------------------------------------------------------------------------------------
+# the search
+
+
+@pytest.fixture(scope="module")
+def small_study(tmp_path_factory):
+    """A small study on the paper's plant under a constraint the paper's best printed design meets."""
+    d = tmp_path_factory.mktemp("opt")
+    res = O.optimize("donkers2012", constraints=["decay_rate<=-0.15"], trials=24, seed=1,
+                     storage=_url(d / "s.db"), **SMALL)
+    return res, d
+
+
+def test_small_study_beats_the_papers_best_design_on_fresh_conditions(small_study):
+    res, _ = small_study
+    c = O.parse_constraint("decay_rate<=-0.15")
+    # the paper's designs, on the same fresh conditions as the winner: only 21b meets the constraint
+    feasible = {k: v["fresh"]["tau_avg"] for k, v in res.paper.items() if c.holds(v["fresh"]["decay_rate"])}
+    assert set(feasible) == {"paper-21b"}
+    assert res.trials["finished"] == 24 and res.trials["feasible"] >= 1
+    assert c.holds(res.search["decay_rate"]) and c.holds(res.fresh["decay_rate"])
+    assert res.fresh["tau_avg"] > 1.5 * max(feasible.values())
+    assert res.fresh["samples"] == 10 * SMALL["samples"] and res.fresh["seed"] != res.config["seed"]
+    # what is reported is the fresh evaluation, not the search's (which selected the winner)
+    o = res.best.info["optimize"]
+    assert o["fresh"]["figures"]["tau_avg"] == res.fresh["tau_avg"] != res.search["tau_avg"]
+    # every simulated candidate was certified; the winner is the best feasible one of the search
+    study = _study(res.storage)
+    done = [t for t in study.get_trials() if t.state.name == "COMPLETE"]
+    assert all(t.user_attrs["design"]["certified"] for t in done)
+    ok = [t for t in done if c.holds(t.user_attrs["figures"]["decay_rate"])]
+    assert o["trial"] == max(ok, key=lambda t: t.values[0]).number
+    # what could not be certified is recorded with its reason, never returned
+    for t in study.get_trials():
+        if t.state.name == "PRUNED":
+            assert t.user_attrs.get("reason")
+
+
+def test_written_design_certifies_and_records_the_search(small_study):
+    res, d = small_study
+    path = d / "best.json"
+    res.best.save(path)
+    doc = json.loads(path.read_text())
+    assert doc["certificate"]["certified"] is True
+    o = doc["info"]["optimize"]
+    assert set(o) >= {"params", "search", "fresh", "trials", "constraints", "storage", "study"}
+    assert o["fresh"]["samples"] >= 10 * o["search"]["samples"]
+    # re-checked from the file alone, in float64 (no solver): (8) with its P, T < MASP, A1 Hurwitz
+    back = jaxetc.load_design(str(path))
+    g = back.guarantee()
+    assert g["holds"] and g["certificate"] == "verified"
+    assert back.T < back.masp and back.T > 0.99 * back.masp
+    w = o["params"]["weights"]
+    assert w[0] == 1.0 and doc["lmi"]["weights"] == w and doc["lmi"]["time_scale"] == o["params"]["time_scale"]
+
+
+def test_resumed_after_a_kill_equals_an_uninterrupted_run(tmp_path):
+    """SIGKILL in the middle of a trial (the 5th): the 4 finished trials are kept, the running one is failed
+    and retried with its parameters, the budget counts finished trials, and with one worker and a seed the
+    resumed study's trials are those of an uninterrupted run."""
+    budget, stop_at = 9, 5
+    killed = tmp_path / "killed.db"
+    marker = tmp_path / "in_trial_5"
+    script = textwrap.dedent(f"""
+        import time
+        from jaxetc.studies import optimize as O
+        real, calls = O.candidate, [0]
+        def candidate(*a, **k):
+            calls[0] += 1
+            if calls[0] == {stop_at}:
+                open({str(marker)!r}, "w").close()
+                time.sleep(600)
+            return real(*a, **k)
+        O.candidate = candidate
+        O.optimize("donkers2012", constraints=["decay_rate<=-0.15"], trials={budget}, seed=5,
+                   storage={_url(killed)!r}, samples={SMALL['samples']}, horizon={SMALL['horizon']})
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        t0 = time.time()
+        while not marker.exists():
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            assert time.time() - t0 < 300, "the study did not reach its 5th trial"
+            time.sleep(0.2)
+        time.sleep(0.5)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    st = _study(_url(killed))
+    first = _counted(st)
+    assert len(first) == stop_at - 1
+    assert [t.state.name for t in st.get_trials()].count("RUNNING") == 1
+    kept = [(t.number, _signature(t)) for t in first]
+
+    res = O.optimize("donkers2012", constraints=["decay_rate<=-0.15"], trials=budget, seed=5, storage=_url(killed), **SMALL)
+    st = _study(_url(killed))
+    done = _counted(st)
+    assert len(done) == budget and res.trials["finished"] == budget
+    assert [(t.number, _signature(t)) for t in done[:stop_at - 1]] == kept  # nothing finished lost or redone
+    states = [t.state.name for t in st.get_trials()]
+    assert states.count("RUNNING") == 0 and states.count("FAIL") == 1  # the killed trial, not counted
+    failed = next(t for t in st.get_trials() if t.state.name == "FAIL")
+    retry = [t for t in done if t.user_attrs.get("retry_of") == failed.number]
+    assert len(retry) == 1 and retry[0].params == failed.params
+    assert len({_signature(t)[0] for t in done}) == budget  # no trial repeated
+
+    plain = O.optimize("donkers2012", constraints=["decay_rate<=-0.15"], trials=budget, seed=5,
+                       storage=_url(tmp_path / "plain.db"), **SMALL)
+    assert [_signature(t) for t in _counted(_study(plain.storage))] == [_signature(t) for t in done]
+    assert res.best.info["optimize"]["params"] == plain.best.info["optimize"]["params"]
+    assert res.fresh["tau_avg"] == pytest.approx(plain.fresh["tau_avg"], rel=1e-12)
+
+
+def test_ctrl_c_fails_the_running_trial_which_is_retried(tmp_path, monkeypatch):
+    url = _url(tmp_path / "s.db")
+    real, calls = O.candidate, [0]
+
+    def interrupted(*a, **k):
+        calls[0] += 1
+        if calls[0] == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(O, "candidate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        O.optimize("donkers2012", trials=4, seed=2, storage=url, **SMALL)
+    st = _study(url)
+    assert [t.state.name for t in st.get_trials()][-1] == "FAIL" and len(_counted(st)) == 2
+    monkeypatch.setattr(O, "candidate", real)
+    res = O.optimize("donkers2012", trials=4, seed=2, storage=url, **SMALL)
+    st = _study(url)
+    done = _counted(st)
+    assert len(done) == 4 and res.trials["retried"] == 1
+    failed = next(t for t in st.get_trials() if t.state.name == "FAIL")
+    assert done[2].params == failed.params and done[2].user_attrs["retry_of"] == failed.number
+    # a rerun of a finished study runs nothing more
+    again = O.optimize("donkers2012", trials=4, seed=2, storage=url, **SMALL)
+    assert again.trials["run_here"] == 0 and len(_study(url).get_trials()) == len(st.get_trials())
+
+
+def test_a_study_with_other_arguments_is_refused_unless_forced(tmp_path):
+    url = _url(tmp_path / "s.db")
+    O.optimize("donkers2012", trials=1, seed=0, storage=url, **SMALL)
+    with pytest.raises(jaxetc.InputError, match="--study: 'optimize' .* other arguments"):
+        O.optimize("donkers2012", trials=1, seed=0, storage=url, constraints=["cost<=1e9"], **SMALL)
+    res = O.optimize("donkers2012", trials=1, seed=0, storage=url, constraints=["cost<=1e9"], force=True, **SMALL)
+    assert res.trials["finished"] == 1 and res.trials["run_here"] == 1
+
+
+def test_pareto_returns_only_non_dominated_feasible_points(tmp_path):
+    res = O.optimize("donkers2012", pareto=("tau_avg", "cost"), constraints=["decay_rate<=-0.1"], trials=24, seed=4,
+                     storage=_url(tmp_path / "p.db"), **SMALL)
+    rows = res.pareto
+    assert rows and res.best is None
+    c = O.parse_constraint("decay_rate<=-0.1")
+    for r in rows:
+        assert r["certified"] and c.holds(r["decay_rate"])
+        for q in rows:  # no point of the front dominates another
+            assert not (q["tau_avg"] >= r["tau_avg"] and q["cost"] <= r["cost"]
+                        and (q["tau_avg"] > r["tau_avg"] or q["cost"] < r["cost"]))
+    # and every feasible simulated trial is dominated by (or is) a point of the front
+    for t in _study(res.storage).get_trials():
+        if t.state.name == "COMPLETE" and c.holds(t.user_attrs["figures"]["decay_rate"]):
+            ta, co = t.values
+            assert any(r["tau_avg"] >= ta and r["cost"] <= co for r in rows)
+    O.pareto_csv(rows, tmp_path / "front.csv")
+    with open(tmp_path / "front.csv") as f:
+        back = list(csv.DictReader(f))
+    assert [int(r["trial"]) for r in back] == [r["trial"] for r in rows]
+    assert float(back[0]["tau_avg"]) == rows[0]["tau_avg"]
+    O.pareto_plot(res, tmp_path / "front.png")
+    assert (tmp_path / "front.png").stat().st_size > 10_000
+    assert set(res.paper) == {"paper-19", "paper-21a", "paper-21b"}
+
+
+def test_cli_writes_design_storage_and_figures(tmp_path):
+    out = tmp_path / "best.json"
+    r = subprocess.run([sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--trials", "12", "--samples",
+                        str(SMALL["samples"]), "--horizon", str(SMALL["horizon"]), "--seed", "1", "--constraint",
+                        "decay_rate<=-0.15", "--out", str(out), "--json", "--quiet"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    d = json.loads(r.stdout)
+    assert d["guarantee"]["holds"] and d["trials"]["finished"] == 12
+    assert json.loads(out.read_text())["certificate"]["certified"] is True
+    assert (tmp_path / "best.optuna.db").exists() and (tmp_path / "best_history.png").exists()
+    assert (tmp_path / "best_importances.png").exists() or any("importances" in n for n in d["notes"])
+    # an existing --out is refused before any work
+    r = subprocess.run([sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--out", str(out), "--quiet"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "exists already" in r.stderr
+
+
+# --------------------------------------------------------------------------------------------------
+# equivariance: the time scale is relative to the plant's own
+
+
+def _fast(p, k=100.0):
+    return jaxetc.Plant(k * p.A, k * p.B, p.C)
+
+
+@pytest.mark.parametrize("time_scale", [1.0, "auto"])
+def test_plant_sped_up_100x_gets_the_same_design_in_its_own_time(time_scale):
+    p = jaxetc.donkers2012()
+    for w in [(1.0, 1.0, 1.0, 0.0), (1.0, 1.0, 1.0, 1.0), (1.0, 0.0, 0.0, 1e4)]:
+        a = jaxetc.codesign(p, w, time_scale=time_scale)
+        b = jaxetc.codesign(_fast(p), w, time_scale=time_scale)
+        assert b.certified
+        assert b.T * 100 == pytest.approx(a.T, rel=1e-2)
+        assert b.mu / 1e4 == pytest.approx(a.mu, rel=1e-2)
+        if w[3] > 0:  # in problem (19) eps is not in the objective: its value is whatever the solver returned
+            assert b.eps1 / 1e4 == pytest.approx(a.eps1, rel=1e-2)
+
+
+def test_search_candidates_are_equivariant_under_a_100x_speed_up():
+    p = jaxetc.donkers2012()
+    for params in [{"l2": 0.26, "l3": 0.13, "l4": 0.0, "time_scale": 0.02, "eps1_rel": 2e-4},
+                   {"l2": 1e-3, "l3": 3.4, "l4": 120.0, "time_scale": 0.054, "eps1_rel": 0.5}]:
+        a = O.candidate(p, params)
+        b = O.candidate(_fast(p), params)
+        assert a.certified and b.certified
+        assert b.T * 100 == pytest.approx(a.T, rel=1e-2)
+        assert b.mu / 1e4 == pytest.approx(a.mu, rel=1e-2)
+        assert b.eps1 / 1e4 == pytest.approx(a.eps1, rel=1e-2)
+
+
+# --------------------------------------------------------------------------------------------------
+# long runs
+
+
+@pytest.mark.slow
+def test_local_workers_share_one_study(tmp_path):
+    res = O.optimize("donkers2012", trials=16, workers=2, seed=0, storage=_url(tmp_path / "w.db"), **SMALL)
+    st = _study(res.storage)
+    done = _counted(st)
+    assert len(done) == 16 and res.trials["abandoned"] <= 1 and res.best.certified
+    workers = {t.user_attrs["worker"] for t in done}
+    assert len(workers) == 2 and not any(w.endswith(f":{os.getpid()}") for w in workers)
+
+
+@pytest.mark.slow
+def test_cluster_runs_trials_against_the_shared_storage(tmp_path):
+    pytest.importorskip("distributed")
+    from jaxetc.studies.cluster import connect
+
+    client, owned = connect("local:2")
+    try:
+        res = O.optimize("donkers2012", trials=12, client=client, seed=0, storage=_url(tmp_path / "c.db"), **SMALL)
+    finally:
+        owned.close()
+    done = _counted(_study(res.storage))
+    assert len(done) == 12 and res.best.certified
+    assert not any(t.user_attrs["worker"].endswith(f":{os.getpid()}") for t in done)  # all ran on the workers
+
+
+@pytest.mark.slow
+def test_target_study_of_the_issue(tmp_path):
+    """`jaxetc optimize donkers2012 --constraint T>=0.07 --constraint cost<=3700 --constraint decay_rate<=-0.2`
+    with its default budget, within 10 minutes: a certified design with tau_avg >= 0.2 s on fresh conditions,
+    or (what this plant gives) an error that names the limit: the largest certified T found."""
+    t0 = time.time()
+    r = subprocess.run([sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--constraint", "T>=0.07",
+                        "--constraint", "cost<=3700", "--constraint", "decay_rate<=-0.2", "--out",
+                        str(tmp_path / "target.json"), "--quiet"], capture_output=True, text=True, timeout=900)
+    wall = time.time() - t0
+    assert wall < 600
+    if r.returncode == 0:
+        doc = json.loads((tmp_path / "target.json").read_text())
+        assert doc["certificate"]["certified"]
+        assert doc["info"]["optimize"]["fresh"]["figures"]["tau_avg"] >= 0.2
+    else:
+        assert r.returncode == 2 and "largest certified T" in r.stderr
