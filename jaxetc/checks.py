@@ -22,7 +22,7 @@ __all__ = [
     "MAX_FIRST_EVENTS", "MAX_BUFFER_BYTES",
     "finite_number", "positive_number", "nonneg_number", "fraction", "positive_int", "nonneg_int", "seed",
     "numbers_list", "pair", "mode", "time_scale", "weights", "matrix", "psd_matrix", "cost_weight", "continuous_time",
-    "zero_feedthrough", "initial_size",
+    "zero_feedthrough", "initial_size", "state_bound",
 ]
 
 # the triggering schemes of the simulator: the paper's rule (14) and the ones it compares with
@@ -295,12 +295,17 @@ def zero_feedthrough(D, ny: int, nu: int, what: str) -> None:
         raise InputError(f"{what}: expected a {ny} x {nu} matrix (outputs x inputs), got shape {M.shape}")
 
 
+def state_bound(dtype: str = "float64") -> float:
+    """The largest size of a state that a scheme with absolute thresholds (not renormalised) can square."""
+    return MAX_STATE_NOT_HOMOGENEOUS if dtype == "float64" else 1e18
+
+
 def initial_size(size: float, homogeneous: bool, kind: str, what: str, dtype: str = "float64") -> None:
     """The size of initial conditions (a radius, or the largest |entry| of z(0)). A homogeneous scheme takes any
     finite size (the simulator renormalises by powers of two); one with absolute thresholds (the decentralised
     rule) works with the state itself, whose squares overflow above `MAX_STATE_NOT_HOMOGENEOUS` in float64
     (1e18 in float32)."""
-    bound = MAX_STATE_NOT_HOMOGENEOUS if dtype == "float64" else 1e18
+    bound = state_bound(dtype)
     if not homogeneous and size > bound:
         raise InputError(f"{what}: initial size {size:.3g} is above {bound:g}, where the {kind} rule's trigger "
                          f"(absolute thresholds, not homogeneous) overflows {dtype}; rescale the problem")

@@ -88,6 +88,31 @@ def test_sweep_on_a_cluster_equals_serial(client):
     assert strip(remote) == strip(serial)
 
 
+
+def test_small_optimize_on_a_cluster_equals_one_machine(client, tmp_path):
+    """Trials run as Dask tasks against the shared storage; every trial the workers finished has the
+    design and the figures that this process computes for its parameters (the sampler's draws depend on
+    the order in which the workers finish, so the studies themselves are compared trial by trial)."""
+    pytest.importorskip("optuna")
+    from jaxetc.studies import optimize as O
+
+    res = O.optimize("donkers2012", trials=6, client=client, seed=0, samples=20, horizon=HORIZON,
+                     storage=f"sqlite:///{tmp_path / 'c.db'}")
+    import optuna
+
+    done = [t for t in optuna.load_study(study_name="optimize", storage=res.storage).get_trials() if O._counted(t)]
+    assert len(done) == 6 and res.best is not None and res.best.certified
+    assert not any(t.user_attrs["worker"].endswith(f":{os.getpid()}") for t in done)  # all ran on the workers
+    plant = jaxetc.donkers2012()
+    complete = [t for t in done if t.state.name == "COMPLETE"]
+    assert complete
+    for t in complete:
+        d = O.candidate(plant, t.params)
+        assert d.T == pytest.approx(t.user_attrs["design"]["T"], rel=1e-12)
+        here = O._evaluate(d, res.config, 0, 20, devices=1)
+        for k in O.FIGURES:
+            assert here[k] == pytest.approx(t.user_attrs["figures"][k], rel=1e-12), k
+
 def _evaluate(out, samples=4 * CHUNK, extra=()):
     return [sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--samples", str(samples), "--horizon",
             str(HORIZON), "--chunk-size", str(CHUNK), "--devices", "1", "--out", str(out), "--quiet", "--json", *extra]

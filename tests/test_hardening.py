@@ -21,6 +21,7 @@ import signal
 import stat
 import subprocess
 import sys
+import textwrap
 import time
 import warnings
 from pathlib import Path
@@ -231,6 +232,12 @@ def test_decentralized_rule_refuses_sizes_its_squares_overflow(capsys):
 def test_api_decentralized_huge_state_is_refused():
     with pytest.raises(jaxetc.InputError):
         jaxetc.simulate(jaxetc.load_design("paper-21a"), 1e200 * np.array(Z0), mode="decentralized", horizon=0.5)
+    # in a batch, the condition that overflows is flagged, the others are simulated
+    from jaxetc.sim.accumulators import STATUS
+
+    r = jaxetc.monte_carlo("paper-21a", z0=np.array([Z0, 1e200 * np.array(Z0)]), mode="decentralized", horizon=0.5)
+    assert STATUS[int(r.status[0])] == "ok" and STATUS[int(r.status[1])] == "non-finite state"
+    assert r.n_events[0] > 0
 
 
 @pytest.mark.parametrize("cmd", [
@@ -645,8 +652,8 @@ def test_plant_entries_that_overflow_the_working_frame(tmp_path, capsys):
 
 
 def test_huge_gamma_T_or_period_are_one_line_errors(tmp_path, capsys):
-    for trig, match in (({"gamma": 1e300, "eps1": 0.03}, r"trigger\.gamma"), ({"T": 1e300}, "not finite"),
-                        ({"kind": "petc", "h": 1e300}, r"beyond float64 .* --h 1e\+300")):
+    for trig, match in (({"gamma": 1e300, "eps1": 0.03}, r"trigger\.gamma"), ({"T": 1e300}, r"trigger\.T: the flow over the dwell time .* overflows float64"),
+                        ({"kind": "petc", "h": 1e300}, r"trigger\.h: the flow over a step of 1e\+300 s overflows float64")):
         doc = write(tmp_path / "d.json", design_doc(**trig))
         refused(capsys, "simulate", doc, "--z0", "1,0,0,0,0,0", "--horizon", "1", "--allow-uncertified", match=match)
     refused(capsys, "simulate", "paper-21a", "--mode", "petc", "--h", "1e300", "--z0", "1,0,0,0,0,0", match="--h")
@@ -914,3 +921,34 @@ def test_a_killed_evaluate_keeps_the_old_set_and_resumes(tmp_path, monkeypatch, 
         assert rc == 0 and s["samples"] == 3000 and s["resumed_chunks"] >= done
         assert not (tmp_path / ".ev.jaxetc-partial").exists()
         assert len((tmp_path / "ev" / "per_ic.csv").read_text().splitlines()) == 3001
+
+
+def test_a_swallowed_interrupt_still_ends_the_process():
+    """The watchdog of `jaxetc.cli`: a Ctrl-C caught on its way (here by the command itself, as a library's
+    callback could) still ends the process, with one line and exit 130, within WATCHDOG_S seconds."""
+    from jaxetc.cli import WATCHDOG_S
+
+    script = textwrap.dedent("""
+        import sys, time
+        import jaxetc.cli.design as D
+        def swallow(a):
+            print("ready", file=sys.stderr, flush=True)
+            while True:
+                try:
+                    time.sleep(100)
+                except KeyboardInterrupt:
+                    pass
+        D.cmd_design = swallow
+        from jaxetc.cli import main
+        sys.argv = ["jaxetc", "design", "donkers2012"]
+        sys.exit(main())
+    """)
+    p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    seen = _wait_for(p, lambda t: "ready" in t, 60)
+    assert p.poll() is None, seen
+    t0 = time.time()
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=WATCHDOG_S + 30)
+    took = time.time() - t0
+    assert p.returncode == 130 and took < WATCHDOG_S + 2.0, (p.returncode, took)
+    assert err.decode().strip().splitlines() == ["jaxetc: interrupted"]

@@ -63,8 +63,47 @@ class _Terminated(Exception):
     pass
 
 
+# the last resort of a process that is its own command line (`main()` without arguments): once a Ctrl-C or a
+# SIGTERM has been raised, the process ends within WATCHDOG_S seconds even if the exception was swallowed
+# on its way (a library's callback, a handler that catches too much): one such case in several hundred runs
+# was seen to let an evaluation run on after Ctrl-C during the kernel's compilation
+WATCHDOG_S = 3.0
+_OWN_PROCESS = [False]
+_REPORTED = [False]
+
+
+def _arm_watchdog(code: int, line: str) -> None:
+    if not _OWN_PROCESS[0]:
+        return
+
+    def fire():
+        if not _REPORTED[0]:
+            _REPORTED[0] = True
+            try:
+                print(line, file=sys.stderr, flush=True)
+            except Exception:  # a closed stderr
+                pass
+        _exit_now(code)
+
+    t = threading.Timer(WATCHDOG_S, fire)
+    t.daemon = True
+    t.start()
+
+
+def _report(line: str) -> None:
+    if not _REPORTED[0]:
+        _REPORTED[0] = True
+        print(line, file=sys.stderr)
+
+
 def _on_sigterm(signum, frame):
+    _arm_watchdog(143, "jaxetc: terminated")
     raise _Terminated()
+
+
+def _on_sigint(signum, frame):
+    _arm_watchdog(130, "jaxetc: interrupted")
+    raise KeyboardInterrupt
 
 
 def _redeliver(unraisable) -> None:
@@ -122,9 +161,9 @@ def shielded_import(*names: str) -> None:
         for s, h in old.items():
             signal.signal(s, h)
     if held.signum == signal.SIGINT:
-        raise KeyboardInterrupt
+        _on_sigint(signal.SIGINT, None)
     if held.signum == signal.SIGTERM:
-        raise _Terminated()
+        _on_sigterm(signal.SIGTERM, None)
 
 
 def _exit_now(code: int) -> None:
@@ -149,9 +188,12 @@ def main(argv=None) -> int:
 def _main(argv) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     own_process = argv is None
-    old = old_hook = None
+    _OWN_PROCESS[0], _REPORTED[0] = own_process, False
+    old = old_int = old_hook = None
     try:
         old = signal.signal(signal.SIGTERM, _on_sigterm)
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # an ignored SIGINT stays ignored
+            old_int = signal.signal(signal.SIGINT, _on_sigint)
     except ValueError:  # not the main thread
         pass
     old_hook, sys.unraisablehook = sys.unraisablehook, _redeliver
@@ -168,12 +210,12 @@ def _main(argv) -> int:
         print(f"jaxetc: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
-        print("jaxetc: interrupted", file=sys.stderr)
+        _report("jaxetc: interrupted")
         if own_process:
             _exit_now(130)
         return 130
     except _Terminated:
-        print("jaxetc: terminated", file=sys.stderr)
+        _report("jaxetc: terminated")
         if own_process:
             _exit_now(143)
         return 143
@@ -201,11 +243,12 @@ def _main(argv) -> int:
         while _REDELIVERIES:  # the run is over: a signal not yet raised again is not raised after it
             _REDELIVERIES.pop().cancel()
         sys.unraisablehook = old_hook
-        if old is not None:
-            try:
-                signal.signal(signal.SIGTERM, old)
-            except ValueError:
-                pass
+        for sig, h in ((signal.SIGTERM, old), (signal.SIGINT, old_int)):
+            if h is not None:
+                try:
+                    signal.signal(sig, h)
+                except ValueError:
+                    pass
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -169,6 +169,7 @@ def simulate(design, z0, horizon: float = 20.0, mode: str | None = None, h: floa
     z = check_z0(z0, system.nz)
     if z.shape[0] != 1:
         raise InputError(f"z0: expected one initial condition, got {z.shape[0]}")
+    checks.initial_size(float(np.max(np.abs(z))), system.homogeneous, system.kind, "z0", dtype)
     max_events = checks.positive_int(max_events, "max_events", maximum=checks.MAX_FIRST_EVENTS)
     if dt is not None:
         dt = checks.positive_number(dt, "dt", unit=" (seconds)")

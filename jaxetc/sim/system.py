@@ -130,8 +130,9 @@ class HybridSystem:
         F = cl.flow_matrix
         nz = nx + ne
         Tdw = float(design.T if T is None else T)
+        h_src = "--h"
         if h is None:
-            h = tr.get("h")
+            h, h_src = tr.get("h"), "trigger.h"
         user_h = h is not None
         n = nx // 2
         Mopen = np.block([[design.plant.A, np.zeros((n, n))], [np.zeros((n, n)), design.controller.A]])
@@ -218,7 +219,7 @@ class HybridSystem:
         with np.errstate(all="ignore"):
             finite = all(np.all(np.isfinite(M_)) for M_ in (Phi_h, K_h, Phi_T, K_T, dwell_row, c_rows))
         if not finite:  # the flow over one step (a sampling period) or over the dwell time beyond float64
-            what = (f"--h: the flow over a step of {h:.3g} s" if kind != "continuous" or user_h
+            what = (f"{h_src if user_h else '--h'}: the flow over a step of {h:.3g} s" if kind != "continuous" or user_h
                     else f"trigger.T: the flow over the dwell time T = {Tdw:.3g} s")
             raise InputError(f"{what} overflows float64 (the closed loop's fastest mode is {lam:.3g} /s); a shorter one")
         params = {

@@ -143,6 +143,9 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     if "cost" in rows:
         over = (rows["status"] == 0) & ~np.isfinite(rows["cost"])
         rows["status"] = np.where(over, 4, rows["status"])
+    if not system.homogeneous:  # squares of the state beyond the dtype: whatever the kernel found is not a result
+        big = np.max(np.abs(zc), axis=1) > checks.state_bound(spec["dtype"])
+        rows["status"] = np.where(big, 1, rows["status"])
     if spec.get("keep_z0"):
         rows["z0"] = zc
     return {"index": index, "start": start, "count": cnt, "rows": rows, "pooled": out["pooled"], "wall_s": wall,
@@ -289,9 +292,10 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
 
         Z = check_z0(z0, system.nz)
         n = Z.shape[0]
-    # a scheme with absolute thresholds is not renormalised: refuse sizes whose squares overflow (checks)
-    size = radius if Z is None else float(np.max(np.abs(Z)))
-    checks.initial_size(size, system.homogeneous, system.kind, "radius" if Z is None else "z0", dtype)
+    # a scheme with absolute thresholds is not renormalised: a radius whose squares overflow is refused
+    # (every condition would); given conditions beyond it are flagged one by one (run_chunk)
+    if Z is None:
+        checks.initial_size(radius, system.homogeneous, system.kind, "radius", dtype)
     ms = checks.positive_int(max_steps, "max_steps") if max_steps else default_max_steps(system, horizon)
     if chunk is not None:
         chunk = checks.positive_int(chunk, "chunk (lanes per device)", maximum=1 << 20)
