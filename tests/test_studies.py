@@ -203,3 +203,10 @@ def test_bench_sees_one_device_per_core():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""})
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().startswith(f"{os.cpu_count()} x"), r.stdout
+    # cvxpy imports JAX: the commands that design before they simulate (bench, reproduce, tune, sweep, optimize)
+    # import it first, and had run every simulation on one device
+    code = ("import cvxpy, jaxetc; r = jaxetc.monte_carlo('paper-21b', samples=8, horizon=0.2, cost=False); "
+            "print(r.devices)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == str(os.cpu_count()), r.stdout

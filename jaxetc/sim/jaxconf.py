@@ -2,8 +2,9 @@
 
 - float64 (`jax_enable_x64`); kernels may still run in float32 (`dtype="float32"`);
 - one XLA host device per CPU core, so that Monte Carlo batches are sharded over all cores; this has to
-  be set before JAX is first imported (`XLA_FLAGS`), so it does not apply when the caller imported JAX
-  first; `JAXETC_NO_HOST_DEVICES=1` keeps JAX's default (one device);
+  be set (`XLA_FLAGS`) before JAX starts its CPU backend (its first array or `jax.devices()`; importing JAX
+  does not start it, and cvxpy imports JAX), so it does not apply when the caller used JAX first;
+  `JAXETC_NO_HOST_DEVICES=1` keeps JAX's default (one device);
 - JAX's persistent compilation cache in a per-user folder, so that a repeated run does not compile its
   kernels again: `$JAXETC_CACHE_DIR`, else `$XDG_CACHE_HOME/jaxetc/jax`, else `~/.cache/jaxetc/jax`.
   `JAXETC_NO_CACHE=1` turns it off.
@@ -27,10 +28,21 @@ def cache_dir() -> Path | None:
     return Path(base) / "jaxetc" / "jax"
 
 
+def _backend_started() -> bool:
+    """Whether JAX has started a backend (after which XLA_FLAGS is read no more). Importing JAX does not
+    start one: cvxpy imports JAX, and a design solved before a simulation must not leave the simulation
+    on one device (the bench, reproduce, tune, sweep and optimize had run on one)."""
+    if "jax" not in sys.modules:
+        return False
+    xb = sys.modules.get("jax._src.xla_bridge")
+    backends = getattr(xb, "_backends", None)
+    return True if backends is None else bool(backends)
+
+
 def configure() -> None:
     if _DONE["configured"]:
         return
-    if "jax" not in sys.modules and not os.environ.get("JAXETC_NO_HOST_DEVICES"):
+    if not _backend_started() and not os.environ.get("JAXETC_NO_HOST_DEVICES"):
         flag = "--xla_force_host_platform_device_count"
         if flag not in os.environ.get("XLA_FLAGS", ""):
             os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {flag}={os.cpu_count() or 1}").strip()
