@@ -44,6 +44,19 @@ def _from_state_space(obj, cls_name):
     return A, B, C
 
 
+def _init_abc(obj, A, B, C, cls_name) -> None:
+    """The matrices of a Plant or a Controller (or a state-space object in A), checked and frozen."""
+    if B is None and C is None and is_state_space(A):
+        A, B, C = _from_state_space(A, cls_name)
+    if B is None or C is None:
+        raise InputError(f"{cls_name}: expected matrices A, B and C")
+    A, B, C = (matrix(M, f"{cls_name}.{k}") for k, M in zip("ABC", (A, B, C)))
+    _check_shapes(A, B, C, cls_name)
+    for k, v in (("A", A), ("B", B), ("C", C)):
+        v.setflags(write=False)
+        object.__setattr__(obj, k, v)
+
+
 def is_state_space(obj) -> bool:
     return all(hasattr(obj, k) for k in ("A", "B", "C", "D")) and not isinstance(obj, (Plant, Controller))
 
@@ -77,17 +90,7 @@ class Plant:
     C: np.ndarray
 
     def __init__(self, A, B=None, C=None):
-        if B is None and C is None and is_state_space(A):
-            A, B, C = _from_state_space(A, "Plant")
-        if B is None or C is None:
-            raise InputError("Plant: expected matrices A, B and C")
-        A = matrix(A, "Plant.A")
-        B = matrix(B, "Plant.B")
-        C = matrix(C, "Plant.C")
-        _check_shapes(A, B, C, "Plant")
-        for k, v in (("A", A), ("B", B), ("C", C)):
-            v.setflags(write=False)
-            object.__setattr__(self, k, v)
+        _init_abc(self, A, B, C, "Plant")
 
     @classmethod
     def from_state_space(cls, sys) -> "Plant":
@@ -174,17 +177,7 @@ class Controller:
     C: np.ndarray
 
     def __init__(self, A, B=None, C=None):
-        if B is None and C is None and is_state_space(A):
-            A, B, C = _from_state_space(A, "Controller")
-        if B is None or C is None:
-            raise InputError("Controller: expected matrices A, B and C")
-        A = matrix(A, "Controller.A")
-        B = matrix(B, "Controller.B")
-        C = matrix(C, "Controller.C")
-        _check_shapes(A, B, C, "Controller")
-        for k, v in (("A", A), ("B", B), ("C", C)):
-            v.setflags(write=False)
-            object.__setattr__(self, k, v)
+        _init_abc(self, A, B, C, "Controller")
 
     @property
     def n(self) -> int:

@@ -72,27 +72,25 @@ def check_output_file(path, force: bool, what: str = "--out") -> Path:
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise InputError(f"{what}: the directory {parent} does not exist")
+    _check_existing(p, what, force, "pass --force to overwrite it")
+    return p
+
+
+def _check_existing(p: Path, what: str, overwrite: bool, hint: str = "refusing to overwrite it") -> None:
+    """What may be replaced at `p`: nothing, or a regular file when `overwrite`."""
     if os.path.lexists(p):
         st = os.stat(p) if p.exists() else os.lstat(p)
         if stat.S_ISDIR(st.st_mode):
             raise InputError(f"{what}: {p} is a directory, expected a file path")
         if not stat.S_ISREG(st.st_mode):
             raise InputError(f"{what}: {p} exists and is not a regular file (a device, FIFO or socket); refusing to replace it")
-        if not force:
-            raise InputError(f"{what}: {p} exists already; pass --force to overwrite it")
-    return p
+        if not overwrite:
+            raise InputError(f"{what}: {p} exists already; {hint}")
 
 
 def _atomic(path, write, overwrite: bool = True) -> None:
     path = _real_target(path, str(path))
-    if os.path.lexists(path):
-        st = os.stat(path) if path.exists() else os.lstat(path)
-        if stat.S_ISDIR(st.st_mode):
-            raise InputError(f"{path}: is a directory, expected a file path")
-        if not stat.S_ISREG(st.st_mode):
-            raise InputError(f"{path}: exists and is not a regular file; refusing to replace it")
-        if not overwrite:
-            raise InputError(f"{path}: exists already; refusing to overwrite it")
+    _check_existing(path, "output file", overwrite)
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise InputError(f"{path}: the directory {parent} does not exist")

@@ -157,6 +157,14 @@ def _add_common_sample(p):
     p.add_argument("--seed", type=A.seed, default=0, help="seed of the initial conditions (default 0)")
 
 
+def _add_run_flags(p, force: str, json: str, quiet: str) -> None:
+    """--force, --json, --quiet (their help per command) and --cluster."""
+    p.add_argument("--force", action="store_true", help=force)
+    p.add_argument("--json", action="store_true", help=json)
+    p.add_argument("--quiet", action="store_true", help=quiet)
+    A.add_cluster_option(p)
+
+
 def add_parsers(sub):
     p = sub.add_parser("tune", help="choose the certified trigger of (8) with the largest measured tau_avg")
     p.add_argument("design", metavar="DESIGN", help="design document (JSON) or a shipped design: its controller is kept")
@@ -172,10 +180,7 @@ def add_parsers(sub):
     A.add_output_file(p, "the chosen design document")
     A.add_output_file(p, "the plot of T and tau_avg against eps1 (default: beside --out, NAME_tune.png)", "--plot")
     p.add_argument("--allow-uncertified", action="store_true", help="start from a design whose own guarantee does not hold")
-    p.add_argument("--force", action="store_true", help="overwrite --out and --plot if they exist")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    A.add_cluster_option(p)
+    _add_run_flags(p, "overwrite --out and --plot if they exist", "print the result as JSON", "no progress bar")
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("sweep", help="co-design and evaluate over a list or grid of weights (and time scales)")
@@ -188,10 +193,7 @@ def add_parsers(sub):
     A.add_cost_options(p)
     p.add_argument("--out", default=None, metavar="DIR", help="output folder, resumable (default sweep_out)")
     p.add_argument("--workers", type=A.workers, default=2, help="local worker processes (default 2)")
-    p.add_argument("--force", action="store_true", help="discard a previous sweep in --out")
-    p.add_argument("--json", action="store_true", help="print the rows as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    A.add_cluster_option(p)
+    _add_run_flags(p, "discard a previous sweep in --out", "print the rows as JSON", "no progress bar")
     p.set_defaults(func=cmd_sweep)
 
     from . import optimize
@@ -203,10 +205,7 @@ def add_parsers(sub):
     p.add_argument("--samples", type=A.samples, default=10_000, help="size of the large sample (default 10000)")
     p.add_argument("--quick", action="store_true", help="a reduced run for CI (100 conditions only, coarse tuning grid)")
     A.add_cost_options(p)
-    p.add_argument("--force", action="store_true", help="overwrite a previous report in --out")
-    p.add_argument("--json", action="store_true", help="print the table as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress messages")
-    A.add_cluster_option(p)
+    _add_run_flags(p, "overwrite a previous report in --out", "print the table as JSON", "no progress messages")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("bench", help="throughput against SciPy, diffrax and a NumPy reference, side by side")
