@@ -368,3 +368,37 @@ def test_bernstein_and_shift_matrices():
         a, w = 0.3125, 0.0625
         q = tables.shift_matrix(n, a, w) @ p
         np.testing.assert_allclose(Pn.polyval(s, q), Pn.polyval(a + w * s, p), rtol=0, atol=1e-12 * np.abs(p).sum())
+
+
+def test_exported_kernel_is_kept_and_reused_with_the_same_results(tmp_path):
+    """`sim.run.exported`: the first process keeps the step and the finish as exported modules in the cache
+    folder; a second process deserialises them (no tracing) and gives bit-identical figures; a corrupted
+    file is exported again, not trusted; JAXETC_NO_EXPORT=1 traces as before, with the same figures."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np, jaxetc; r = jaxetc.monte_carlo('paper-21b', samples=64, horizon=1.0, seed=2, "
+            "first_events=5); np.savez(sys.argv[1], n=r.n_events, fe=r.first_events, cost=r.cost, dec=r.decay_rate)")
+    env = {**os.environ, "JAXETC_CACHE_DIR": str(tmp_path / "cache")}
+
+    def run(name, **extra):
+        r = subprocess.run([sys.executable, "-c", code, str(tmp_path / name)], capture_output=True, text=True,
+                           env={**env, **extra}, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return np.load(tmp_path / f"{name}.npz")
+
+    first = run("first")
+    files = sorted((tmp_path / "cache" / "export").glob("*.bin"))
+    assert {f.name.split("-")[0] for f in files} == {"step", "finish"}
+    stamps = {f: f.stat().st_mtime_ns for f in files}
+    again = run("again")
+    assert {f: f.stat().st_mtime_ns for f in files} == stamps  # read, not written again
+    for f in files:
+        f.write_bytes(b"not an exported module")
+    broken = run("broken")
+    assert all(f.read_bytes() != b"not an exported module" for f in files)  # exported again
+    plain = run("plain", JAXETC_NO_EXPORT="1")
+    for other in (again, broken, plain):
+        for k in first.files:
+            np.testing.assert_array_equal(first[k], other[k])

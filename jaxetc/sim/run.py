@@ -75,6 +75,79 @@ def default_max_steps(system: HybridSystem, horizon: float) -> int:
     return int(4 * est + 1000)
 
 
+_EXPORT_VERSION = 1
+_SOURCE_DIGEST: list = []
+
+
+def _source_digest() -> str:
+    """A digest of the simulator's own source: an exported module is only reused by the code that made it."""
+    if not _SOURCE_DIGEST:
+        import hashlib
+        from pathlib import Path
+
+        h = hashlib.sha256()
+        here = Path(__file__).parent
+        for f in sorted(here.glob("*.py")) + [here.parent / "checks.py"]:
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+        _SOURCE_DIGEST.append(h.hexdigest())
+    return _SOURCE_DIGEST[0]
+
+
+def _register_pytrees(export) -> None:
+    from .loop import Carry, Lanes
+
+    for cls in (Lanes, Carry):
+        try:
+            export.register_namedtuple_serialization(cls, serialized_name=f"jaxetc.sim.loop.{cls.__name__}")
+        except ValueError:  # registered already
+            pass
+
+
+def exported(name: str, cfg: Cfg, fn, args):
+    """`fn` (one device's function) as the `call` of a `jax.export.Exported` for these argument shapes, kept
+    in the compilation cache's folder (`jaxconf.cache_dir() / "export"`): a later process deserialises it
+    instead of tracing and lowering `fn`; XLA then finds the compiled executable in JAX's persistent cache.
+    The key holds the configuration, the shapes, the versions of JAX and of this code (`_source_digest`), the
+    backend. Without a cache folder (`JAXETC_NO_CACHE=1`), without `flatbuffers`, or when anything about
+    the file is wrong, `fn` itself (traced as before)."""
+    import hashlib
+    import os
+
+    from . import jaxconf
+
+    d = jaxconf.cache_dir()
+    if d is None or os.environ.get("JAXETC_NO_EXPORT"):
+        return fn
+    try:
+        from jax import export
+
+        import flatbuffers  # noqa: F401  (needed by Exported.serialize)
+    except ImportError:
+        return fn
+    avals = jax.tree_util.tree_map(lambda a: (tuple(a.shape), str(a.dtype)), args)
+    key = repr((_EXPORT_VERSION, name, cfg, jax.tree_util.tree_structure(args), avals, jax.__version__,
+                jax.default_backend(), _source_digest()))
+    path = d / "export" / f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:32]}.bin"
+    _register_pytrees(export)
+    ex = None
+    if path.is_file():
+        try:
+            ex = export.deserialize(bytearray(path.read_bytes()))
+        except Exception:  # a truncated or foreign file: exported again below
+            ex = None
+    if ex is None:
+        try:
+            ex = export.export(jax.jit(fn))(*args)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            tmp.write_bytes(ex.serialize())
+            os.replace(tmp, path)
+        except Exception:  # not exportable here, or a read-only cache: trace as before
+            return fn
+    return ex.call
+
+
 def compiled(cfg: Cfg, ndev: int, p: dict, z0, valid):
     """`(init, step, finish)` compiled ahead of time for these shapes, and the compile time
     (0 when they were compiled before in this process; JAX's persistent cache serves later processes)."""
@@ -84,6 +157,16 @@ def compiled(cfg: Cfg, ndev: int, p: dict, z0, valid):
     t0 = time.perf_counter()
     init, step, finish = make_kernel(cfg)
     f_step = lambda p, c, z, v, hz, ms, it, kl: step(p, c, z, v, hz, ms, it, kl)  # noqa: E731
+    dt = cfg.dtype
+    hz = jnp.asarray(1.0, dt)
+    ms = jnp.asarray(1, jnp.int64)
+    # the step and the finish, traced once and kept as exported modules (`exported`): a later process skips
+    # their tracing and lowering (0.7 s of a repeated run's fixed overhead)
+    one = (lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype)) if ndev > 1 else (lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype))
+    z1, v1 = one(z0), one(valid)
+    carry1 = jax.eval_shape(init, p, z1, v1)
+    f_step = exported("step", cfg, f_step, (p, carry1, z1, v1, hz, ms, ms, ms))
+    finish = exported("finish", cfg, finish, (p, carry1, z1, hz))
     if ndev > 1:
         j_init = jax.pmap(init, in_axes=(None, 0, 0))
         j_step = jax.pmap(f_step, in_axes=(None, 0, 0, 0, None, None, None, None), donate_argnums=(1,))
@@ -91,9 +174,6 @@ def compiled(cfg: Cfg, ndev: int, p: dict, z0, valid):
     else:
         j_init, j_step = jax.jit(init), jax.jit(f_step, donate_argnums=(1,))
         j_fin = jax.jit(finish)
-    dt = cfg.dtype
-    hz = jnp.asarray(1.0, dt)
-    ms = jnp.asarray(1, jnp.int64)
     carry = jax.eval_shape(j_init, p, z0, valid)
     c_init = j_init.lower(p, z0, valid).compile()
     c_step = j_step.lower(p, carry, z0, valid, hz, ms, ms, ms).compile()
