@@ -151,3 +151,20 @@ def test_evaluate_killed_and_resumed(tmp_path):
               "cost", "decay_rate"):
         assert resumed[k] == whole[k], k
     assert (out / "per_ic.csv").read_text() == (tmp_path / "whole" / "per_ic.csv").read_text()
+
+
+def test_cluster_chunk_default():
+    from jaxetc.stats.driver import CLUSTER_CHUNK, CLUSTER_CHUNK_MAX, cluster_chunk
+
+    assert cluster_chunk(100_000, 2) == 25_000  # two chunks a worker
+    assert cluster_chunk(1000, 2) == CLUSTER_CHUNK  # never below
+    assert cluster_chunk(10**8, 20) == CLUSTER_CHUNK_MAX  # nor above
+
+
+def test_bench_cluster_measures_both_sides():
+    from jaxetc.studies.cluster import bench_cluster
+
+    r = bench_cluster("local:2", jaxetc.load_design("paper-21b"), quick=True, say=lambda *a: None)
+    assert r["workers"] == 2 and r["rounds"] == 1 and len(r["pairs_s"]) == 1 and r["same_tau_avg"]
+    assert r["wall_s"] > 0 and r["local_wall_s"] > 0 and r["ratio"] == pytest.approx(r["wall_s"] / r["local_wall_s"])
+    assert bench_cluster("local:0", None)["error"].startswith("--cluster local:N")

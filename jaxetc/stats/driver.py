@@ -33,7 +33,17 @@ DEFAULT_LANES = 1024  # lanes per device (the kernel's working set is O(lanes): 
 MIN_LANES = 256  # fewer lanes than this per device do not amortise the cost of an iteration
 QUEUE_ROUNDS = 32  # a launch runs up to this many conditions per lane (memory O(lanes * QUEUE_ROUNDS))
 ROW_BYTES = 12 * 8  # memory of one condition's row of figures
-CLUSTER_CHUNK = 8192  # default conditions per chunk where chunks run on other processes or machines
+# default conditions per chunk where chunks run on other processes or machines: two chunks a worker (a
+# balanced load, and a long queue per lane: with 8 conditions a lane the idle tail of every chunk's queue
+# made a local cluster 30-60% slower than one process at 1e5 conditions), within these bounds
+CLUSTER_CHUNK = 8192
+CLUSTER_CHUNK_MAX = 1 << 16
+CHUNKS_PER_WORKER = 2
+
+
+def cluster_chunk(n: int, workers: int) -> int:
+    """The default chunk size of a run of `n` conditions on `workers` workers."""
+    return int(min(CLUSTER_CHUNK_MAX, max(CLUSTER_CHUNK, -(-n // (CHUNKS_PER_WORKER * max(workers, 1))))))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -311,7 +321,10 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     if executor is None and client is None and not 1 <= ndev <= all_dev:
         raise InputError(f"devices: expected 1..{all_dev}, got {devices!r}")
     if (executor is not None or client is not None) and chunk_size is None:
-        chunk_size = CLUSTER_CHUNK
+        workers = getattr(executor, "_max_workers", None) or 1
+        if client is not None:
+            workers = max(1, len(client.scheduler_info().get("workers", {})))
+        chunk_size = cluster_chunk(n, workers)
     if client is not None and devices is None:
         from ..studies.cluster import devices_per_worker
 

@@ -279,8 +279,9 @@ def table(res) -> str:
             L.append(f"  cluster: failed ({c['error']})")
         else:
             L.append(f"  cluster {c['address']}: {c['samples']} conditions in {c['wall_s']:.1f} s = {c['ic_s_per_s']:.0f} IC-s/s "
-                     f"against {c['local_ic_s_per_s']:.0f} in one process ({100 * (c['ratio'] - 1):+.0f}%); {c['chunks']} chunks, "
-                     f"{1e3 * c['overhead_per_chunk_s']:.0f} ms overhead per chunk")
+                     f"against {c['local_ic_s_per_s']:.0f} in one process (best of {c['rounds']} alternating runs each: "
+                     f"{100 * (c['ratio_best'] - 1):+.0f}%; median of the pairs {100 * (c['ratio'] - 1):+.0f}%); "
+                     f"{c['chunks']} chunks, {1e3 * c['overhead_per_chunk_s']:.0f} ms overhead per chunk")
     ds = res["design_sweep"]
     L.append(f"  design sweep: {ds['points']} co-designs (certified {ds['certified']}) in {ds['wall_s']:.1f} s = "
              f"{ds['solves_per_s']:.1f} solves/s")

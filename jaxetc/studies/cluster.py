@@ -16,6 +16,8 @@ from __future__ import annotations
 import os
 import time
 
+import numpy as np
+
 from ..errors import InputError
 
 __all__ = ["connect", "map_chunks", "bench_cluster", "require"]
@@ -113,33 +115,38 @@ def map_chunks(target, spec: dict, indices):
             f.cancel()
 
 
-def bench_cluster(address: str, design, quick: bool = False, say=print) -> dict:
-    """The same conditions on the cluster and in this process: throughput, ratio, overhead per chunk. The
-    workers compile first (a small warm-up run), so both sides are measured without compilation."""
-    from ..stats.driver import monte_carlo
+def bench_cluster(address: str, design, quick: bool = False, say=print, rounds: int | None = None) -> dict:
+    """The same conditions on the cluster and in this process, alternately (`rounds` pairs: this machine's
+    noise of 20-30% between runs is larger than the difference measured): throughput, the ratio of the
+    walls (median of the pairs, and best against best), the overhead per chunk. The workers compile first
+    (a warm-up run of the same chunk size), and this process's run is timed without its compilation."""
+    from ..stats.driver import cluster_chunk, monte_carlo
 
     n = 20_000 if quick else 100_000
     horizon = 5.0 if quick else 20.0
+    rounds = (1 if quick else 3) if rounds is None else rounds
     try:
         client, owned = connect(address)
     except InputError as exc:
         return {"error": str(exc)}
+    pairs = []
     try:
-        chunk = 8192
-        monte_carlo(design, samples=chunk, horizon=horizon, client=client, chunk_size=chunk, keep_rows=False)  # warm-up
-        t0 = time.perf_counter()
-        rc = monte_carlo(design, samples=n, horizon=horizon, client=client, chunk_size=chunk, keep_rows=False)
-        wall_c = time.perf_counter() - t0
         workers = len(client.scheduler_info().get("workers", {}))
+        chunk = cluster_chunk(n, workers)  # the default of a run
+        monte_carlo(design, samples=2 * chunk, horizon=horizon, client=client, chunk_size=chunk, keep_rows=False)
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            rc = monte_carlo(design, samples=n, horizon=horizon, client=client, keep_rows=False)
+            wall_c = time.perf_counter() - t0
+            rl = monte_carlo(design, samples=n, horizon=horizon, keep_rows=False)  # the workers idle meanwhile
+            pairs.append((wall_c, rl.wall_s))
     finally:
         if owned is not None:
             owned.close()
-    rl = monte_carlo(design, samples=n, horizon=horizon, keep_rows=False)
     chunks = rc.meta["chunks"]
-    per_chunk_compute = sum(1 for _ in range(chunks))
-    ideal = rl.wall_s  # the same work on all local devices in one process
+    wc, wl = min(p[0] for p in pairs), min(p[1] for p in pairs)
     return {"address": address, "samples": n, "horizon": horizon, "workers": workers, "chunks": chunks,
-            "wall_s": wall_c, "ic_s_per_s": n * horizon / wall_c, "local_wall_s": rl.wall_s,
-            "local_ic_s_per_s": rl.ic_seconds_per_s, "ratio": wall_c / rl.wall_s,
-            "overhead_per_chunk_s": max(wall_c - ideal, 0.0) / max(per_chunk_compute, 1),
+            "rounds": rounds, "pairs_s": pairs, "wall_s": wc, "ic_s_per_s": n * horizon / wc, "local_wall_s": wl,
+            "local_ic_s_per_s": n * horizon / wl, "ratio": float(np.median([c / l for c, l in pairs])),
+            "ratio_best": wc / wl, "overhead_per_chunk_s": max(wc - wl, 0.0) / max(chunks, 1),
             "same_tau_avg": abs(rc.tau_avg - rl.tau_avg) <= 1e-12 * abs(rl.tau_avg)}
