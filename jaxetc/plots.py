@@ -172,14 +172,16 @@ def tune_family(res, path=None):
     return _finish(fig, path)
 
 
-def tradeoff(points, path=None, title=None, reference=None, xlabel="measured tau_avg (s)", ylabel="mean cost J"):
+def tradeoff(points, path=None, title=None, reference=None, xlabel="measured tau_avg (s)", ylabel="mean cost J",
+             maximize=(True, False)):
     """tau_avg against cost for labelled points (`[(label, tau_avg, cost)]`), the non-dominated ones
-    (largest tau_avg, smallest cost) marked; `reference` points (the paper's rows) drawn apart."""
+    (by default largest tau_avg, smallest cost; `maximize` per axis) marked; `reference` points (the
+    paper's rows) drawn apart."""
     fig, ax = figure(figsize=(7.5, 5))
     lab = [p[0] for p in points]
     x = np.array([p[1] for p in points], float)
     y = np.array([p[2] for p in points], float)
-    front = pareto_mask(x, y)
+    front = pareto_mask(x, y, maximize=maximize)
     ax.scatter(x[~front], y[~front], s=22, color="C0", alpha=0.6, label="designs")
     ax.scatter(x[front], y[front], s=46, facecolors="none", edgecolors="C3", label="non-dominated")
     o = np.argsort(x[front])
@@ -193,10 +195,13 @@ def tradeoff(points, path=None, title=None, reference=None, xlabel="measured tau
         ax.scatter(rx, ry, marker="s", s=40, color="k", label="the paper's printed designs")
         for r in reference:
             ax.annotate(r[0], (r[1], r[2]), fontsize=6, xytext=(3, -9), textcoords="offset points")
-    if np.nanmax(np.r_[x, 1e-300]) / max(np.nanmin(np.r_[x[x > 0], np.inf]), 1e-300) > 20:
-        ax.set_xscale("log")
-    if np.nanmax(np.r_[y, 1e-300]) / max(np.nanmin(np.r_[y[y > 0], np.inf]), 1e-300) > 20:
-        ax.set_yscale("log")
+    # log axes where the values (the reference points included) span more than a factor 20
+    ax_x = np.r_[x, [r[1] for r in reference or ()]].astype(float)
+    ax_y = np.r_[y, [r[2] for r in reference or ()]].astype(float)
+    for vals, setter in ((ax_x, ax.set_xscale), (ax_y, ax.set_yscale)):
+        pos = vals[np.isfinite(vals) & (vals > 0)]
+        if pos.size and np.all(vals[np.isfinite(vals)] > 0) and pos.max() / pos.min() > 20:
+            setter("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3, which="both")

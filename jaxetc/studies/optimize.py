@@ -679,6 +679,7 @@ class OptimizeResult:
     wall_s: float
     config: dict
     closest: dict | None = None
+    points: list = dataclasses.field(default_factory=list)  # pareto: (label, a, b) of every feasible trial
 
     def to_dict(self) -> dict:
         from ..outputs import jsonable
@@ -907,6 +908,7 @@ def optimize(plant, maximize: str = "tau_avg", constraints=(), trials: int = DEF
 
         a, b = objective
         feasible = [t for t in feasible if "duplicate_of" not in t.user_attrs]  # one row a design
+        result.points = [(f"#{t.number}", t.values[0], t.values[1]) for t in feasible]
         x = np.array([t.values[0] for t in feasible])
         y = np.array([t.values[1] for t in feasible])
         mask = pareto_mask(x, y, maximize=(FIGURES[a] == "maximize", FIGURES[b] == "maximize"))
@@ -950,11 +952,16 @@ def pareto_plot(result, path) -> None:
     from ..plots import tradeoff
 
     a, b = result.objective
-    pts = [(f"#{r['trial']}", r[a], r[b]) for r in result.pareto]
+    front = {f"#{r['trial']}" for r in result.pareto}
+    # every feasible design, the front's labelled (tradeoff marks the non-dominated ones itself)
+    pts = [(lab if lab in front else "", x, y) for lab, x, y in result.points] or \
+        [(f"#{r['trial']}", r[a], r[b]) for r in result.pareto]
     ref = [(k, v["search"][a], v["search"][b]) for k, v in result.paper.items()]
-    tradeoff(pts, path, title=f"non-dominated certified designs ({result.config['samples']} initial conditions, "
-             f"{result.config['horizon']:g} s; {', '.join(map(str, result.constraints)) or 'no constraint'})",
-             reference=ref, xlabel=f"measured {a}", ylabel=f"mean {b}")
+    unit = {"T": " (s)", "tau_avg": " (s)", "tau_min": " (s)", "decay_rate": " (1/s)"}
+    tradeoff(pts, path, title=f"certified designs meeting {', '.join(map(str, result.constraints)) or 'no constraint'} "
+             f"({result.config['samples']} initial conditions, {result.config['horizon']:g} s)",
+             reference=ref, xlabel=f"measured {a}{unit.get(a, '')}", ylabel=f"mean {b}{unit.get(b, '')}",
+             maximize=(FIGURES[a] == "maximize", FIGURES[b] == "maximize"))
 
 
 MIN_IMPORTANCE_TRIALS = 10
