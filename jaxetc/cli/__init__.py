@@ -160,6 +160,8 @@ def shielded_import(*names: str) -> None:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+    if held.signum is not None and old.get(held.signum) is signal.SIG_IGN:  # ignored before: stays ignored
+        return
     if held.signum == signal.SIGINT:
         _on_sigint(signal.SIGINT, None)
     if held.signum == signal.SIGTERM:

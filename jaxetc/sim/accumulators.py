@@ -481,7 +481,8 @@ class Decay(Accumulator):
 
     def rows(self, out, info):
         H = info["horizon"]
-        return {"decay_rate": (np.asarray(out["lnx_end"], float) - np.asarray(out["lnx_half"], float)) / (H / 2)}
+        with np.errstate(invalid="ignore"):  # a non-finite state (its own status): inf - inf is NaN
+            return {"decay_rate": (np.asarray(out["lnx_end"], float) - np.asarray(out["lnx_half"], float)) / (H / 2)}
 
     def summarize(self, rows, pooled):
         return {"decay_rate": _figure_partial(rows["decay_rate"])}
