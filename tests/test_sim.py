@@ -402,3 +402,19 @@ def test_exported_kernel_is_kept_and_reused_with_the_same_results(tmp_path):
     for other in (again, broken, plain):
         for k in first.files:
             np.testing.assert_array_equal(first[k], other[k])
+
+
+def test_a_queue_with_many_slow_path_waits_cuts_no_condition():
+    """The decentralised rule sends many lanes to the slow path's buffer at once; lanes that wait for it
+    make no progress. Those waits once counted against the loop's bound over the queue, and conditions of a
+    large batch ended with "maximum number of steps" (and the open-loop flow to H as their cost: 1e37) where
+    each alone was fine. Now a batch gives every condition what a small batch gives it."""
+    from jaxetc.stats.sampling import sample_ball
+
+    Z = sample_ball(500, 6, 25.0, seed=0)
+    big = monte_carlo("paper-19", mode="decentralized", z0=Z, horizon=20.0, chunk=256, devices=1)  # 2 rounds
+    small = monte_carlo("paper-19", mode="decentralized", z0=Z, horizon=20.0, chunk=4, devices=1)
+    np.testing.assert_array_equal(small.status, 0)
+    np.testing.assert_array_equal(big.status, small.status)
+    np.testing.assert_array_equal(big.n_events, small.n_events)
+    assert big.summary("cost")["mean"] == pytest.approx(small.summary("cost")["mean"], rel=1e-8)

@@ -52,6 +52,10 @@ from .accumulators import FlowStep, SampledStep, Transmission, accumulators_for
 
 __all__ = ["Cfg", "Lanes", "Carry", "make_kernel", "TRACE_COUNT"]
 
+# the loop over a queue stops after (rounds + 2) * max_steps * QUEUE_SLACK iterations whatever happens (the
+# per-condition limit is `max_steps` of its own progress; iterations a lane waits for the slow path's
+# buffer do not count there, so the loop's own bound leaves room for them)
+QUEUE_SLACK = 4
 TRACE_COUNT = {"n": 0}  # incremented each time a kernel step is traced (tests check no recompilation)
 
 
@@ -254,7 +258,7 @@ def make_kernel(cfg: Cfg):
         move = active & ~final if cfg.control else active  # a lane's last period leaves its state at its start
         lanes = L._replace(k=jnp.where(move, k1, L.k), t=jnp.where(move, t1, L.t), done=done,
                            **renormalised(L, jnp.where(move[None], zn, z), move))
-        return c._replace(lanes=lanes, acc=acc, pooled=pooled), active
+        return c._replace(lanes=lanes, acc=acc, pooled=pooled), active, active
 
     def flow_body(p, c: Carry, horizon):
         """Rule (14) and the decentralised rule: one step (after the dwell time, if due) per iteration."""
@@ -335,7 +339,8 @@ def make_kernel(cfg: Cfg):
             dwell=jnp.where(active, (fire & (kind == "continuous")) | (dwell & deferred), L.dwell),
             done=L.done | (active & ((fire & ~in_h) | (t_next >= horizon))),
             **renormalised(L, jnp.where(move[None], z_next, z), move))
-        return c._replace(lanes=lanes, acc=acc, pooled=pooled), active
+        # a lane that waited for the slow path's buffer made no progress: it does not count against its steps
+        return c._replace(lanes=lanes, acc=acc, pooled=pooled), active, covered
 
     def step(p, c: Carry, z0, valid, horizon, max_steps, it_end, k_last):
         TRACE_COUNT["n"] += 1
@@ -352,15 +357,15 @@ def make_kernel(cfg: Cfg):
                 # iteration's updates into the hand-in
                 c = take_next(c, z0, valid, fresh.lanes, fresh.acc)
             if cfg.sampled:
-                c, active = sampled_body(p, c, horizon, k_last)
+                c, active, progressed = sampled_body(p, c, horizon, k_last)
             else:
-                c, active = flow_body(p, c, horizon)
+                c, active, progressed = flow_body(p, c, horizon)
             L = c.lanes
             bad = active & ~parts.rows_all(jnp.isfinite(L.z), 0)
             status = jnp.where(bad, 1, L.status)
             done = L.done | bad
             if refill:
-                steps = L.steps + active
+                steps = L.steps + progressed  # the condition's own steps, whatever its batch (not the waits)
                 over = active & ~done & (steps >= max_steps)  # status 2 when written out
                 L = L._replace(status=jnp.where(over, 2, status), done=done | over, steps=steps)
                 return c._replace(lanes=L, it=c.it + 1)
@@ -368,7 +373,7 @@ def make_kernel(cfg: Cfg):
 
         def cond(c):
             if refill:
-                more = jnp.any(~c.lanes.done | (c.lanes.ic < Nq)) & (c.it < (Nq // N + 2) * max_steps)
+                more = jnp.any(~c.lanes.done | (c.lanes.ic < Nq)) & (c.it < (Nq // N + 2) * max_steps * QUEUE_SLACK)
             else:
                 more = jnp.any(~c.lanes.done) & (c.it < max_steps)
             return more & (c.it < it_end)
@@ -381,7 +386,7 @@ def make_kernel(cfg: Cfg):
         finished (lanes that are done, padding included, without a queue)."""
         Nq, N, refill = sizes(z0)
         if refill:
-            more = jnp.any(~c.lanes.done | (c.lanes.ic < Nq)) & (c.it < (Nq // N + 2) * max_steps)
+            more = jnp.any(~c.lanes.done | (c.lanes.ic < Nq)) & (c.it < (Nq // N + 2) * max_steps * QUEUE_SLACK)
             return more, c.finished + jnp.sum(c.lanes.done & (c.lanes.ic < Nq))
         return jnp.any(~c.lanes.done) & (c.it < max_steps), jnp.sum(c.lanes.done)
 

@@ -156,6 +156,13 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     if not system.homogeneous:  # squares of the state beyond the dtype: whatever the kernel found is not a result
         big = np.max(np.abs(zc), axis=1) > checks.state_bound(spec["dtype"])
         rows["status"] = np.where(big, 1, rows["status"])
+    if "cost" in rows:
+        # a trajectory not simulated to the horizon (a non-finite state, the step limit) has no cost or decay
+        # rate: its last piece would be the open-loop flow to H (a cost of 1e37 on the paper's plant); NaN,
+        # which the summaries leave out (their "n" counts the others)
+        cut = np.isin(rows["status"], (1, 2))
+        for k in ("cost", "cost_ratio", "decay_rate"):
+            rows[k] = np.where(cut, np.nan, rows[k])
     if spec.get("keep_z0"):
         rows["z0"] = zc
     return {"index": index, "start": start, "count": cnt, "rows": rows, "pooled": out["pooled"], "wall_s": wall,
