@@ -60,22 +60,15 @@ def cmd_optimize(a):
         if host not in ("localhost", "127.0.0.1", "::1"):
             raise InputError("--storage: a SQLite file is not shared between machines; a remote --cluster needs a "
                              "database server, e.g. --storage postgresql://user@host/db")
-    client = owned = None
-    if a.cluster:
-        from ..studies.cluster import connect, require
+    from ..studies.cluster import cluster_client
 
-        require()
-        client, owned = connect(a.cluster)
-    try:
+    with cluster_client(a.cluster) as client:
         # with no feasible design, the error says what limits the search; nothing is written but the study
         res = O.optimize(a.plant, maximize=maximize, constraints=constraints,
                          trials=a.trials if a.trials is not None else O.DEFAULT_TRIALS, samples=a.samples,
                          horizon=a.horizon, radius=a.radius, seed=a.seed, storage=storage, study=a.study,
                          pareto=pareto, workers=a.workers, client=client, cost_q=a.cost_q, cost_r=a.cost_r,
                          force=a.force, progress=not a.quiet, out=out)
-    finally:
-        if owned is not None:
-            owned.close()
     written, notes = [], []
     if pareto is None:
         res.best.save(files["design"])

@@ -152,19 +152,18 @@ def cmd_evaluate(a):
                 "cost_q": a.cost_q, "cost_r": a.cost_r, "first_events": a.first_events, "chunk_size": a.chunk_size}
     if a.out is not None:
         od = OutputDir(a.out, EVALUATE_FILES, a.force, key=spec_key)
-    client = owned = csvw = None
-    try:
-        if a.cluster:
-            from ..studies.cluster import connect
+    from ..studies.cluster import cluster_client
 
-            client, owned = connect(a.cluster)
-        csvw = CsvWriter(od.path("per_ic.csv"), atomic=False) if od is not None else None
-        res = monte_carlo(system, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed, z0=z0,
-                          chunk=a.chunk, chunk_size=a.chunk_size, devices=a.devices, dtype=a.dtype,
-                          progress=not a.quiet, first_events=a.first_events, histogram=od is not None,
-                          max_steps=a.max_steps, cost=not a.no_cost, keep_rows=od is None,
-                          store=od.path("chunks") if od is not None else None, client=client,
-                          rows_sink=(lambda r: csvw.write(r["rows"], r["start"])) if csvw is not None else None)
+    csvw = None
+    try:
+        with cluster_client(a.cluster) as client:
+            csvw = CsvWriter(od.path("per_ic.csv"), atomic=False) if od is not None else None
+            res = monte_carlo(system, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed, z0=z0,
+                              chunk=a.chunk, chunk_size=a.chunk_size, devices=a.devices, dtype=a.dtype,
+                              progress=not a.quiet, first_events=a.first_events, histogram=od is not None,
+                              max_steps=a.max_steps, cost=not a.no_cost, keep_rows=od is None,
+                              store=od.path("chunks") if od is not None else None, client=client,
+                              rows_sink=(lambda r: csvw.write(r["rows"], r["start"])) if csvw is not None else None)
         if csvw is not None:
             csvw.close()
             csvw = None
@@ -178,8 +177,6 @@ def cmd_evaluate(a):
     finally:
         if csvw is not None:
             csvw.abort()
-        if owned is not None:
-            owned.close()
     summary = res.to_dict()
     summary["design_T"] = design.T
     summary["guarantee"] = g

@@ -12,11 +12,9 @@ from . import args as A
 
 
 def _cluster(a):
-    if not getattr(a, "cluster", None):
-        return None, None
-    from ..studies.cluster import connect
+    from ..studies.cluster import cluster_client
 
-    return connect(a.cluster)
+    return cluster_client(getattr(a, "cluster", None))
 
 
 def cmd_tune(a):
@@ -33,15 +31,11 @@ def cmd_tune(a):
     if not g["holds"] and not a.allow_uncertified:
         raise InputError(f"DESIGN {a.design}: its guarantee does not hold ({'; '.join(g['reasons'])}); tune re-certifies "
                          "every trigger of (8) for its controller, pass --allow-uncertified to start from it anyway")
-    client, owned = _cluster(a)
-    try:
+    with _cluster(a) as client:
         res = tune(design, eps1_grid=a.eps1_grid, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed,
                    criterion=a.criterion, progress=not a.quiet, max_cost_ratio=a.max_cost_ratio,
                    max_decay_rate=a.max_decay_rate, cost_q=a.cost_q, cost_r=a.cost_r,
                    executor=client.get_executor() if client is not None else None)
-    finally:
-        if owned is not None:
-            owned.close()
     if out is not None:
         res.best.save(out)
     if plot is not None:
@@ -75,14 +69,10 @@ def cmd_sweep(a):
     w = parse_weights(a.weights, a.grid)
     ts = checks.numbers_list(a.time_scales, "--time-scales")
     out = a.out if a.out is not None else "sweep_out"
-    client, owned = _cluster(a)
-    try:
+    with _cluster(a) as client:
         rows = sweep(a.plant, w, ts, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed, out=out,
                      workers=a.workers, polish=a.polish, progress=not a.quiet, force=a.force, cost_q=a.cost_q,
                      cost_r=a.cost_r, executor=client.get_executor() if client is not None else None)
-    finally:
-        if owned is not None:
-            owned.close()
     if a.json:
         print(dumps(rows))
     else:
@@ -102,14 +92,10 @@ def cmd_sweep(a):
 def cmd_reproduce(a):
     from ..studies.reproduce import reproduce
 
-    client, owned = _cluster(a)
-    try:
+    with _cluster(a) as client:
         values, report = reproduce(out=a.out, samples=a.samples, quick=a.quick, quiet=a.quiet, force=a.force,
                                    cost_q=a.cost_q, cost_r=a.cost_r,
                                    executor=client.get_executor() if client is not None else None)
-    finally:
-        if owned is not None:
-            owned.close()
     if a.json:
         print(dumps(values))
     else:

@@ -13,6 +13,7 @@ scheduler recomputes the chunks of a worker that dies.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 
@@ -20,7 +21,7 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["connect", "map_chunks", "bench_cluster", "require"]
+__all__ = ["connect", "cluster_client", "map_chunks", "bench_cluster", "require"]
 
 
 def require(what: str = "--cluster"):
@@ -61,6 +62,21 @@ class _Local:
             self.client.close()
         finally:
             self.cluster.close()
+
+
+@contextlib.contextmanager
+def cluster_client(address):
+    """`with cluster_client(address) as client:` a Dask client for `address` (None when `address` is empty),
+    and the local cluster it started closed at the end."""
+    if not address:
+        yield None
+        return
+    client, owned = connect(address)
+    try:
+        yield client
+    finally:
+        if owned is not None:
+            owned.close()
 
 
 def connect(address: str):
