@@ -30,8 +30,7 @@ def client():
 
 @pytest.fixture(scope="module")
 def local():
-    # the same run in this process, on one device per chunk as the workers (and so with the same compiled
-    # kernel, which the workers then find in the persistent compilation cache)
+    # the same run in this process, on one device per chunk as the workers
     return jaxetc.monte_carlo("paper-21b", samples=4 * CHUNK, horizon=HORIZON, chunk_size=CHUNK, devices=1)
 
 
@@ -75,6 +74,61 @@ def test_a_worker_killed_mid_run_loses_nothing(client, local):
     assert killed
     _same(r, local)
     client.wait_for_workers(2, timeout=60)  # the nanny restarts the worker
+
+
+def _worker_state():
+    import jax
+
+    jax.devices()  # XLA's threads exist from here on
+    tasks = os.listdir("/proc/self/task")
+    return sorted(os.sched_getaffinity(0)), len(jax.devices()), [sorted(os.sched_getaffinity(int(t))) for t in tasks]
+
+
+def test_local_workers_have_cores_and_devices_of_their_own(client):
+    """Each worker of `local:N` sees cores // N XLA devices and keeps all its threads (XLA's, started after the
+    pinning, too) on cores of its own; after the previous test, one of them is a worker the nanny restarted."""
+    from jaxetc.sim.jaxconf import worker_cores
+
+    client.wait_for_workers(2, timeout=60)
+    info = client.run(_worker_state)
+    names = {a: w["name"] for a, w in client.scheduler_info()["workers"].items()}
+    cores = sorted(os.sched_getaffinity(0))
+    for addr, (mine, ndev, threads) in info.items():
+        assert ndev == max(1, len(os.sched_getaffinity(0)) // 2)
+        want = worker_cores(int(names[addr]), 2)
+        assert mine == (sorted(want) if want else cores)
+        assert all(t == mine for t in threads)
+    if len(cores) >= 2:
+        a, b = (set(v[0]) for v in info.values())
+        assert not a & b and len(a) == len(b) == len(cores) // 2
+
+
+def test_worker_cores_split_evenly(monkeypatch):
+    from jaxetc.sim import jaxconf
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3, 4, 5, 6, 7})
+    monkeypatch.delenv("JAXETC_NO_PIN", raising=False)
+    got = [jaxconf.worker_cores(i, 3) for i in range(3)]
+    assert got == [{0, 1}, {2, 3}, {4, 5}]
+    assert jaxconf.worker_cores(0, 9) is None  # more workers than cores: not pinned
+    assert jaxconf.worker_cores(0, 0) is None
+    monkeypatch.setenv("JAXETC_NO_PIN", "1")
+    assert jaxconf.worker_cores(0, 2) is None
+
+
+def test_optimize_worker_pins_itself():
+    from jaxetc.sim.jaxconf import worker_cores
+
+    code = ("import os, threading; from jaxetc.studies.optimize import _worker_env; _worker_env(1, 2); "
+            "t = threading.Thread(target=lambda: print(sorted(os.sched_getaffinity(0)))); t.start(); t.join(); "
+            "print(os.environ['XLA_FLAGS'])")
+    env = {k: v for k, v in os.environ.items() if k not in ("JAXETC_NO_PIN",)}
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120, check=True)
+    thread, flags = out.stdout.splitlines()
+    want = worker_cores(1, 2)
+    assert thread == str(sorted(want) if want else sorted(os.sched_getaffinity(0)))
+    assert "device_count" not in flags
 
 
 def test_sweep_on_a_cluster_equals_serial(client):
@@ -168,3 +222,17 @@ def test_bench_cluster_measures_both_sides():
     assert r["workers"] == 2 and r["rounds"] == 1 and len(r["pairs_s"]) == 1 and r["same_tau_avg"]
     assert r["wall_s"] > 0 and r["local_wall_s"] > 0 and r["ratio"] == pytest.approx(r["wall_s"] / r["local_wall_s"])
     assert bench_cluster("local:0", None)["error"].startswith("--cluster local:N")
+
+
+def test_bench_keeps_its_figures_when_the_cluster_part_fails(monkeypatch):
+    from jaxetc.studies import bench as _bench
+    from jaxetc.studies import cluster as _cluster
+
+    def broken(*a, **k):
+        raise RuntimeError("scheduler went away\nsecond line")
+
+    monkeypatch.setattr(_cluster, "bench_cluster", broken)
+    res = _bench.bench(quick=True, peers=(), progress=False, startup=False, cluster="local:2")
+    assert res["cluster"] == {"error": "RuntimeError: scheduler went away"}
+    assert res["jaxetc"] and res["design_sweep"]["points"] > 0
+    assert "cluster: failed (RuntimeError: scheduler went away)" in _bench.table(res)

@@ -202,11 +202,18 @@ def test_bench_sees_one_device_per_core():
     code = "from jaxetc.studies.bench import _device_kind; print(_device_kind())"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""})
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip().startswith(f"{os.cpu_count()} x"), r.stdout
+    assert r.stdout.strip().startswith(f"{len(os.sched_getaffinity(0))} x"), r.stdout
     # cvxpy imports JAX: the commands that design before they simulate (bench, reproduce, tune, sweep, optimize)
     # import it first, and had run every simulation on one device
     code = ("import cvxpy, jaxetc; r = jaxetc.monte_carlo('paper-21b', samples=8, horizon=0.2, cost=False); "
             "print(r.devices)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""})
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == str(os.cpu_count()), r.stdout
+    assert r.stdout.strip() == str(len(os.sched_getaffinity(0))), r.stdout
+    # a process restricted to one core (taskset, a container's cpuset) gets one device, not one per core of
+    # the machine
+    one = min(os.sched_getaffinity(0))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""},
+                       preexec_fn=lambda: os.sched_setaffinity(0, {one}))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "1", r.stdout

@@ -1,7 +1,7 @@
 """JAX's configuration for jaxetc, applied once when `jaxetc.sim` is imported.
 
 - float64 (`jax_enable_x64`); kernels may still run in float32 (`dtype="float32"`);
-- one XLA host device per CPU core, so that Monte Carlo batches are sharded over all cores; this has to
+- one XLA host device per CPU core (of this process's affinity), so that Monte Carlo batches are sharded over all cores; this has to
   be set (`XLA_FLAGS`) before JAX starts its CPU backend (its first array or `jax.devices()`; importing JAX
   does not start it, and cvxpy imports JAX), so it does not apply when the caller used JAX first;
   `JAXETC_NO_HOST_DEVICES=1` keeps JAX's default (one device);
@@ -28,6 +28,15 @@ def cache_dir() -> Path | None:
     return Path(base) / "jaxetc" / "jax"
 
 
+def cores() -> int:
+    """The CPU cores this process may run on (its affinity, which a container or `taskset` restricts;
+    `os.cpu_count()` counts the machine's)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
 def _backend_started() -> bool:
     """Whether JAX has started a backend (after which XLA_FLAGS is read no more). Importing JAX does not
     start one: cvxpy imports JAX, and a design solved before a simulation must not leave the simulation
@@ -45,7 +54,7 @@ def configure() -> None:
     if not _backend_started() and not os.environ.get("JAXETC_NO_HOST_DEVICES"):
         flag = "--xla_force_host_platform_device_count"
         if flag not in os.environ.get("XLA_FLAGS", ""):
-            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {flag}={os.cpu_count() or 1}").strip()
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {flag}={cores()}").strip()
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -59,3 +68,36 @@ def configure() -> None:
         except (OSError, AttributeError):  # a read-only home, an older JAX: run without the cache
             pass
     _DONE["configured"] = True
+
+
+def worker_cores(index: int, workers: int) -> set[int] | None:
+    """The CPU cores of local worker `index` of `workers` (this process's cores split into equal disjoint
+    sets), or None where they cannot be split (more workers than cores, or `JAXETC_NO_PIN=1`)."""
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        return None
+    if os.environ.get("JAXETC_NO_PIN") or workers < 1 or workers > len(cores):
+        return None
+    k = len(cores) // workers
+    return set(cores[index % workers * k:][:k])
+
+
+def pin_process(cores: set[int] | None) -> None:
+    """Keep every thread of this process (and the threads it starts later, which inherit it) on `cores`.
+
+    Why: XLA's CPU runtime spreads one device's work over a pool of one thread per core, so two worker
+    processes side by side on two cores run four busy threads that migrate between cores; two workers pinned
+    to a core each (with one XLA host device) ran 1e5 conditions in 14.5-14.9 s, unpinned in 20.9-21.1 s
+    (`bench --cluster local:2`, README "Scaling out: a Dask cluster")."""
+    if not cores:
+        return
+    for t in os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else ():
+        try:
+            os.sched_setaffinity(int(t), cores)
+        except (OSError, ValueError):  # a thread that ended meanwhile
+            pass
+    try:
+        os.sched_setaffinity(0, cores)
+    except OSError:
+        pass

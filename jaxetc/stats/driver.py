@@ -373,7 +373,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         nonlocal partial, compile_s
         compile_s = max(compile_s, res["compile_s"])
         partial = merge_partials(spec, partial, summarize_chunk(spec, res))
-        meta_runs.append({k: res[k] for k in ("lanes", "queue", "capacity", "devices", "iterations")})
+        meta_runs.append({k: res[k] for k in ("lanes", "queue", "capacity", "devices", "iterations", "wall_s")})
         if rows_sink is not None:
             rows_sink(res)
         if keep_rows:
@@ -430,6 +430,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         meta={"seed": spec["seed"], "radius": spec["radius"], "chunk": m0.get("lanes"), "queue": m0.get("queue"),
               "capacity": m0.get("capacity"), "dtype": dtype, "pooled_histogram": bool(histogram), "chunks": pl.chunks,
               "chunk_size": pl.chunk, "control_figures": bool(cost), "cost_Q": system.cost_Q.tolist(), "cost_R": system.cost_R.tolist(),
-              "resumed_chunks": pl.chunks - len(todo) if store is not None else 0, "run_key": spec["key"]},
+              "resumed_chunks": pl.chunks - len(todo) if store is not None else 0, "run_key": spec["key"],
+              "chunks_wall_s": float(sum(m["wall_s"] for m in meta_runs))},  # the chunks' own simulation times
         system=system,
     )

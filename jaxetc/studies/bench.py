@@ -207,7 +207,10 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True, start
         from .cluster import bench_cluster
 
         say(f"  the same 1e5 conditions on a Dask cluster ({cluster}) against this process ...")
-        res["cluster"] = bench_cluster(cluster, design, quick=quick, say=say)
+        try:
+            res["cluster"] = bench_cluster(cluster, design, quick=quick, say=say)
+        except Exception as exc:  # the figures measured so far are kept, the failure reported beside them
+            res["cluster"] = {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"}
     say("  design sweep (reusing the compiled problem) ...")
     res["design_sweep"] = _design_sweep(10 if quick else 100)
     r_np = res["peers"].get("numpy")

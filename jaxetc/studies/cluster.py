@@ -7,7 +7,8 @@ scheduler recomputes the chunks of a worker that dies.
 
 - `connect("tcp://host:8786")`: a running scheduler (any Dask deployment: `dask scheduler` and `dask worker`
   on each machine, dask-jobqueue on SLURM, dask-kubernetes); `connect("local:N")`: a `LocalCluster` of N
-  worker processes started here (one XLA host device each) and stopped at the end.
+  worker processes started here (each with `cores // N` XLA host devices, pinned to as many cores of
+  its own) and stopped at the end.
 - `map_chunks(client_or_executor, spec, indices)`: the chunks' results as they finish.
 """
 
@@ -15,11 +16,13 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import time
 
 import numpy as np
 
 from ..errors import InputError
+from ..sim.jaxconf import cores
 
 __all__ = ["connect", "cluster_client", "map_chunks", "bench_cluster", "require"]
 
@@ -32,13 +35,15 @@ def require(what: str = "--cluster"):
 
 
 def _worker_env(n: int) -> dict:
-    """The workers of a local cluster see the same XLA host devices as this process (the same XLA flags, so
-    that they share JAX's persistent compilation cache with it: the flags are part of its key) and each uses
-    `cores // n` of them (`devices_per_worker`)."""
-    from ..sim import jaxconf
-
-    jaxconf.configure()
-    return {"XLA_FLAGS": os.environ.get("XLA_FLAGS", ""), "JAXETC_WORKER": "1"}
+    """The environment of the workers of a local cluster of `n` processes: each sees `cores // n` XLA host
+    devices (this process's device count replaced) and is pinned to as many cores of its own
+    (`cluster_worker.PinCores`). Two workers with this process's two devices each, or unpinned, ran
+    1.2-1.4x slower than one process; pinned, with one device each, 0.94-0.96x (1e5 conditions over 20 s,
+    README "Scaling out: a Dask cluster")."""
+    flag = "--xla_force_host_platform_device_count"
+    flags = re.sub(flag + r"=\d+", "", os.environ.get("XLA_FLAGS", "")).strip()
+    k = max(1, cores() // n)
+    return {"XLA_FLAGS": f"{flags} {flag}={k}".strip(), "JAXETC_WORKER": "1"}
 
 
 def devices_per_worker(client) -> int | None:
@@ -52,10 +57,13 @@ class _Local:
     def __init__(self, n: int):
         from distributed import Client, LocalCluster
 
+        from .cluster_worker import PinCores
+
         self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                                     env=_worker_env(n), silence_logs=40)
         self.client = Client(self.cluster)
-        self.client._jaxetc_devices = max(1, (os.cpu_count() or 1) // n)
+        self.client.register_plugin(PinCores(n))
+        self.client._jaxetc_devices = max(1, cores() // n)
 
     def close(self):
         try:
@@ -134,8 +142,10 @@ def map_chunks(target, spec: dict, indices):
 def bench_cluster(address: str, design, quick: bool = False, say=print, rounds: int | None = None) -> dict:
     """The same conditions on the cluster and in this process, alternately (`rounds` pairs: this machine's
     noise of 20-30% between runs is larger than the difference measured): throughput, the ratio of the
-    walls (median of the pairs, and best against best), the overhead per chunk. The workers compile first
-    (a warm-up run of the same chunk size), and this process's run is timed without its compilation."""
+    walls (median of the pairs, and best against best), and the overhead per chunk: the workers' time not
+    spent simulating (scheduling, transfers, a worker idle while the last chunks run), `(wall x workers -
+    the chunks' own simulation times) / chunks`, in the best cluster run. The workers compile first (a
+    warm-up run of the same chunk size), and this process's run is timed without its compilation."""
     from ..stats.driver import cluster_chunk, monte_carlo
 
     n = 20_000 if quick else 100_000
@@ -156,6 +166,8 @@ def bench_cluster(address: str, design, quick: bool = False, say=print, rounds: 
             wall_c = time.perf_counter() - t0
             rl = monte_carlo(design, samples=n, horizon=horizon, keep_rows=False)  # the workers idle meanwhile
             pairs.append((wall_c, rl.wall_s))
+            if wall_c == min(p[0] for p in pairs):
+                idle = max(wall_c * workers - rc.meta["chunks_wall_s"], 0.0)
     finally:
         if owned is not None:
             owned.close()
@@ -164,5 +176,5 @@ def bench_cluster(address: str, design, quick: bool = False, say=print, rounds: 
     return {"address": address, "samples": n, "horizon": horizon, "workers": workers, "chunks": chunks,
             "rounds": rounds, "pairs_s": pairs, "wall_s": wc, "ic_s_per_s": n * horizon / wc, "local_wall_s": wl,
             "local_ic_s_per_s": n * horizon / wl, "ratio": float(np.median([c / l for c, l in pairs])),
-            "ratio_best": wc / wl, "overhead_per_chunk_s": max(wc - wl, 0.0) / max(chunks, 1),
+            "ratio_best": wc / wl, "overhead_per_chunk_s": idle / max(chunks, 1),
             "same_tau_avg": abs(rc.tau_avg - rl.tau_avg) <= 1e-12 * abs(rl.tau_avg)}

@@ -580,15 +580,19 @@ def _open_study(url, name, cfg, force):
 # workers
 
 
-def _worker_env():
-    """A spawned worker: one XLA host device (set before JAX loads; the parent's device count is dropped)."""
+def _worker_env(index: int, workers: int):
+    """Spawned worker `index` of `workers`: one XLA host device (set before JAX loads; the parent's device
+    count is dropped), pinned to a core of its own where there are enough (`sim.jaxconf.pin_process`)."""
     flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", "")).strip()
     os.environ["XLA_FLAGS"] = flags
     os.environ["JAXETC_NO_HOST_DEVICES"] = "1"
+    from ..sim import jaxconf
+
+    jaxconf.pin_process(jaxconf.worker_cores(index, workers))
 
 
-def _worker_main(url, name, budget, cfg):
-    _worker_env()
+def _worker_main(url, name, budget, cfg, index=0, workers=1):
+    _worker_env(index, workers)
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the workers (SIGTERM)
@@ -617,7 +621,8 @@ def _run_local(url, name, budget, cfg, workers, bar, study):
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_worker_main, args=(url, name, budget, cfg), daemon=True) for _ in range(workers)]
+    procs = [ctx.Process(target=_worker_main, args=(url, name, budget, cfg, i, workers), daemon=True)
+             for i in range(workers)]
     try:
         for p in procs:
             p.start()
