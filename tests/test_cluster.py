@@ -167,9 +167,10 @@ def test_small_optimize_on_a_cluster_equals_one_machine(client, tmp_path):
         for k in O.FIGURES:
             assert here[k] == pytest.approx(t.user_attrs["figures"][k], rel=1e-12), k
 
-def _evaluate(out, samples=4 * CHUNK, extra=()):
+def _evaluate(out, samples=4 * CHUNK, extra=(), chunks=True):
+    planned = ["--chunk-size", str(CHUNK), "--devices", "1"] if chunks else []
     return [sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--samples", str(samples), "--horizon",
-            str(HORIZON), "--chunk-size", str(CHUNK), "--devices", "1", "--out", str(out), "--quiet", "--json", *extra]
+            str(HORIZON), *planned, "--out", str(out), "--quiet", "--json", *extra]
 
 
 def test_evaluate_killed_and_resumed(tmp_path):
@@ -189,10 +190,14 @@ def test_evaluate_killed_and_resumed(tmp_path):
     assert 2 <= len(done) < 8, "the run was not killed in the middle"
     assert not out.exists()  # nothing but the staging folder: the old set (none) is intact
     # other arguments do not mix with the unfinished run
-    r = subprocess.run(_evaluate(out, samples=6 * CHUNK), capture_output=True, text=True)
-    assert r.returncode == 2 and "other arguments" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    # the same arguments: only the missing chunks are computed
-    r = subprocess.run(_evaluate(out, samples=8 * CHUNK), capture_output=True, text=True)
+    for cmd in (_evaluate(out, samples=6 * CHUNK), _evaluate(out, samples=6 * CHUNK, chunks=False),
+                _evaluate(out, samples=8 * CHUNK, chunks=False, extra=("--chunk-size", str(2 * CHUNK)))):
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        assert r.returncode == 2 and "other arguments" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    # the same arguments: only the missing chunks are computed, also where the default chunk size differs
+    # from the interrupted run's (here: all devices, no --chunk-size; on a cluster: another number of
+    # workers): the resumed run keeps the store's chunks
+    r = subprocess.run(_evaluate(out, samples=8 * CHUNK, chunks=False), capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     resumed = json.loads(r.stdout)
     assert resumed["resumed_chunks"] == len(done)

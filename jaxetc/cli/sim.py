@@ -149,7 +149,8 @@ def cmd_evaluate(a):
         checks.initial_size(a.radius, system.homogeneous, system.kind, "--radius", a.dtype)
     spec_key = {"design": design.to_dict(), "mode": system.kind, "h": system.h, "samples": a.samples, "radius": a.radius,
                 "horizon": a.horizon, "seed": a.seed, "z0_file": str(a.z0_file), "dtype": a.dtype, "cost": not a.no_cost,
-                "cost_q": a.cost_q, "cost_r": a.cost_r, "first_events": a.first_events, "chunk_size": a.chunk_size}
+                "cost_q": a.cost_q, "cost_r": a.cost_r, "first_events": a.first_events}
+    # not the chunk size: a resumed run without --chunk-size keeps its chunk store's, and the store refuses another
     if a.out is not None:
         od = OutputDir(a.out, EVALUATE_FILES, a.force, key=spec_key)
     from ..studies.cluster import cluster_client

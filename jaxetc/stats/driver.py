@@ -203,18 +203,27 @@ def finalize(spec: dict, partial: dict) -> dict:
 class ChunkStore:
     """Finished chunks on disk (`chunk_000012.npz`, written atomically), for a run identified by `key`."""
 
-    def __init__(self, folder, key: str):
+    def __init__(self, folder, key: str, chunk_size: int | None = None):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.key = key
         kf = self.folder / "key.json"
         if kf.exists():
-            old = json.loads(kf.read_text()).get("key")
+            old = self.recorded(self.folder).get("key")
             if old != key:
                 raise InputError(f"--out: the chunk store {self.folder} belongs to a run with other arguments; "
                                  "rerun with those, or pass --force to start anew")
         else:
-            write_bytes(kf, json.dumps({"key": key}).encode())
+            write_bytes(kf, json.dumps({"key": key, "chunk_size": chunk_size}).encode())
+
+    @staticmethod
+    def recorded(folder) -> dict:
+        """What the store in `folder` records of its run (its key and chunk size), {} where there is none."""
+        try:
+            rec = json.loads((Path(folder) / "key.json").read_text())
+        except (OSError, ValueError):
+            return {}
+        return rec if isinstance(rec, dict) else {}
 
     def path(self, i: int) -> Path:
         return self.folder / f"chunk_{i:06d}.npz"
@@ -327,6 +336,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     ndev = all_dev if devices is None else checks.positive_int(devices, "devices")
     if executor is None and client is None and not 1 <= ndev <= all_dev:
         raise InputError(f"devices: expected 1..{all_dev}, got {devices!r}")
+    chunk_given = chunk_size
     if (executor is not None or client is not None) and chunk_size is None:
         workers = getattr(executor, "_max_workers", None) or 1
         if client is not None:
@@ -337,6 +347,30 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
 
         devices = devices_per_worker(client)
     pl = plan(n, ndev, chunk, chunk_size)
+
+    def make_spec(pl, chunk_size):
+        spec = {
+            "design": system.design.to_dict(), "mode": system.kind, "h": system.h,
+            "sigma": list(getattr(system.scheme, "sigma", ())) or None, "eps": list(getattr(system.scheme, "eps", ())) or None,
+            "cost_q": system.cost_Q.tolist(), "cost_r": system.cost_R.tolist(), "horizon": horizon,
+            "seed": seed if Z is None else None, "radius": radius if Z is None else None, "dtype": dtype,
+            "first_events": first_events, "histogram": bool(histogram), "control": bool(cost), "n": n,
+            "lanes": chunk, "chunk_size": chunk_size, "chunk_size_eff": pl.chunk, "capacity_fraction": capacity_fraction,
+            "max_steps": ms, "z0": Z, "devices": devices, "keep_z0": bool(keep_rows),
+        }
+        spec["key"] = run_key(spec)
+        return spec
+
+    spec = make_spec(pl, chunk_size)
+    if chunk_given is None and isinstance(store, (str, Path)):
+        # a resumed run keeps the chunks of its store: the default chunk size depends on the devices and the
+        # workers, which may not be those of the interrupted run
+        rec = ChunkStore.recorded(store)
+        if rec.get("key") not in (None, spec["key"]) and isinstance(rec.get("chunk_size"), int) and rec["chunk_size"] > 0:
+            alt = plan(n, ndev, chunk, rec["chunk_size"])
+            alt_spec = make_spec(alt, rec["chunk_size"])
+            if alt_spec["key"] == rec["key"]:
+                pl, chunk_size, spec = alt, rec["chunk_size"], alt_spec
     # memory that grows with the run: the rows kept, the transmission times kept
     row_bytes = ROW_BYTES + 8 * first_events + (8 * system.nz if Z is None and keep_rows else 0)
     if keep_rows and n * row_bytes > checks.MAX_BUFFER_BYTES:
@@ -347,19 +381,9 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     if first_events and (pl.chunk + pl.lanes * ndev) * first_events * 8 > checks.MAX_BUFFER_BYTES:
         raise InputError(f"first_events: {first_events:,} times for each of {pl.chunk:,} conditions of a chunk exceed "
                          f"{checks.MAX_BUFFER_BYTES / 2**30:.0f} GiB; keep fewer, or use a smaller chunk_size")
-    spec = {
-        "design": system.design.to_dict(), "mode": system.kind, "h": system.h,
-        "sigma": list(getattr(system.scheme, "sigma", ())) or None, "eps": list(getattr(system.scheme, "eps", ())) or None,
-        "cost_q": system.cost_Q.tolist(), "cost_r": system.cost_R.tolist(), "horizon": horizon,
-        "seed": seed if Z is None else None, "radius": radius if Z is None else None, "dtype": dtype,
-        "first_events": first_events, "histogram": bool(histogram), "control": bool(cost), "n": n,
-        "lanes": chunk, "chunk_size": chunk_size, "chunk_size_eff": pl.chunk, "capacity_fraction": capacity_fraction,
-        "max_steps": ms, "z0": Z, "devices": devices, "keep_z0": bool(keep_rows),
-    }
-    spec["key"] = run_key(spec)
     _SYSTEMS[spec["key"]] = system  # this process builds nothing again
     if isinstance(store, (str, Path)):
-        store = ChunkStore(store, spec["key"])
+        store = ChunkStore(store, spec["key"], spec["chunk_size_eff"])
     from ..progress import Progress
 
     bar = Progress(n, f"{system.kind}: {n:,} conditions", enabled=progress)
