@@ -116,9 +116,10 @@ def test_worker_cores_split_evenly(monkeypatch):
     assert jaxconf.worker_cores(0, 2) is None
 
 
-def test_optimize_worker_pins_itself():
+def test_optimize_worker_pins_itself(monkeypatch):
     from jaxetc.sim.jaxconf import worker_cores
 
+    monkeypatch.delenv("JAXETC_NO_PIN", raising=False)
     code = ("import os, threading; from jaxetc.studies.optimize import _worker_env; _worker_env(1, 2); "
             "t = threading.Thread(target=lambda: print(sorted(os.sched_getaffinity(0)))); t.start(); t.join(); "
             "print(os.environ['XLA_FLAGS'])")
@@ -194,6 +195,14 @@ def test_evaluate_killed_and_resumed(tmp_path):
                 _evaluate(out, samples=8 * CHUNK, chunks=False, extra=("--chunk-size", str(2 * CHUNK)))):
         r = subprocess.run(cmd, capture_output=True, text=True)
         assert r.returncode == 2 and "other arguments" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    # --force with another chunk size discards the unfinished run's chunks (on a copy of it)
+    import shutil
+
+    shutil.copytree(tmp_path / ".ev.jaxetc-partial", tmp_path / ".ev2.jaxetc-partial")
+    r = subprocess.run(_evaluate(tmp_path / "ev2", samples=8 * CHUNK, chunks=False,
+                                 extra=("--chunk-size", str(2 * CHUNK), "--force")), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["resumed_chunks"] == 0
     # the same arguments: only the missing chunks are computed, also where the default chunk size differs
     # from the interrupted run's (here: all devices, no --chunk-size; on a cluster: another number of
     # workers): the resumed run keeps the store's chunks
@@ -210,6 +219,32 @@ def test_evaluate_killed_and_resumed(tmp_path):
               "cost", "decay_rate"):
         assert resumed[k] == whole[k], k
     assert (out / "per_ic.csv").read_text() == (tmp_path / "whole" / "per_ic.csv").read_text()
+
+
+def test_a_resumed_run_keeps_its_stores_chunks(tmp_path):
+    """A run killed after its first chunk, in chunks of an odd size on one device, resumed on all devices
+    without a chunk size: it keeps the store's chunks (not rounded up to a multiple of the devices), computes
+    only the missing ones and equals an uninterrupted run; another chunk size is refused, or discarded with
+    force_store."""
+    store, odd = tmp_path / "chunks", CHUNK + 1
+    kw = dict(samples=4 * odd, horizon=HORIZON)
+
+    def die(res):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        jaxetc.monte_carlo("paper-21b", chunk_size=odd, devices=1, store=store, rows_sink=die, **kw)
+    assert len(list(store.glob("chunk_*.npz"))) == 1
+    r = jaxetc.monte_carlo("paper-21b", store=store, **kw)
+    assert r.meta["resumed_chunks"] == 1 and r.meta["chunk_size"] == odd and r.meta["chunks"] == 4
+    whole = jaxetc.monte_carlo("paper-21b", chunk_size=odd, devices=1, **kw)
+    _same(r, whole)
+    with pytest.raises(jaxetc.InputError, match="other arguments"):
+        jaxetc.monte_carlo("paper-21b", store=store, chunk_size=2 * CHUNK, **kw)
+    f = jaxetc.monte_carlo("paper-21b", store=store, chunk_size=2 * CHUNK, force_store=True, **kw)
+    assert f.meta["resumed_chunks"] == 0 and f.meta["chunk_size"] == 2 * CHUNK
+    np.testing.assert_array_equal(f.n_events, whole.n_events)
+    assert len(list(store.glob("chunk_*.npz"))) == f.meta["chunks"]
 
 
 def test_cluster_chunk_default():

@@ -213,7 +213,7 @@ def test_bench_sees_one_device_per_core():
     # a process restricted to one core (taskset, a container's cpuset) gets one device, not one per core of
     # the machine
     one = min(os.sched_getaffinity(0))
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""},
-                       preexec_fn=lambda: os.sched_setaffinity(0, {one}))
+    pinned = f"import os, sys; os.sched_setaffinity(0, {{{one}}}); os.execv(sys.executable, [sys.executable, '-c', {code!r}])"
+    r = subprocess.run([sys.executable, "-c", pinned], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""})
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "1", r.stdout

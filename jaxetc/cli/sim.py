@@ -163,7 +163,7 @@ def cmd_evaluate(a):
                               chunk=a.chunk, chunk_size=a.chunk_size, devices=a.devices, dtype=a.dtype,
                               progress=not a.quiet, first_events=a.first_events, histogram=od is not None,
                               max_steps=a.max_steps, cost=not a.no_cost, keep_rows=od is None,
-                              store=od.path("chunks") if od is not None else None, client=client,
+                              store=od.path("chunks") if od is not None else None, force_store=a.force, client=client,
                               rows_sink=(lambda r: csvw.write(r["rows"], r["start"])) if csvw is not None else None)
         if csvw is not None:
             csvw.close()

@@ -89,7 +89,7 @@ def pin_process(cores: set[int] | None) -> None:
     Why: XLA's CPU runtime spreads one device's work over a pool of one thread per core, so two worker
     processes side by side on two cores run four busy threads that migrate between cores; two workers pinned
     to a core each (with one XLA host device) ran 1e5 conditions in 14.5-14.9 s, unpinned in 20.9-21.1 s
-    (`bench --cluster local:2`, README "Scaling out: a Dask cluster")."""
+    (in one Dask run, alternating; README "Scaling out: a Dask cluster")."""
     if not cores:
         return
     for t in os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else ():

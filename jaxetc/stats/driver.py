@@ -203,17 +203,19 @@ def finalize(spec: dict, partial: dict) -> dict:
 class ChunkStore:
     """Finished chunks on disk (`chunk_000012.npz`, written atomically), for a run identified by `key`."""
 
-    def __init__(self, folder, key: str, chunk_size: int | None = None):
+    def __init__(self, folder, key: str, chunk_size: int | None = None, force: bool = False):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.key = key
         kf = self.folder / "key.json"
-        if kf.exists():
-            old = self.recorded(self.folder).get("key")
-            if old != key:
+        if kf.exists() and self.recorded(self.folder).get("key") != key:
+            if not force:
                 raise InputError(f"--out: the chunk store {self.folder} belongs to a run with other arguments; "
                                  "rerun with those, or pass --force to start anew")
-        else:
+            for p in self.folder.glob("chunk_*.npz"):  # another run's chunks: discarded
+                p.unlink()
+            kf.unlink()
+        if not kf.exists():
             write_bytes(kf, json.dumps({"key": key, "chunk_size": chunk_size}).encode())
 
     @staticmethod
@@ -271,7 +273,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
                 first_events: int = 0, progress: bool = False, max_steps: int | None = None,
                 capacity_fraction: float = 1 / 32, histogram: bool = False, cost: bool = True,
                 cost_q=None, cost_r=None, keep_rows: bool = True, chunk_size: int | None = None,
-                store=None, executor=None, client=None, rows_sink=None):
+                store=None, executor=None, client=None, rows_sink=None, force_store: bool = False):
     """Monte Carlo evaluation: `samples` initial conditions uniform in the ball of `radius` in `(x, e)`
     space with `tau(0) = 0` (Table I's protocol), or the given `z0` (array (N, nz)).
 
@@ -287,7 +289,8 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     - `keep_rows=False` keeps no per-condition rows in memory (the figures come from the merged partial
       results); `rows_sink(chunk_result)` receives each chunk's rows as it finishes (in chunk order).
     - `store`: a folder (or `ChunkStore`) where finished chunks are kept; a rerun with the same arguments
-      computes only the missing ones. `executor` (a `concurrent.futures.Executor`) or `client` (a
+      computes only the missing ones (without `chunk_size`, in the store's chunks); a store of another run is
+      refused, or discarded with `force_store=True`. `executor` (a `concurrent.futures.Executor`) or `client` (a
       `dask.distributed.Client`) runs chunks elsewhere.
     """
     from ..sim.run import default_max_steps
@@ -368,6 +371,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         rec = ChunkStore.recorded(store)
         if rec.get("key") not in (None, spec["key"]) and isinstance(rec.get("chunk_size"), int) and rec["chunk_size"] > 0:
             alt = plan(n, ndev, chunk, rec["chunk_size"])
+            alt = dataclasses.replace(alt, chunk=rec["chunk_size"])  # not rounded up to the devices: padded lanes
             alt_spec = make_spec(alt, rec["chunk_size"])
             if alt_spec["key"] == rec["key"]:
                 pl, chunk_size, spec = alt, rec["chunk_size"], alt_spec
@@ -383,7 +387,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
                          f"{checks.MAX_BUFFER_BYTES / 2**30:.0f} GiB; keep fewer, or use a smaller chunk_size")
     _SYSTEMS[spec["key"]] = system  # this process builds nothing again
     if isinstance(store, (str, Path)):
-        store = ChunkStore(store, spec["key"], spec["chunk_size_eff"])
+        store = ChunkStore(store, spec["key"], spec["chunk_size_eff"], force=force_store)
     from ..progress import Progress
 
     bar = Progress(n, f"{system.kind}: {n:,} conditions", enabled=progress)

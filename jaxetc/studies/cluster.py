@@ -37,13 +37,17 @@ def require(what: str = "--cluster"):
 def _worker_env(n: int) -> dict:
     """The environment of the workers of a local cluster of `n` processes: each sees `cores // n` XLA host
     devices (this process's device count replaced) and is pinned to as many cores of its own
-    (`cluster_worker.PinCores`). Two workers with this process's two devices each, or unpinned, ran
-    1.2-1.4x slower than one process; pinned, with one device each, 0.94-0.96x (1e5 conditions over 20 s,
-    README "Scaling out: a Dask cluster")."""
+    (`cluster_worker.PinCores`): two unpinned workers on two cores, or with two devices each, were slower
+    than one process at 1e5 conditions; pinned, with one device each, a little faster (README "Scaling
+    out: a Dask cluster" has the measurements)."""
     flag = "--xla_force_host_platform_device_count"
     flags = re.sub(flag + r"=\d+", "", os.environ.get("XLA_FLAGS", "")).strip()
-    k = max(1, cores() // n)
+    k = _devices_of_worker(n)
     return {"XLA_FLAGS": f"{flags} {flag}={k}".strip(), "JAXETC_WORKER": "1"}
+
+
+def _devices_of_worker(n: int) -> int:
+    return 1 if os.environ.get("JAXETC_NO_HOST_DEVICES") else max(1, cores() // n)
 
 
 def devices_per_worker(client) -> int | None:
@@ -59,15 +63,24 @@ class _Local:
 
         from .cluster_worker import PinCores
 
+        from ..sim.jaxconf import worker_cores
+
+        self.client = None
         self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                                     env=_worker_env(n), silence_logs=40)
-        self.client = Client(self.cluster)
-        self.client.register_plugin(PinCores(n))
-        self.client._jaxetc_devices = max(1, cores() // n)
+        try:
+            self.client = Client(self.cluster)
+            # the cores of each worker, from this process's: a worker pinned already never splits its own again
+            self.client.register_plugin(PinCores({i: worker_cores(i, n) for i in range(n)}))
+            self.client._jaxetc_devices = _devices_of_worker(n)
+        except BaseException:
+            self.close()
+            raise
 
     def close(self):
         try:
-            self.client.close()
+            if self.client is not None:
+                self.client.close()
         finally:
             self.cluster.close()
 
@@ -143,8 +156,8 @@ def bench_cluster(address: str, design, quick: bool = False, say=print, rounds: 
     """The same conditions on the cluster and in this process, alternately (`rounds` pairs: this machine's
     noise of 20-30% between runs is larger than the difference measured): throughput, the ratio of the
     walls (median of the pairs, and best against best), and the overhead per chunk: the workers' time not
-    spent simulating (scheduling, transfers, a worker idle while the last chunks run), `(wall x workers -
-    the chunks' own simulation times) / chunks`, in the best cluster run. The workers compile first (a
+    spent simulating (scheduling, transfers, a worker idle while the last chunks run), `(wall x worker
+    threads - the chunks' own simulation times) / chunks`, in the best cluster run. The workers compile first (a
     warm-up run of the same chunk size), and this process's run is timed without its compilation."""
     from ..stats.driver import cluster_chunk, monte_carlo
 
@@ -155,9 +168,10 @@ def bench_cluster(address: str, design, quick: bool = False, say=print, rounds: 
         client, owned = connect(address)
     except InputError as exc:
         return {"error": str(exc)}
-    pairs = []
+    pairs, idle = [], 0.0
     try:
         workers = len(client.scheduler_info().get("workers", {}))
+        threads = max(1, sum(client.nthreads().values()))  # a chunk a thread at once
         chunk = cluster_chunk(n, workers)  # the default of a run
         monte_carlo(design, samples=2 * chunk, horizon=horizon, client=client, chunk_size=chunk, keep_rows=False)
         for _ in range(rounds):
@@ -167,7 +181,7 @@ def bench_cluster(address: str, design, quick: bool = False, say=print, rounds: 
             rl = monte_carlo(design, samples=n, horizon=horizon, keep_rows=False)  # the workers idle meanwhile
             pairs.append((wall_c, rl.wall_s))
             if wall_c == min(p[0] for p in pairs):
-                idle = max(wall_c * workers - rc.meta["chunks_wall_s"], 0.0)
+                idle = max(wall_c * threads - rc.meta["chunks_wall_s"], 0.0)
     finally:
         if owned is not None:
             owned.close()

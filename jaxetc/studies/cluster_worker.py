@@ -7,15 +7,16 @@ from distributed.diagnostics.plugin import WorkerPlugin
 
 
 class PinCores(WorkerPlugin):
-    """Local worker `name` (0..n-1) keeps its threads on cores of its own (`sim.jaxconf.worker_cores`).
-    Registered before any chunk runs, so XLA's threads, which the first chunk starts, inherit it; the
-    scheduler gives it to a worker that the nanny restarted after a crash too. Without it (or with
-    `JAXETC_NO_PIN=1`) each worker's XLA thread pool spreads over all cores."""
+    """Local worker `name` (0..n-1) keeps its threads on the cores `cores[name]` (computed by the client from
+    its own cores, `sim.jaxconf.worker_cores`; None: not pinned). Registered before any chunk runs, so XLA's
+    threads, which the first chunk starts, inherit it; the scheduler gives it to a worker that the nanny
+    restarted after a crash too. Without it (or with `JAXETC_NO_PIN=1`) each worker's XLA thread pool
+    spreads over all cores."""
 
     name = "jaxetc-pin-cores"
 
-    def __init__(self, n: int):
-        self.n = int(n)
+    def __init__(self, cores: dict):
+        self.cores = {int(k): (set(v) if v else None) for k, v in cores.items()}
 
     def setup(self, worker):
         from ..sim import jaxconf
@@ -24,4 +25,4 @@ class PinCores(WorkerPlugin):
             index = int(worker.name)
         except (TypeError, ValueError):  # not a worker of a LocalCluster
             return
-        jaxconf.pin_process(jaxconf.worker_cores(index, self.n))
+        jaxconf.pin_process(self.cores.get(index))
