@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import sys
 
-__all__ = ["Progress", "say"]
+__all__ = ["Progress", "say", "line_open"]
+
+_OPEN: set = set()  # the bars on the screen now
+
+
+def line_open() -> bool:
+    """Whether a bar is on the screen, its line not ended: a message written now (the interrupt's, from
+    `jaxetc.cli`) has to start a new line first."""
+    return bool(_OPEN)
 
 
 def say(msg: str, enabled: bool = True) -> None:
@@ -25,6 +33,7 @@ class Progress:
 
             self.bar = tqdm(total=total, desc=desc, unit=unit, unit_scale=True, file=sys.stderr, dynamic_ncols=True,
                             mininterval=0.5, leave=True)
+            _OPEN.add(id(self))
         self.n = 0
         self.shown = ""
 
@@ -46,6 +55,7 @@ class Progress:
             self.bar.set_postfix_str("", refresh=False)
             self.bar.close()
             self.bar = None
+            _OPEN.discard(id(self))
 
     def __enter__(self):
         return self

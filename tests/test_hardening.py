@@ -923,16 +923,23 @@ def test_a_killed_evaluate_keeps_the_old_set_and_resumes(tmp_path, monkeypatch, 
         assert len((tmp_path / "ev" / "per_ic.csv").read_text().splitlines()) == 3001
 
 
-def test_a_swallowed_interrupt_still_ends_the_process():
+@pytest.mark.parametrize("bar", [False, True])
+def test_a_swallowed_interrupt_still_ends_the_process(bar):
     """The watchdog of `jaxetc.cli`: a Ctrl-C caught on its way (here by the command itself, as a library's
-    callback could) still ends the process, with one line and exit 130, within WATCHDOG_S seconds."""
+    callback could) still ends the process, with one line and exit 130, within WATCHDOG_S seconds; on a line
+    of its own where a progress bar was on the screen (a CI run saw it glued to the bar's line)."""
     from jaxetc.cli import WATCHDOG_S
 
-    script = textwrap.dedent("""
+    script = textwrap.dedent(f"""
         import sys, time
         import jaxetc.cli.design as D
         def swallow(a):
-            print("ready", file=sys.stderr, flush=True)
+            if {bar}:  # the bar's line is the last on the screen, with no newline after it
+                from jaxetc.progress import Progress
+                bars = [Progress(10, "work")]
+                bars[0].status("compiling the kernel")
+            else:
+                print("ready", file=sys.stderr, flush=True)
             while True:
                 try:
                     time.sleep(100)
@@ -944,11 +951,16 @@ def test_a_swallowed_interrupt_still_ends_the_process():
         sys.exit(main())
     """)
     p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    seen = _wait_for(p, lambda t: "ready" in t, 60)
+    seen = _wait_for(p, lambda t: ("compiling the kernel]" if bar else "ready") in t, 60)
     assert p.poll() is None, seen
     t0 = time.time()
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=WATCHDOG_S + 30)
     took = time.time() - t0
     assert p.returncode == 130 and took < WATCHDOG_S + 2.0, (p.returncode, took)
+    if bar:
+        err = seen.encode() + err
+        lines = [ln for ln in err.decode().replace("\r", "\n").splitlines() if ln.strip() and "|" not in ln]
+        assert lines == ["jaxetc: interrupted"], err
+        return
     assert err.decode().strip().splitlines() == ["jaxetc: interrupted"]

@@ -14,6 +14,7 @@ import threading
 import warnings
 
 from ..errors import InputError, JaxetcError
+from ..progress import line_open
 
 EXIT_ERROR = 2
 
@@ -80,7 +81,7 @@ def _arm_watchdog(code: int, line: str) -> None:
         if not _REPORTED[0]:
             _REPORTED[0] = True
             try:
-                print(line, file=sys.stderr, flush=True)
+                print(("\n" if line_open() else "") + line, file=sys.stderr, flush=True)
             except Exception:  # a closed stderr
                 pass
         _exit_now(code)
@@ -93,7 +94,7 @@ def _arm_watchdog(code: int, line: str) -> None:
 def _report(line: str) -> None:
     if not _REPORTED[0]:
         _REPORTED[0] = True
-        print(line, file=sys.stderr)
+        print(("\n" if line_open() else "") + line, file=sys.stderr)
 
 
 def _on_sigterm(signum, frame):
