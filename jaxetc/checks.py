@@ -128,6 +128,29 @@ def positive_int(value, what: str, maximum: int | None = None) -> int:
     return v
 
 
+CLUSTER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
+MAX_LOCAL_WORKERS = 256
+
+
+def cluster_address(value, what: str = "--cluster") -> str:
+    """A Dask scheduler's address `SCHEME://HOST:PORT` (tcp, tls, ws, wss, ucx; `[::1]` for IPv6) or
+    `local:N` (N worker processes, 1..256), checked before anything starts."""
+    expected = "expected tcp://HOST:PORT or local:N"
+    if not isinstance(value, str) or not value.strip():
+        raise InputError(f"{what}: {expected}, got {value!r}")
+    text = value.strip()
+    if text.startswith("local:"):
+        positive_int(text.split(":", 1)[1].strip(), f"{what} local:N", maximum=MAX_LOCAL_WORKERS)
+        return text
+    scheme, sep, rest = text.partition("://")
+    if not sep or scheme not in CLUSTER_SCHEMES:
+        raise InputError(f"{what}: {expected} (schemes: {', '.join(CLUSTER_SCHEMES)}), got {value!r}")
+    host, colon, port = rest.rpartition(":")
+    if not colon or not host or host in ("[]",) or "/" in rest or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise InputError(f"{what}: {expected} with a host and a port in 1..65535, got {value!r}")
+    return text
+
+
 def nonneg_int(value, what: str, maximum: int | None = None) -> int:
     v = _integer(value, what, "an integer >= 0")
     if v < 0:

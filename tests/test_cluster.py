@@ -221,6 +221,32 @@ def test_evaluate_killed_and_resumed(tmp_path):
     assert (out / "per_ic.csv").read_text() == (tmp_path / "whole" / "per_ic.csv").read_text()
 
 
+def test_ctrl_c_on_a_local_cluster_run(tmp_path):
+    """Ctrl-C in a terminal goes to the whole process group, workers included: one line, exit 130 within
+    seconds, no worker or nanny process left (they printed their tracebacks beside ours)."""
+    out = tmp_path / "ev"
+    cmd = _evaluate(out, samples=40 * CHUNK, chunks=False, extra=("--chunk-size", str(CHUNK), "--cluster", "local:2"))
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    staging = tmp_path / ".ev.jaxetc-partial" / "chunks"
+    t0 = time.time()
+    while time.time() - t0 < 120 and p.poll() is None and not list(staging.glob("chunk_*.npz")):
+        time.sleep(0.05)
+    assert p.poll() is None, "the run ended before it was interrupted"
+    t1 = time.time()
+    os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    took = time.time() - t1
+    assert p.returncode == 130 and took < 5.0, (p.returncode, took, err[-2000:])
+    assert err.decode().strip().splitlines() == ["jaxetc: interrupted"], err.decode()[-3000:]
+    t2 = time.time()
+    while time.time() - t2 < 15:  # multiprocessing's resource tracker takes a moment to notice
+        left = subprocess.run(["ps", "-o", "pid=,args=", "-g", str(p.pid)], capture_output=True, text=True).stdout
+        if not left.strip():
+            break
+        time.sleep(0.2)
+    assert not left.strip(), left
+
+
 def test_a_resumed_run_keeps_its_stores_chunks(tmp_path):
     """A run killed after its first chunk, in chunks of an odd size on one device, resumed on all devices
     without a chunk size: it keeps the store's chunks (not rounded up to a multiple of the devices), computes
@@ -245,6 +271,38 @@ def test_a_resumed_run_keeps_its_stores_chunks(tmp_path):
     assert f.meta["resumed_chunks"] == 0 and f.meta["chunk_size"] == 2 * CHUNK
     np.testing.assert_array_equal(f.n_events, whole.n_events)
     assert len(list(store.glob("chunk_*.npz"))) == f.meta["chunks"]
+
+
+@pytest.mark.parametrize("address", ["tcp://", "tcp://localhost", "tcp://host:0", "tcp://host:99999", "ftp://h:1",
+                                     "local:0", "local:-1", "local:x", "local:", "local:9999", "", "head:8786"])
+def test_cluster_addresses_are_checked_before_anything_starts(address, tmp_path):
+    from jaxetc.cli import main
+
+    r = subprocess.run([sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--samples", "10", "--cluster", address,
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--cluster" in r.stderr, r.stderr
+    assert os.listdir(tmp_path) == []  # no output folder, no staging folder
+    assert main(["bench", "--quick", "--cluster", address]) == 2  # refused before the bench runs
+
+
+def test_a_peer_that_is_not_a_scheduler_is_refused_in_time(monkeypatch):
+    """A server that accepts the connection and never answers as a Dask scheduler (Dask's own timeout does
+    not cover it: the handshake waited for ever)."""
+    import socket
+
+    from jaxetc.studies import cluster as C
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    monkeypatch.setattr(C, "CONNECT_S", 1.0)
+    t0 = time.time()
+    try:
+        with pytest.raises(jaxetc.InputError, match="no Dask scheduler answered|cannot reach a Dask scheduler"):
+            C.connect(f"tcp://127.0.0.1:{srv.getsockname()[1]}")
+    finally:
+        srv.close()
+    assert time.time() - t0 < 10
 
 
 def test_cluster_chunk_default():

@@ -38,6 +38,7 @@ positive_number = typed(checks.positive_number, "number", what="value")
 nonneg_number = typed(checks.nonneg_number, "number", what="value")
 finite_number = typed(checks.finite_number, "number", what="value")
 positive_int = typed(checks.positive_int, "integer", what="value")
+cluster_address = typed(checks.cluster_address, "ADDRESS")
 nonneg_int = typed(checks.nonneg_int, "integer", what="value")
 seed = typed(checks.seed, "seed", what="value")
 fraction = typed(checks.fraction, "fraction", what="value")
@@ -97,7 +98,7 @@ def add_cost_options(p):
 
 
 def add_cluster_option(p):
-    p.add_argument("--cluster", default=None, metavar="ADDRESS",
+    p.add_argument("--cluster", default=None, metavar="ADDRESS", type=cluster_address,
                    help="run on a Dask cluster: tcp://host:8786 (a running scheduler) or local:N (N worker processes "
                         "started here); needs jaxetc[cluster]")
 

@@ -55,6 +55,23 @@ def devices_per_worker(client) -> int | None:
     return getattr(client, "_jaxetc_devices", None)
 
 
+def _block_sigint() -> bool:
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        return False
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    return True
+
+
+def _unblock_sigint(blocked: bool) -> None:
+    if blocked:
+        import signal
+
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 class _Local:
     """A LocalCluster and its client, closed together."""
 
@@ -66,8 +83,17 @@ class _Local:
         from ..sim.jaxconf import worker_cores
 
         self.client = None
-        self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                                    env=_worker_env(n), silence_logs=40)
+        # the workers do not take Ctrl-C: a terminal sends it to the whole process group, and a worker or its
+        # nanny process interrupted that way printed its tracebacks beside ours (the client stops them). SIGINT
+        # is blocked in this thread while the cluster starts: the threads and processes started meanwhile
+        # inherit the mask (the plugin ignores it in workers started later); a Ctrl-C pressed meanwhile is
+        # delivered here when the block ends
+        blocked = _block_sigint()
+        try:
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                        env=_worker_env(n), silence_logs=40)
+        finally:
+            _unblock_sigint(blocked)
         try:
             self.client = Client(self.cluster)
             # the cores of each worker, from this process's: a worker pinned already never splits its own again
@@ -77,12 +103,24 @@ class _Local:
             self.close()
             raise
 
-    def close(self):
+    def close(self, fast: bool = False):
+        """Stop the workers and the scheduler; `fast` (an interrupted run): the worker processes are killed
+        first, so that the process ends within a second or two instead of waiting for them to finish a chunk."""
+        if fast:
+            import signal
+
+            for nanny in list(getattr(self.cluster, "workers", {}).values()):
+                pid = getattr(nanny, "pid", None)
+                if pid:
+                    try:
+                        os.kill(pid, signal.SIGKILL)
+                    except OSError:
+                        pass
         try:
             if self.client is not None:
-                self.client.close()
+                self.client.close(**({"timeout": 5} if fast else {}))
         finally:
-            self.cluster.close()
+            self.cluster.close(**({"timeout": 5} if fast else {}))
 
 
 @contextlib.contextmanager
@@ -93,33 +131,55 @@ def cluster_client(address):
         yield None
         return
     client, owned = connect(address)
+    fast = True
     try:
         yield client
+        fast = False
     finally:
         if owned is not None:
-            owned.close()
+            owned.close(fast=fast)  # fast where the body raised (Ctrl-C, an error): nothing more is needed of them
+
+
+CONNECT_S = 20.0  # the scheduler must answer within this
 
 
 def connect(address: str):
     """`(client, owned)`: a Dask client for `address`, and what to close afterwards (None for a cluster that
     was already running)."""
     require()
-    if not isinstance(address, str) or not address:
-        raise InputError(f"--cluster: expected tcp://HOST:PORT or local:N, got {address!r}")
-    if address.startswith("local:"):
-        from .. import checks
+    from .. import checks
 
-        n = checks.positive_int(address.split(":", 1)[1], "--cluster local:N", maximum=256)
-        loc = _Local(n)
+    address = checks.cluster_address(address)
+    if address.startswith("local:"):
+        loc = _Local(int(checks.positive_int(address.split(":", 1)[1].strip(), "--cluster local:N")))
         return loc.client, loc
-    if "://" not in address:
-        raise InputError(f"--cluster: expected tcp://HOST:PORT or local:N, got {address!r}")
+    import threading
+
     from distributed import Client
 
-    try:
-        return Client(address, timeout="20s"), None
-    except (OSError, TimeoutError) as exc:
-        raise InputError(f"--cluster: cannot reach the scheduler at {address} ({type(exc).__name__})") from None
+    box = {}
+
+    def make():
+        try:
+            box["client"] = Client(address, timeout=f"{CONNECT_S:g}s")
+        except BaseException as exc:  # noqa: BLE001 (reported below, in the caller's thread)
+            box["error"] = exc
+
+    # Dask's own timeout does not cover a peer that accepts the connection and never answers as a scheduler
+    # (an HTTP server: the handshake waits for ever), nor one whose reply is not Dask's (a frame length of
+    # 3 EiB: MemoryError); both are "no scheduler there"
+    t = threading.Thread(target=make, name="jaxetc-connect", daemon=True)
+    t.start()
+    t.join(1.5 * CONNECT_S)
+    if t.is_alive():
+        raise InputError(f"--cluster: no Dask scheduler answered at {address} within {1.5 * CONNECT_S:g} s")
+    exc = box.get("error")
+    if exc is not None:
+        if isinstance(exc, KeyboardInterrupt):
+            raise exc
+        why = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}" if str(exc) else type(exc).__name__
+        raise InputError(f"--cluster: cannot reach a Dask scheduler at {address} ({why})") from None
+    return box["client"], None
 
 
 def _is_dask(x) -> bool:

@@ -7,7 +7,7 @@ from distributed.diagnostics.plugin import WorkerPlugin
 
 
 class PinCores(WorkerPlugin):
-    """Local worker `name` (0..n-1) keeps its threads on the cores `cores[name]` (computed by the client from
+    """Ignores Ctrl-C in a local worker (the client stops the workers), and pins it: local worker `name` (0..n-1) keeps its threads on the cores `cores[name]` (computed by the client from
     its own cores, `sim.jaxconf.worker_cores`; None: not pinned). Registered before any chunk runs, so XLA's
     threads, which the first chunk starts, inherit it; the scheduler gives it to a worker that the nanny
     restarted after a crash too. Without it (or with `JAXETC_NO_PIN=1`) each worker's XLA thread pool
@@ -19,7 +19,13 @@ class PinCores(WorkerPlugin):
         self.cores = {int(k): (set(v) if v else None) for k, v in cores.items()}
 
     def setup(self, worker):
+        import signal
+        import threading
+
         from ..sim import jaxconf
+
+        if threading.current_thread() is threading.main_thread():  # Ctrl-C is for the client (studies.cluster._Local)
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
 
         try:
             index = int(worker.name)
