@@ -78,9 +78,8 @@ class _Local:
     def __init__(self, n: int):
         from distributed import Client, LocalCluster
 
-        from .cluster_worker import PinCores
-
         from ..sim.jaxconf import worker_cores
+        from .cluster_worker import PinCores
 
         self.client = None
         # the workers do not take Ctrl-C: a terminal sends it to the whole process group, and a worker or its
