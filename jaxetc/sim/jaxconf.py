@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -28,13 +29,29 @@ def cache_dir() -> Path | None:
     return Path(base) / "jaxetc" / "jax"
 
 
-def cores() -> int:
-    """The CPU cores this process may run on (its affinity, which a container or `taskset` restricts;
-    `os.cpu_count()` counts the machine's)."""
+DEVICE_FLAG = "--xla_force_host_platform_device_count"
+
+
+def _affinity() -> list[int] | None:
+    """The CPU cores this process may run on (which a container or `taskset` restricts), None where the
+    system does not say (not Linux)."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):  # not Linux
-        return os.cpu_count() or 1
+        return sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+
+
+def cores() -> int:
+    """How many CPU cores this process may run on (`os.cpu_count()` counts the machine's)."""
+    mine = _affinity()
+    return max(1, len(mine)) if mine is not None else os.cpu_count() or 1
+
+
+def xla_flags(devices: int | None) -> str:
+    """This process's `XLA_FLAGS` with its host device count replaced by `devices` (None: removed), for a
+    worker process to start with."""
+    flags = re.sub(DEVICE_FLAG + r"=\d+", "", os.environ.get("XLA_FLAGS", "")).strip()
+    return f"{flags} {DEVICE_FLAG}={devices}".strip() if devices is not None else flags
 
 
 def _backend_started() -> bool:
@@ -52,9 +69,8 @@ def configure() -> None:
     if _DONE["configured"]:
         return
     if not _backend_started() and not os.environ.get("JAXETC_NO_HOST_DEVICES"):
-        flag = "--xla_force_host_platform_device_count"
-        if flag not in os.environ.get("XLA_FLAGS", ""):
-            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {flag}={cores()}").strip()
+        if DEVICE_FLAG not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {DEVICE_FLAG}={cores()}").strip()
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -73,11 +89,8 @@ def configure() -> None:
 def worker_cores(index: int, workers: int) -> set[int] | None:
     """The CPU cores of local worker `index` of `workers` (this process's cores split into equal disjoint
     sets), or None where they cannot be split (more workers than cores, or `JAXETC_NO_PIN=1`)."""
-    try:
-        cores = sorted(os.sched_getaffinity(0))
-    except (AttributeError, OSError):  # not Linux
-        return None
-    if os.environ.get("JAXETC_NO_PIN") or workers < 1 or workers > len(cores):
+    cores = _affinity()
+    if cores is None or os.environ.get("JAXETC_NO_PIN") or workers < 1 or workers > len(cores):
         return None
     k = len(cores) // workers
     return set(cores[index % workers * k:][:k])

@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import contextlib
 import os
-import re
 import time
 
 import numpy as np
 
 from ..errors import InputError
-from ..sim.jaxconf import cores
+from ..sim.jaxconf import cores, xla_flags
 
 __all__ = ["connect", "cluster_client", "map_chunks", "bench_cluster", "require"]
 
@@ -40,10 +39,7 @@ def _worker_env(n: int) -> dict:
     (`cluster_worker.PinCores`): two unpinned workers on two cores, or with two devices each, were slower
     than one process at 1e5 conditions; pinned, with one device each, a little faster (README "Scaling
     out: a Dask cluster" has the measurements)."""
-    flag = "--xla_force_host_platform_device_count"
-    flags = re.sub(flag + r"=\d+", "", os.environ.get("XLA_FLAGS", "")).strip()
-    k = _devices_of_worker(n)
-    return {"XLA_FLAGS": f"{flags} {flag}={k}".strip(), "JAXETC_WORKER": "1"}
+    return {"XLA_FLAGS": xla_flags(_devices_of_worker(n)), "JAXETC_WORKER": "1"}
 
 
 def _devices_of_worker(n: int) -> int:
@@ -150,7 +146,7 @@ def connect(address: str):
 
     address = checks.cluster_address(address)
     if address.startswith("local:"):
-        loc = _Local(int(checks.positive_int(address.split(":", 1)[1].strip(), "--cluster local:N")))
+        loc = _Local(checks.positive_int(address.split(":", 1)[1].strip(), "--cluster local:N"))
         return loc.client, loc
     import threading
 

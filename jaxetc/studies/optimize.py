@@ -583,11 +583,10 @@ def _open_study(url, name, cfg, force):
 def _worker_env(index: int, workers: int):
     """Spawned worker `index` of `workers`: one XLA host device (set before JAX loads; the parent's device
     count is dropped), pinned to a core of its own where there are enough (`sim.jaxconf.pin_process`)."""
-    flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", "")).strip()
-    os.environ["XLA_FLAGS"] = flags
     os.environ["JAXETC_NO_HOST_DEVICES"] = "1"
-    from ..sim import jaxconf
+    from ..sim import jaxconf  # configures JAX, whose backend reads XLA_FLAGS only when it starts
 
+    os.environ["XLA_FLAGS"] = jaxconf.xla_flags(None)
     jaxconf.pin_process(jaxconf.worker_cores(index, workers))
 
 
