@@ -372,23 +372,25 @@ def make_kernel(cfg: Cfg):
             return c._replace(lanes=L._replace(status=status, done=done), it=c.it + 1)
 
         def cond(c):
-            if refill:
-                more = jnp.any(~c.lanes.done | (c.lanes.ic < Nq)) & (c.it < (Nq // N + 2) * max_steps * QUEUE_SLACK)
-            else:
-                more = jnp.any(~c.lanes.done) & (c.it < max_steps)
-            return more & (c.it < it_end)
+            return more_to_do(c, Nq, N, refill, max_steps) & (c.it < it_end)
 
         c = jax.lax.while_loop(cond, body, c)
         return (c,) + pending(c, z0, max_steps)
+
+    def more_to_do(c: Carry, Nq, N, refill, max_steps):
+        """A lane still running or a condition still queued, within the loop's own bound on iterations."""
+        if refill:
+            return jnp.any(~c.lanes.done | (c.lanes.ic < Nq)) & (c.it < (Nq // N + 2) * max_steps * QUEUE_SLACK)
+        return jnp.any(~c.lanes.done) & (c.it < max_steps)
 
     def pending(c: Carry, z0, max_steps):
         """Whether the kernel has more to do (the host's loop over slices), and how many conditions are
         finished (lanes that are done, padding included, without a queue)."""
         Nq, N, refill = sizes(z0)
+        more = more_to_do(c, Nq, N, refill, max_steps)
         if refill:
-            more = jnp.any(~c.lanes.done | (c.lanes.ic < Nq)) & (c.it < (Nq // N + 2) * max_steps * QUEUE_SLACK)
             return more, c.finished + jnp.sum(c.lanes.done & (c.lanes.ic < Nq))
-        return jnp.any(~c.lanes.done) & (c.it < max_steps), jnp.sum(c.lanes.done)
+        return more, jnp.sum(c.lanes.done)
 
     def finish(p, c: Carry, z0, horizon):
         Nq, N, refill = sizes(z0)
