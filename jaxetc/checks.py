@@ -146,7 +146,7 @@ def cluster_address(value, what: str = "--cluster") -> str:
     if not sep or scheme not in CLUSTER_SCHEMES:
         raise InputError(f"{what}: {expected} (schemes: {', '.join(CLUSTER_SCHEMES)}), got {value!r}")
     host, colon, port = rest.rpartition(":")
-    if not colon or not host or host in ("[]",) or "/" in rest or not port.isdigit() or not 1 <= int(port) <= 65535:
+    if not colon or not host or host == "[]" or "/" in rest or not port.isdigit() or not 1 <= int(port) <= 65535:
         raise InputError(f"{what}: {expected} with a host and a port in 1..65535, got {value!r}")
     return text
 

@@ -7,8 +7,9 @@ from distributed.diagnostics.plugin import WorkerPlugin
 
 
 class PinCores(WorkerPlugin):
-    """Ignores Ctrl-C in a local worker (the client stops the workers), and pins it: local worker `name` (0..n-1) keeps its threads on the cores `cores[name]` (computed by the client from
-    its own cores, `sim.jaxconf.worker_cores`; None: not pinned). Registered before any chunk runs, so XLA's
+    """In a local worker: ignores Ctrl-C (the client stops the workers, `studies.cluster._Local`), and keeps
+    the threads of worker `name` (0..n-1) on the cores `cores[name]` (computed by the client from its own
+    cores, `sim.jaxconf.worker_cores`; None: not pinned). Registered before any chunk runs, so XLA's
     threads, which the first chunk starts, inherit it; the scheduler gives it to a worker that the nanny
     restarted after a crash too. Without it (or with `JAXETC_NO_PIN=1`) each worker's XLA thread pool
     spreads over all cores."""
@@ -24,9 +25,8 @@ class PinCores(WorkerPlugin):
 
         from ..sim import jaxconf
 
-        if threading.current_thread() is threading.main_thread():  # Ctrl-C is for the client (studies.cluster._Local)
+        if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, signal.SIG_IGN)
-
         try:
             index = int(worker.name)
         except (TypeError, ValueError):  # not a worker of a LocalCluster
