@@ -111,11 +111,19 @@ class _Local:
                         os.kill(pid, signal.SIGKILL)
                     except OSError:
                         pass
+        import logging
+
+        if fast:  # what Dask logs of the workers killed here ("Batched Comm Closed" and its traceback) is noise
+            logging.disable(logging.CRITICAL)
         try:
             if self.client is not None:
                 self.client.close(**({"timeout": 5} if fast else {}))
         finally:
-            self.cluster.close(**({"timeout": 5} if fast else {}))
+            try:
+                self.cluster.close(**({"timeout": 5} if fast else {}))
+            finally:
+                if fast:
+                    logging.disable(logging.NOTSET)
 
 
 @contextlib.contextmanager
