@@ -204,9 +204,12 @@ def test_evaluate_killed_and_resumed(tmp_path):
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["resumed_chunks"] == 0
     # the same arguments: only the missing chunks are computed, also where the default chunk size differs
-    # from the interrupted run's (here: all devices, no --chunk-size; on a cluster: another number of
-    # workers): the resumed run keeps the store's chunks
-    r = subprocess.run(_evaluate(out, samples=8 * CHUNK, chunks=False), capture_output=True, text=True)
+    # from the interrupted run's (here: no --chunk-size, whose default on one device is one chunk of all
+    # the conditions; on a cluster: another number of workers): the resumed run keeps the store's chunks.
+    # One device, as the interrupted run and the uninterrupted one: the same arithmetic, so per_ic.csv
+    # compares as text (another batch width may change the last bits, see the API test below)
+    r = subprocess.run(_evaluate(out, samples=8 * CHUNK, chunks=False, extra=("--devices", "1")),
+                       capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     resumed = json.loads(r.stdout)
     assert resumed["resumed_chunks"] == len(done)
@@ -248,23 +251,33 @@ def test_ctrl_c_on_a_local_cluster_run(tmp_path):
 
 
 def test_a_resumed_run_keeps_its_stores_chunks(tmp_path):
-    """A run killed after its first chunk, in chunks of an odd size on one device, resumed on all devices
-    without a chunk size: it keeps the store's chunks (not rounded up to a multiple of the devices), computes
-    only the missing ones and equals an uninterrupted run; another chunk size is refused, or discarded with
-    force_store."""
-    store, odd = tmp_path / "chunks", CHUNK + 1
+    """A run killed after its first chunk, in chunks of an odd size on one device, resumed without a chunk
+    size: it keeps the store's chunks, computes only the missing ones and equals an uninterrupted run (on
+    one device: the same arithmetic); resumed on all devices, the chunks are not rounded up to a multiple of
+    the devices; another chunk size is refused, or discarded with force_store."""
+    odd = CHUNK + 1
     kw = dict(samples=4 * odd, horizon=HORIZON)
 
     def die(res):
         raise KeyboardInterrupt
 
-    with pytest.raises(KeyboardInterrupt):
-        jaxetc.monte_carlo("paper-21b", chunk_size=odd, devices=1, store=store, rows_sink=die, **kw)
-    assert len(list(store.glob("chunk_*.npz"))) == 1
-    r = jaxetc.monte_carlo("paper-21b", store=store, **kw)
-    assert r.meta["resumed_chunks"] == 1 and r.meta["chunk_size"] == odd and r.meta["chunks"] == 4
+    def killed(store):
+        with pytest.raises(KeyboardInterrupt):
+            jaxetc.monte_carlo("paper-21b", chunk_size=odd, devices=1, store=store, rows_sink=die, **kw)
+        assert len(list(store.glob("chunk_*.npz"))) == 1
+        return store
+
     whole = jaxetc.monte_carlo("paper-21b", chunk_size=odd, devices=1, **kw)
+    store = killed(tmp_path / "one")
+    r = jaxetc.monte_carlo("paper-21b", store=store, devices=1, **kw)  # its default: one chunk of 4 * odd
+    assert r.meta["resumed_chunks"] == 1 and r.meta["chunk_size"] == odd and r.meta["chunks"] == 4
     _same(r, whole)
+    a = jaxetc.monte_carlo("paper-21b", store=killed(tmp_path / "all"), **kw)
+    assert a.meta["resumed_chunks"] == 1 and a.meta["chunk_size"] == odd and a.meta["chunks"] == 4
+    # other batch widths: the same arithmetic per lane up to the order XLA picks (the bounds of
+    # tests/test_sim.py::test_chunks_and_devices_do_not_change_results)
+    np.testing.assert_array_equal(a.n_events, whole.n_events)
+    np.testing.assert_allclose(a.t_last, whole.t_last, rtol=0, atol=1e-11)
     with pytest.raises(jaxetc.InputError, match="other arguments"):
         jaxetc.monte_carlo("paper-21b", store=store, chunk_size=2 * CHUNK, **kw)
     f = jaxetc.monte_carlo("paper-21b", store=store, chunk_size=2 * CHUNK, force_store=True, **kw)
