@@ -114,50 +114,12 @@ class Design:
         return dataclasses.replace(self, **base, trigger_extra=extra)
 
     def guarantee(self, mode: str | None = None, h: float | None = None) -> dict:
-        """What the design's guarantee rests on, re-checked now in float64 (NumPy; no solver).
+        """What the design's guarantee rests on, re-checked now in float64: `jaxetc.design.guarantee.guarantee`
+        (A1 Hurwitz, `T < MASP` (15), condition (8) with a `P` certified in float64, the document's or one
+        searched for). Deferred import on purpose: the search for `P` needs cvxpy, this module NumPy only."""
+        from .design.guarantee import guarantee
 
-        For the rule (14): `A1` Hurwitz, `0 < T < MASP(gamma, L)` (15), and, where the document carries
-        a certificate with its Lyapunov matrix, condition (8) with that `P` (`design.certificate`).
-        Time-triggered sampling (`periodic`): `A1` Hurwitz and `h < MASP`. PETC and the decentralised
-        rule are not covered by Theorem 1: only `A1` Hurwitz is checked, and `covered` is False.
-        Returns `{"holds", "covered", "checked", "reasons", "certificate"}`.
-        """
-        from .design.certificate import check_certificate
-
-        kind = mode or self.trigger_extra.get("kind", "continuous")
-        cl = self.closed_loop
-        reasons, checked = [], ["A1 Hurwitz"]
-        with np.errstate(all="ignore"):
-            eig = np.linalg.eigvals(cl.A1)
-        if not np.max(eig.real) < 0:
-            reasons.append(f"the closed loop is not stable: A1 has an eigenvalue with real part {np.max(eig.real):.4g}")
-        covered = kind in ("continuous", "periodic")
-        cert_state = "absent"
-        m = masp(self.gamma, cl.L) if self.gamma > 0 else math.inf
-        if kind == "continuous":
-            checked.append("T < MASP (15)")
-            if not (0 < self.T < m):
-                reasons.append(f"T = {self.T:.6g} is not in (0, MASP = {m:.6g}) of (15) for gamma = {self.gamma:.6g}, L = {cl.L:.6g}")
-            c = self.certificate
-            cd = c if isinstance(c, dict) else (c.to_dict() if c is not None else None)
-            if cd and cd.get("P") is not None:
-                checked.append("condition (8) with the document's P")
-                try:
-                    cert = check_certificate(cl, np.asarray(cd["P"], float), self.mu, self.eps1, self.T,
-                                             state_scaling=cd.get("state_scaling"))
-                except Exception as exc:  # a malformed P
-                    reasons.append(f"the certificate could not be checked ({type(exc).__name__})")
-                    cert_state = "failed"
-                else:
-                    cert_state = "verified" if cert.certified else "failed"
-                    reasons += [f"certificate: {r}" for r in cert.reasons]
-        elif kind == "periodic":
-            checked.append("h < MASP (15)")
-            hh = h if h is not None else self.trigger_extra.get("h", self.T)
-            if hh is None or not (0 < float(hh) < m):
-                reasons.append(f"the period h = {hh} is not in (0, MASP = {m:.6g})")
-        return {"holds": not reasons, "covered": covered, "checked": checked, "reasons": reasons,
-                "certificate": cert_state}
+        return guarantee(self, mode, h)
 
     def summary(self) -> str:
         lines = [f"jaxetc design ({self.method})"]

@@ -34,10 +34,11 @@ from jaxetc import checks
 from jaxetc.cli import main
 from jaxetc.examples import paper_design
 
+from .helpers import PLANT, cli, design_doc, refused, strict_json, write
+
 U = np.finfo(float).eps / 2  # unit roundoff of float64
 LOC_TOL = 1e-12  # the kernel's tolerance on the localisation of one transmission (s)
 Z0 = [3.0, 1.0, -2.0, 5.0, 0.5, -1.0]
-PLANT = {"A": [[0, 1], [-2, 3]], "B": [[0], [1]], "C": [[-1, 4]]}
 
 
 def event_time_bound(times, loc_tol=LOC_TOL):
@@ -46,43 +47,6 @@ def event_time_bound(times, loc_tol=LOC_TOL):
     the k additions that form t_k (k u t_k per run)."""
     k = np.arange(1, len(times) + 1)
     return 2 * k * (loc_tol + U * np.abs(times))
-
-
-def cli(capsys, *argv):
-    rc = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
-def refused(capsys, *argv, match=None):
-    """The command is refused: exit 2, one line on stderr (matching `match`), no traceback."""
-    rc, out, err = cli(capsys, *argv)
-    lines = err.strip().splitlines()
-    assert rc == 2, (rc, out[-300:], err[-600:])
-    assert len(lines) == 1 and lines[0].startswith("jaxetc: error: "), err
-    assert "Traceback" not in err
-    if match is not None:
-        assert re.search(match, lines[0]), lines[0]
-    return lines[0]
-
-
-def strict_json(text):
-    """JSON that must not hold NaN or infinities (not JSON)."""
-    def bad(token):
-        raise AssertionError(f"{token} in a JSON output")
-
-    return json.loads(text, parse_constant=bad)
-
-
-def write(path, obj):
-    Path(path).write_text(json.dumps(obj) if not isinstance(obj, str) else obj)
-    return str(path)
-
-
-def design_doc(name="paper-21a", **trigger):
-    d = paper_design(name)
-    d["trigger"].update(trigger)
-    return d
 
 
 UNSTABLE = {"plant": PLANT, "controller": {"A": [[-1, 0], [0, -1]], "B": [[0], [0]], "C": [[0, 0]]},

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import checks
+from ..design.guarantee import describe
 from ..errors import InputError
 from ..outputs import OutputDir, check_output_file, dumps, write_text
 from . import args as A
@@ -66,7 +67,7 @@ def design_and_system(a):
 
     design = load_design(a.design)
     g = design.guarantee(a.mode, a.h)
-    if not g["holds"] and not a.allow_uncertified:
+    if g["status"] == "fails" and not a.allow_uncertified:
         raise InputError(f"DESIGN {a.design}: the guarantee does not hold ({'; '.join(g['reasons'])}); "
                          "pass --allow-uncertified to simulate it anyway")
     shielded_import(*SIM_LIBS)
@@ -118,8 +119,7 @@ def cmd_simulate(a):
     else:
         iet = res.inter_event_times
         print(f"jaxetc simulate ({res.mode}): {res.n_events} transmissions in {a.horizon:g} s, status {res.status}")
-        print(f"  guarantee: {'holds' if g['holds'] else 'DOES NOT HOLD: ' + '; '.join(g['reasons'])}"
-              + ("" if g["covered"] else " (the scheme is not covered by Theorem 1)"))
+        print(f"  guarantee: {describe(g)}")
         if res.n_events:
             print(f"  first transmission at {res.event_times[0]:.6g} s")
         if iet.size:
@@ -190,8 +190,7 @@ def cmd_evaluate(a):
     else:
         lo, hi = res.tau_avg_ci
         print(f"jaxetc evaluate ({res.mode}): {res.samples} initial conditions, radius {a.radius:g}, {a.horizon:g} s")
-        print(f"  guarantee: {'holds' if g['holds'] else 'DOES NOT HOLD: ' + '; '.join(g['reasons'])}"
-              + ("" if g["covered"] else " (the scheme is not covered by Theorem 1)"))
+        print(f"  guarantee: {describe(g)}")
         print(f"  tau_min = {res.tau_min:.6g} s   tau_avg = {res.tau_avg:.6g} s  (95% CI {lo:.6g} .. {hi:.6g})")
         print(f"  mean of per-condition averages = {res.tau_avg_per_ic:.6g} s; {res.events_per_ic:.1f} transmissions per condition")
         if not a.no_cost:

@@ -131,8 +131,7 @@ def _row_values(row: Row) -> dict:
         "events_per_ic_large": rl.events_per_ic,
         "cost": rl.summary("cost")["mean"], "cost_lo": rl.summary("cost")["ci"][0], "cost_hi": rl.summary("cost")["ci"][1],
         "cost_ratio": rl.summary("cost_ratio")["mean"], "decay_rate": rl.summary("decay_rate")["mean"],
-        "guarantee": ("holds" if row.results["guarantee"]["holds"] else "fails") if row.results["guarantee"]["covered"]
-        else "not covered by Theorem 1",
+        "guarantee": row.results["guarantee"]["status"],
     }
     p = row.paper or {}
     for k in ("T", "mu", "eps", "L", "tau_min", "tau_avg"):

@@ -1,0 +1,132 @@
+"""The guarantee of a design for a triggering scheme, re-checked now in float64.
+
+Theorem 1 (through the emulation condition (8) that its proof establishes) gives global asymptotic
+stability of the hybrid model (5)-(6) under rule (14) when three things hold:
+- `A1` is Hurwitz;
+- `0 < T < MASP(gamma, L)` (15);
+- condition (8) holds for the trigger's `gamma`, `eps1` with some `P > 0`.
+Time-triggered sampling with period `h < MASP` rests on the same `gamma` (the L2 gain of (8)), so the
+same three checks apply with `h` in place of `T`.
+
+The third check is never taken on trust: the document's `P` (its `certificate.P`) is checked with
+`check_certificate`; where the document has no `P`, or its `P` does not certify this trigger (an edited
+document), the `P` of (8) with the largest margin is searched (`lmi.find_lyapunov`) and that `P` is
+certified in float64 the same way. A trigger for which no `P` certifies does not hold, whatever the
+document says: a hand-written `{"gamma": 1e-3, "eps1": 1, "T": 1}` on a stable loop passes the first two
+checks (its MASP is large) and diverges.
+
+PETC and the decentralised rule are not covered by Theorem 1: nothing is claimed for them (`status`
+"not covered"), but a loop whose `A1` is not Hurwitz fails for every scheme.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..document import Design
+from ..model import masp
+from .certificate import Certificate, check_certificate
+
+__all__ = ["guarantee", "describe", "COVERED"]
+
+COVERED = ("continuous", "periodic")  # the schemes Theorem 1 speaks for
+
+
+def _lmi8(design: Design, T: float) -> tuple[str, list[str], Certificate | None]:
+    """Condition (8) for the design's trigger: ("verified" | "found" | "failed", reasons, certificate)."""
+    from .trigger import certify  # deferred on purpose: the Lyapunov search imports cvxpy
+
+    cl = design.closed_loop
+    if not (design.mu > 0 and design.eps1 > 0 and math.isfinite(design.mu) and math.isfinite(design.eps1)):
+        return "failed", [f"condition (8) needs gamma > 0 and eps1 > 0, got gamma = {design.gamma:.6g}, "
+                          f"eps1 = {design.eps1:.6g}"], None
+    c = design.certificate
+    cd = c if isinstance(c, dict) else (c.to_dict() if c is not None else None)
+    notes = []
+    if cd and cd.get("P") is not None:
+        try:
+            cert = check_certificate(cl, np.asarray(cd["P"], float), design.mu, design.eps1, T,
+                                     state_scaling=cd.get("state_scaling"))
+        except Exception as exc:  # a malformed P: searched for below
+            notes.append(f"the document's P could not be checked ({type(exc).__name__})")
+        else:
+            if _lmi_ok(cert):
+                return "verified", [], cert
+            notes.append("the document's P does not certify this trigger")
+    cert = certify(design.with_trigger(T=T))
+    if cert.P is not None and _lmi_ok(cert):
+        return "found", [], cert
+    if cert.P is None:
+        why = "no P > 0 satisfies it (the Lyapunov search is infeasible)"
+    else:
+        why = (f"the best P found has margins (8) {cert.lmi8_margin:.3g}, P {cert.P_margin:.3g}, "
+               f"below the certification threshold {cert.tol:.2g}")
+    return "failed", notes + [f"condition (8) does not hold for gamma = {design.gamma:.6g}, eps1 = {design.eps1:.6g}: "
+                              f"{why}"], cert
+
+
+def _lmi_ok(cert: Certificate) -> bool:
+    return bool(cert.lmi8_margin > cert.tol and cert.P_margin > cert.tol)
+
+
+def guarantee(design: Design, mode: str | None = None, h: float | None = None) -> dict:
+    """The design's guarantee for a scheme, every inequality re-checked in float64.
+
+    Arguments:
+        design: the design (its plant, controller and trigger `gamma`, `eps1`, `T`).
+        mode: the scheme (`continuous` is rule (14); default the document's `trigger.kind`).
+        h: the period of `periodic` (default the document's `h`, else `T`).
+
+    Returns:
+        `{"status", "holds", "covered", "checked", "reasons", "certificate", "margins"}`: `status` is
+        "holds", "fails" or "not covered"; `holds` is True only for "holds"; `certificate` says where the
+        `P` of (8) came from ("verified": the document's; "found": the Lyapunov search; "failed";
+        "absent" where (8) is not what the scheme rests on).
+    """
+    kind = mode or design.trigger_extra.get("kind", "continuous")
+    cl = design.closed_loop
+    reasons, checked = [], ["A1 Hurwitz"]
+    with np.errstate(all="ignore"):
+        eig = np.linalg.eigvals(cl.A1)
+    stable = bool(np.max(eig.real) < 0)
+    if not stable:
+        reasons.append(f"the closed loop is not stable: A1 has an eigenvalue with real part {np.max(eig.real):.4g}")
+    covered = kind in COVERED
+    cert_state, margins = "absent", {}
+    if covered:
+        m = masp(design.gamma, cl.L) if design.gamma > 0 else math.inf
+        if kind == "continuous":
+            checked.append("T < MASP (15)")
+            T = design.T
+            if not (0 < T < m):
+                reasons.append(f"T = {T:.6g} is not in (0, MASP = {m:.6g}) of (15) for gamma = {design.gamma:.6g}, "
+                               f"L = {cl.L:.6g}")
+        else:
+            checked.append("h < MASP (15)")
+            hh = h if h is not None else design.trigger_extra.get("h", design.T)
+            T = float(hh) if hh is not None else math.nan
+            if not (0 < T < m):
+                reasons.append(f"the period h = {hh} is not in (0, MASP = {m:.6g})")
+        if stable:
+            checked.append("condition (8) with a P certified in float64")
+            cert_state, why, cert = _lmi8(design, T if math.isfinite(T) and T > 0 else design.T)
+            reasons += why
+            if cert is not None:
+                margins = {"lmi8": cert.lmi8_margin, "P": cert.P_margin, "tol": cert.tol}
+        if math.isfinite(m) and T > 0:
+            margins["T"] = 1.0 - T / m
+    status = "fails" if reasons else ("holds" if covered else "not covered")
+    return {"status": status, "holds": status == "holds", "covered": covered, "checked": checked, "reasons": reasons,
+            "certificate": cert_state, "margins": margins}
+
+
+def describe(g: dict) -> str:
+    """The guarantee in one line, as the commands print it."""
+    if g["status"] == "holds":
+        src = {"verified": "the document's P", "found": "a P found by the Lyapunov search"}.get(g["certificate"], "")
+        return "holds" + (f" (condition (8) certified with {src})" if src else "")
+    if g["status"] == "not covered":
+        return "not covered (Theorem 1 says nothing about this scheme; no guarantee is claimed)"
+    return "DOES NOT HOLD: " + "; ".join(g["reasons"])

@@ -1,0 +1,99 @@
+"""The guarantee reported for a design: never "holds" for a trigger that condition (8) does not certify.
+
+A hand-written trigger `{"gamma": 1e-3, "eps1": 1, "T": 1}` on paper-21b's stable loop passes the checks
+that need no `P` (A1 Hurwitz; its MASP is about 1.6e3 s, so T = 1 < MASP) and every trajectory diverges:
+the guarantee must rest on (8) with a `P` certified in float64, searched for where the document has none.
+Independent evidence that a verdict is right: a design said to hold must decay in simulation, and the
+diverging one must grow.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from jaxetc.document import load_design
+from jaxetc.examples import paper_design
+
+from .helpers import cli, refused, strict_json, write
+
+ADVERSARY = {"gamma": 1e-3, "eps1": 1.0, "T": 1.0}
+SCHEMES = ["continuous", "periodic", "petc", "decentralized"]
+
+
+def adversary_doc():
+    d = paper_design("paper-21b")
+    d["trigger"] = dict(ADVERSARY)
+    return d
+
+
+@pytest.mark.parametrize("mode", SCHEMES)
+def test_a_trigger_that_eight_does_not_certify_never_holds(mode):
+    g = load_design(adversary_doc()).guarantee(mode, 1.0 if mode in ("periodic", "petc") else None)
+    assert g["holds"] is False
+    if mode in ("continuous", "periodic"):
+        assert g["status"] == "fails" and g["certificate"] == "failed"
+        assert any("condition (8) does not hold" in r for r in g["reasons"]), g["reasons"]
+        assert g["margins"]["lmi8"] < 0  # not a borderline case: (8) is violated, not merely unproved
+    else:  # Theorem 1 says nothing about these schemes: nothing that reads as a guarantee
+        assert g["status"] == "not covered" and g["covered"] is False
+
+
+@pytest.mark.parametrize("name", ["paper-21a", "paper-21b"])
+def test_a_printed_controller_without_P_is_certified_by_a_search(name):
+    """The paper's printed controllers come without P: (8) is certified with a P found by the Lyapunov search,
+    its margins above the threshold by orders of magnitude (so the verdict does not hang on rounding)."""
+    g = load_design(name).guarantee()
+    assert g["status"] == "holds" and g["certificate"] == "found", g
+    assert g["margins"]["lmi8"] > 1e3 * g["margins"]["tol"] and g["margins"]["P"] > 1e3 * g["margins"]["tol"]
+
+
+def test_the_documents_P_is_verified_and_an_edited_trigger_is_searched_again(paper_designs):
+    design = paper_designs[(1.0, 0.0, 0.0, 1e4)]
+    doc = design.to_dict()
+    assert load_design(doc).guarantee()["certificate"] == "verified"
+    edited = copy.deepcopy(doc)  # a smaller gamma than the document's P proves: that P cannot certify it
+    edited["trigger"].update(gamma=design.gamma * 0.5, mu=(design.gamma * 0.5) ** 2)
+    g = load_design(edited).guarantee()
+    assert g["certificate"] in ("found", "failed")
+    if g["certificate"] == "failed":
+        assert any("the document's P does not certify" in r for r in g["reasons"])
+    tampered = copy.deepcopy(doc)
+    tampered["trigger"] = dict(ADVERSARY)
+    g = load_design(tampered).guarantee()
+    assert g["status"] == "fails" and "the document's P does not certify this trigger" in g["reasons"]
+
+
+def test_evaluate_refuses_the_diverging_design_and_reports_it_when_allowed(tmp_path, capsys):
+    f = write(tmp_path / "adv.json", adversary_doc())
+    refused(capsys, "evaluate", f, "--samples", "8", "--horizon", "2", "--quiet",
+            match=r"condition \(8\) does not hold for gamma = 0\.001.*--allow-uncertified")
+    refused(capsys, "simulate", f, "--z0", "1,0,0,0,0,0", "--horizon", "1", match=r"condition \(8\) does not hold")
+    rc, out, _ = cli(capsys, "evaluate", f, "--samples", "16", "--horizon", "5", "--quiet", "--json", "--allow-uncertified")
+    s = strict_json(out)
+    assert rc == 0 and s["guarantee"]["holds"] is False and s["guarantee"]["status"] == "fails"
+    assert s["decay_rate"]["mean"] > 0  # the simulation agrees: the state grows
+
+
+def test_a_design_said_to_hold_decays_in_simulation(capsys):
+    rc, out, _ = cli(capsys, "evaluate", "paper-21b", "--samples", "16", "--horizon", "10", "--quiet", "--json")
+    s = strict_json(out)
+    assert rc == 0 and s["guarantee"]["status"] == "holds"
+    assert s["decay_rate"]["mean"] < 0 and s["status_counts"] == {"ok": 16}
+
+
+def test_uncovered_schemes_print_no_guarantee(capsys):
+    rc, out, _ = cli(capsys, "evaluate", "paper-21b", "--mode", "petc", "--h", "0.01", "--samples", "8",
+                     "--horizon", "1", "--quiet")
+    line = next(x for x in out.splitlines() if "guarantee:" in x)
+    assert rc == 0 and "not covered" in line and "holds" not in line
+
+
+def test_gamma_zero_is_not_certified():
+    d = adversary_doc()
+    d["trigger"] = {"gamma": 0.0, "eps1": 1.0, "T": 0.01}
+    g = load_design(d).guarantee()
+    assert g["status"] == "fails" and any("gamma > 0" in r for r in g["reasons"])
+    assert np.isfinite(load_design("paper-21b").guarantee("periodic", 0.005)["margins"]["T"])
