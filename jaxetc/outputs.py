@@ -11,6 +11,16 @@
   (`renameat2(RENAME_EXCHANGE)` where the kernel has it), so that a reader sees the old set or the
   new one, never a mix. The staging folder is also where a resumable run keeps its finished chunks:
   a killed run leaves it, and a rerun with the same arguments picks it up.
+- Exclusion: every output a command checks is locked for the rest of the command (`lock_output`: an
+  `flock` on a sibling `.NAME.jaxetc-lock`), so that a second jaxetc process refuses at once to write the same
+  file or folder, `--force` or not. The last step is atomic against what exists THEN: a file checked
+  without `force` is created by a rename that must not replace (`renameat2(RENAME_NOREPLACE)`, else a hard
+  link), and a folder is swapped in only over a folder jaxetc wrote (its `.jaxetc.json`) or an empty one:
+  whatever another program put at the path while the run was under way is left as it is, the results are
+  kept in the staging folder or temporary file, and the message says where. jaxetc never removes a folder
+  that lacks its mark.
+- Names of the sibling files (temporary, staging, lock) keep within the file system's name limit: a long
+  name gets a short hashed sibling instead (`_sibling`); a name over the limit is refused before any work.
 - `dumps`: JSON with `null` for NaN and infinities (`NaN` is not JSON).
 """
 
@@ -18,6 +28,9 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import errno
+import fcntl
+import hashlib
 import io
 import json
 import math
@@ -32,7 +45,7 @@ import numpy as np
 from .errors import InputError
 
 __all__ = ["check_output_file", "write_text", "write_bytes", "save_figure", "OutputDir", "dumps", "jsonable",
-           "read_json"]
+           "read_json", "lock_output", "release_outputs"]
 
 MARK = ".jaxetc.json"  # written into every output folder jaxetc owns
 
@@ -44,6 +57,107 @@ def _umask() -> int:
 
 
 _SPECIAL = ("/dev/", "/proc/", "/sys/")
+_RENAME_NOREPLACE = 1
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _name_max(parent: Path) -> int:
+    try:
+        return int(os.pathconf(parent if str(parent) else ".", "PC_NAME_MAX"))
+    except (OSError, ValueError):
+        return 255
+
+
+def _check_name(p: Path, what: str) -> None:
+    """A name the file system can hold, refused before any work (not after a solve)."""
+    limit = _name_max(p.parent if str(p.parent) else Path("."))
+    n = len(os.fsencode(p.name))
+    if n > limit:
+        raise InputError(f"{what}: the name {p.name[:40]}... is {n} bytes long; this file system allows at most {limit}")
+
+
+def _sibling(p: Path, tag: str) -> Path:
+    """The hidden sibling `.NAME.TAG` of `p`, or `.jaxetc-HASH.TAG` where that would exceed the name limit (a
+    legal name of 250 characters must not be refused for the suffix jaxetc adds)."""
+    name = f".{p.name}.{tag}"
+    if len(os.fsencode(name)) + 16 > _name_max(p.parent if str(p.parent) else Path(".")):  # + mkstemp's random part
+        name = f".jaxetc-{hashlib.sha1(os.fsencode(p.name)).hexdigest()[:16]}.{tag}"
+    return p.parent / name
+
+
+# --------------------------------------------------------------------------------------------
+# exclusion of other jaxetc processes
+
+_LOCKS: dict[str, tuple[int, Path, bool]] = {}  # real path -> (fd, lock file, overwrite allowed)
+
+
+def _key(p: Path) -> str:
+    return os.path.join(os.path.realpath(p.parent if str(p.parent) else "."), p.name)
+
+
+def lock_output(p: Path, what: str, overwrite: bool) -> None:
+    """Hold an exclusive lock on the output `p` until `release_outputs` (or the process's end): a second jaxetc
+    process that wants to write `p` is refused at once. `overwrite` is remembered: a path checked without
+    `--force` is never replaced at the end, whatever the writer asks (a file created there meanwhile is kept)."""
+    k = _key(p)
+    if k in _LOCKS:
+        fd, lp, ow = _LOCKS[k]
+        _LOCKS[k] = (fd, lp, ow and overwrite)
+        return
+    lp = _sibling(p, "jaxetc-lock")
+    for _ in range(8):
+        try:
+            fd = os.open(lp, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666 & ~_umask())
+        except OSError as exc:
+            raise InputError(f"{what}: cannot create files in {p.parent if str(p.parent) else '.'} "
+                             f"({exc.strerror})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            try:
+                pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            finally:
+                os.close(fd)
+            raise InputError(f"{what}: another jaxetc process (pid {pid}) is writing {p}; wait for it to finish or "
+                             "choose another path") from None
+        try:  # the lock file may have been removed and created again by its last holder: lock the one at the path
+            same = os.stat(lp).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            _LOCKS[k] = (fd, lp, overwrite)
+            return
+        os.close(fd)
+    raise InputError(f"{what}: could not lock {p} (its lock file {lp} keeps changing)")
+
+
+def _overwrite_allowed(p: Path, overwrite: bool) -> bool:
+    held = _LOCKS.get(_key(p))
+    return overwrite and (held is None or held[2])
+
+
+def _release(k: str) -> None:
+    held = _LOCKS.pop(k, None)
+    if held is not None:
+        fd, lp, _ = held
+        try:
+            os.unlink(lp)  # while still locked: a process that opened the old file finds it gone and retries
+        except OSError:
+            pass
+        os.close(fd)
+
+
+def release_output(p: Path) -> None:
+    _release(_key(p))
+
+
+def release_outputs() -> None:
+    """Release every output lock this process holds (the command is over)."""
+    for k in list(_LOCKS):
+        _release(k)
 
 
 def _real_target(path, what: str) -> Path:
@@ -72,7 +186,10 @@ def check_output_file(path, force: bool, what: str = "--out") -> Path:
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise InputError(f"{what}: the directory {parent} does not exist")
+    _check_name(p, what)
     _check_existing(p, what, force, "pass --force to overwrite it")
+    lock_output(p, what, force)
+    _check_existing(p, what, force, "pass --force to overwrite it")  # again, now that no jaxetc process can create it
     return p
 
 
@@ -88,26 +205,59 @@ def _check_existing(p: Path, what: str, overwrite: bool, hint: str = "refusing t
             raise InputError(f"{what}: {p} exists already; {hint}")
 
 
+def _rename_noreplace(src: str, dst: Path) -> None:
+    """Rename `src` to `dst` unless `dst` exists (FileExistsError): atomic against a file created meanwhile."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        fn = None
+    if fn is not None:
+        fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+        if fn(_AT_FDCWD, os.fsencode(src), _AT_FDCWD, os.fsencode(str(dst)), _RENAME_NOREPLACE) == 0:
+            return
+        err = ctypes.get_errno()
+        if err == errno.EEXIST:
+            raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), str(dst))
+        if err not in (errno.EINVAL, errno.ENOSYS, errno.EPERM, errno.ENOTSUP):
+            raise OSError(err, os.strerror(err), str(dst))
+    os.link(src, dst)  # fails if dst exists; where neither works, the caller's OSError says so
+    os.unlink(src)
+
+
 def _atomic(path, write, overwrite: bool = True) -> None:
     path = _real_target(path, str(path))
-    _check_existing(path, "output file", overwrite)
+    checked = _key(path) in _LOCKS  # checked free before the work: what is there now appeared during the run
+    overwrite = _overwrite_allowed(path, overwrite)
+    _check_existing(path, "output file", overwrite or checked)  # a directory, a device: never replaced
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise InputError(f"{path}: the directory {parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".jaxetc-tmp", dir=parent)
+    side = _sibling(path, "")
+    fd, tmp = tempfile.mkstemp(prefix=side.name, suffix=".jaxetc-tmp", dir=parent)
     try:
         os.fchmod(fd, 0o666 & ~_umask())  # mkstemp creates 0600; a written file keeps the umask's mode
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            try:
+                _rename_noreplace(tmp, path)
+            except FileExistsError:
+                kept, tmp = tmp, None
+                raise InputError(f"{path} was created by another program while this run was under way; it is left "
+                                 f"as it is, and this run's result is kept in {kept}") from None
     except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
         raise
+    release_output(path)
 
 
 def write_bytes(path, data: bytes, overwrite: bool = True) -> None:
@@ -181,8 +331,6 @@ def read_json(path, what: str) -> dict:
 # --------------------------------------------------------------------------------------------
 # output folders
 
-_RENAME_EXCHANGE = 2
-_AT_FDCWD = -100
 
 
 def _exchange(a: Path, b: Path) -> bool:
@@ -223,11 +371,21 @@ class OutputDir:
             # the swap of the committed set would move the folder this process (and the user's shell) is in
             raise InputError(f"{what}: {target} is the current folder or one above it; give the name of a folder for "
                              "the results")
-        if os.path.lexists(t) and not t.is_dir():
-            raise InputError(f"{what}: {t} exists and is not a directory")
         if not t.parent.is_dir():
             raise InputError(f"{what}: the directory {t.parent} does not exist")
+        _check_name(t, what)
+        OutputDir._check_contents(t, names, force, what)
+        lock_output(t, what, force)
+        OutputDir._check_contents(t, names, force, what)  # again, now that no other jaxetc process can write it
+        return t
+
+    @staticmethod
+    def _check_contents(t: Path, names, force: bool, what: str) -> None:
+        if os.path.lexists(t) and not t.is_dir():
+            raise InputError(f"{what}: {t} exists and is not a directory")
         if t.is_dir():
+            if os.path.ismount(t):
+                raise InputError(f"{what}: {t} is a mount point; the results are swapped in whole, give a folder inside it")
             entries = [e for e in os.listdir(t)]
             if entries and MARK not in entries:
                 raise InputError(f"{what}: {t} holds files jaxetc did not write; choose a new or empty folder")
@@ -236,12 +394,11 @@ class OutputDir:
             if clash and not force:
                 shown = ", ".join(clash[:5]) + (f" and {len(clash) - 5} more" if len(clash) > 5 else "")
                 raise InputError(f"{what}: {t} already holds {shown}; pass --force to overwrite")
-        return t
 
     def __init__(self, target, names, force: bool, key: dict | None = None, what: str = "--out"):
         self.target = t = self.check(target, names, force, what)
-        self.what = what
-        self.staging = t.parent / f".{t.name}.jaxetc-partial"
+        self.what, self.names, self.force = what, list(names), force
+        self.staging = _sibling(t, "jaxetc-partial")
         self.key = key or {}
         mark = self.staging / MARK
         if self.staging.exists():
@@ -271,22 +428,48 @@ class OutputDir:
         shutil.rmtree(self.staging, ignore_errors=True)
 
     def commit(self, drop=("chunks",)) -> Path:
-        """Swap the staging folder in as the target (the old target's files are removed)."""
+        """Swap the staging folder in as the target, atomically against what is at the target NOW: nothing
+        (a rename that does not replace), a folder jaxetc wrote (exchanged, then the old set removed) or an empty
+        folder. Anything else that appeared there while the run was under way is left untouched and the
+        results stay in the staging folder (InputError saying so). The lock is released."""
         for d in drop:
             p = self.staging / d
             if p.exists():
                 shutil.rmtree(p)
         write_text(self.staging / MARK, dumps({"jaxetc": "output folder", "key": self.key}, indent=2) + "\n")
         t = self.target
-        if not t.exists():
-            os.rename(self.staging, t)
+        kept = (f"; this run's results are kept in {self.staging} (rerun the same command once the path is free, "
+                "or move them)")
+        try:
+            self._check_contents(t, self.names, self.force, self.what)
+        except InputError as exc:
+            raise InputError(f"{exc} (it changed while this run was under way){kept}") from None
+        if not os.path.lexists(t):
+            try:
+                _rename_noreplace(str(self.staging), t)
+            except FileExistsError:
+                raise InputError(f"{self.what}: {t} was created by another program while this run was under way; "
+                                 f"it is left as it is{kept}") from None
         elif _exchange(self.staging, t):
-            shutil.rmtree(self.staging)  # now holds the old set
+            old = self.staging  # now holds what was at the target
+            if (old / MARK).exists():
+                shutil.rmtree(old)
+            else:
+                try:
+                    os.rmdir(old)  # an empty folder
+                except OSError:  # replaced between the check and the exchange: put it back
+                    _exchange(self.staging, t)
+                    raise InputError(f"{self.what}: {t} was replaced by another program while this run was under "
+                                     f"way; it is left as it is{kept}") from None
         else:  # no atomic exchange here: move the old set aside first
-            old = t.parent / f".{t.name}.jaxetc-old"
+            old = _sibling(t, "jaxetc-old")
             if old.exists():
                 shutil.rmtree(old)
             os.rename(t, old)
             os.rename(self.staging, t)
-            shutil.rmtree(old)
+            if (old / MARK).exists():
+                shutil.rmtree(old)
+            else:
+                os.rmdir(old)
+        release_output(t)
         return t

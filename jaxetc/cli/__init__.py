@@ -14,6 +14,7 @@ import threading
 import warnings
 
 from ..errors import InputError, JaxetcError
+from ..outputs import release_outputs
 from ..progress import line_open
 
 EXIT_ERROR = 2
@@ -243,6 +244,7 @@ def _main(argv) -> int:
         print(f"jaxetc: error: unexpected {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR
     finally:
+        release_outputs()  # the command is over: its outputs are no longer locked
         while _REDELIVERIES:  # the run is over: a signal not yet raised again is not raised after it
             _REDELIVERIES.pop().cancel()
         sys.unraisablehook = old_hook

@@ -5,13 +5,14 @@ from __future__ import annotations
 import argparse
 
 from .. import checks
+from ..errors import InputError
 from ..outputs import check_output_file
 from . import args as A
 
 
 def _emit(design, a, out):
     if out is not None:
-        design.save(out, overwrite=True)
+        design.save(out, overwrite=a.force)
     if a.json:
         print(design.to_json())
     else:
@@ -42,8 +43,11 @@ def cmd_emulate(a):
 
     out = check_output_file(a.out, a.force) if a.out is not None else None
     plant = load_plant(a.plant)
+    if a.emulation_weights is not None and a.eps1 is not None:
+        raise InputError("--emulation-weights: not with --eps1 (a fixed eps1 minimises mu alone; the weights are for "
+                         "min w_mu mu + w_eps eps); give one of them")
     controller = load_controller(a.controller, plant)
-    w = checks.weights(a.emulation_weights, n=2, what="--emulation-weights")
+    w = checks.weights(a.emulation_weights if a.emulation_weights is not None else "1,1", n=2, what="--emulation-weights")
     shielded_import(*DESIGN_LIBS)
     from ..design.emulation import emulate
 
@@ -76,8 +80,8 @@ def add_parsers(sub):
     p = sub.add_parser("emulate", help="emulation design: the trigger of (8) for a given controller")
     p.add_argument("plant", metavar="PLANT", help="plant JSON {A, B, C}, a design document, or donkers2012")
     p.add_argument("--controller", required=True, help="JSON {A, B, C} or a design document (its controller is used)")
-    p.add_argument("--emulation-weights", default="1,1",
-                   help="w_mu,w_eps of min w_mu mu + w_eps eps over (8), eps = 1/eps1 (default 1,1)")
+    p.add_argument("--emulation-weights", default=None,
+                   help="w_mu,w_eps of min w_mu mu + w_eps eps over (8), eps = 1/eps1 (default 1,1; not with --eps1)")
     p.add_argument("--weights", dest="emulation_weights", action=A.deprecated, new="--emulation-weights", help=argparse.SUPPRESS)
     p.add_argument("--eps1", type=A.positive_number, default=None, help="fix eps1 of (14) and minimise mu (instead of the weights)")
     p.add_argument("--time-scale", type=A.time_scale_number, default=1.0,
