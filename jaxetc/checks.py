@@ -218,14 +218,15 @@ def weights(value, n: int = 4, what: str = "weights") -> tuple:
     """The LMI weights `(l1, l2, l3, l4)` of (19)/(21) on `(mu, alpha, beta, eps)` (three are (19),
     `l4 = 0`), or with `n = 2` the emulation weights `(w_mu, w_eps)`: >= 0, not all zero, at most 1e12."""
     names = "l1,l2,l3[,l4]" if n == 4 else "w_mu,w_eps"
+    count = "3 or 4" if n == 4 else str(n)
     try:
         w = numbers_list(value, what)
     except InputError:
-        raise InputError(f"{what}: expected {n} numbers {names}, got {value!r}") from None
+        raise InputError(f"{what}: expected {count} numbers {names}, got {value!r}") from None
     if len(w) == n - 1 and n == 4:
         w = w + [0.0]  # problem (19)
     if len(w) != n:
-        raise InputError(f"{what}: expected {n} numbers ({names}), got {len(w)}")
+        raise InputError(f"{what}: expected {count} numbers ({names}), got {len(w)}")
     if any(x < 0 for x in w):
         raise InputError(f"{what}: expected weights >= 0, got {w}")
     if not any(x > 0 for x in w):

@@ -95,7 +95,9 @@ class MonteCarloResult:
         return self.figures[name]
 
     def quantiles(self) -> dict:
-        return self.figures["quantiles"]
+        """`{figure: {q: value}}` for the per-condition figures `iet_mean`, `iet_min`, `events`, `t_first`, with
+        `q` a float (0.5 is the median; the JSON output writes the keys as strings)."""
+        return {k: {float(q): v for q, v in d.items()} for k, d in self.figures["quantiles"].items()}
 
     @property
     def ic_seconds_per_s(self) -> float:

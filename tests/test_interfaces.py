@@ -1,0 +1,26 @@
+"""Options that are exclusive, messages that say what is expected, API types a user reads."""
+
+from __future__ import annotations
+
+from .helpers import refused
+
+
+def test_emulation_weights_and_eps1_are_exclusive(capsys):
+    refused(capsys, "emulate", "donkers2012", "--controller", "paper-21b", "--emulation-weights", "1,1", "--eps1", "1",
+            match=r"--emulation-weights: not with --eps1")
+
+
+def test_weights_message_names_three_or_four(capsys):
+    refused(capsys, "design", "donkers2012", "--weights", "1,2", match=r"expected 3 or 4 numbers \(l1,l2,l3\[,l4\]\), got 2")
+    refused(capsys, "emulate", "donkers2012", "--controller", "paper-21b", "--emulation-weights", "1,2,3",
+            match=r"expected 2 numbers")
+
+
+def test_quantiles_have_float_keys():
+    import jaxetc
+
+    r = jaxetc.monte_carlo(jaxetc.load_design("paper-21b"), samples=16, horizon=0.5, seed=0)
+    q = r.quantiles()
+    assert set(q) == {"iet_mean", "iet_min", "events", "t_first"}
+    assert all(isinstance(k, float) for d in q.values() for k in d) and 0.5 in q["iet_mean"]
+    assert q["iet_mean"][0.5] == r.figures["quantiles"]["iet_mean"]["0.5"]
