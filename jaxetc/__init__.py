@@ -2,9 +2,11 @@
 controllers, after Abdelrahim, Postoyan, Daafouz and Nesic, "Co-design of output feedback laws and
 event-triggering conditions for linear systems", IEEE CDC 2014.
 
-The pipeline, one subpackage a stage (README, "Architecture"):
-plant -> `design` (LMIs, certificate) -> `sim` (hybrid system, lanes, accumulators) -> `stats`
-(Monte Carlo driver, result) -> `studies` (tune, sweep, optimize, reproduce, bench) -> `cli`.
+The pipeline, one subpackage a stage (README, "Architecture"), each importing only the layers below it
+(the import-linter contract in pyproject.toml):
+plant -> `design` (LMIs, certificate, guarantee) -> `sim` (hybrid system, lanes, accumulators) -> `stats`
+(Monte Carlo driver, result, one trajectory) -> `studies` (tune, sweep, optimize, reproduce, bench) -> `cli`,
+over leaf modules: `errors`, `checks`, `outputs`, `executors`, `progress`, `status`, `summaries`, `plots`.
 
 Everything is imported lazily: importing `jaxetc` imports neither cvxpy nor JAX, the simulator never
 imports cvxpy and the design front end never imports JAX.
@@ -51,9 +53,10 @@ _LAZY = {
     "certify": ".design.trigger",
     "Designer": ".design.codesign",
     "emulate": ".design.emulation",
+    "guarantee": ".design.guarantee",
     # simulator (JAX)
-    "simulate": ".sim.simulate",
-    "SimulationResult": ".sim.simulate",
+    "simulate": ".stats.simulate",
+    "SimulationResult": ".stats.simulate",
     "HybridSystem": ".sim.system",
     # statistics
     "monte_carlo": ".stats.driver",

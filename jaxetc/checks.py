@@ -22,7 +22,7 @@ __all__ = [
     "MAX_FIRST_EVENTS", "MAX_BUFFER_BYTES",
     "finite_number", "positive_number", "nonneg_number", "fraction", "positive_int", "nonneg_int", "seed",
     "numbers_list", "pair", "mode", "time_scale", "weights", "matrix", "psd_matrix", "cost_weight", "continuous_time",
-    "zero_feedthrough", "initial_size", "state_bound",
+    "zero_feedthrough", "initial_size", "state_bound", "initial_conditions",
 ]
 
 # the triggering schemes of the simulator: the paper's rule (14) and the ones it compares with
@@ -338,3 +338,20 @@ def initial_size(size: float, homogeneous: bool, kind: str, what: str, dtype: st
 def cost_weight(value, what: str) -> float:
     """The scalar of `--cost-q q` / `--cost-r r` (q I, r I): a number >= 0."""
     return nonneg_number(value, what)
+
+
+def initial_conditions(z0, nz: int, what: str = "z0") -> np.ndarray:
+    """Initial conditions `(x(0), e(0))`: one (a vector) or several (rows), finite numbers, `nz` each."""
+    if isinstance(z0, (list, tuple)) and any(isinstance(v, bool) for v in np.ravel(np.asarray(z0, dtype=object))):
+        raise InputError(f"{what}: expected numbers, got booleans")
+    try:
+        a = np.asarray(z0, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"{what}: expected numbers, got {z0!r}"[:200]) from None
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] != nz or a.shape[0] == 0:
+        raise InputError(f"{what}: expected {nz} values (x then e, as in (5)) per initial condition, got shape {np.shape(z0)}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{what}: expected finite values, got NaN or inf")
+    return a

@@ -17,6 +17,7 @@ import dataclasses
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -41,7 +42,7 @@ class Design:
     T: float
     trigger_extra: dict = dataclasses.field(default_factory=dict)  # kind, h, sigma, eps, ...
     lmi: dict | None = None
-    certificate: object | None = None  # Certificate or a dict read from a file
+    certificate: Any = None  # a design.certificate.Certificate, or its dict read from a file
     polish: dict | None = None
     trigger_codesign: dict | None = None
     method: str = "given"
@@ -106,20 +107,12 @@ class Design:
     def save(self, path, overwrite: bool = True) -> None:
         write_text(path, self.to_json() + "\n", overwrite=overwrite)
 
-    def with_trigger(self, **kw) -> "Design":
+    def with_trigger(self, **kw) -> Design:
         """A copy with trigger fields replaced (`gamma`, `eps1`, `T`, or extras such as `kind`)."""
         base = {k: kw.pop(k) for k in ("gamma", "eps1", "T") if k in kw}
         extra = dict(self.trigger_extra)
         extra.update(kw)
         return dataclasses.replace(self, **base, trigger_extra=extra)
-
-    def guarantee(self, mode: str | None = None, h: float | None = None) -> dict:
-        """What the design's guarantee rests on, re-checked now in float64: `jaxetc.design.guarantee.guarantee`
-        (A1 Hurwitz, `T < MASP` (15), condition (8) with a `P` certified in float64, the document's or one
-        searched for). Deferred import on purpose: the search for `P` needs cvxpy, this module NumPy only."""
-        from .design.guarantee import guarantee
-
-        return guarantee(self, mode, h)
 
     def summary(self) -> str:
         lines = [f"jaxetc design ({self.method})"]

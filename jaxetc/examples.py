@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from .model import Plant
 
@@ -15,7 +16,7 @@ def donkers2012() -> Plant:
 
 
 # The paper's section V, as printed (4 digits); `T` as printed (slightly above the MASP of (15): MASP(sqrt(18433), 4.0586) = 0.011355).
-PAPER_ROWS = {
+PAPER_ROWS: dict[str, dict[str, Any]] = {
     "paper-19": dict(
         weights=(1, 1, 1, 0), T=0.0114, mu=18433, eps=2.7709e6, L=4.0586, alpha=4681.5, beta=4.6599,
         tau_min=0.0114, tau_avg=0.0114,

@@ -93,7 +93,7 @@ class Plant:
         _init_abc(self, A, B, C, "Plant")
 
     @classmethod
-    def from_state_space(cls, sys) -> "Plant":
+    def from_state_space(cls, sys) -> Plant:
         return cls(*_from_state_space(sys, "Plant"))
 
     @property
@@ -111,7 +111,7 @@ class Plant:
     def to_dict(self) -> dict:
         return {"A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist()}
 
-    def scaled(self, s: float) -> "Plant":
+    def scaled(self, s: float) -> Plant:
         """The plant on the time scale `t' = t / s`: `(s A, s B, C)`."""
         return Plant(s * self.A, s * self.B, self.C)
 
@@ -194,7 +194,7 @@ class Controller:
         if self.C.shape[0] != plant.nu:
             raise InputError(f"controller.C: expected {plant.nu} rows (the plant's inputs), got shape {self.C.shape}")
 
-    def time_scaled(self, s: float) -> "Controller":
+    def time_scaled(self, s: float) -> Controller:
         """The controller on the time scale `t' = t / s`: `(s A, s B, C)`."""
         return Controller(s * self.A, s * self.B, self.C)
 

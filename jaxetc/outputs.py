@@ -234,7 +234,8 @@ def _atomic(path, write, overwrite: bool = True) -> None:
     if not parent.is_dir():
         raise InputError(f"{path}: the directory {parent} does not exist")
     side = _sibling(path, "")
-    fd, tmp = tempfile.mkstemp(prefix=side.name, suffix=".jaxetc-tmp", dir=parent)
+    fd, tmp_name = tempfile.mkstemp(prefix=side.name, suffix=".jaxetc-tmp", dir=parent)
+    tmp: str | None = tmp_name
     try:
         os.fchmod(fd, 0o666 & ~_umask())  # mkstemp creates 0600; a written file keeps the umask's mode
         with os.fdopen(fd, "wb") as f:
@@ -242,12 +243,12 @@ def _atomic(path, write, overwrite: bool = True) -> None:
             f.flush()
             os.fsync(f.fileno())
         if overwrite:
-            os.replace(tmp, path)
+            os.replace(tmp_name, path)
         else:
             try:
-                _rename_noreplace(tmp, path)
+                _rename_noreplace(tmp_name, path)
             except FileExistsError:
-                kept, tmp = tmp, None
+                kept, tmp = tmp_name, None
                 raise InputError(f"{path} was created by another program while this run was under way; it is left "
                                  f"as it is, and this run's result is kept in {kept}") from None
     except BaseException:

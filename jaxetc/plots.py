@@ -58,8 +58,8 @@ def montecarlo_histograms(res, path=None, title=None):
     """Histograms of a Monte Carlo result: the pooled inter-transmission times (when computed), the
     per-condition average inter-transmission times, and the cost ratio and decay rate (when computed),
     from the merged histograms (no per-condition rows needed)."""
-    from .stats import summaries as S
-    from .sim.accumulators import hist_edges
+    from . import summaries as S
+    from .summaries import hist_edges
 
     panels = [("iet_mean", "average inter-transmission time per condition (s)", res.partial["transmissions"]["iet_mean"])]
     if "cost" in res.partial:
@@ -84,7 +84,7 @@ def montecarlo_histograms(res, path=None, title=None):
     ax.set_xlabel("inter-transmission time (s)")
     ax.set_ylabel("intervals (all conditions pooled)")
     ax.legend(fontsize=8)
-    for ax, (name, label, part) in zip(axes[1:], panels):
+    for ax, (_name, label, part) in zip(axes[1:], panels):
         h = part["hist"][:-1]
         nzb = np.nonzero(h)[0]
         if nzb.size:

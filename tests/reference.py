@@ -46,7 +46,7 @@ def reference_events(design, z0, n_events=50, horizon=20.0, scan=None, xtol=1e-1
                 a = b
                 if t + a > horizon:
                     return np.array(events)
-            tau = scipy.optimize.brentq(lambda s: phi(flow(z, s)), a, b, xtol=xtol, rtol=4 * np.finfo(float).eps)
+            tau = scipy.optimize.brentq(lambda s: phi(flow(z, s)), a, b, xtol=xtol, rtol=4 * np.finfo(float).eps)  # noqa: B023 (called within the iteration)
         t += tau
         if t > horizon:
             break
@@ -85,7 +85,7 @@ def reference_decentralized(design, z0, n_events=10, sigma=(1e-3, 1e-3), eps=(1e
                 break
             a = b
         def f(s):
-            return np.max(phis(flow(z, s)))
+            return np.max(phis(flow(z, s)))  # noqa: B023 (called within the iteration)
 
         # a node already at its threshold right after the other one's reset transmits at once
         tau = 0.0 if f(a) >= 0 else scipy.optimize.brentq(f, a, b, xtol=1e-15, rtol=4 * np.finfo(float).eps)

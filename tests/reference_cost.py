@@ -80,7 +80,7 @@ def dense_cost(design, z0, events, horizon, Q=1.0, R=0.0):
         s = min(te, horizon) - t
         if s > 0:
             zz = z
-            val, _ = scipy.integrate.quad(lambda r: float((v := scipy.linalg.expm(F * r) @ zz) @ Qc @ v), 0.0, s,
+            val, _ = scipy.integrate.quad(lambda r: float((v := scipy.linalg.expm(F * r) @ zz) @ Qc @ v), 0.0, s,  # noqa: B023
                                           epsabs=0.0, epsrel=1e-13, limit=200)
             cost += val
         if te >= horizon:

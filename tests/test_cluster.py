@@ -327,7 +327,7 @@ def test_cluster_chunk_default():
 
 
 def test_bench_cluster_measures_both_sides():
-    from jaxetc.studies.cluster import bench_cluster
+    from jaxetc.studies.bench import bench_cluster
 
     r = bench_cluster("local:2", jaxetc.load_design("paper-21b"), quick=True, say=lambda *a: None)
     assert r["workers"] == 2 and r["rounds"] == 1 and len(r["pairs_s"]) == 1 and r["same_tau_avg"]
@@ -337,12 +337,11 @@ def test_bench_cluster_measures_both_sides():
 
 def test_bench_keeps_its_figures_when_the_cluster_part_fails(monkeypatch):
     from jaxetc.studies import bench as _bench
-    from jaxetc.studies import cluster as _cluster
 
     def broken(*a, **k):
         raise RuntimeError("scheduler went away\nsecond line")
 
-    monkeypatch.setattr(_cluster, "bench_cluster", broken)
+    monkeypatch.setattr(_bench, "bench_cluster", broken)
     res = _bench.bench(quick=True, peers=(), progress=False, startup=False, cluster="local:2")
     assert res["cluster"] == {"error": "RuntimeError: scheduler went away"}
     assert res["jaxetc"] and res["design_sweep"]["points"] > 0

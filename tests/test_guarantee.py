@@ -14,6 +14,7 @@ import copy
 import numpy as np
 import pytest
 
+from jaxetc.design.guarantee import guarantee
 from jaxetc.document import load_design
 from jaxetc.examples import paper_design
 
@@ -31,7 +32,7 @@ def adversary_doc():
 
 @pytest.mark.parametrize("mode", SCHEMES)
 def test_a_trigger_that_eight_does_not_certify_never_holds(mode):
-    g = load_design(adversary_doc()).guarantee(mode, 1.0 if mode in ("periodic", "petc") else None)
+    g = guarantee(load_design(adversary_doc()), mode, 1.0 if mode in ("periodic", "petc") else None)
     assert g["holds"] is False
     if mode in ("continuous", "periodic"):
         assert g["status"] == "fails" and g["certificate"] == "failed"
@@ -45,7 +46,7 @@ def test_a_trigger_that_eight_does_not_certify_never_holds(mode):
 def test_a_printed_controller_without_P_is_certified_by_a_search(name):
     """The paper's printed controllers come without P: (8) is certified with a P found by the Lyapunov search,
     its margins above the threshold by orders of magnitude (so the verdict does not hang on rounding)."""
-    g = load_design(name).guarantee()
+    g = guarantee(load_design(name))
     assert g["status"] == "holds" and g["certificate"] == "found", g
     assert g["margins"]["lmi8"] > 1e3 * g["margins"]["tol"] and g["margins"]["P"] > 1e3 * g["margins"]["tol"]
 
@@ -53,16 +54,16 @@ def test_a_printed_controller_without_P_is_certified_by_a_search(name):
 def test_the_documents_P_is_verified_and_an_edited_trigger_is_searched_again(paper_designs):
     design = paper_designs[(1.0, 0.0, 0.0, 1e4)]
     doc = design.to_dict()
-    assert load_design(doc).guarantee()["certificate"] == "verified"
+    assert guarantee(load_design(doc))["certificate"] == "verified"
     edited = copy.deepcopy(doc)  # a smaller gamma than the document's P proves: that P cannot certify it
     edited["trigger"].update(gamma=design.gamma * 0.5, mu=(design.gamma * 0.5) ** 2)
-    g = load_design(edited).guarantee()
+    g = guarantee(load_design(edited))
     assert g["certificate"] in ("found", "failed")
     if g["certificate"] == "failed":
         assert any("the document's P does not certify" in r for r in g["reasons"])
     tampered = copy.deepcopy(doc)
     tampered["trigger"] = dict(ADVERSARY)
-    g = load_design(tampered).guarantee()
+    g = guarantee(load_design(tampered))
     assert g["status"] == "fails" and "the document's P does not certify this trigger" in g["reasons"]
 
 
@@ -94,6 +95,6 @@ def test_uncovered_schemes_print_no_guarantee(capsys):
 def test_gamma_zero_is_not_certified():
     d = adversary_doc()
     d["trigger"] = {"gamma": 0.0, "eps1": 1.0, "T": 0.01}
-    g = load_design(d).guarantee()
+    g = guarantee(load_design(d))
     assert g["status"] == "fails" and any("gamma > 0" in r for r in g["reasons"])
-    assert np.isfinite(load_design("paper-21b").guarantee("periodic", 0.005)["margins"]["T"])
+    assert np.isfinite(guarantee(load_design("paper-21b"), "periodic", 0.005)["margins"]["T"])

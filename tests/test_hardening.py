@@ -31,7 +31,6 @@ import pytest
 
 import jaxetc
 from jaxetc import checks
-from jaxetc.cli import main
 from jaxetc.examples import paper_design
 
 from .helpers import PLANT, cli, design_doc, refused, strict_json, write
@@ -197,7 +196,7 @@ def test_api_decentralized_huge_state_is_refused():
     with pytest.raises(jaxetc.InputError):
         jaxetc.simulate(jaxetc.load_design("paper-21a"), 1e200 * np.array(Z0), mode="decentralized", horizon=0.5)
     # in a batch, the condition that overflows is flagged, the others are simulated
-    from jaxetc.sim.accumulators import STATUS
+    from jaxetc.status import STATUS
 
     r = jaxetc.monte_carlo("paper-21a", z0=np.array([Z0, 1e200 * np.array(Z0)]), mode="decentralized", horizon=0.5)
     assert STATUS[int(r.status[0])] == "ok" and STATUS[int(r.status[1])] == "non-finite state"
@@ -678,7 +677,7 @@ def test_warnings_are_not_leaked_and_filters_are_restored(monkeypatch, capsys):
     from jaxetc.cli import design as D
 
     def noisy(a):
-        warnings.warn("a library's warning")
+        warnings.warn("a library's warning", stacklevel=1)
         np.log(np.zeros(1))  # NumPy: divide by zero
         return 0
 

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 import jaxetc
-from jaxetc.design import trigger as DT
 from jaxetc.cli import main
 
 GOOD = dict(A=[[0, 1], [-2, 3]], B=[[0], [1]], C=[[-1, 4]])

@@ -18,6 +18,7 @@ import pytest
 
 import jaxetc
 from jaxetc.cli import main
+from jaxetc.design.guarantee import guarantee
 from jaxetc.studies import optimize as O
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -155,7 +156,7 @@ def test_written_design_certifies_and_records_the_search(small_study):
     assert o["fresh"]["samples"] >= 10 * o["search"]["samples"]
     # re-checked from the file alone, in float64 (no solver): (8) with its P, T < MASP, A1 Hurwitz
     back = jaxetc.load_design(str(path))
-    g = back.guarantee()
+    g = guarantee(back)
     assert g["holds"] and g["certificate"] == "verified"
     assert back.T < back.masp and back.T > 0.99 * back.masp
     w = o["params"]["weights"]

@@ -9,12 +9,11 @@ import numpy as np
 import pytest
 
 import jaxetc
-from jaxetc.sim import loop, tables
-from jaxetc.sim.accumulators import STATUS
-from jaxetc.sim.system import HybridSystem
+from jaxetc import monte_carlo, sample_ball, simulate
 from jaxetc.examples import PAPER_ROWS, paper_design
-from jaxetc import monte_carlo, sample_ball
-from jaxetc import simulate
+from jaxetc.sim import loop, tables
+from jaxetc.sim.system import HybridSystem
+from jaxetc.status import STATUS
 
 from .reference import reference_decentralized, reference_events
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import jaxetc
-from jaxetc.studies import sweep as _sweep
 from jaxetc.examples import paper_design
+from jaxetc.studies import sweep as _sweep
 from jaxetc.studies.tune import parse_grid, tune
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..design.guarantee import guarantee
 from ..errors import InputError
 from . import args as A
 
@@ -62,12 +63,12 @@ def cmd_optimize(a):
                              "database server, e.g. --storage postgresql://user@host/db")
     from ..studies.cluster import cluster_client
 
-    with cluster_client(a.cluster) as client:
+    with cluster_client(a.cluster) as executor:
         # with no feasible design, the error says what limits the search; nothing is written but the study
         res = O.optimize(a.plant, maximize=maximize, constraints=constraints,
                          trials=a.trials if a.trials is not None else O.DEFAULT_TRIALS, samples=a.samples,
                          horizon=a.horizon, radius=a.radius, seed=a.seed, storage=storage, study=a.study,
-                         pareto=pareto, workers=a.workers, client=client, cost_q=a.cost_q, cost_r=a.cost_r,
+                         pareto=pareto, workers=a.workers, client=executor.client if executor is not None else None, cost_q=a.cost_q, cost_r=a.cost_r,
                          force=a.force, progress=not a.quiet, out=out)
     written, notes = [], []
     if pareto is None:
@@ -84,7 +85,7 @@ def cmd_optimize(a):
         d["written"] = [str(p) for p in written]
         d["notes"] = notes
         if res.best is not None:
-            d["guarantee"] = res.best.guarantee()
+            d["guarantee"] = guarantee(res.best)
         print(dumps(d))
         return 0
     c = res.trials

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import checks
-from ..design.guarantee import describe
+from ..design.guarantee import describe, guarantee
 from ..errors import InputError
 from ..outputs import OutputDir, check_output_file, dumps, write_text
 from . import args as A
@@ -66,7 +66,7 @@ def design_and_system(a):
     from . import SIM_LIBS, shielded_import
 
     design = load_design(a.design)
-    g = design.guarantee(a.mode, a.h)
+    g = guarantee(design, a.mode, a.h)
     if g["status"] == "fails" and not a.allow_uncertified:
         raise InputError(f"DESIGN {a.design}: the guarantee does not hold ({'; '.join(g['reasons'])}); "
                          "pass --allow-uncertified to simulate it anyway")
@@ -92,7 +92,7 @@ def cmd_simulate(a):
     if plot is not None and csvp is not None and plot.resolve() == csvp.resolve():
         raise InputError("--csv: the same file as --plot")
     design, g, system = design_and_system(a)
-    from ..sim.simulate import simulate
+    from ..stats.simulate import simulate
 
     z0 = checks.numbers_list(a.z0, "--z0")
     if len(z0) != system.nz:
@@ -157,13 +157,13 @@ def cmd_evaluate(a):
 
     csvw = None
     try:
-        with cluster_client(a.cluster) as client:
+        with cluster_client(a.cluster) as executor:
             csvw = CsvWriter(od.path("per_ic.csv"), atomic=False) if od is not None else None
             res = monte_carlo(system, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed, z0=z0,
                               chunk=a.chunk, chunk_size=a.chunk_size, devices=a.devices, dtype=a.dtype,
                               progress=not a.quiet, first_events=a.first_events, histogram=od is not None,
                               max_steps=a.max_steps, cost=not a.no_cost, keep_rows=od is None,
-                              store=od.path("chunks") if od is not None else None, force_store=a.force, client=client,
+                              store=od.path("chunks") if od is not None else None, force_store=a.force, executor=executor,
                               rows_sink=(lambda r: csvw.write(r["rows"], r["start"])) if csvw is not None else None)
         if csvw is not None:
             csvw.close()

@@ -6,6 +6,7 @@ import json
 import sys
 
 from .. import checks
+from ..design.guarantee import guarantee
 from ..errors import InputError
 from ..outputs import OutputDir, check_output_file, dumps, write_text
 from . import args as A
@@ -27,22 +28,22 @@ def cmd_tune(a):
         plot = str(out.with_name(out.stem + "_tune.png"))
     plot = check_output_file(plot, a.force, "--plot") if plot is not None else None
     design = load_design(a.design)
-    g = design.guarantee("continuous")
+    g = guarantee(design, "continuous")
     if not g["holds"] and not a.allow_uncertified:
         raise InputError(f"DESIGN {a.design}: its guarantee does not hold ({'; '.join(g['reasons'])}); tune re-certifies "
                          "every trigger of (8) for its controller, pass --allow-uncertified to start from it anyway")
-    with _cluster(a) as client:
+    with _cluster(a) as executor:
         res = tune(design, eps1_grid=a.eps1_grid, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed,
                    criterion=a.criterion, progress=not a.quiet, max_cost_ratio=a.max_cost_ratio,
                    max_decay_rate=a.max_decay_rate, cost_q=a.cost_q, cost_r=a.cost_r,
-                   executor=client.get_executor() if client is not None else None)
+                   executor=executor)
     if out is not None:
         res.best.save(out)
     if plot is not None:
         res.plot(plot)
     if a.json:
         d = res.to_dict()
-        d["guarantee"] = res.best.guarantee()
+        d["guarantee"] = guarantee(res.best)
         print(dumps(d))
     else:
         print(f"jaxetc tune: {len(res.rows)} values of eps1, {sum(r['certified'] for r in res.rows)} certified, "
@@ -69,10 +70,10 @@ def cmd_sweep(a):
     w = parse_weights(a.weights, a.grid)
     ts = checks.numbers_list(a.time_scales, "--time-scales")
     out = a.out if a.out is not None else "sweep_out"
-    with _cluster(a) as client:
+    with _cluster(a) as executor:
         rows = sweep(a.plant, w, ts, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed, out=out,
                      workers=a.workers, polish=a.polish, progress=not a.quiet, force=a.force, cost_q=a.cost_q,
-                     cost_r=a.cost_r, executor=client.get_executor() if client is not None else None)
+                     cost_r=a.cost_r, executor=executor)
     if a.json:
         print(dumps(rows))
     else:
@@ -92,10 +93,10 @@ def cmd_sweep(a):
 def cmd_reproduce(a):
     from ..studies.reproduce import reproduce
 
-    with _cluster(a) as client:
+    with _cluster(a) as executor:
         values, report = reproduce(out=a.out, samples=a.samples, quick=a.quick, quiet=a.quiet, force=a.force,
                                    cost_q=a.cost_q, cost_r=a.cost_r,
-                                   executor=client.get_executor() if client is not None else None)
+                                   executor=executor)
     if a.json:
         print(dumps(values))
     else:

@@ -9,7 +9,7 @@ import numpy as np
 
 from .. import checks
 from ..document import Design
-from ..errors import InfeasibleError, InputError
+from ..errors import InfeasibleError
 from ..model import DEFAULT_T_SAFETY, Controller, closed_loop
 from .codesign import as_plant
 from .timescale import plant_time_scale

@@ -105,6 +105,12 @@ def _infeasible_or_numerical(prob: cp.Problem, param, w: np.ndarray, what: str) 
                           "--time-scale)")
 
 
+def _scalar(v) -> float:
+    """The value of a scalar cvxpy variable after a solve that returned values (checked by `_solve`)."""
+    assert v.value is not None
+    return float(v.value)
+
+
 def _has_values(prob):
     try:
         return all(v.value is not None and np.all(np.isfinite(v.value)) for v in prob.variables())
@@ -222,8 +228,8 @@ class CodesignLMI:
         val = lambda v: np.array(v.value, dtype=float)  # noqa: E731
         return LMISolution(
             X=_nsym(val(self.X)), Y=_nsym(val(self.Y)), M=val(self.M), Z=val(self.Z).reshape(n, ny),
-            N=val(self.N).reshape(nu, n), eps=float(self.eps.value), mu=float(self.mu.value),
-            alpha=float(self.alpha.value), beta=float(self.beta.value), status=str(status), solve_time=dt,
+            N=val(self.N).reshape(nu, n), eps=_scalar(self.eps), mu=_scalar(self.mu),
+            alpha=_scalar(self.alpha), beta=_scalar(self.beta), status=str(status), solve_time=dt,
         )
 
 
@@ -324,7 +330,7 @@ class EmulationLMI:
                 "the emulation condition (8) is infeasible for this controller (is the closed loop A1 Hurwitz? "
                 "the condition is only sufficient)"
             )
-        return np.array(self.P.value), float(self.mu.value), 1.0 / float(self.eps.value), str(status)
+        return np.array(self.P.value), _scalar(self.mu), 1.0 / _scalar(self.eps), str(status)
 
     def solve_fixed_eps1(self, cl: ClosedLoop, eps1: float):
         self._set(cl)
@@ -332,7 +338,7 @@ class EmulationLMI:
         status = _solve(self.fixed, "emulation LMI (8) at fixed eps1")
         if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
             raise InfeasibleError(f"condition (8) is infeasible at eps1 = {eps1:.6g} for this controller")
-        return np.array(self.P.value), float(self.mu.value), str(status)
+        return np.array(self.P.value), _scalar(self.mu), str(status)
 
 
 class _LyapunovSearch:

@@ -9,8 +9,8 @@
   state inside a step, the jump);
 - `accumulators`: the figures computed as the simulation runs (transmission statistics, histograms,
   the first-K buffer, cost, decay rate), each with its host-side merge;
-- `loop`: the kernel that assembles them over a typed lane state; `run`: compilation, devices, slices;
-- `simulate`: one trajectory, with its transmissions, figures and sampled states.
+- `loop`: the kernel that assembles them over a typed lane state; `run`: compilation, devices, slices.
+One trajectory (`simulate`) is the driver's run of one condition: `jaxetc.stats.simulate`.
 
 Importing this package configures JAX once (`jaxconf`): float64, one XLA host device per CPU core (set
 before JAX loads), and the persistent compilation cache.

@@ -24,13 +24,15 @@ Adding a figure is adding one class here and listing it in `accumulators_for`.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..stats import summaries as S
+from .. import summaries as S
+from ..status import STATUS
+from ..summaries import HIST_BINS, HIST_LO, HIST_PER_DECADE, hist_edges
 from .parts import packed_products, rows_sum, small_matmul
 
 __all__ = ["FlowStep", "SampledStep", "Transmission", "Accumulator", "Transmissions", "Diagnostics",
@@ -38,17 +40,6 @@ __all__ = ["FlowStep", "SampledStep", "Transmission", "Accumulator", "Transmissi
            "QUANTILES", "STATUS"]
 
 QUANTILES = (0.0, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 1.0)
-# status codes, one per condition
-STATUS = {0: "ok", 1: "non-finite state", 2: "maximum number of steps reached; increase max_steps",
-          3: "event buffer full; increase max_events (statistics are still complete)",
-          4: "cost beyond float64 at this initial size (reported as inf); transmissions unaffected"}
-# the pooled histogram of every inter-transmission time (kernel side: a scatter per step)
-HIST_LO, HIST_HI, HIST_PER_DECADE = -8.0, 3.0, 20
-HIST_BINS = int((HIST_HI - HIST_LO) * HIST_PER_DECADE)
-
-
-def hist_edges() -> np.ndarray:
-    return 10.0 ** np.linspace(HIST_LO, HIST_HI, HIST_BINS + 1)
 
 
 class FlowStep(NamedTuple):
@@ -91,8 +82,8 @@ class Transmission(NamedTuple):
     ev: jax.Array  # (N,) a transmission within the horizon in this iteration
     t_ev: jax.Array  # (N,) its time
     nodes: jax.Array  # (nn, N) which nodes transmit
-    n_before: jax.Array  # (N,) transmissions of the lane's condition before this one
-    t_last: jax.Array  # (N,) the time of the previous one (NaN: none)
+    n_before: Any  # (N,) transmissions of the lane's condition before this one (None for the sampled schemes)
+    t_last: Any  # (N,) the time of the previous one (NaN: none; None for the sampled schemes)
 
 
 class Accumulator:

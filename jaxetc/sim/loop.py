@@ -41,14 +41,18 @@ every condition is done, reports progress and checks for Ctrl-C between slices.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..status import Status
 from . import parts
 from .accumulators import FlowStep, SampledStep, Transmission, accumulators_for
+
+# the status codes the kernel writes, as Python ints (constants of the compiled step)
+OK, NON_FINITE, MAX_STEPS, EVENTS_FULL = (int(s) for s in (Status.OK, Status.NON_FINITE, Status.MAX_STEPS, Status.EVENTS_FULL))
 
 __all__ = ["Cfg", "Lanes", "Carry", "make_kernel", "TRACE_COUNT"]
 
@@ -92,17 +96,18 @@ class Lanes(NamedTuple):
     dwell: jax.Array  # (N,) bool: the next iteration first applies the dwell time T
     done: jax.Array  # (N,) bool: the lane's trajectory is finished
     status: jax.Array  # (N,) int32
-    scale: jax.Array | None  # (2, N): the square of the state's scale (a power of two) and its exponent (control only)
-    steps: jax.Array | None  # (N,): iterations of the current condition (queue only)
-    ic: jax.Array | None  # (N,): the condition each lane runs (queue only)
+    # the optional parts are None where unused (Any: the kernel's code reads them only where they are set)
+    scale: Any  # (2, N): the square of the state's scale (a power of two) and its exponent (control only)
+    steps: Any  # (N,): iterations of the current condition (queue only)
+    ic: Any  # (N,): the condition each lane runs (queue only)
 
 
 class Carry(NamedTuple):
     lanes: Lanes
     acc: tuple  # one lane state (dict) per accumulator
     pooled: tuple  # one pooled state (dict) per accumulator
-    results: dict | None  # per-condition results (queue only): one (rows, Nq) buffer per dtype
-    next: jax.Array | None  # the next condition of the queue
+    results: Any  # per-condition results (queue only, else None): one (rows, Nq) buffer per dtype
+    next: Any  # the next condition of the queue (queue only, else None)
     finished: jax.Array  # conditions finished (progress)
     it: jax.Array  # iterations
 
@@ -117,7 +122,7 @@ def make_kernel(cfg: Cfg):
     """
     dt = jnp.dtype(cfg.dtype)
     kind = cfg.kind
-    nz, nx = cfg.nz, cfg.nx
+    nz = cfg.nz
     cap = cfg.capacity
     deg = cfg.degree
     D1 = deg + 1
@@ -175,11 +180,11 @@ def make_kernel(cfg: Cfg):
         is dropped): one scatter per dtype."""
         L = c.lanes
         n = lanes_idx.shape[0]
-        st = jnp.where(~L.done[lanes_idx], 2, L.status[lanes_idx])  # still running: step limit
+        st = jnp.where(~L.done[lanes_idx], MAX_STEPS, L.status[lanes_idx])  # still running: step limit
         vals = gathered(c, lanes_idx)
         lay, rows = layout(vals)
-        blocks = {g: [] for g in rows}
-        for i, k, g, off, r, shp in lay:
+        blocks: dict[str, list] = {g: [] for g in rows}
+        for i, k, g, _off, r, _shp in lay:
             blocks[g].append(vals[i][k].reshape(r, n))
         blocks["int32"].append(st.astype(jnp.int32)[None])
         res = {g: c.results[g].at[:, ics].set(jnp.concatenate(b), mode="drop") for g, b in blocks.items()}
@@ -362,12 +367,12 @@ def make_kernel(cfg: Cfg):
                 c, active, progressed = flow_body(p, c, horizon)
             L = c.lanes
             bad = active & ~parts.rows_all(jnp.isfinite(L.z), 0)
-            status = jnp.where(bad, 1, L.status)
+            status = jnp.where(bad, NON_FINITE, L.status)
             done = L.done | bad
             if refill:
                 steps = L.steps + progressed  # the condition's own steps, whatever its batch (not the waits)
-                over = active & ~done & (steps >= max_steps)  # status 2 when written out
-                L = L._replace(status=jnp.where(over, 2, status), done=done | over, steps=steps)
+                over = active & ~done & (steps >= max_steps)  # MAX_STEPS when written out
+                L = L._replace(status=jnp.where(over, MAX_STEPS, status), done=done | over, steps=steps)
                 return c._replace(lanes=L, it=c.it + 1)
             return c._replace(lanes=L._replace(status=status, done=done), it=c.it + 1)
 
@@ -398,15 +403,15 @@ def make_kernel(cfg: Cfg):
         if refill:
             c = flush(c, jnp.arange(N), c.lanes.ic)  # anything left (only after the step limit)
             lay, rows = layout(gathered(c, jnp.arange(N)))
-            for i, k, g, off, r, shp in lay:
+            for _i, k, g, off, r, shp in lay:
                 per[k] = c.results[g][off:off + r].reshape(shp + (Nq,))
             status = c.results["int32"][rows["int32"] - 1]
         else:
             for v in gathered(c, jnp.arange(N)):
                 per.update(v)
-            status = jnp.where(~c.lanes.done, 2, c.lanes.status)
+            status = jnp.where(~c.lanes.done, MAX_STEPS, c.lanes.status)
         if cfg.max_events:
-            status = jnp.where((status == 0) & (per["n_ev"] > cfg.max_events), 3, status)
+            status = jnp.where((status == OK) & (per["n_ev"] > cfg.max_events), EVENTS_FULL, status)
         per["status"] = status
         for a in accs:
             per = a.finish(per, p, cfg, horizon)

@@ -120,9 +120,8 @@ def exported(name: str, cfg: Cfg, fn, args):
     if d is None or os.environ.get("JAXETC_NO_EXPORT"):
         return fn
     try:
-        from jax import export
-
         import flatbuffers  # noqa: F401  (needed by Exported.serialize)
+        from jax import export
     except ImportError:
         return fn
     avals = jax.tree_util.tree_map(lambda a: (tuple(a.shape), str(a.dtype)), args)

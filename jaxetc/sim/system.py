@@ -23,7 +23,7 @@ from .tables import N_SUB
 __all__ = ["HybridSystem", "cost_form"]
 
 
-def cost_form(design: Design, nz: int, Q=None, R=None) -> np.ndarray:
+def cost_form(design: Design, nz: int, Q=None, R=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The integrand of the control cost as a quadratic form of `z = (xp, xc, e_y, e_u)`:
     `xp' Q xp + uhat' R uhat`, `uhat = Cc xc + e_u` the input the plant receives (held between
     transmissions). Defaults: `Q = I`, `R = 0`, or the design document's `cost`."""
@@ -60,9 +60,9 @@ class HybridSystem:
     params: dict  # name -> np.ndarray, the traced inputs of the kernel
     taylor: int = 14
     degree: int = 12
-    design: Design | None = None
-    cost_Q: np.ndarray | None = None
-    cost_R: np.ndarray | None = None
+    design: Design = None  # type: ignore[assignment]  # always set by from_design; a default keeps the fields' order
+    cost_Q: np.ndarray = None  # type: ignore[assignment]
+    cost_R: np.ndarray = None  # type: ignore[assignment]
 
     @property
     def nz(self) -> int:
@@ -106,7 +106,7 @@ class HybridSystem:
 
     @classmethod
     def from_design(cls, design, mode: str | None = None, h: float | None = None, sigma=None, eps=None,
-                    T: float | None = None, cost_q=None, cost_r=None) -> "HybridSystem":
+                    T: float | None = None, cost_q=None, cost_r=None) -> HybridSystem:
         """Build the simulator's matrices for a design.
 
         - `mode`: `continuous` (rule (14)), `periodic`, `petc`, `decentralized` (`schemes`). Default:

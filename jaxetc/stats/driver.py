@@ -24,7 +24,9 @@ import numpy as np
 
 from .. import checks
 from ..errors import InputError
+from ..executors import as_executor
 from ..outputs import write_bytes
+from ..status import Status
 from .sampling import normalise, sample_ball
 
 __all__ = ["monte_carlo", "plan", "run_chunk", "ChunkStore", "DEFAULT_LANES", "QUEUE_ROUNDS"]
@@ -151,16 +153,16 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     for a in cfg.accumulators():
         rows.update(a.rows(per, info))
     if "cost" in rows:
-        over = (rows["status"] == 0) & ~np.isfinite(rows["cost"])
-        rows["status"] = np.where(over, 4, rows["status"])
+        over = (rows["status"] == Status.OK) & ~np.isfinite(rows["cost"])
+        rows["status"] = np.where(over, int(Status.COST_OVERFLOW), rows["status"])
     if not system.homogeneous:  # squares of the state beyond the dtype: whatever the kernel found is not a result
         big = np.max(np.abs(zc), axis=1) > checks.state_bound(spec["dtype"])
-        rows["status"] = np.where(big, 1, rows["status"])
+        rows["status"] = np.where(big, int(Status.NON_FINITE), rows["status"])
     if "cost" in rows:
         # a trajectory not simulated to the horizon (a non-finite state, the step limit) has no cost or decay
         # rate: its last piece would be the open-loop flow to H (a cost of 1e37 on the paper's plant); NaN,
         # which the summaries leave out (their "n" counts the others)
-        cut = np.isin(rows["status"], (1, 2))
+        cut = ~np.isin(rows["status"], [int(s) for s in Status if s.reached_horizon])
         for k in ("cost", "cost_ratio", "decay_rate"):
             rows[k] = np.where(cut, np.nan, rows[k])
     if spec.get("keep_z0"):
@@ -290,13 +292,15 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
       results); `rows_sink(chunk_result)` receives each chunk's rows as it finishes (in chunk order).
     - `store`: a folder (or `ChunkStore`) where finished chunks are kept; a rerun with the same arguments
       computes only the missing ones (without `chunk_size`, in the store's chunks); a store of another run is
-      refused, or discarded with `force_store=True`. `executor` (a `concurrent.futures.Executor`) or `client` (a
-      `dask.distributed.Client`) runs chunks elsewhere.
+      refused, or discarded with `force_store=True`. `executor` runs the chunks elsewhere: a
+      `jaxetc.executors.Executor`, a `concurrent.futures.Executor` or a `dask.distributed.Client` (`client` is
+      the same argument under its former name).
     """
     from ..sim.run import default_max_steps
     from ..sim.system import HybridSystem
     from .result import MonteCarloResult
 
+    ex = as_executor(executor, "executor") if executor is not None else as_executor(client, "client")
     if isinstance(design, HybridSystem):
         system = design
         if cost_q is not None or cost_r is not None:
@@ -317,15 +321,14 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         Z = None
         n = samples
     else:
-        from ..sim.simulate import check_z0
-
-        Z = check_z0(z0, system.nz)
+        Z = checks.initial_conditions(z0, system.nz)
         n = Z.shape[0]
     # a scheme with absolute thresholds is not renormalised: a radius whose squares overflow is refused
     # (every condition would); given conditions beyond it are flagged one by one (run_chunk)
     if Z is None:
         checks.initial_size(radius, system.homogeneous, system.kind, "radius", dtype)
-    ms = checks.positive_int(max_steps, "max_steps") if max_steps else default_max_steps(system, horizon)
+    # None is the default; 0 is refused (as the CLI refuses it), not taken as the default
+    ms = checks.positive_int(max_steps, "max_steps") if max_steps is not None else default_max_steps(system, horizon)
     if chunk is not None:
         chunk = checks.positive_int(chunk, "chunk (lanes per device)", maximum=1 << 20)
     if chunk_size is not None:
@@ -335,20 +338,15 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     jaxconf.configure()
     import jax
 
-    all_dev = len(jax.devices()) if executor is None and client is None else 1
+    all_dev = len(jax.devices()) if ex is None else 1
     ndev = all_dev if devices is None else checks.positive_int(devices, "devices")
-    if executor is None and client is None and not 1 <= ndev <= all_dev:
+    if ex is None and not 1 <= ndev <= all_dev:
         raise InputError(f"devices: expected 1..{all_dev}, got {devices!r}")
     chunk_given = chunk_size
-    if (executor is not None or client is not None) and chunk_size is None:
-        workers = getattr(executor, "_max_workers", None) or 1
-        if client is not None:
-            workers = max(1, len(client.scheduler_info().get("workers", {})))
-        chunk_size = cluster_chunk(n, workers)
-    if client is not None and devices is None:
-        from ..studies.cluster import devices_per_worker
-
-        devices = devices_per_worker(client)
+    if ex is not None and chunk_size is None:
+        chunk_size = cluster_chunk(n, ex.workers)
+    if ex is not None and devices is None:
+        devices = ex.devices_per_worker
     pl = plan(n, ndev, chunk, chunk_size)
 
     def make_spec(pl, chunk_size):
@@ -423,7 +421,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
                 bar.update_to(min(n, (i + 1) * pl.chunk))
             else:
                 todo.append(i)
-        if executor is None and client is None:
+        if ex is None:
             for i in todo:
                 bar.status("compiling the kernel" if i == todo[0] else "")
                 res = run_chunk(spec, i, on_progress=bar.update_to)
@@ -434,10 +432,8 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
                 arrive(res)
                 bar.update_to(min(n, res["start"] + res["count"]))
         else:
-            from ..studies.cluster import map_chunks
-
             bar.status("running on the workers")
-            for res in map_chunks(executor or client, spec, todo):
+            for res in ex.map_unordered(run_chunk, {k: v for k, v in spec.items() if k != "system"}, todo):
                 if store is not None:
                     store.save(res)
                 arrive(res)
@@ -445,6 +441,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     finally:
         bar.close()
     wall = time.perf_counter() - t_start
+    assert partial is not None  # a run has at least one chunk
     figures = finalize(spec, partial)
     rows = None
     if keep_rows:

@@ -9,8 +9,7 @@ import os
 import tempfile
 from pathlib import Path
 
-
-from ..sim.accumulators import STATUS
+from ..status import STATUS
 
 __all__ = ["CSV_COLUMNS", "CsvWriter", "write_rows_csv"]
 
@@ -30,7 +29,8 @@ class CsvWriter:
 
     def __init__(self, path, atomic: bool = True):
         self.path = Path(path)
-        self.cols = None
+        self.cols: list[str] | None = None
+        self.tmp: str | None
         if atomic:
             fd, self.tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".jaxetc-tmp", dir=self.path.parent)
             from ..outputs import _umask
@@ -47,11 +47,12 @@ class CsvWriter:
             self.cols = [c for c in CSV_COLUMNS if c == "ic" or c in rows]
             nz = rows["z0"].shape[1] if "z0" in rows else 0
             self.w.writerow(self.cols + [f"z0_{j}" for j in range(nz)])
+        cols = self.cols
         n = rows["n_events"].size
         z0 = rows.get("z0")
         for i in range(n):
             out = []
-            for c in self.cols:
+            for c in cols:
                 if c == "ic":
                     out.append(str(start + i))
                 elif c == "status":

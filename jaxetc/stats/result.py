@@ -118,7 +118,7 @@ class MonteCarloResult:
             if k in f:
                 d[k] = {x: f[k][x] for x in ("mean", "ci", "quantiles")}
         if self.hist is not None:
-            from ..sim.accumulators import HIST_BINS, HIST_HI, HIST_LO
+            from ..summaries import HIST_BINS, HIST_HI, HIST_LO
 
             d["histogram"] = {"edges": f"10**linspace({HIST_LO:g}, {HIST_HI:g}, {HIST_BINS + 1})",
                               "counts_nonzero": {str(i): int(c) for i, c in enumerate(self.hist) if c}}

@@ -20,7 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["bench", "table", "FLOOR_FILE"]
+from ..errors import InputError
+
+__all__ = ["bench", "bench_cluster", "table", "FLOOR_FILE"]
 
 FLOOR_FILE = Path(__file__).resolve().parents[1] / "bench_floor.json"
 
@@ -204,8 +206,6 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True, start
         say("  the fixed overhead of a repeated `jaxetc evaluate paper-21b --json` ...")
         res["startup"] = _startup()
     if cluster:
-        from .cluster import bench_cluster
-
         say(f"  the same 1e5 conditions on a Dask cluster ({cluster}) against this process ...")
         try:
             res["cluster"] = bench_cluster(cluster, design, quick=quick, say=say)
@@ -242,7 +242,7 @@ def table(res) -> str:
         L.append(f"  {'jaxetc':<34} {r['samples']:>8} {r['wall_s']:8.2f} {r['compile_s']:9.2f} {r['ic_s_per_s']:10.0f}")
     if "jaxetc_kept" in res:
         r = res["jaxetc_kept"]
-        L.append(f"  {'jaxetc, first %d times kept' % r['kept']:<34} {r['samples']:>8} {r['wall_s']:8.2f} {r['compile_s']:9.2f} {r['ic_s_per_s']:10.0f}")
+        L.append(f"  {'jaxetc, first {} times kept'.format(r['kept']):<34} {r['samples']:>8} {r['wall_s']:8.2f} {r['compile_s']:9.2f} {r['ic_s_per_s']:10.0f}")
     for k, r in res["peers"].items():
         md = r.get("max_time_diff_s")
         L.append(f"  {k:<34} {r['samples']:>8} {r['wall_s']:8.2f} {r.get('compile_s', 0):9.2f} {r['ic_s_per_s']:10.0f} "
@@ -300,3 +300,46 @@ def table(res) -> str:
         parts = [f"{n:.0e}: {v:.0f} ({'reached' if v >= tgt else f'{tgt / v:.2f}x short'})" for n, v in pts]
         L.append("  target 1e5 IC-s/s for 1e4 to 1e6 conditions: " + ", ".join(parts))
     return "\n".join(L)
+
+
+def bench_cluster(address: str, design, quick: bool = False, say=print, rounds: int | None = None) -> dict:
+    """The same conditions on the cluster and in this process, alternately (`rounds` pairs: this machine's
+    noise of 20-30% between runs is larger than the difference measured): throughput, the ratio of the
+    walls (median of the pairs, and best against best), and the overhead per chunk: the workers' time not
+    spent simulating (scheduling, transfers, a worker idle while the last chunks run), `(wall x worker
+    threads - the chunks' own simulation times) / chunks`, in the best cluster run. The workers compile first (a
+    warm-up run of the same chunk size), and this process's run is timed without its compilation."""
+    from ..stats.driver import cluster_chunk, monte_carlo
+    from .cluster import connect
+
+    n = 20_000 if quick else 100_000
+    horizon = 5.0 if quick else 20.0
+    rounds = (1 if quick else 3) if rounds is None else rounds
+    try:
+        client, owned = connect(address)
+    except InputError as exc:
+        return {"error": str(exc)}
+    pairs, idle = [], 0.0
+    try:
+        workers = len(client.scheduler_info().get("workers", {}))
+        threads = max(1, sum(client.nthreads().values()))  # a chunk a thread at once
+        chunk = cluster_chunk(n, workers)  # the default of a run
+        monte_carlo(design, samples=2 * chunk, horizon=horizon, client=client, chunk_size=chunk, keep_rows=False)
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            rc = monte_carlo(design, samples=n, horizon=horizon, client=client, keep_rows=False)
+            wall_c = time.perf_counter() - t0
+            rl = monte_carlo(design, samples=n, horizon=horizon, keep_rows=False)  # the workers idle meanwhile
+            pairs.append((wall_c, rl.wall_s))
+            if wall_c == min(p[0] for p in pairs):
+                idle = max(wall_c * threads - rc.meta["chunks_wall_s"], 0.0)
+    finally:
+        if owned is not None:
+            owned.close()
+    chunks = rc.meta["chunks"]
+    wc, wl = min(p[0] for p in pairs), min(p[1] for p in pairs)
+    return {"address": address, "samples": n, "horizon": horizon, "workers": workers, "chunks": chunks,
+            "rounds": rounds, "pairs_s": pairs, "wall_s": wc, "ic_s_per_s": n * horizon / wc, "local_wall_s": wl,
+            "local_ic_s_per_s": n * horizon / wl, "ratio": float(np.median([c / l for c, l in pairs])),
+            "ratio_best": wc / wl, "overhead_per_chunk_s": idle / max(chunks, 1),
+            "same_tau_avg": abs(rc.tau_avg - rl.tau_avg) <= 1e-12 * abs(rl.tau_avg)}

@@ -9,21 +9,19 @@ scheduler recomputes the chunks of a worker that dies.
   on each machine, dask-jobqueue on SLURM, dask-kubernetes); `connect("local:N")`: a `LocalCluster` of N
   worker processes started here (each with `cores // N` XLA host devices, pinned to as many cores of
   its own) and stopped at the end.
-- `map_chunks(client_or_executor, spec, indices)`: the chunks' results as they finish.
+- `cluster_client(address)`: the same as a `jaxetc.executors.Dask` executor, for the driver, the sweep, the tune.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-import time
-
-import numpy as np
 
 from ..errors import InputError
+from ..executors import Dask
 from ..sim.jaxconf import cores, xla_flags
 
-__all__ = ["connect", "cluster_client", "map_chunks", "bench_cluster", "require"]
+__all__ = ["connect", "cluster_client", "require"]
 
 
 def require(what: str = "--cluster"):
@@ -44,11 +42,6 @@ def _worker_env(n: int) -> dict:
 
 def _devices_of_worker(n: int) -> int:
     return 1 if os.environ.get("JAXETC_NO_HOST_DEVICES") else max(1, cores() // n)
-
-
-def devices_per_worker(client) -> int | None:
-    """For a local cluster, the devices each worker uses (None: all of a worker's own)."""
-    return getattr(client, "_jaxetc_devices", None)
 
 
 def _block_sigint() -> bool:
@@ -93,7 +86,6 @@ class _Local:
             self.client = Client(self.cluster)
             # the cores of each worker, from this process's: a worker pinned already never splits its own again
             self.client.register_plugin(PinCores({i: worker_cores(i, n) for i in range(n)}))
-            self.client._jaxetc_devices = _devices_of_worker(n)
         except BaseException:
             self.close()
             raise
@@ -128,15 +120,16 @@ class _Local:
 
 @contextlib.contextmanager
 def cluster_client(address):
-    """`with cluster_client(address) as client:` a Dask client for `address` (None when `address` is empty),
-    and the local cluster it started closed at the end."""
+    """`with cluster_client(address) as executor:` a `jaxetc.executors.Dask` on a client for `address` (None when
+    `address` is empty; its `client` is the Dask client), and the local cluster it started closed at the end. Each
+    worker of a local cluster sees `cores // N` devices of its own, which is what a chunk uses there."""
     if not address:
         yield None
         return
     client, owned = connect(address)
     fast = True
     try:
-        yield client
+        yield Dask(client)
         fast = False
     finally:
         if owned is not None:
@@ -183,75 +176,3 @@ def connect(address: str):
         why = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}" if str(exc) else type(exc).__name__
         raise InputError(f"--cluster: cannot reach a Dask scheduler at {address} ({why})") from None
     return box["client"], None
-
-
-def _is_dask(x) -> bool:
-    return type(x).__module__.startswith("distributed")
-
-
-def map_chunks(target, spec: dict, indices):
-    """Run `stats.driver.run_chunk(spec, i)` for each i on a Dask client or a `concurrent.futures` executor;
-    yield the results as they finish (the caller merges them in chunk order)."""
-    from ..stats.driver import run_chunk
-
-    spec = {k: v for k, v in spec.items() if k != "system"}
-    if not indices:
-        return
-    if _is_dask(target) and hasattr(target, "scatter"):
-        from distributed import as_completed
-
-        remote = target.scatter(spec, broadcast=True)
-        futs = target.map(run_chunk, [remote] * len(indices), list(indices), pure=False, retries=3,
-                          key=[f"jaxetc-chunk-{spec['key']}-{i}" for i in indices])
-    else:
-        from concurrent.futures import as_completed
-
-        futs = [target.submit(run_chunk, spec, i) for i in indices]
-    try:
-        for f in as_completed(futs):
-            yield f.result()
-    finally:
-        for f in futs:
-            f.cancel()
-
-
-def bench_cluster(address: str, design, quick: bool = False, say=print, rounds: int | None = None) -> dict:
-    """The same conditions on the cluster and in this process, alternately (`rounds` pairs: this machine's
-    noise of 20-30% between runs is larger than the difference measured): throughput, the ratio of the
-    walls (median of the pairs, and best against best), and the overhead per chunk: the workers' time not
-    spent simulating (scheduling, transfers, a worker idle while the last chunks run), `(wall x worker
-    threads - the chunks' own simulation times) / chunks`, in the best cluster run. The workers compile first (a
-    warm-up run of the same chunk size), and this process's run is timed without its compilation."""
-    from ..stats.driver import cluster_chunk, monte_carlo
-
-    n = 20_000 if quick else 100_000
-    horizon = 5.0 if quick else 20.0
-    rounds = (1 if quick else 3) if rounds is None else rounds
-    try:
-        client, owned = connect(address)
-    except InputError as exc:
-        return {"error": str(exc)}
-    pairs, idle = [], 0.0
-    try:
-        workers = len(client.scheduler_info().get("workers", {}))
-        threads = max(1, sum(client.nthreads().values()))  # a chunk a thread at once
-        chunk = cluster_chunk(n, workers)  # the default of a run
-        monte_carlo(design, samples=2 * chunk, horizon=horizon, client=client, chunk_size=chunk, keep_rows=False)
-        for _ in range(rounds):
-            t0 = time.perf_counter()
-            rc = monte_carlo(design, samples=n, horizon=horizon, client=client, keep_rows=False)
-            wall_c = time.perf_counter() - t0
-            rl = monte_carlo(design, samples=n, horizon=horizon, keep_rows=False)  # the workers idle meanwhile
-            pairs.append((wall_c, rl.wall_s))
-            if wall_c == min(p[0] for p in pairs):
-                idle = max(wall_c * threads - rc.meta["chunks_wall_s"], 0.0)
-    finally:
-        if owned is not None:
-            owned.close()
-    chunks = rc.meta["chunks"]
-    wc, wl = min(p[0] for p in pairs), min(p[1] for p in pairs)
-    return {"address": address, "samples": n, "horizon": horizon, "workers": workers, "chunks": chunks,
-            "rounds": rounds, "pairs_s": pairs, "wall_s": wc, "ic_s_per_s": n * horizon / wc, "local_wall_s": wl,
-            "local_ic_s_per_s": n * horizon / wl, "ratio": float(np.median([c / l for c, l in pairs])),
-            "ratio_best": wc / wl, "overhead_per_chunk_s": idle / max(chunks, 1),
-            "same_tau_avg": abs(rc.tau_avg - rl.tau_avg) <= 1e-12 * abs(rl.tau_avg)}

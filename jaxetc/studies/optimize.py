@@ -53,10 +53,12 @@ import socket
 import time
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from .. import checks
+from ..document import Design
 from ..errors import InputError, JaxetcError
 
 __all__ = ["optimize", "OptimizeResult", "Constraint", "parse_constraint", "parse_pareto", "FIGURES", "candidate",
@@ -217,8 +219,8 @@ def candidate(plant, params: dict, t_safety: float | None = None):
     d = emulate(plant, cd.controller, eps1=eps1, t_safety=t_safety)
     if not d.certified:  # emulate raises instead; kept so that nothing uncertified can pass
         raise JaxetcError("the trigger of (8) is not certified")
-    lmi = dict(cd.lmi)
-    lmi["trigger"] = {k: d.lmi.get(k) for k in ("mu", "eps", "eps1_fixed", "status", "mu_backoff", "time_scale_abs")}
+    lmi = dict(cd.lmi or {})
+    lmi["trigger"] = {k: (d.lmi or {}).get(k) for k in ("mu", "eps", "eps1_fixed", "status", "mu_backoff", "time_scale_abs")}
     before = {"gamma": cd.gamma, "eps1": cd.eps1, "T": cd.T, "mu": cd.mu, "masp": cd.masp, "certified": cd.certified}
     info = {"t_safety": t_safety, "mu0": d0.mu, "T_max": d0.T}
     return dataclasses.replace(d, lmi=lmi, trigger_codesign=before, method="optimized", info=info)
@@ -670,7 +672,7 @@ def _run_cluster(url, name, budget, cfg, client, bar, study, workers):
 
 @dataclasses.dataclass
 class OptimizeResult:
-    best: object | None  # Design (single objective), with info["optimize"]
+    best: Design | None  # single objective, with info["optimize"]
     fresh: dict | None  # the winner's figures on fresh conditions
     search: dict | None  # the winner's figures on the search's conditions
     pareto: list  # rows of the non-dominated feasible trials (pareto)
@@ -857,7 +859,7 @@ def optimize(plant, maximize: str = "tau_avg", constraints=(), trials: int = DEF
     finished = [t for t in all_trials if _counted(t)]
     feasible = [t for t in finished if t.state.name == "COMPLETE" and _feasible(t, constraints)]
     # the paper's printed designs on the same conditions (the search's and the fresh ones)
-    paper = {}
+    paper: dict[str, dict[str, Any]] = {}
     for name in PAPER:
         pd = load_design(name)
         fs = _evaluate(pd, cfg, seed, samples)
@@ -880,7 +882,7 @@ def optimize(plant, maximize: str = "tau_avg", constraints=(), trials: int = DEF
                     + ("" if cl["simulated"] else " (not simulated)"))
         msg += f"); the study is kept in {_public_url(url)} (study {study!r}): relax --constraint or raise --trials"
         err = InputError(msg)
-        err.result = result
+        err.result = result  # type: ignore[attr-defined]  # the study so far, for the caller
         raise err
     if len(objective) == 1:
         t_best = max(feasible, key=lambda t: (t.values[0], -t.number))
@@ -993,7 +995,7 @@ def study_plots(result, history_path=None, importance_path=None) -> list:
                 ax = vm.plot_optimization_history(study, target=target, target_name=tname)
                 save_figure(np.ravel(ax)[0].figure, history_path)
             else:
-                notes.append(f"history not drawn: no complete trial")
+                notes.append("history not drawn: no complete trial")
         if importance_path is not None:
             if len(complete) >= MIN_IMPORTANCE_TRIALS:
                 try:

@@ -18,8 +18,9 @@ import sys
 import time
 from pathlib import Path
 
-
 from .. import checks
+from ..design.guarantee import guarantee
+from ..document import Design
 from ..outputs import OutputDir, write_text
 
 __all__ = ["reproduce", "build_rows", "CSV_COLUMNS"]
@@ -37,7 +38,7 @@ CSV_COLUMNS = ["row", "description", "mode", "certified", "T", "mu", "eps", "L",
 class Row:
     slug: str
     description: str
-    design: object
+    design: Design
     mode: str = "continuous"
     h: float | None = None
     paper: dict | None = None
@@ -75,7 +76,7 @@ def build_rows(quick: bool, quiet: bool, tune_samples: int, cost_q=None, cost_r=
         tuned = tune(ours, eps1_grid=grid, samples=tune_samples, cost_q=cost_q, cost_r=cost_r).best
         rows.append(Row(f"ours_{k}_tuned", f"ours {LABEL[k]} + trigger tuned by measured tau_avg", tuned))
         auto = codesign(plant, w, time_scale="auto", polish=True)
-        rows.append(Row(f"ours_{k}_auto", f"ours {LABEL[k]} at time scale {auto.lmi['time_scale']:.3g} (auto) + polish", auto))
+        rows.append(Row(f"ours_{k}_auto", f"ours {LABEL[k]} at time scale {(auto.lmi or {})['time_scale']:.3g} (auto) + polish", auto))
     _say("  alternatives ...", quiet)
     obs = observer_based_controller(plant)
     rows.append(Row("emulation_lqg", "emulation: LQG observer-based controller (Q = I, R = 1) + trigger of (8), weights 1,1",
@@ -102,7 +103,7 @@ def _evaluate(row: Row, samples_large: int, quiet: bool, cost_q=None, cost_r=Non
     rl = r100 if n == 100 else monte_carlo(system, samples=n, radius=25.0, horizon=20.0, seed=0, progress=not quiet,
                                            histogram=True, keep_rows=False, executor=executor)
     row.results = {"r100": r100, "rl": rl, "system": system,
-                   "guarantee": row.design.guarantee(row.mode, row.h)}
+                   "guarantee": guarantee(row.design, row.mode, row.h)}
     return row
 
 
@@ -217,7 +218,7 @@ def reproduce(out="reproduce_out", samples: int = 10_000, quick: bool = False, q
     """The paper's example end to end into the folder `out` (written whole at the end: a killed run leaves
     the previous report as it was)."""
     from ..plots import tradeoff
-    from ..sim.simulate import simulate
+    from ..stats.simulate import simulate
 
     t0 = time.perf_counter()
     samples = checks.positive_int(samples, "--samples")

@@ -27,6 +27,7 @@ import numpy as np
 from .. import checks
 from ..document import load_plant
 from ..errors import InputError
+from ..executors import Futures, as_executor
 from ..outputs import MARK, dumps, write_text
 
 __all__ = ["sweep", "parse_weights", "COLUMNS", "read_rows"]
@@ -53,13 +54,13 @@ def parse_weights(weights=None, grid=None) -> list[tuple]:
         pre, rest = g.split("{", 1)
         spec, post = rest.split("}", 1)
         try:
-            rng, n = spec.split(":")
-            lo, hi = rng.split("..")
+            rng, n_text = spec.split(":")
+            lo_text, hi_text = rng.split("..")
         except ValueError:
             raise InputError(f"--grid: expected '{{LO..HI:N}}' with positive LO, HI and an integer N, got {{{spec}}}") from None
-        lo = checks.positive_number(lo, "--grid LO")
-        hi = checks.positive_number(hi, "--grid HI")
-        n = checks.positive_int(n, "--grid N", maximum=checks.MAX_GRID)
+        lo = checks.positive_number(lo_text, "--grid LO")
+        hi = checks.positive_number(hi_text, "--grid HI")
+        n = checks.positive_int(n_text, "--grid N", maximum=checks.MAX_GRID)
         for v in np.geomspace(lo, hi, n):
             try:
                 out.append(checks.weights(pre + repr(float(v)) + post, what="--grid"))
@@ -141,6 +142,11 @@ def read_rows(path) -> list[dict]:
     return rows
 
 
+def _run_point(_shared, args):
+    """`_point` as an executor's task (`Executor.map_unordered` passes a shared argument first; a point needs none)."""
+    return _point(args)
+
+
 def _worker_init():
     os.environ.setdefault("JAXETC_NO_HOST_DEVICES", "1")
 
@@ -187,7 +193,8 @@ def sweep(plant, weights_list, time_scales=(1.0,), samples=100, radius=25.0, hor
           workers=1, polish=False, progress=False, force=False, executor=None, cost_q=None, cost_r=None):
     """Run (or resume) a sweep; returns the rows sorted by point. With `out`, writes DIR/sweep.csv,
     DIR/sweep.json and DIR/sweep.png. Points run in this process (`workers=1`), in a pool of `workers`
-    processes, or on `executor` (any `concurrent.futures.Executor`, e.g. a Dask client's)."""
+    processes, or on `executor` (a `jaxetc.executors.Executor`, a `concurrent.futures.Executor`, a Dask client)."""
+    ex = as_executor(executor, "executor")
     plant = load_plant(plant)
     workers = checks.positive_int(workers, "--workers", maximum=1024)
     samples = checks.positive_int(samples, "--samples")
@@ -259,25 +266,23 @@ def sweep(plant, weights_list, time_scales=(1.0,), samples=100, radius=25.0, hor
         bar.update_to(len(results))
 
     try:
-        if executor is None and (workers == 1 or len(todo) <= 1):
+        if ex is None and (workers == 1 or len(todo) <= 1):
             for a in todo:
                 emit(_point(a))
         else:
-            from concurrent.futures import as_completed
-
-            own = executor is None
-            ex = local_executor(workers) if own else executor
+            pool = local_executor(workers) if ex is None else None
+            runner = ex if ex is not None else Futures(pool, workers)
             try:
-                futs = [ex.submit(_point, (a[0], a[1], a[2], {**a[3], "devices": 1}, a[4], a[5])) for a in todo]
-                for f in as_completed(futs):
-                    emit(f.result())
+                for row in runner.map_unordered(_run_point, None, [(a[0], a[1], a[2], {**a[3], "devices": 1}, a[4], a[5])
+                                                                    for a in todo]):
+                    emit(row)
             except BaseException:
-                if own:
-                    _stop(ex)
+                if pool is not None:
+                    _stop(pool)
                 raise
             else:
-                if own:
-                    ex.shutdown()
+                if pool is not None:
+                    pool.shutdown()
     finally:
         bar.close()
     rows = list(done.values()) + [{c: _fmt(r[c]) for c in COLUMNS} for r in results]

@@ -13,10 +13,12 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 
 from .. import checks
+from ..design.guarantee import guarantee
 from ..document import Design, load_design
 from ..errors import InputError, JaxetcError
 
@@ -119,14 +121,15 @@ def tune(design, eps1_grid=None, samples: int = 100, radius: float = 25.0, horiz
         max_decay_rate = checks.finite_number(max_decay_rate, "max_decay_rate")
     grid = parse_grid(eps1_grid, center=design.eps1)
     t_safety = DEFAULT_T_SAFETY if t_safety is None else checks.fraction(t_safety, "t_safety")
-    gd = design.guarantee("continuous")
+    gd = guarantee(design, "continuous")
     if any("not stable" in r for r in gd["reasons"]):
         raise InputError(f"tune: {gd['reasons'][0]}; no trigger of (8) can be certified for this controller")
-    rows, designs = [], []
+    rows: list[dict[str, Any]] = []
+    designs: list[Design | None] = []
     bar = Progress(grid.size, "tune: eps1 grid", enabled=progress, unit="pt")
     try:
         for e1 in grid:
-            row = {"eps1": float(e1), "mu": None, "T": None, "masp": None, "certified": False, "feasible": False,
+            row: dict[str, Any] = {"eps1": float(e1), "mu": None, "T": None, "masp": None, "certified": False, "feasible": False,
                    "tau_avg": None, "tau_avg_ci": [None, None], "tau_min": None, "events_per_ic": None, "cost": None,
                    "cost_ratio": None, "decay_rate": None, "reason": ""}
             try:
@@ -171,7 +174,9 @@ def tune(design, eps1_grid=None, samples: int = 100, radius: float = 25.0, horiz
         ok = ranked
     key = (lambda i: rows[i]["tau_avg"]) if criterion == "tau_avg" else (lambda i: rows[i]["T"])
     b = max(ok, key=key)
-    best = designs[b]
+    chosen = designs[b]
+    assert chosen is not None  # b is a certified row
+    best = chosen
     info = dict(best.info)
     info["tune"] = {"criterion": criterion, "samples": samples, "horizon": horizon, "radius": radius, "seed": seed,
                     "tau_avg": rows[b]["tau_avg"], "tau_avg_ci": rows[b]["tau_avg_ci"], "cost_ratio": rows[b]["cost_ratio"],

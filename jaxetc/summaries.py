@@ -6,7 +6,10 @@
   `sum S / sum M` and its delta-method interval);
 - `histogram`: a fixed signed log-binned histogram (`PER_DECADE` bins per decade over
   `10^LO..10^HI` on either side of 0); merging adds counts; `quantile` reads a quantile from it
-  (within one bin, `10^(1/PER_DECADE) - 1` = 2.3% relative; exact at 0 and 1 from the minimum and maximum).
+  (within one bin, `10^(1/PER_DECADE) - 1` = 2.3% relative; exact at 0 and 1 from the minimum and maximum);
+- the bins of the pooled histogram of inter-transmission times that the kernel fills (`HIST_*`, `hist_edges`).
+
+The bottom of the statistics: NumPy only, imported by the simulator's accumulators, the driver and the plots.
 """
 
 from __future__ import annotations
@@ -16,7 +19,15 @@ import math
 import numpy as np
 
 __all__ = ["moments", "merge_moments", "t_interval", "comoments", "merge_comoments", "histogram", "quantile",
-           "merge_sum", "Z95"]
+           "merge_sum", "Z95", "HIST_LO", "HIST_HI", "HIST_PER_DECADE", "HIST_BINS", "hist_edges"]
+
+# the pooled histogram of every inter-transmission time (kernel side: a scatter per step)
+HIST_LO, HIST_HI, HIST_PER_DECADE = -8.0, 3.0, 20
+HIST_BINS = int((HIST_HI - HIST_LO) * HIST_PER_DECADE)
+
+
+def hist_edges() -> np.ndarray:
+    return 10.0 ** np.linspace(HIST_LO, HIST_HI, HIST_BINS + 1)
 
 Z95 = 1.959963984540054
 LO, HI, PER_DECADE = -15.0, 15.0, 100

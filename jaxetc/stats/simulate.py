@@ -16,28 +16,13 @@ import numpy as np
 
 from .. import checks
 from ..errors import InputError
-from .accumulators import STATUS
-from .system import HybridSystem
+from ..sim.system import HybridSystem
+from ..status import STATUS
+from .driver import monte_carlo
 
-__all__ = ["simulate", "SimulationResult", "check_z0", "TRAJECTORY_COLUMNS"]
+__all__ = ["simulate", "SimulationResult", "TRAJECTORY_COLUMNS"]
 
 MAX_GRID_POINTS = 10_000_000
-
-
-def check_z0(z0, nz: int, what: str = "z0") -> np.ndarray:
-    if isinstance(z0, (list, tuple)) and any(isinstance(v, bool) for v in np.ravel(np.asarray(z0, dtype=object))):
-        raise InputError(f"{what}: expected numbers, got booleans")
-    try:
-        a = np.asarray(z0, dtype=np.float64)
-    except (TypeError, ValueError, OverflowError):
-        raise InputError(f"{what}: expected numbers, got {z0!r}"[:200]) from None
-    if a.ndim == 1:
-        a = a[None, :]
-    if a.ndim != 2 or a.shape[1] != nz or a.shape[0] == 0:
-        raise InputError(f"{what}: expected {nz} values (x then e, as in (5)) per initial condition, got shape {np.shape(z0)}")
-    if not np.all(np.isfinite(a)):
-        raise InputError(f"{what}: expected finite values, got NaN or inf")
-    return a
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,7 +107,7 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt):
     design = system.design
     cl = closed_loop(design.plant, design.controller)
     F = cl.flow_matrix
-    nx, ny, nu = system.nx, system.ny, system.nu
+    nx, ny = system.nx, system.ny
     n = nx // 2
     mask = system.reset_mask()  # (nodes, nz)
     grid = np.arange(0.0, horizon + 0.5 * dt, dt)
@@ -161,12 +146,10 @@ def simulate(design, z0, horizon: float = 20.0, mode: str | None = None, h: floa
              dt: float | None = None, cost_q=None, cost_r=None) -> SimulationResult:
     """Simulate one trajectory from `z0 = (x(0), e(0))`, `tau(0) = 0`: its transmissions, its cost (`cost_q`,
     `cost_r` as in `monte_carlo`), decay rate and, with `dt`, its states on a grid of step `dt` seconds."""
-    from ..stats.driver import monte_carlo
-
     system = design if isinstance(design, HybridSystem) else HybridSystem.from_design(design, mode, h, sigma, eps,
                                                                                       cost_q=cost_q, cost_r=cost_r)
     horizon = checks.positive_number(horizon, "horizon", unit=" (seconds)")
-    z = check_z0(z0, system.nz)
+    z = checks.initial_conditions(z0, system.nz)
     if z.shape[0] != 1:
         raise InputError(f"z0: expected one initial condition, got {z.shape[0]}")
     checks.initial_size(float(np.max(np.abs(z))), system.homogeneous, system.kind, "z0", dtype)

@@ -1,0 +1,130 @@
+"""Where independent pieces of work run: one protocol, three implementations.
+
+The driver (`stats.driver`), the sweep and the tune hand their chunks or points to an `Executor`; they never
+ask what is behind it. An executor says how many workers it has and how many XLA devices each of them uses,
+maps a function over work items (results as they finish, in any order) and cancels what has not started.
+
+- `InProcess`: this process, one item after another (what runs when no executor is given);
+- `Futures`: a `concurrent.futures.Executor` (a process pool, `Client.get_executor()` of Dask);
+- `Dask`: a `dask.distributed.Client` (the optional extra `jaxetc[cluster]`): the shared argument is sent to
+  every worker once (`scatter`), a chunk of a worker that dies is recomputed (`retries`).
+
+A new implementation is one class with `workers`, `devices_per_worker`, `map_unordered` and `cancel`.
+`as_executor(x)` accepts an `Executor`, a `concurrent.futures.Executor` or a Dask client, and refuses anything
+else with a one-line error naming the argument. This module imports nothing of jaxetc but its errors.
+"""
+
+from __future__ import annotations
+
+import abc
+import concurrent.futures as cf
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+from .errors import InputError
+
+__all__ = ["Executor", "InProcess", "Futures", "Dask", "as_executor"]
+
+
+class Executor(abc.ABC):
+    """Runs `fn(shared, item)` for work items, wherever its workers are (the base class to extend)."""
+
+    #: how many items run at once (a chunk size is chosen from it)
+    workers: int = 1
+    #: XLA devices each worker uses for a chunk (None: all of the worker's own)
+    devices_per_worker: int | None = None
+
+    @abc.abstractmethod
+    def map_unordered(self, fn: Callable[[Any, Any], Any], shared: Any, items: Iterable[Any]) -> Iterator[Any]:
+        """`fn(shared, item)` for each item; yields the results as they finish (any order).
+
+        Arguments:
+            fn: a module-level function (picklable for executors in other processes).
+            shared: the argument common to every item (sent once where the executor can).
+            items: the per-item arguments.
+
+        Returns:
+            An iterator of the results. Closing it early (an exception in the consumer, Ctrl-C) cancels
+            what has not started.
+        """
+
+    def cancel(self) -> None:  # noqa: B027 (optional: an executor with nothing queued has nothing to cancel)
+        """Cancel what has not started (the default: nothing to cancel)."""
+
+
+class InProcess(Executor):
+    """This process, one item after another."""
+
+    def map_unordered(self, fn, shared, items):
+        for item in items:
+            yield fn(shared, item)
+
+
+class Futures(Executor):
+    """A `concurrent.futures.Executor`: a process pool, a thread pool, Dask's `Client.get_executor()`."""
+
+    def __init__(self, pool: cf.Executor, workers: int | None = None, devices_per_worker: int | None = None):
+        self.pool = pool
+        self.workers = max(1, int(workers or getattr(pool, "_max_workers", None) or 1))
+        self.devices_per_worker = devices_per_worker
+        self._futures: list[cf.Future] = []
+
+    def map_unordered(self, fn, shared, items):
+        futs = self._futures = [self.pool.submit(fn, shared, item) for item in items]
+        try:
+            for f in cf.as_completed(futs):
+                yield f.result()
+        finally:
+            self.cancel()
+
+    def cancel(self) -> None:
+        for f in self._futures:
+            f.cancel()
+
+
+class Dask(Executor):
+    """A `dask.distributed.Client`: every worker process runs items on its own devices."""
+
+    def __init__(self, client, devices_per_worker: int | None = None, retries: int = 3):
+        self.client = client
+        self.devices_per_worker = devices_per_worker
+        self.retries = retries
+        self._futures: list = []
+
+    @property
+    def workers(self) -> int:  # type: ignore[override]  # the cluster may grow or shrink
+        return max(1, len(self.client.scheduler_info().get("workers", {})))
+
+    def map_unordered(self, fn, shared, items):
+        from distributed import as_completed  # the optional extra
+
+        items = list(items)
+        if not items:
+            return
+        remote = self.client.scatter(shared, broadcast=True)
+        self._futures = self.client.map(fn, [remote] * len(items), items, pure=False, retries=self.retries)
+        try:
+            for f in as_completed(self._futures):
+                yield f.result()
+        finally:
+            self.cancel()
+
+    def cancel(self) -> None:
+        for f in self._futures:
+            f.cancel()
+
+
+def _is_dask_client(x) -> bool:
+    return type(x).__module__.startswith("distributed") and hasattr(x, "scatter") and hasattr(x, "map")
+
+
+def as_executor(x, what: str = "executor") -> Executor | None:
+    """An `Executor` for `x`: None, an `Executor`, a `concurrent.futures.Executor` or a Dask client."""
+    if x is None or isinstance(x, Executor):
+        return x
+    if isinstance(x, cf.Executor):
+        return Futures(x)
+    if _is_dask_client(x):
+        return Dask(x, devices_per_worker=getattr(x, "_jaxetc_devices", None))
+    raise InputError(f"{what}: expected a jaxetc.executors.Executor, a concurrent.futures.Executor or a "
+                     f"dask.distributed.Client, got {type(x).__name__} {x!r}"[:240])
