@@ -289,10 +289,19 @@ def check_cost(cost, plant: Plant, where: str = "cost") -> dict:
     return {"Q": Q, "R": R}
 
 
+def _source(src, what: str, kinds: str) -> None:
+    """A document's source must be one of what the loaders read: refused in one line naming the argument (a
+    None or a list reached pathlib, which raised TypeError)."""
+    if not isinstance(src, (str, Path, dict)):
+        raise InputError(f"{what}: expected {kinds}, a dict, a JSON file's path or a shipped example's name, got "
+                         f"{type(src).__name__}"[:200])
+
+
 def load_design(src, require_trigger: bool = True) -> Design:
     """A Design from a Design, a dict, a JSON path, or the name of a shipped example design."""
     if isinstance(src, Design):
         return src
+    _source(src, "design", "a Design")
     if isinstance(src, dict):
         return design_from_dict(src, require_trigger=require_trigger)
     from . import examples
@@ -311,6 +320,7 @@ def load_plant(src) -> Plant:
 
     if is_state_space(src):
         return Plant(src)
+    _source(src, "plant", "a Plant, a state-space object")
     if isinstance(src, str) and src in examples.PLANTS:
         return examples.PLANTS[src]()
     if isinstance(src, str) and src in examples.DESIGNS:
@@ -333,6 +343,7 @@ def load_controller(src, plant: Plant | None = None) -> Controller:
     elif isinstance(src, str) and src in examples.DESIGNS:
         c = controller_from_dict(examples.DESIGNS[src]()["controller"], src)
     else:
+        _source(src, "controller", "a Controller, a state-space object")
         d = src if isinstance(src, dict) else read_json(src, "--controller")
         if "controller" in d and isinstance(d["controller"], dict):
             d = d["controller"]

@@ -24,3 +24,20 @@ def test_quantiles_have_float_keys():
     assert set(q) == {"iet_mean", "iet_min", "events", "t_first"}
     assert all(isinstance(k, float) for d in q.values() for k in d) and 0.5 in q["iet_mean"]
     assert q["iet_mean"][0.5] == r.figures["quantiles"]["iet_mean"]["0.5"]
+
+
+def test_api_misuse_names_the_argument():
+    import pytest
+
+    import jaxetc
+
+    cases = [
+        (lambda: jaxetc.monte_carlo(None, samples=4, horizon=0.1), r"^design: expected a Design"),
+        (lambda: jaxetc.simulate([], [1, 0, 0, 0, 0, 0]), r"^design: expected .* got list"),
+        (lambda: jaxetc.emulate(jaxetc.donkers2012(), None), r"^controller: expected a Controller"),
+        (lambda: jaxetc.codesign(None), r"^plant: expected a Plant"),
+        (lambda: jaxetc.monte_carlo("paper-21b", samples=4, horizon=0.1, store=123), r"^store: expected a folder"),
+    ]
+    for call, match in cases:
+        with pytest.raises(jaxetc.InputError, match=match):
+            call()

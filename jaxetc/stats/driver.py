@@ -386,6 +386,8 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     _SYSTEMS[spec["key"]] = system  # this process builds nothing again
     if isinstance(store, (str, Path)):
         store = ChunkStore(store, spec["key"], spec["chunk_size_eff"], force=force_store)
+    elif store is not None and not isinstance(store, ChunkStore):
+        raise InputError(f"store: expected a folder's path or a ChunkStore, got {type(store).__name__} {store!r}"[:200])
     from ..progress import Progress
 
     bar = Progress(n, f"{system.kind}: {n:,} conditions", enabled=progress)

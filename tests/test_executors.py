@@ -1,0 +1,88 @@
+"""The executor protocol: a new implementation is one class, and the driver gives it the same results.
+
+Chunks run through an executor in this process (the same arithmetic, the same devices) must give results
+identical to the driver's own loop, bit for bit, at the same chunk size; executors elsewhere are compared in
+test_cluster with the bounds of another batch width.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+import jaxetc
+from jaxetc.executors import Executor, Futures, InProcess, as_executor
+
+N, CHUNK, H = 96, 32, 2.0
+
+
+class Reversed(Executor):
+    """A user's executor: runs the items in reverse order (the driver merges in chunk order whatever the order)."""
+
+    workers = 3
+
+    def __init__(self):
+        self.seen = []
+
+    def map_unordered(self, fn, shared, items):
+        for item in reversed(list(items)):
+            self.seen.append(item)
+            yield fn(shared, item)
+
+
+def _run(**kw):
+    return jaxetc.monte_carlo("paper-21b", samples=N, horizon=H, seed=3, chunk_size=CHUNK, **kw)
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return _run()
+
+
+def _same(a, b):
+    assert a.rows.keys() == b.rows.keys()
+    for k in a.rows:
+        np.testing.assert_array_equal(a.rows[k], b.rows[k], err_msg=k)
+    assert a.figures == b.figures
+
+
+@pytest.mark.parametrize("make", [Reversed, InProcess, lambda: Futures(ThreadPoolExecutor(2))], ids=["user", "inprocess", "threads"])
+def test_an_executor_gives_the_drivers_results(reference, make):
+    ex = make()
+    r = _run(executor=ex)
+    _same(reference, r)
+    if isinstance(ex, Reversed):
+        assert ex.seen == [2, 1, 0]  # its own order; merged in chunk order all the same
+    if isinstance(ex, Futures):
+        ex.pool.shutdown()
+
+
+def test_the_chunk_size_follows_the_executors_workers():
+    r = jaxetc.monte_carlo("paper-21b", samples=N, horizon=0.2, executor=Reversed())
+    from jaxetc.stats.driver import cluster_chunk
+
+    assert r.meta["chunk_size"] == cluster_chunk(N, Reversed.workers)
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"executor": "x"}, r"executor: expected a jaxetc\.executors\.Executor"),
+    ({"client": "tcp://127.0.0.1:8786"}, r"client: expected a jaxetc\.executors\.Executor"),
+    ({"executor": 3}, r"executor: expected .* got int 3"),
+    ({"max_steps": 0}, r"max_steps: expected a positive integer"),
+])
+def test_api_misuse_is_one_input_error(kw, match):
+    with pytest.raises(jaxetc.InputError, match=match):
+        jaxetc.monte_carlo("paper-21b", samples=8, horizon=0.2, **kw)
+
+
+def test_as_executor_passes_executors_through():
+    ex = InProcess()
+    assert as_executor(ex) is ex and as_executor(None) is None
+    pool = ThreadPoolExecutor(2)
+    try:
+        f = as_executor(pool)
+        assert isinstance(f, Futures) and f.workers == 2
+    finally:
+        pool.shutdown()
