@@ -62,9 +62,9 @@ def montecarlo_histograms(res, path=None, title=None):
     from .summaries import hist_edges
 
     panels = [("iet_mean", "average inter-transmission time per condition (s)", res.partial["transmissions"]["iet_mean"])]
-    if "cost" in res.partial:
-        panels.append(("cost_ratio", "cost / continuous-feedback cost", res.partial["cost"]["cost_ratio"]))
-        panels.append(("decay_rate", "decay rate, second half (1/s)", res.partial["decay"]["decay_rate"]))
+    if "cost_ratio" in res.partial["figures"]:
+        panels.append(("cost_ratio", "cost / continuous-feedback cost", res.partial["figures"]["cost_ratio"]))
+        panels.append(("decay_rate", "decay rate, second half (1/s)", res.partial["figures"]["decay_rate"]))
     fig, axes = figure(1, 1 + len(panels), figsize=(4.6 * (1 + len(panels)), 3.6), squeeze=False)
     axes = axes[0]
     ax = axes[0]

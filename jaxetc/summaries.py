@@ -19,7 +19,10 @@ import math
 import numpy as np
 
 __all__ = ["moments", "merge_moments", "t_interval", "comoments", "merge_comoments", "histogram", "quantile",
-           "merge_sum", "Z95", "HIST_LO", "HIST_HI", "HIST_PER_DECADE", "HIST_BINS", "hist_edges"]
+           "merge_sum", "Z95", "HIST_LO", "HIST_HI", "HIST_PER_DECADE", "HIST_BINS", "hist_edges", "QUANTILES",
+           "figure_partial", "figure_merge", "figure_final"]
+
+QUANTILES = (0.0, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 1.0)  # reported for every summarised figure
 
 # the pooled histogram of every inter-transmission time (kernel side: a scatter per step)
 HIST_LO, HIST_HI, HIST_PER_DECADE = -8.0, 3.0, 20
@@ -156,3 +159,24 @@ def quantile(hist: np.ndarray, m: dict, q: float):
     frac = (rank - below + 0.5) / counts[i] if counts[i] else 0.5
     v = lo + (hi - lo) * min(max(frac, 0.0), 1.0)
     return float(min(max(v, m["min"]), m["max"]))
+
+
+# one per-condition figure summarised over conditions: its moments and its histogram, merged exactly
+
+def figure_partial(v) -> dict:
+    """The partial summary of one chunk's values of a figure (non-finite values are left out)."""
+    return {"m": moments(v), "hist": histogram(v)}
+
+
+def figure_merge(a: dict, b: dict) -> dict:
+    return {"m": merge_moments(a["m"], b["m"]), "hist": a["hist"] + b["hist"]}
+
+
+def figure_final(p: dict, ci: bool = True) -> dict:
+    """`{"mean", "n", "quantiles"[, "ci"]}` of a merged summary (`quantiles` keyed by `f"{q:g}"`)."""
+    m = p["m"]
+    out = {"mean": m["mean"] if m["n"] else math.nan, "n": m["n"],
+           "quantiles": {f"{q:g}": quantile(p["hist"], m, q) for q in QUANTILES}}
+    if ci:
+        out["ci"] = list(t_interval(m))
+    return out

@@ -18,7 +18,9 @@ On the host (NumPy, per chunk of initial conditions; `stats` calls them):
   and associative (counts, sums, minima, maxima, fixed histograms, Chan's moments), which is what lets
   chunks from different machines combine; `finalize(partial)`: the reported numbers.
 
-Adding a figure is adding one class here and listing it in `accumulators_for`.
+The per-condition figures these produce are described, summarised over conditions and written out by
+`jaxetc.stats.figures` (one `Figure` each): a figure computed from the others is one `Figure` there, with no
+accumulator; a figure that needs the trajectory is an accumulator here with its `Figure` entries.
 """
 
 from __future__ import annotations
@@ -37,9 +39,8 @@ from .parts import packed_products, rows_sum, small_matmul
 
 __all__ = ["FlowStep", "SampledStep", "Transmission", "Accumulator", "Transmissions", "Diagnostics",
            "PooledHistogram", "FirstEvents", "Probes", "Cost", "Decay", "accumulators_for", "HIST_BINS", "hist_edges",
-           "QUANTILES", "STATUS"]
+           "STATUS"]
 
-QUANTILES = (0.0, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 1.0)
 
 
 class FlowStep(NamedTuple):
@@ -129,23 +130,6 @@ class Accumulator:
         return {}
 
 
-def _figure_partial(v):
-    return {"m": S.moments(v), "hist": S.histogram(v)}
-
-
-def _figure_merge(a, b):
-    return {"m": S.merge_moments(a["m"], b["m"]), "hist": a["hist"] + b["hist"]}
-
-
-def _figure_final(p, ci=True):
-    m = p["m"]
-    out = {"mean": m["mean"] if m["n"] else math.nan, "n": m["n"],
-           "quantiles": {f"{q:g}": S.quantile(p["hist"], m, q) for q in QUANTILES}}
-    if ci:
-        out["ci"] = list(S.t_interval(m))
-    return out
-
-
 class Transmissions(Accumulator):
     """Transmission counts and times per condition: `n_events`, `t_first`, `t_last`, `iet_min`, `iet_max`;
     pooled: `tau_min`, `tau_max`, `tau_avg` (all intervals pooled, `sum (t_n - t_1) / sum (n - 1)`, with
@@ -187,22 +171,22 @@ class Transmissions(Accumulator):
         S_ = np.where(two, rows["t_last"] - rows["t_first"], 0.0)
         M_ = np.where(two, n - 1, 0).astype(float)
         return {"samples": int(n.size), "transmissions": int(n.sum()), "pairs": S.comoments(S_, M_),
-                "iet_min": _figure_partial(rows["iet_min"]), "iet_max": S.moments(rows["iet_max"]),
-                "iet_mean": _figure_partial(rows["iet_mean"]), "events": _figure_partial(n.astype(float)),
-                "t_first": _figure_partial(rows["t_first"])}
+                "iet_min": S.figure_partial(rows["iet_min"]), "iet_max": S.moments(rows["iet_max"]),
+                "iet_mean": S.figure_partial(rows["iet_mean"]), "events": S.figure_partial(n.astype(float)),
+                "t_first": S.figure_partial(rows["t_first"])}
 
     def merge(self, a, b):
         return {"samples": a["samples"] + b["samples"], "transmissions": a["transmissions"] + b["transmissions"],
                 "pairs": S.merge_comoments(a["pairs"], b["pairs"]),
-                "iet_min": _figure_merge(a["iet_min"], b["iet_min"]),
+                "iet_min": S.figure_merge(a["iet_min"], b["iet_min"]),
                 "iet_max": S.merge_moments(a["iet_max"], b["iet_max"]),
-                "iet_mean": _figure_merge(a["iet_mean"], b["iet_mean"]),
-                "events": _figure_merge(a["events"], b["events"]), "t_first": _figure_merge(a["t_first"], b["t_first"])}
+                "iet_mean": S.figure_merge(a["iet_mean"], b["iet_mean"]),
+                "events": S.figure_merge(a["events"], b["events"]), "t_first": S.figure_merge(a["t_first"], b["t_first"])}
 
     def finalize(self, p):
         tau_avg, ci = S.ratio_interval(p["pairs"])
         mean = p["iet_mean"]["m"]
-        q = {k: _figure_final(p[k], ci=False)["quantiles"] for k in ("iet_mean", "iet_min", "events", "t_first")}
+        q = {k: S.figure_final(p[k], ci=False)["quantiles"] for k in ("iet_mean", "iet_min", "events", "t_first")}
         return {"samples": p["samples"], "tau_min": p["iet_min"]["m"]["min"] if p["iet_min"]["m"]["n"] else math.nan,
                 "tau_max": p["iet_max"]["max"] if p["iet_max"]["n"] else math.nan,
                 "tau_avg": tau_avg, "tau_avg_ci": list(ci),
@@ -452,15 +436,6 @@ class Cost(Accumulator):
             cc = ccn * info["z0_norm2"]
         return {"cost": cost, "cost_continuous": cc, "cost_ratio": ratio}
 
-    def summarize(self, rows, pooled):
-        return {k: _figure_partial(rows[k]) for k in ("cost", "cost_continuous", "cost_ratio")}
-
-    def merge(self, a, b):
-        return {k: _figure_merge(a[k], b[k]) for k in a}
-
-    def finalize(self, p):
-        return {k: _figure_final(p[k]) for k in p}
-
 
 class Decay(Accumulator):
     """`decay_rate = (ln|x(H)| - ln|x(H/2)|) / (H/2)`, `x = (xp, xc)`: the convergence rate once the
@@ -474,15 +449,6 @@ class Decay(Accumulator):
         H = info["horizon"]
         with np.errstate(invalid="ignore"):  # a non-finite state (its own status): inf - inf is NaN
             return {"decay_rate": (np.asarray(out["lnx_end"], float) - np.asarray(out["lnx_half"], float)) / (H / 2)}
-
-    def summarize(self, rows, pooled):
-        return {"decay_rate": _figure_partial(rows["decay_rate"])}
-
-    def merge(self, a, b):
-        return {"decay_rate": _figure_merge(a["decay_rate"], b["decay_rate"])}
-
-    def finalize(self, p):
-        return {"decay_rate": _figure_final(p["decay_rate"])}
 
 
 def accumulators_for(first_events: int, histogram: bool, control: bool, nodes: int) -> list:

@@ -27,6 +27,7 @@ from ..errors import InputError
 from ..executors import as_executor
 from ..outputs import write_bytes
 from ..status import Status
+from . import figures
 from .sampling import normalise, sample_ball
 
 __all__ = ["monte_carlo", "plan", "run_chunk", "ChunkStore", "DEFAULT_LANES", "QUEUE_ROUNDS"]
@@ -34,7 +35,6 @@ __all__ = ["monte_carlo", "plan", "run_chunk", "ChunkStore", "DEFAULT_LANES", "Q
 DEFAULT_LANES = 1024  # lanes per device (the kernel's working set is O(lanes): 1024 keeps it in cache)
 MIN_LANES = 256  # fewer lanes than this per device do not amortise the cost of an iteration
 QUEUE_ROUNDS = 32  # a launch runs up to this many conditions per lane (memory O(lanes * QUEUE_ROUNDS))
-ROW_BYTES = 12 * 8  # memory of one condition's row of figures
 # default conditions per chunk where chunks run on other processes or machines: two chunks a worker (a
 # balanced load, and a long queue per lane: with 8 conditions a lane the idle tail of every chunk's queue
 # made a local cluster 30-60% slower than one process at 1e5 conditions), within these bounds
@@ -158,13 +158,6 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     if not system.homogeneous:  # squares of the state beyond the dtype: whatever the kernel found is not a result
         big = np.max(np.abs(zc), axis=1) > checks.state_bound(spec["dtype"])
         rows["status"] = np.where(big, int(Status.NON_FINITE), rows["status"])
-    if "cost" in rows:
-        # a trajectory not simulated to the horizon (a non-finite state, the step limit) has no cost or decay
-        # rate: its last piece would be the open-loop flow to H (a cost of 1e37 on the paper's plant); NaN,
-        # which the summaries leave out (their "n" counts the others)
-        cut = ~np.isin(rows["status"], [int(s) for s in Status if s.reached_horizon])
-        for k in ("cost", "cost_ratio", "decay_rate"):
-            rows[k] = np.where(cut, np.nan, rows[k])
     if spec.get("keep_z0"):
         rows["z0"] = zc
     return {"index": index, "start": start, "count": cnt, "rows": rows, "pooled": out["pooled"], "wall_s": wall,
@@ -172,12 +165,23 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
             "lanes": lanes, "queue": pl.per, "capacity": cap}
 
 
+def complete_chunk(spec: dict, res: dict) -> dict:
+    """A chunk's rows as the merge takes them (`stats.figures.complete_rows`: the derived figures, NaN where a
+    condition was not simulated to the horizon); on the host that merges, so a figure registered there applies to
+    chunks from workers and from the chunk store alike."""
+    figures.complete_rows(res["rows"], {"horizon": spec["horizon"], "mode": spec["mode"], "control": spec["control"]})
+    return res
+
+
 def summarize_chunk(spec: dict, res: dict) -> dict:
-    """The partial result of one chunk: one summary per accumulator (`sim.accumulators`)."""
+    """The partial result of one chunk: one summary per accumulator (`sim.accumulators`), and the summaries of
+    the per-condition figures (`stats.figures`) under "figures"."""
     from ..sim.accumulators import accumulators_for
 
     accs = accumulators_for(spec["first_events"], spec["histogram"], spec["control"], 1)
-    return {a.name: a.summarize(res["rows"], res["pooled"]) for a in accs}
+    out = {a.name: a.summarize(res["rows"], res["pooled"]) for a in accs}
+    out["figures"] = figures.summarize(res["rows"])
+    return out
 
 
 def merge_partials(spec: dict, a: dict | None, b: dict) -> dict:
@@ -186,7 +190,9 @@ def merge_partials(spec: dict, a: dict | None, b: dict) -> dict:
     if a is None:
         return b
     accs = accumulators_for(spec["first_events"], spec["histogram"], spec["control"], 1)
-    return {x.name: x.merge(a[x.name], b[x.name]) for x in accs}
+    out = {x.name: x.merge(a[x.name], b[x.name]) for x in accs}
+    out["figures"] = figures.merge(a["figures"], b["figures"])
+    return out
 
 
 def finalize(spec: dict, partial: dict) -> dict:
@@ -195,6 +201,7 @@ def finalize(spec: dict, partial: dict) -> dict:
     figs = {}
     for a in accumulators_for(spec["first_events"], spec["histogram"], spec["control"], 1):
         figs.update(a.finalize(partial[a.name]))
+    figs.update(figures.finalize(partial["figures"]))
     return figs
 
 
@@ -374,7 +381,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
             if alt_spec["key"] == rec["key"]:
                 pl, chunk_size, spec = alt, rec["chunk_size"], alt_spec
     # memory that grows with the run: the rows kept, the transmission times kept
-    row_bytes = ROW_BYTES + 8 * first_events + (8 * system.nz if Z is None and keep_rows else 0)
+    row_bytes = figures.row_bytes() + 8 * first_events + (8 * system.nz if Z is None and keep_rows else 0)
     if keep_rows and n * row_bytes > checks.MAX_BUFFER_BYTES:
         raise InputError(
             f"samples: {n:,} conditions need about {n * row_bytes / 2**30:.1f} GiB for their per-condition rows "
@@ -400,6 +407,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     def take(res):
         nonlocal partial, compile_s
         compile_s = max(compile_s, res["compile_s"])
+        res = complete_chunk(spec, res)
         partial = merge_partials(spec, partial, summarize_chunk(spec, res))
         meta_runs.append({k: res[k] for k in ("lanes", "queue", "capacity", "devices", "iterations", "wall_s")})
         if rows_sink is not None:
@@ -444,14 +452,14 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         bar.close()
     wall = time.perf_counter() - t_start
     assert partial is not None  # a run has at least one chunk
-    figures = finalize(spec, partial)
+    figs = finalize(spec, partial)
     rows = None
     if keep_rows:
         rows = {k: np.concatenate([r[k] for r in rows_acc]) for k in rows_acc[0]}
     pooled_hist = partial.get("pooled_histogram", {}).get("hist") if histogram else None
     m0 = meta_runs[0] if meta_runs else {}
     return MonteCarloResult(
-        rows=rows, partial=partial, figures=figures, horizon=horizon, mode=system.kind,
+        rows=rows, partial=partial, figures=figs, horizon=horizon, mode=system.kind,
         T=system.T if system.kind == "continuous" else 0.0, h=system.h, wall_s=wall, compile_s=compile_s,
         devices=m0.get("devices", ndev), hist=pooled_hist,
         meta={"seed": spec["seed"], "radius": spec["radius"], "chunk": m0.get("lanes"), "queue": m0.get("queue"),

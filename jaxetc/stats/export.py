@@ -10,11 +10,10 @@ import tempfile
 from pathlib import Path
 
 from ..status import STATUS
+from . import figures
 
-__all__ = ["CSV_COLUMNS", "CsvWriter", "write_rows_csv"]
+__all__ = ["CsvWriter", "write_rows_csv"]
 
-CSV_COLUMNS = ["ic", "n_events", "t_first", "iet_min", "iet_mean", "iet_max", "status", "unresolved_scans",
-               "cost", "cost_continuous", "cost_ratio", "decay_rate"]
 
 
 def _num(v):
@@ -30,6 +29,7 @@ class CsvWriter:
     def __init__(self, path, atomic: bool = True):
         self.path = Path(path)
         self.cols: list[str] | None = None
+        self.fmts: dict[str, str] = {}
         self.tmp: str | None
         if atomic:
             fd, self.tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".jaxetc-tmp", dir=self.path.parent)
@@ -44,7 +44,8 @@ class CsvWriter:
 
     def write(self, rows: dict, start: int) -> None:
         if self.cols is None:
-            self.cols = [c for c in CSV_COLUMNS if c == "ic" or c in rows]
+            self.cols = [c for c in figures.csv_columns() if c == "ic" or c in rows]
+            self.fmts = {f.name: f.fmt for f in figures.registered()}
             nz = rows["z0"].shape[1] if "z0" in rows else 0
             self.w.writerow(self.cols + [f"z0_{j}" for j in range(nz)])
         cols = self.cols
@@ -55,9 +56,9 @@ class CsvWriter:
             for c in cols:
                 if c == "ic":
                     out.append(str(start + i))
-                elif c == "status":
+                elif self.fmts[c] == "status":
                     out.append(STATUS[int(rows[c][i])].split(";")[0])
-                elif c in ("n_events", "unresolved_scans"):
+                elif self.fmts[c] == "int":
                     out.append(str(int(rows[c][i])))
                 else:
                     out.append(_num(rows[c][i]))
@@ -88,7 +89,7 @@ def write_rows_csv(path, chunks, start: int = 0) -> None:
             w.write(rows, start)
             start += rows["n_events"].size
         if w.cols is None:
-            w.w.writerow(CSV_COLUMNS)
+            w.w.writerow(figures.csv_columns())
         w.close()
     except BaseException:
         w.abort()

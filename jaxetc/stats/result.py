@@ -22,10 +22,9 @@ import dataclasses
 import numpy as np
 
 from ..errors import InputError
+from . import figures
 
-__all__ = ["MonteCarloResult", "FIGURES"]
-
-FIGURES = ("cost", "cost_continuous", "cost_ratio", "decay_rate")
+__all__ = ["MonteCarloResult"]
 
 
 @dataclasses.dataclass
@@ -114,7 +113,7 @@ class MonteCarloResult:
             "loc_err_max": f["loc_err_max"], "wall_s": self.wall_s, "compile_s": self.compile_s, "devices": self.devices,
             "ic_seconds_per_s": self.ic_seconds_per_s,
         }
-        for k in FIGURES:
+        for k in figures.summarised():
             if k in f:
                 d[k] = {x: f[k][x] for x in ("mean", "ci", "quantiles")}
         if self.hist is not None:
