@@ -168,3 +168,26 @@ def test_a_mount_point_is_refused_before_any_work(tmp_path, monkeypatch, capsys)
     monkeypatch.setattr(os.path, "ismount", lambda p: Path(p) == out or real(p))
     refused(capsys, "evaluate", "paper-21b", *EVAL, "--out", out, match="mount point")
     assert not (tmp_path / ".mnt.jaxetc-partial").exists()
+
+
+def test_an_interrupted_evaluate_says_how_to_resume_and_the_rerun_says_what_it_kept(tmp_path, monkeypatch, capsys):
+    from jaxetc.stats import driver
+
+    real, calls = driver.run_chunk, []
+
+    def interrupted(spec, i, on_progress=None):
+        calls.append(i)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(spec, i, on_progress)
+
+    monkeypatch.setattr(driver, "run_chunk", interrupted)
+    argv = ["evaluate", "paper-21b", "--samples", "48", "--chunk-size", "16", "--horizon", "0.5", "--quiet", "--out",
+            tmp_path / "ev"]
+    rc, _, err = cli(capsys, *argv)
+    assert rc == 130 and "interrupted; the finished chunks are kept in" in err and "rerun the same command" in err
+    monkeypatch.setattr(driver, "run_chunk", real)
+    rc, out, _ = cli(capsys, *argv)
+    assert rc == 0 and "resumed: 1 of 3 chunks kept" in out
+    rc, out, _ = cli(capsys, *argv[:-2], "--json")
+    assert '"computed_samples": 48' in out

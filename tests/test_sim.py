@@ -59,10 +59,11 @@ def test_table_one_from_published_controllers(name):
     r = monte_carlo(d, samples=100, radius=25, horizon=20, seed=0)
     assert r.status_counts == {"ok": 100}
     assert r.tau_min == pytest.approx(d.T, abs=1e-12)  # tau_min = T
+    # the paper's 100 conditions are not ours: its tau_avg and ours are two independent estimates of the same mean,
+    # whose difference has about sqrt(2) times our standard error (read off our 95% interval: a 95% test of the
+    # difference), plus half a unit of the 4th digit the paper prints
     lo, hi = r.tau_avg_ci
-    assert lo <= r.tau_avg <= hi
-    # the published controllers are rounded to 4 digits and the initial conditions are not the paper's
-    assert r.tau_avg == pytest.approx(row["tau_avg"], rel=0.05)
+    assert abs(r.tau_avg - row["tau_avg"]) <= math.sqrt(2) * (hi - lo) / 2 + 0.5e-4
 
 
 def test_closed_form_integrator_loop():

@@ -72,6 +72,12 @@ class _Terminated(Exception):
 WATCHDOG_S = 3.0
 _OWN_PROCESS = [False]
 _REPORTED = [False]
+# what an interrupted command adds to "jaxetc: interrupted" (evaluate --out: that rerunning it resumes)
+INTERRUPT_HINT: list[str | None] = [None]
+
+
+def _with_hint(line: str) -> str:
+    return line + (f"; {INTERRUPT_HINT[0]}" if INTERRUPT_HINT[0] else "")
 
 
 def _arm_watchdog(code: int, line: str) -> None:
@@ -82,7 +88,7 @@ def _arm_watchdog(code: int, line: str) -> None:
         if not _REPORTED[0]:
             _REPORTED[0] = True
             try:
-                print(("\n" if line_open() else "") + line, file=sys.stderr, flush=True)
+                print(("\n" if line_open() else "") + _with_hint(line), file=sys.stderr, flush=True)
             except Exception:  # a closed stderr
                 pass
         _exit_now(code)
@@ -95,7 +101,7 @@ def _arm_watchdog(code: int, line: str) -> None:
 def _report(line: str) -> None:
     if not _REPORTED[0]:
         _REPORTED[0] = True
-        print(("\n" if line_open() else "") + line, file=sys.stderr)
+        print(("\n" if line_open() else "") + _with_hint(line), file=sys.stderr)
 
 
 def _on_sigterm(signum, frame):
@@ -192,7 +198,7 @@ def main(argv=None) -> int:
 def _main(argv) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     own_process = argv is None
-    _OWN_PROCESS[0], _REPORTED[0] = own_process, False
+    _OWN_PROCESS[0], _REPORTED[0], INTERRUPT_HINT[0] = own_process, False, None
     old = old_int = old_hook = None
     try:
         old = signal.signal(signal.SIGTERM, _on_sigterm)

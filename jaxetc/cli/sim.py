@@ -153,6 +153,10 @@ def cmd_evaluate(a):
     # not the chunk size: a resumed run without --chunk-size keeps its chunk store's, and the store refuses another
     if a.out is not None:
         od = OutputDir(a.out, EVALUATE_FILES, a.force, key=spec_key)
+        from . import INTERRUPT_HINT
+
+        INTERRUPT_HINT[0] = (f"the finished chunks are kept in {od.staging}: rerun the same command to resume "
+                             "(--force starts anew)")
     from ..studies.cluster import cluster_client
 
     csvw = None
@@ -199,6 +203,9 @@ def cmd_evaluate(a):
                   f"{r['mean']:.4g}, decay rate = {d['mean']:.4g} /s")
         print(f"  status: {res.status_counts}; wall {res.wall_s:.2f} s + compilation {res.compile_s:.2f} s, "
               f"{res.ic_seconds_per_s:.0f} IC-s/s on {res.devices} device(s)")
+        if res.meta.get("resumed_chunks"):
+            print(f"  resumed: {res.meta['resumed_chunks']} of {res.meta['chunks']} chunks kept from the interrupted run; "
+                  "the throughput counts the others")
         if od is not None:
             print(f"  written: {od.target}/summary.json, per_ic.csv, histogram.png")
     return 0

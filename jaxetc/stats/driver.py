@@ -431,6 +431,8 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
                 bar.update_to(min(n, (i + 1) * pl.chunk))
             else:
                 todo.append(i)
+        if len(todo) < pl.chunks:
+            bar.status(f"resuming: {pl.chunks - len(todo)} of {pl.chunks} chunks kept")
         if ex is None:
             for i in todo:
                 bar.status("compiling the kernel" if i == todo[0] else "")
@@ -466,6 +468,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
               "capacity": m0.get("capacity"), "dtype": dtype, "pooled_histogram": bool(histogram), "chunks": pl.chunks,
               "chunk_size": pl.chunk, "control_figures": bool(cost), "cost_Q": system.cost_Q.tolist(), "cost_R": system.cost_R.tolist(),
               "resumed_chunks": pl.chunks - len(todo) if store is not None else 0, "run_key": spec["key"],
+              "computed_samples": int(sum(min(pl.chunk, n - i * pl.chunk) for i in todo)),
               "chunks_wall_s": float(sum(m["wall_s"] for m in meta_runs))},  # the chunks' own simulation times
         system=system,
     )
