@@ -32,7 +32,30 @@ def figure(*args, **kw):
     return fig, axes
 
 
+def _plain_axes(fig) -> None:
+    """No offset notation on linear axes ("1e-15+1.14e-2" over ticks 0.999 .. 0.500 when the values are all T):
+    plain numbers, and a flat series given a padded range around its value."""
+    from matplotlib.ticker import ScalarFormatter
+
+    for ax in fig.axes:
+        if not ax.has_data():
+            continue
+        for axis, scale, lim in ((ax.xaxis, ax.get_xscale(), ax.dataLim.intervalx),
+                                 (ax.yaxis, ax.get_yscale(), ax.dataLim.intervaly)):
+            if scale != "linear" or not isinstance(axis.get_major_formatter(), ScalarFormatter):
+                continue
+            fmt = ScalarFormatter(useOffset=False)
+            fmt.set_scientific(True)
+            fmt.set_powerlimits((-4, 6))
+            axis.set_major_formatter(fmt)
+            lo, hi = (float(v) for v in lim)
+            if math.isfinite(lo) and math.isfinite(hi) and hi - lo <= 1e-6 * max(abs(lo), abs(hi)) and hi != 0:
+                pad = 0.1 * abs(hi)
+                (ax.set_xlim if axis is ax.xaxis else ax.set_ylim)(lo - pad, hi + pad)
+
+
 def _finish(fig, path):
+    _plain_axes(fig)
     fig.tight_layout()
     if path is not None:
         from .outputs import save_figure
@@ -73,7 +96,7 @@ def montecarlo_histograms(res, path=None, title=None):
         nz = np.nonzero(res.hist)[0]
         lo, hi = max(nz[0] - 2, 0), min(nz[-1] + 3, res.hist.size)
         ax.stairs(res.hist[lo:hi], edges[lo:hi + 1], fill=True, alpha=0.7)
-        ax.set_xscale("log")
+        _log_axis(ax.xaxis, ax.set_xscale, edges[lo], edges[hi])
     else:
         ax.text(0.5, 0.5, "pooled histogram not computed\n(monte_carlo(..., histogram=True))", ha="center",
                 va="center", transform=ax.transAxes)
@@ -85,17 +108,56 @@ def montecarlo_histograms(res, path=None, title=None):
     ax.set_ylabel("intervals (all conditions pooled)")
     ax.legend(fontsize=8)
     for ax, (_name, label, part) in zip(axes[1:], panels):
-        h = part["hist"][:-1]
-        nzb = np.nonzero(h)[0]
-        if nzb.size:
-            centers = np.array([np.mean(S._edges(i)) for i in nzb])
-            ax.bar(np.arange(nzb.size), h[nzb], width=1.0, color="C1", alpha=0.7)
-            ticks = np.unique(np.linspace(0, nzb.size - 1, min(6, nzb.size)).astype(int))
-            ax.set_xticks(ticks, [f"{centers[i]:.3g}" for i in ticks], fontsize=7)
-        ax.set_xlabel(label + " (log-binned)")
+        _summary_histogram(ax, part)
+        ax.set_xlabel(label)
         ax.set_ylabel("initial conditions")
     fig.suptitle(title or f"{res.mode}: {res.samples} initial conditions, {res.horizon:g} s", fontsize=10)
     return _finish(fig, path)
+
+
+def _log_axis(axis, set_scale, lo: float, hi: float) -> None:
+    """A log axis with labels at decades only (minor labels of a short log range ran into each other), or a
+    linear one where the range is under a decade."""
+    from matplotlib.ticker import LogLocator, NullFormatter
+
+    if hi / lo < 10:
+        return
+    set_scale("log")
+    axis.set_major_locator(LogLocator(base=10, numticks=8))
+    axis.set_minor_formatter(NullFormatter())
+
+
+def _summary_histogram(ax, part, bins: int = 20) -> None:
+    """A per-condition figure's distribution from its merged summary (`summaries.histogram`: signed log bins of
+    2.3%): on a log axis where the values are positive and span more than a decade, else re-binned on a linear
+    axis (a signed figure, the decay rate, or a narrow one, the cost ratio) with plain ticks."""
+    from . import summaries as S
+
+    h = np.asarray(part["hist"][:-1])
+    nzb = np.nonzero(h)[0]
+    if not nzb.size:
+        ax.text(0.5, 0.5, "no finite value", ha="center", va="center", transform=ax.transAxes)
+        return
+    from matplotlib.ticker import MaxNLocator
+
+    m = part["m"]
+    vmin, vmax = float(m["min"]), float(m["max"])
+    if vmin > 0 and vmax / vmin > 10:  # positive bins are in value order: every bin between the extremes, zeros too
+        idx = np.arange(nzb[0], nzb[-1] + 1)
+        e = np.array([S._edges(int(i))[0] for i in idx] + [S._edges(int(idx[-1]))[1]])
+        ax.stairs(h[idx], e, fill=True, color="C1", alpha=0.7)
+        _log_axis(ax.xaxis, ax.set_xscale, e[0], e[-1])
+        return
+    centers = np.array([np.mean(S._edges(int(i))) for i in nzb])
+    span = vmax - vmin
+    if not span > 1e-3 * max(abs(vmin), abs(vmax)):  # one value, or nearly: a range around it
+        pad = 0.01 * max(abs(vmin), abs(vmax)) or 1.0
+        vmin, vmax = vmin - pad, vmax + pad
+    grid = np.linspace(vmin, vmax, bins + 1)
+    counts = np.bincount(np.clip(np.searchsorted(grid, centers, side="right") - 1, 0, bins - 1), weights=h[nzb],
+                         minlength=bins)
+    ax.stairs(counts, grid, fill=True, color="C1", alpha=0.7)
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=4))
 
 
 def trajectory(res, path=None, title=None):
@@ -139,6 +201,10 @@ def trajectory(res, path=None, title=None):
     return _finish(fig, path)
 
 
+def _num(v) -> float:
+    return math.nan if v is None else float(v)
+
+
 def tune_family(res, path=None):
     """`tune`: the guaranteed T and the measured tau_avg along the certified family of (8), against eps1."""
     ok = [r for r in res.rows if r["certified"]]
@@ -147,9 +213,11 @@ def tune_family(res, path=None):
     ax = axes[0][0]
     ax.plot(e, [r["T"] for r in ok], "o-", color="C3", label="guaranteed T (certified)")
     ax.plot(e, [r["tau_avg"] for r in ok], "s-", color="C0", label="measured tau_avg")
-    lo = [r["tau_avg_ci"][0] for r in ok]
-    hi = [r["tau_avg_ci"][1] for r in ok]
-    ax.fill_between(e, lo, hi, color="C0", alpha=0.2, label="95% CI of tau_avg")
+    # tau_avg >= tau_min >= T is guaranteed: the delta-method interval is intersected with [T, inf) (the true
+    # value lies there, so the coverage is kept), never drawn below the guarantee
+    lo = [max(_num(r["tau_avg_ci"][0]), r["T"]) for r in ok]
+    hi = [max(_num(r["tau_avg_ci"][1]), r["T"]) for r in ok]
+    ax.fill_between(e, lo, hi, color="C0", alpha=0.2, label="95% CI of tau_avg (within tau_avg >= T)")
     ax.axvline(res.best.eps1, color="k", ls=":", label=f"chosen eps1 = {res.best.eps1:.3g}")
     ax.set_xscale("log")
     ax.set_xlabel("eps1 (trigger parameter of (14))")
@@ -186,15 +254,12 @@ def tradeoff(points, path=None, title=None, reference=None, xlabel="measured tau
     ax.scatter(x[front], y[front], s=46, facecolors="none", edgecolors="C3", label="non-dominated")
     o = np.argsort(x[front])
     ax.plot(x[front][o], y[front][o], "-", color="C3", lw=0.8)
-    for i, name in enumerate(lab):
-        if name and (front[i] or len(points) <= 24):
-            ax.annotate(name, (x[i], y[i]), fontsize=6, xytext=(3, 3), textcoords="offset points")
+    texts = [(name, x[i], y[i]) for i, name in enumerate(lab) if name and (front[i] or len(points) <= 24)]
     if reference:
         rx = [r[1] for r in reference]
         ry = [r[2] for r in reference]
         ax.scatter(rx, ry, marker="s", s=40, color="k", label="the paper's printed designs")
-        for r in reference:
-            ax.annotate(r[0], (r[1], r[2]), fontsize=6, xytext=(3, -9), textcoords="offset points")
+        texts += [(r[0], r[1], r[2]) for r in reference]
     # log axes where the values (the reference points included) span more than a factor 20
     ax_x = np.r_[x, [r[1] for r in reference or ()]].astype(float)
     ax_y = np.r_[y, [r[2] for r in reference or ()]].astype(float)
@@ -207,7 +272,34 @@ def tradeoff(points, path=None, title=None, reference=None, xlabel="measured tau
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title(title or "transmissions against control performance", fontsize=10)
+    _labels(fig, ax, [t for t in texts if math.isfinite(t[1]) and math.isfinite(t[2])])
     return _finish(fig, path)
+
+
+def _labels(fig, ax, texts) -> None:
+    """Point labels laid out without overlaps (adjustText moves them apart and draws a leader to each point);
+    a label it cannot place clear of the others is replaced by a number, listed under the axes."""
+    if not texts:
+        return
+    from adjustText import adjust_text
+
+    _plain_axes(fig)
+    fig.tight_layout()
+    arts = [ax.text(px, py, name, fontsize=6) for name, px, py in texts]
+    adjust_text(arts, ax=ax, arrowprops=dict(arrowstyle="-", color="0.5", lw=0.5), expand=(1.2, 1.4),
+                max_move=None, ensure_inside_axes=True)
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    boxes = [a.get_window_extent(r) for a in arts]
+    listed: list[str] = []
+    for i, a in enumerate(arts):
+        if any(boxes[i].overlaps(boxes[j]) for j in range(len(arts)) if j != i and arts[j].get_visible()):
+            listed.append(f"{len(listed) + 1}: {texts[i][0]}")
+            a.set_text(str(len(listed)))
+            boxes[i] = a.get_window_extent(r)
+    if listed:
+        ax.annotate("   ".join(listed), (0, 0), xycoords="axes fraction", xytext=(0, -42), textcoords="offset points",
+                    fontsize=6, va="top", wrap=True)
 
 
 def sweep_front(rows, path):
@@ -235,7 +327,8 @@ def sweep_front(rows, path):
         ax.set_xlabel("guaranteed T (s)")
         ax.set_ylabel("measured tau_avg (s)")
         ax.legend(fontsize=8)
-        fig.colorbar(sc, ax=ax, label="log10 time scale")
+        if np.unique(s).size > 1:  # one time scale has nothing to colour
+            fig.colorbar(sc, ax=ax, label="log10 time scale")
         ax = axes[1]
         if np.any(np.isfinite(cost)):
             ax.scatter(tau, cost, c=s, cmap="viridis", s=25)
@@ -255,7 +348,9 @@ def sweep_front(rows, path):
         ax.set_ylabel("measured tau_avg (s)")
     for ax in axes:
         ax.grid(alpha=0.3)
-    fig.suptitle(f"weight sweep: {len(ok)} certified points of {len(rows)}", fontsize=10)
+    scales = sorted({f(r, "time_scale") for r in ok})
+    one = f", time scale {scales[0]:g}" if len(scales) == 1 else ""
+    fig.suptitle(f"weight sweep: {len(ok)} certified points of {len(rows)}{one}", fontsize=10)
     return _finish(fig, path)
 
 

@@ -993,6 +993,7 @@ def study_plots(result, history_path=None, importance_path=None) -> list:
         if history_path is not None:
             if complete:
                 ax = vm.plot_optimization_history(study, target=target, target_name=tname)
+                np.ravel(ax)[0].figure.tight_layout()  # Optuna's figure clips its long labels otherwise
                 save_figure(np.ravel(ax)[0].figure, history_path)
             else:
                 notes.append("history not drawn: no complete trial")
@@ -1000,6 +1001,7 @@ def study_plots(result, history_path=None, importance_path=None) -> list:
             if len(complete) >= MIN_IMPORTANCE_TRIALS:
                 try:
                     ax = vm.plot_param_importances(study, target=target, target_name=tname)
+                    np.ravel(ax)[0].figure.tight_layout()  # the y label ("time_scale") was clipped to "ime_scale"
                     save_figure(np.ravel(ax)[0].figure, importance_path)
                 except Exception as exc:  # e.g. a parameter that never varied
                     notes.append(f"importances not drawn ({type(exc).__name__}: {str(exc)[:100]})")
