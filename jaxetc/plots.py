@@ -81,7 +81,6 @@ def montecarlo_histograms(res, path=None, title=None):
     """Histograms of a Monte Carlo result: the pooled inter-transmission times (when computed), the
     per-condition average inter-transmission times, and the cost ratio and decay rate (when computed),
     from the merged histograms (no per-condition rows needed)."""
-    from . import summaries as S
     from .summaries import hist_edges
 
     panels = [("iet_mean", "average inter-transmission time per condition (s)", res.partial["transmissions"]["iet_mean"])]

@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from .. import checks
 from ..design.guarantee import guarantee
 from ..document import Design
@@ -30,7 +32,7 @@ LABEL = {"19": "(19), l = 1,1,1", "21a": "(21), l = 1,1,1,1", "21b": "(21), l = 
 CSV_COLUMNS = ["row", "description", "mode", "certified", "T", "mu", "eps", "L", "alpha", "beta", "eps_mu",
                "tau_min_100", "tau_avg_100", "tau_avg_100_lo", "tau_avg_100_hi", "samples_large", "tau_min_large",
                "tau_avg_large", "tau_avg_large_lo", "tau_avg_large_hi", "events_per_ic_large", "cost", "cost_lo", "cost_hi",
-               "cost_ratio", "decay_rate", "guarantee", "paper_T", "paper_mu", "paper_eps", "paper_L", "paper_tau_min",
+               "cost_ratio", "decay_rate", "guarantee", "periodic_in_effect", "slowest_mode_s", "slowest_period_s", "paper_T", "paper_mu", "paper_eps", "paper_L", "paper_tau_min",
                "paper_tau_avg"]
 
 
@@ -113,6 +115,15 @@ def _num(v, fmt="{:.4g}"):
     return fmt.format(v)
 
 
+def _slowest_mode(design: Design) -> dict:
+    """The closed loop's slowest mode under continuous feedback: its time constant `1 / -Re(lambda)` and, for an
+    oscillating one, its period `2 pi / |Im(lambda)|` (s); the decay rate's window must be long against both."""
+    lam = np.linalg.eigvals(design.closed_loop.A1)
+    s = lam[np.argmax(lam.real)]
+    tc = 1.0 / -float(s.real) if s.real < 0 else math.inf
+    return {"slowest_mode_s": tc, "slowest_period_s": 2 * math.pi / abs(float(s.imag)) if s.imag else math.inf}
+
+
 def _row_values(row: Row) -> dict:
     d = row.design
     r100, rl = row.results["r100"], row.results["rl"]
@@ -133,6 +144,10 @@ def _row_values(row: Row) -> dict:
         "cost": rl.summary("cost")["mean"], "cost_lo": rl.summary("cost")["ci"][0], "cost_hi": rl.summary("cost")["ci"][1],
         "cost_ratio": rl.summary("cost_ratio")["mean"], "decay_rate": rl.summary("decay_rate")["mean"],
         "guarantee": row.results["guarantee"]["status"],
+        # every interval equal to the dwell time: the trigger never waits past T (a periodic scheme in effect)
+        "periodic_in_effect": bool(T and math.isfinite(rl.tau_avg) and abs(rl.tau_min - T) <= 1e-9 * T
+                                   and abs(rl.tau_avg - T) <= 1e-9 * T),
+        **_slowest_mode(d),
     }
     p = row.paper or {}
     for k in ("T", "mu", "eps", "L", "tau_min", "tau_avg"):
@@ -162,22 +177,31 @@ def _report(values, rows, args_d, wall, out: Path) -> str:
              "time-triggered rows: the period). Every co-designed, polished, tuned and emulation trigger below is "
              "certified in float64 (condition (8) with a Lyapunov matrix, A1 Hurwitz, T < MASP); the paper's printed "
              "rows are evaluated as printed (4 digits; the T of (19) is slightly above the MASP (15) of its printed "
-             "gamma and L, so its guarantee fails), not certified.\n")
+             "gamma and L, so its guarantee fails; the other two are certified by a Lyapunov matrix found for them).\n")
     L.append("Control performance beside the transmissions (large sample): `J` the mean cost int_0^20 |x_p|^2 dt "
              f"(Q = {args_d.get('cost_q', 1)} I, R = {args_d.get('cost_r', 0)} I), `J / J_cont` the mean ratio to the same controller "
              "with continuous feedback from the same x(0), and the decay rate (ln|x(20)| - ln|x(10)|) / 10 (negative: "
              "converging). Fewer transmissions from a controller that barely moves the state is no progress.\n")
     L.append("## Table I, ours beside the paper's\n")
-    L.append("| row | T | mu | eps | L | eps·mu | tau_min (100) | tau_avg (100) [95% CI] | tau_avg (large) [95% CI] | J | J / J_cont | decay rate | paper: T / mu / eps / L | paper: tau_min / tau_avg |")
-    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    L.append("| row | guarantee | T | mu | eps | L | eps·mu | tau_min (100) | tau_avg (100) [95% CI] | tau_avg (large) [95% CI] | J | J / J_cont | decay rate | paper: T / mu / eps / L | paper: tau_min / tau_avg |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    window = 10.0
     for v in values:
+        periodic = " (periodic in effect)" if v["periodic_in_effect"] else ""
+        slow = " †" if v["slowest_mode_s"] > window or v["slowest_period_s"] > window else ""
         paper_a = " / ".join(_num(v[f"paper_{k}"]) for k in ("T", "mu", "eps", "L")) if any(v[f"paper_{k}"] is not None for k in ("T", "mu", "eps", "L")) else ""
         paper_b = " / ".join(_num(v[f"paper_{k}"]) for k in ("tau_min", "tau_avg")) if any(v[f"paper_{k}"] is not None for k in ("tau_min", "tau_avg")) else ""
-        L.append(f"| {v['description']} | {_num(v['T'])} | {_num(v['mu'])} | {_num(v['eps'])} | {_num(v['L'])} | {_num(v['eps_mu'])} | "
+        L.append(f"| {v['description']} | {v['guarantee']} | {_num(v['T'])} | {_num(v['mu'])} | {_num(v['eps'])} | {_num(v['L'])} | {_num(v['eps_mu'])} | "
                  f"{_num(v['tau_min_100'])} | {_num(v['tau_avg_100'])} [{_num(v['tau_avg_100_lo'])}, {_num(v['tau_avg_100_hi'])}] | "
-                 f"{_num(v['tau_avg_large'])} [{_num(v['tau_avg_large_lo'])}, {_num(v['tau_avg_large_hi'])}] (n = {v['samples_large']}) | "
-                 f"{_num(v['cost'])} | {_num(v['cost_ratio'], '{:.3g}')} | {_num(v['decay_rate'], '{:.3g}')} | {paper_a} | {paper_b} |")
+                 f"{_num(v['tau_avg_large'])} [{_num(v['tau_avg_large_lo'])}, {_num(v['tau_avg_large_hi'])}] (n = {v['samples_large']}){periodic} | "
+                 f"{_num(v['cost'])} | {_num(v['cost_ratio'], '{:.3g}')} | {_num(v['decay_rate'], '{:.3g}')}{slow} | {paper_a} | {paper_b} |")
     L.append("")
+    L.append("`guarantee`: Theorem 1's, re-checked now in float64 for the row's scheme (A1 Hurwitz, T < MASP (15), "
+             "condition (8) with a P: the design's own, or one found by the Lyapunov search for a printed row); PETC and "
+             "the decentralised rule are not covered by it. \"periodic in effect\": every interval of the large sample "
+             "equals T, so the trigger never waits past the dwell time. † the decay rate's window (the second half, 10 s) "
+             "is shorter than the slowest closed-loop mode's time constant or period (`slowest_mode_s`, "
+             "`slowest_period_s` in table1.csv): that rate is of a transient, not of the asymptotic decay.\n")
     cert = [v for v in values if v["mode"] == "continuous" and v["certified"]]
     best = max(cert, key=lambda v: v["tau_avg_large"])
     p21b = next(v for v in values if v["row"] == "paper_21b")
