@@ -18,15 +18,13 @@ import numpy as np
 from .errors import InputError
 
 __all__ = [
-    "MODES", "MAX_ORDER", "MAX_IO", "MAX_GAMMA", "MAX_SAMPLES", "MAX_STATE_NOT_HOMOGENEOUS", "MAX_STEPS", "MAX_GRID",
+    "MAX_ORDER", "MAX_IO", "MAX_GAMMA", "MAX_SAMPLES", "MAX_STATE_NOT_HOMOGENEOUS", "MAX_STEPS", "MAX_GRID",
     "MAX_FIRST_EVENTS", "MAX_BUFFER_BYTES",
     "finite_number", "positive_number", "nonneg_number", "fraction", "positive_int", "nonneg_int", "seed",
-    "numbers_list", "pair", "mode", "time_scale", "weights", "matrix", "psd_matrix", "cost_weight", "continuous_time",
+    "numbers_list", "pair", "time_scale", "weights", "matrix", "psd_matrix", "cost_weight", "continuous_time",
     "zero_feedthrough", "initial_size", "state_bound", "initial_conditions",
 ]
 
-# the triggering schemes of the simulator: the paper's rule (14) and the ones it compares with
-MODES = ("continuous", "periodic", "petc", "decentralized")
 # plant order: the LMIs grow as (4 n)^2 and the simulator's quadratic forms as n^4 (a 200-state plant
 # took 12.5 GB in cvxpy's canonicalisation); above this, refuse before building anything
 MAX_ORDER = 24
@@ -192,12 +190,6 @@ def pair(value, what: str) -> list[float]:
     if len(vals) not in (1, 2) or any(v < 0 for v in vals):
         raise InputError(f"{what}: expected one or two numbers >= 0 (y node, u node), got {value!r}")
     return vals * 2 if len(vals) == 1 else vals
-
-
-def mode(value, what: str = "mode") -> str:
-    if value not in MODES:
-        raise InputError(f"{what}: expected one of {', '.join(MODES)}, got {value!r}")
-    return value
 
 
 def time_scale(value, what: str = "time_scale", allow_auto: bool = True):

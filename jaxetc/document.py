@@ -7,8 +7,9 @@
 ```
 A hand-written document with only `plant`, `controller` and `trigger` is accepted (the paper's
 published controllers are evaluated that way). `trigger` may give `mu` instead of `gamma`, and may
-omit `T` (then `T = (1 - 1e-3) MASP`). A `kind` in `trigger` selects another scheme for the
-simulator (`continuous`, the paper's rule (14), when absent). NumPy only.
+omit `T` (then `T = (1 - 1e-3) MASP`). A `kind` in `trigger` selects another rule (`jaxetc.rules`; the
+paper's rule (14), `rule14`, when absent; `continuous` is its former name) and the rule reads its own
+parameters there. NumPy only.
 """
 
 from __future__ import annotations
@@ -21,14 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from .checks import MAX_GAMMA, MODES
+from . import rules
+from .checks import MAX_GAMMA
 from .errors import InputError
 from .model import Controller, Plant, closed_loop, dwell_time, masp
 from .outputs import jsonable, read_json, write_text
 
 __all__ = ["Design", "load_design", "load_plant", "load_controller", "design_from_dict", "plant_from_dict"]
 
-TRIGGER_KINDS = MODES
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -168,21 +169,11 @@ def _num(d, key, where, positive=False, nonneg=False, maximum=None):
 
 
 def _trigger_extras(tr: dict, where: str) -> dict:
-    """The scheme's parameters in a trigger section, checked where they are read (so that an error names
-    the document's field, not the command line's option): `h` a positive number, `sigma` and `eps` one or
-    two numbers >= 0 (JSON numbers, not strings or booleans)."""
-    from . import checks
-
+    """What every rule's trigger section may hold besides the rule's own parameters (which the rule checks):
+    `h`, the simulator's step or sampling period, a positive number."""
     out = {}
     if "h" in tr and tr["h"] is not None:
         out["h"] = _num(tr, "h", where, positive=True)
-    for k in ("sigma", "eps"):
-        if k in tr and tr[k] is not None:
-            v = tr[k]
-            items = v if isinstance(v, list) else [v]
-            if not items or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in items):
-                raise InputError(f"{where}.{k}: expected one or two numbers >= 0 (y node, u node), got {v!r}")
-            out[k] = checks.pair(items, f"{where}.{k}")
     return out
 
 
@@ -229,14 +220,16 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
         tr = {}
     if not isinstance(tr, dict):
         raise InputError(f"{where}.trigger: expected an object")
-    kind = tr.get("kind", "continuous")
-    if not isinstance(kind, str):
-        raise InputError(f"{where}.trigger.kind: expected one of {', '.join(TRIGGER_KINDS)}, got {kind!r}")
-    if kind not in TRIGGER_KINDS:
-        raise InputError(f"{where}.trigger.kind: expected one of {', '.join(TRIGGER_KINDS)}, got {kind!r}")
+    kind = rules.canonical(tr.get("kind", rules.DEFAULT), f"{where}.trigger.kind")
+    rule_cls = rules.rule_class(kind)
     extra = {k: v for k, v in tr.items() if k not in ("gamma", "eps1", "T", "mu")}
+    if "kind" in tr:
+        extra["kind"] = kind  # an alias (`continuous`) is written back under the rule's name
     extra.update(_trigger_extras(tr, f"{where}.trigger"))
-    if kind in ("continuous", "petc") or "gamma" in tr or "mu" in tr:
+    rule = rule_cls.from_trigger(tr, f"{where}.trigger", {})  # the rule's own parameters, checked here
+    rule.validate(2 * plant.n, plant.ny + plant.nu, f"{where}.trigger")
+    extra.update({k: v for k, v in rule.fields().items() if k in tr})  # as the rule reads them (a pair, a list)
+    if rule_cls.uses_gain or "gamma" in tr or "mu" in tr:
         if "gamma" in tr:
             gamma = _num(tr, "gamma", f"{where}.trigger", nonneg=True, maximum=MAX_GAMMA)
             if "mu" in tr:  # written beside gamma by every jaxetc document: an edit of one of them only is refused
@@ -253,7 +246,7 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
     cl = closed_loop(plant, controller)
     if "T" in tr:
         T = _num(tr, "T", f"{where}.trigger", nonneg=True)
-    elif kind in ("continuous",):
+    elif rule.uses_dwell:
         T = dwell_time(gamma, cl.L)
     else:
         T = 0.0

@@ -21,7 +21,7 @@ from jaxetc.examples import paper_design
 from .helpers import cli, refused, strict_json, write
 
 ADVERSARY = {"gamma": 1e-3, "eps1": 1.0, "T": 1.0}
-SCHEMES = ["continuous", "periodic", "petc", "decentralized"]
+SCHEMES = ["rule14", "continuous", "periodic", "petc", "decentralized"]
 
 
 def adversary_doc():
@@ -34,7 +34,7 @@ def adversary_doc():
 def test_a_trigger_that_eight_does_not_certify_never_holds(mode):
     g = guarantee(load_design(adversary_doc()), mode, 1.0 if mode in ("periodic", "petc") else None)
     assert g["holds"] is False
-    if mode in ("continuous", "periodic"):
+    if mode in ("rule14", "continuous", "periodic"):
         assert g["status"] == "fails" and g["certificate"] == "failed"
         assert any("condition (8) does not hold" in r for r in g["reasons"]), g["reasons"]
         assert g["margins"]["lmi8"] < 0  # not a borderline case: (8) is violated, not merely unproved

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .. import checks
+from .. import checks, rules
 from ..errors import InputError
 
 __all__ = ["typed", "add_sim_options", "add_cost_options", "add_output_file", "add_cluster_option", "deprecated"]
@@ -29,6 +29,14 @@ class _Typed:
         except InputError as exc:
             raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[-1]) from None
 
+
+
+def mode(value: str) -> str:
+    """A registered rule's kind (an alias resolved), read when the command line is parsed."""
+    try:
+        return rules.canonical(value, "--mode")
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[1]) from None
 
 def typed(fn, name, **kw):
     return _Typed(fn, name, **kw)
@@ -72,10 +80,11 @@ def add_sim_options(p, samples: bool = False):
     p.add_argument("design", metavar="DESIGN",
                    help="design document (JSON) or a shipped design: paper-19, paper-21a, paper-21b (the paper's printed rows)")
     p.add_argument("--horizon", type=positive_number, default=20.0, help="simulated time in seconds (default 20)")
-    p.add_argument("--mode", choices=checks.MODES, default=None,
-                   help="triggering scheme (default: the design's trigger.kind, else continuous: the rule (14))")
+    p.add_argument("--mode", type=mode, default=None, metavar="RULE",
+                   help=f"triggering rule: {', '.join(rules.kinds())} (default: the design's trigger.kind, else rule14, "
+                        "the paper's rule (14); 'continuous' is accepted as its former name)")
     p.add_argument("--h", type=positive_number, default=None,
-                   help="seconds: the step (continuous, decentralized) or the sampling period (periodic, petc); default from the design")
+                   help="seconds: the step (rule14, decentralized) or the sampling period (periodic, petc); default from the design")
     p.add_argument("--dh-sigma", type=pair, default=None,
                    help="decentralized (Donkers & Heemels): sigma_y[,sigma_u], relative thresholds (default 1e-3)")
     p.add_argument("--dh-eps", type=pair, default=None,

@@ -67,7 +67,7 @@ def design_and_system(a):
 
     design = load_design(a.design)
     g = guarantee(design, a.mode, a.h)
-    if g["status"] == "fails" and not a.allow_uncertified:
+    if g["status"] in ("fails", "uncertified") and not a.allow_uncertified:
         raise InputError(f"DESIGN {a.design}: the guarantee does not hold ({'; '.join(g['reasons'])}); "
                          "pass --allow-uncertified to simulate it anyway")
     shielded_import(*SIM_LIBS)
@@ -78,7 +78,7 @@ def design_and_system(a):
     try:
         system = HybridSystem.from_design(design, mode=a.mode, h=a.h, sigma=a.dh_sigma, eps=a.dh_eps, cost_q=cq, cost_r=cr)
     except (OverflowError, ZeroDivisionError) as exc:  # a table of the simulator beyond float64
-        kind = a.mode or design.trigger_extra.get("kind", "continuous")
+        kind = a.mode or design.trigger_extra.get("kind", "rule14")
         h = a.h if a.h is not None else design.trigger_extra.get("h")
         raise InputError(f"DESIGN {a.design}: the simulator's tables are beyond float64 ({type(exc).__name__}) for "
                          f"mode {kind}, gamma = {design.gamma:.3g}, T = {design.T:.3g}"

@@ -28,7 +28,7 @@ def cmd_tune(a):
         plot = str(out.with_name(out.stem + "_tune.png"))
     plot = check_output_file(plot, a.force, "--plot") if plot is not None else None
     design = load_design(a.design)
-    g = guarantee(design, "continuous")
+    g = guarantee(design, "rule14")
     if not g["holds"] and not a.allow_uncertified:
         raise InputError(f"DESIGN {a.design}: its guarantee does not hold ({'; '.join(g['reasons'])}); tune re-certifies "
                          "every trigger of (8) for its controller, pass --allow-uncertified to start from it anyway")

@@ -25,13 +25,17 @@ import math
 
 import numpy as np
 
+from .. import rules
 from ..document import Design
 from ..model import masp
 from .certificate import Certificate, check_certificate
 
-__all__ = ["guarantee", "describe", "COVERED"]
+__all__ = ["guarantee", "describe", "covered"]
 
-COVERED = ("continuous", "periodic")  # the schemes Theorem 1 speaks for
+
+def covered() -> tuple[str, ...]:
+    """The registered rules whose guarantee is Theorem 1's."""
+    return tuple(k for k in rules.kinds() if rules.rule_class(k).guarantee == "theorem1")
 
 
 def _lmi8(design: Design, T: float) -> tuple[str, list[str], Certificate | None]:
@@ -76,16 +80,20 @@ def guarantee(design: Design, mode: str | None = None, h: float | None = None) -
 
     Arguments:
         design: the design (its plant, controller and trigger `gamma`, `eps1`, `T`).
-        mode: the scheme (`continuous` is rule (14); default the document's `trigger.kind`).
+        mode: the rule's kind (`jaxetc.rules`; default the document's `trigger.kind`, else rule14).
         h: the period of `periodic` (default the document's `h`, else `T`).
 
     Returns:
         `{"status", "holds", "covered", "checked", "reasons", "certificate", "margins"}`: `status` is
-        "holds", "fails" or "not covered"; `holds` is True only for "holds"; `certificate` says where the
+        "holds", "fails", "not covered" (a scheme Theorem 1 says nothing about) or "uncertified" (a user's rule);
+        `holds` is True only for "holds"; `certificate` says where the
         `P` of (8) came from ("verified": the document's; "found": the Lyapunov search; "failed";
         "absent" where (8) is not what the scheme rests on).
     """
-    kind = mode or design.trigger_extra.get("kind", "continuous")
+    kind = rules.canonical(mode or design.trigger_extra.get("kind", rules.DEFAULT))
+    rule_cls = rules.rule_class(kind)
+    tr = design.trigger_dict() if rules.canonical(design.trigger_extra.get("kind", rules.DEFAULT)) == kind else {}
+    rule = rule_cls.from_trigger(tr, "trigger", {}) if rule_cls.guarantee == "theorem1" else None
     cl = design.closed_loop
     reasons, checked = [], ["A1 Hurwitz"]
     with np.errstate(all="ignore"):
@@ -93,22 +101,21 @@ def guarantee(design: Design, mode: str | None = None, h: float | None = None) -
     stable = bool(np.max(eig.real) < 0)
     if not stable:
         reasons.append(f"the closed loop is not stable: A1 has an eigenvalue with real part {np.max(eig.real):.4g}")
-    covered = kind in COVERED
+    is_covered = rule is not None
     cert_state, margins = "absent", {}
-    if covered:
+    if rule is not None:
         m = masp(design.gamma, cl.L) if design.gamma > 0 else math.inf
-        if kind == "continuous":
+        t = rule.guarantee_time(design, h)
+        T = float(t) if t is not None else math.nan
+        if rule.uses_dwell:
             checked.append("T < MASP (15)")
-            T = design.T
             if not (0 < T < m):
                 reasons.append(f"T = {T:.6g} is not in (0, MASP = {m:.6g}) of (15) for gamma = {design.gamma:.6g}, "
                                f"L = {cl.L:.6g}")
         else:
             checked.append("h < MASP (15)")
-            hh = h if h is not None else design.trigger_extra.get("h", design.T)
-            T = float(hh) if hh is not None else math.nan
             if not (0 < T < m):
-                reasons.append(f"the period h = {hh} is not in (0, MASP = {m:.6g})")
+                reasons.append(f"the period h = {t} is not in (0, MASP = {m:.6g})")
         if stable:
             checked.append("condition (8) with a P certified in float64")
             cert_state, why, cert = _lmi8(design, T if math.isfinite(T) and T > 0 else design.T)
@@ -117,8 +124,16 @@ def guarantee(design: Design, mode: str | None = None, h: float | None = None) -
                 margins = {"lmi8": cert.lmi8_margin, "P": cert.P_margin, "tol": cert.tol}
         if math.isfinite(m) and T > 0:
             margins["T"] = 1.0 - T / m
-    status = "fails" if reasons else ("holds" if covered else "not covered")
-    return {"status": status, "holds": status == "holds", "covered": covered, "checked": checked, "reasons": reasons,
+    if reasons:
+        status = "fails"
+    elif is_covered:
+        status = "holds"
+    elif rule_cls.guarantee == "uncertified":
+        status = "uncertified"
+        reasons.append(f"the {kind} rule is a user's rule: nothing certifies it")
+    else:
+        status = "not covered"
+    return {"status": status, "holds": status == "holds", "covered": is_covered, "checked": checked, "reasons": reasons,
             "certificate": cert_state, "margins": margins}
 
 
@@ -129,4 +144,6 @@ def describe(g: dict) -> str:
         return "holds" + (f" (condition (8) certified with {src})" if src else "")
     if g["status"] == "not covered":
         return "not covered (Theorem 1 says nothing about this scheme; no guarantee is claimed)"
+    if g["status"] == "uncertified":
+        return "UNCERTIFIED: " + "; ".join(g["reasons"])
     return "DOES NOT HOLD: " + "; ".join(g["reasons"])

@@ -67,7 +67,7 @@ TRACE_COUNT = {"n": 0}  # incremented each time a kernel step is traced (tests c
 class Cfg:
     """The static configuration of a kernel (one compilation each)."""
 
-    kind: str
+    kind: str  # the rule's kind (for the cache key and messages; the kernel reads the flags below)
     nz: int
     nx: int
     n_nodes: int
@@ -75,6 +75,8 @@ class Cfg:
     degree: int
     homogeneous: bool
     sampled: bool
+    dwell: bool  # the rule's dwell time after each transmission (rule (14))
+    always: bool  # a sampled rule that transmits at every sample (time-triggered)
     capacity: int  # lanes of the slow path's buffer
     max_events: int  # 0: no buffer of transmission times
     histogram: bool  # pool all inter-transmission times into a log-binned histogram (a scatter per step)
@@ -121,7 +123,6 @@ def make_kernel(cfg: Cfg):
     - `finish(p, carry, z0, horizon) -> outputs`: the per-condition figures (dict of (Nq, ...) arrays) and the pooled ones.
     """
     dt = jnp.dtype(cfg.dtype)
-    kind = cfg.kind
     nz = cfg.nz
     cap = cfg.capacity
     deg = cfg.degree
@@ -140,7 +141,7 @@ def make_kernel(cfg: Cfg):
         zeros = jnp.zeros((N,), dt)
         lanes = Lanes(
             z=z0[:N].astype(dt).T, t=zeros, k=jnp.zeros((N,), jnp.int64),
-            dwell=jnp.full((N,), kind == "continuous"), done=~valid[:N], status=jnp.zeros((N,), jnp.int32),
+            dwell=jnp.full((N,), cfg.dwell), done=~valid[:N], status=jnp.zeros((N,), jnp.int32),
             scale=jnp.stack([zeros + 1.0, zeros]) if cfg.control else None,
             steps=jnp.zeros((N,), jnp.int64) if refill else None, ic=jnp.arange(N) if refill else None,
         )
@@ -246,7 +247,7 @@ def make_kernel(cfg: Cfg):
         k1 = L.k + 1
         t1 = k1.astype(dt) * h
         inside = active & (k1 <= k_last)
-        if kind == "periodic":
+        if cfg.always:
             nodes = jnp.ones((1, N), bool)
             fire = inside
         else:
@@ -341,7 +342,7 @@ def make_kernel(cfg: Cfg):
         move = active & ~final if cfg.control else active  # a lane's last piece leaves its state at its start
         lanes = L._replace(
             t=jnp.where(move, t_next, t),
-            dwell=jnp.where(active, (fire & (kind == "continuous")) | (dwell & deferred), L.dwell),
+            dwell=jnp.where(active, (fire & cfg.dwell) | (dwell & deferred), L.dwell),
             done=L.done | (active & ((fire & ~in_h) | (t_next >= horizon))),
             **renormalised(L, jnp.where(move[None], z_next, z), move))
         # a lane that waited for the slow path's buffer made no progress: it does not count against its steps

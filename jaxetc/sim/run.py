@@ -30,6 +30,7 @@ def make_cfg(system: HybridSystem, capacity: int, max_events: int, dtype: str, h
              lanes: int = 0, control: bool = True) -> Cfg:
     return Cfg(kind=system.kind, nz=system.nz, nx=system.nx, n_nodes=system.n_nodes, taylor=system.taylor,
                degree=system.degree, homogeneous=system.homogeneous, sampled=system.sampled,
+               dwell=system.rule.uses_dwell, always=system.rule.always,
                capacity=int(capacity), max_events=int(max_events), histogram=bool(histogram), control=bool(control),
                dtype=dtype, lanes=int(lanes))
 
@@ -70,7 +71,7 @@ def default_max_steps(system: HybridSystem, horizon: float) -> int:
     if not (math.isfinite(est) and est <= checks.MAX_STEPS):
         raise InputError(
             f"horizon: {horizon:g} s is about {est:.3g} steps of the simulator per condition (step {system.h:.3g} s"
-            + (f", dwell time {system.T:.3g} s" if system.kind == "continuous" else "")
+            + (f", dwell time {system.T:.3g} s" if system.rule.uses_dwell else "")
             + f"); at most {checks.MAX_STEPS:.0e} are allowed (a shorter horizon, or a larger --h)")
     return int(4 * est + 1000)
 

@@ -12,12 +12,12 @@ import math
 
 import numpy as np
 
-from .. import checks
+from .. import checks, rules
 from ..document import Design, load_design
 from ..errors import InputError
 from ..model import closed_loop
+from ..rules import Rule
 from . import tables
-from .schemes import Scheme, scheme_for
 from .tables import N_SUB
 
 __all__ = ["HybridSystem", "cost_form"]
@@ -50,8 +50,8 @@ class HybridSystem:
     `params`.
     """
 
-    kind: str
-    scheme: Scheme
+    kind: str  # the rule's kind (jaxetc.rules)
+    rule: Rule
     nx: int
     ny: int
     nu: int
@@ -70,23 +70,28 @@ class HybridSystem:
 
     @property
     def homogeneous(self) -> bool:
-        return self.scheme.homogeneous
+        return self.rule.homogeneous
 
     @property
     def sampled(self) -> bool:
-        return self.scheme.sampled
+        return self.rule.sampled
+
+    @property
+    def scheme(self) -> Rule:
+        """The rule (its former name)."""
+        return self.rule
 
     @property
     def n_nodes(self) -> int:
         return int(self.params["Q"].shape[0])
 
     def reset_mask(self) -> np.ndarray:
-        return self.scheme.reset_mask(self.nx, self.ny, self.nu)
+        return self.rule.reset_mask(self.nx, self.ny, self.nu)
 
     def steps_for(self, horizon: float) -> float:
         """An upper estimate of the iterations one condition takes over `horizon` (float: may be huge)."""
         base = horizon / self.h
-        if self.kind == "continuous":
+        if self.rule.uses_dwell:
             base += 2 * horizon / max(self.T, 1e-300)
         return base
 
@@ -109,8 +114,8 @@ class HybridSystem:
                     T: float | None = None, cost_q=None, cost_r=None) -> HybridSystem:
         """Build the simulator's matrices for a design.
 
-        - `mode`: `continuous` (rule (14)), `periodic`, `petc`, `decentralized` (`schemes`). Default:
-          the design's `trigger.kind`, else continuous.
+        - `mode`: a registered rule's kind (`jaxetc.rules`: `rule14`, `periodic`, `petc`, `decentralized`,
+          `quadratic`, a user's). Default: the design's `trigger.kind`, else rule (14).
         - `h`: the step (continuous, decentralized) or the period (periodic, petc). Default for
           continuous: `min(H_PER_T T, 0.15 / lambda)`, `lambda` the largest modulus of the eigenvalues
           of `A1` and of the open-loop `diag(Ap, Ac)` (the flow's fastest time scale), and at most
@@ -121,15 +126,18 @@ class HybridSystem:
           default the design's `cost`, else `Q = I`, `R = 0`).
         """
         design = load_design(design)
-        tr = design.trigger_extra
-        kind = checks.mode(mode or tr.get("kind", "continuous"))
-        scheme = scheme_for(kind, tr, sigma, eps)
+        tr = design.trigger_dict()  # the rule reads its parameters there (T, gamma, eps1 and its own)
+        kind = rules.canonical(mode or tr.get("kind", rules.DEFAULT))
+        if mode is not None and rules.canonical(tr.get("kind", rules.DEFAULT), "trigger.kind") != kind:
+            tr = {}  # another rule than the document's: its parameters are not this one's
+        scheme = rules.rule_for(kind, tr, sigma=sigma, eps=eps, h=h)
         cl = closed_loop(design.plant, design.controller)
         nx, ny, nu = cl.A1.shape[0], cl.ny, cl.nu
         ne = ny + nu
         F = cl.flow_matrix
         nz = nx + ne
-        Tdw = float(design.T if T is None else T)
+        T_design = float(design.T if T is None else T)
+        Tdw = T_design if scheme.uses_dwell else 0.0  # the dwell time the kernel applies
         h_src = "--h"
         if h is None:
             h, h_src = tr.get("h"), "trigger.h"
@@ -141,10 +149,10 @@ class HybridSystem:
         if not math.isfinite(lam):
             raise InputError("design: the closed loop's matrices are too large to simulate (non-finite eigenvalues)")
         if h is None:
-            h = scheme.default_step(design, Tdw, lam)
+            h = scheme.default_step(design, T_design, lam)
         h = checks.positive_number(h, "--h", unit=" (seconds)")
-        if kind == "continuous" and not (math.isfinite(Tdw) and Tdw > 0):
-            raise InputError(f"trigger.T: expected a positive dwell time for the rule (14), got {Tdw}")
+        if scheme.uses_dwell and not (math.isfinite(Tdw) and Tdw > 0):
+            raise InputError(f"trigger.T: expected a positive dwell time for the rule {kind}, got {Tdw}")
         Qs, offsets = scheme.forms(design, cl, nz)
         Qc, cost_Q, cost_R = cost_form(design, nz, cost_q, cost_r)
         # the series of the flow inside a step needs |M| h <= 1
@@ -194,9 +202,9 @@ class HybridSystem:
         # sampling period, K(T) and K(h) exactly (Van Loan); the generator of Van Loan's block exponential
         # for the exact evaluation at the probes (H / 2, H)
         K_h = tables.van_loan(F, Qc, h)[1]
-        K_T = tables.van_loan(F, Qc, Tdw)[1] if kind == "continuous" else np.zeros((nz, nz))
+        K_T = tables.van_loan(F, Qc, Tdw)[1] if scheme.uses_dwell else np.zeros((nz, nz))
         Phi_h = tables.expm(F * h)
-        Phi_T = tables.expm(F * Tdw) if kind == "continuous" else np.eye(nz)
+        Phi_T = tables.expm(F * Tdw) if scheme.uses_dwell else np.eye(nz)
         # the cost in the plant's own w = (xp, uhat), uhat = Cc xc + e_u (held between transmissions): its
         # integral over a piece of a step as a polynomial in sigma, and over the dwell time [ta - T, ta] as a
         # form of w at ta (Van Loan, exact)
@@ -211,7 +219,7 @@ class HybridSystem:
         Cw[n_p:, nx + ny:] = np.eye(n_u)
         c_rows, cost_tail, cost_degree_needed = tables.cost_rows(Fw, Qw, h if not scheme.sampled else min(h, 1.0 / max(Mn, 1e-300)),
                                                           degree)
-        if kind == "continuous":
+        if scheme.uses_dwell:
             Einv = tables.expm(-Fw * Tdw)
             dwell_row = tables.pack_upper(Einv.T @ tables.van_loan(Fw, Qw, Tdw)[1] @ Einv)
         else:
@@ -219,7 +227,7 @@ class HybridSystem:
         with np.errstate(all="ignore"):
             finite = all(np.all(np.isfinite(M_)) for M_ in (Phi_h, K_h, Phi_T, K_T, dwell_row, c_rows))
         if not finite:  # the flow over one step (a sampling period) or over the dwell time beyond float64
-            what = (f"{h_src if user_h else '--h'}: the flow over a step of {h:.3g} s" if kind != "continuous" or user_h
+            what = (f"{h_src if user_h else '--h'}: the flow over a step of {h:.3g} s" if not scheme.uses_dwell or user_h
                     else f"trigger.T: the flow over the dwell time T = {Tdw:.3g} s")
             raise InputError(f"{what} overflows float64 (the closed loop's fastest mode is {lam:.3g} /s); a shorter one")
         params = {
@@ -228,7 +236,7 @@ class HybridSystem:
             "Q": np.stack(Qs),
             "off": np.asarray(offsets, float),
             "h": np.float64(h),
-            "T": np.float64(Tdw if kind == "continuous" else 0.0),
+            "T": np.float64(Tdw),
             "Wt": tables.state_series(M, AB, taylor),
             "R": R,
             "WB": np.concatenate([Wsym.reshape(-1, iu.size), BW.reshape(-1, iu.size)]),
@@ -250,5 +258,5 @@ class HybridSystem:
         for k, v in params.items():
             if not np.all(np.isfinite(v)):
                 raise InputError(f"design: the simulator's table {k} is not finite (matrices too large for float64)")
-        return cls(kind=kind, scheme=scheme, nx=nx, ny=ny, nu=nu, T=Tdw, h=h, params=params, taylor=taylor,
+        return cls(kind=kind, rule=scheme, nx=nx, ny=ny, nu=nu, T=T_design, h=h, params=params, taylor=taylor,
                    degree=degree, design=design, cost_Q=cost_Q, cost_R=cost_R)

@@ -358,8 +358,10 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
 
     def make_spec(pl, chunk_size):
         spec = {
-            "design": system.design.to_dict(), "mode": system.kind, "h": system.h,
-            "sigma": list(getattr(system.scheme, "sigma", ())) or None, "eps": list(getattr(system.scheme, "eps", ())) or None,
+            # the rule's parameters as its document's trigger (options given in Python or on the command line
+            # included), so that a worker rebuilds the same rule from the document alone
+            "design": system.design.with_trigger(kind=system.kind, **system.rule.fields()).to_dict(), "mode": system.kind,
+            "h": system.h, "sigma": None, "eps": None,
             "cost_q": system.cost_Q.tolist(), "cost_r": system.cost_R.tolist(), "horizon": horizon,
             "seed": seed if Z is None else None, "radius": radius if Z is None else None, "dtype": dtype,
             "first_events": first_events, "histogram": bool(histogram), "control": bool(cost), "n": n,
@@ -462,7 +464,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     m0 = meta_runs[0] if meta_runs else {}
     return MonteCarloResult(
         rows=rows, partial=partial, figures=figs, horizon=horizon, mode=system.kind,
-        T=system.T if system.kind == "continuous" else 0.0, h=system.h, wall_s=wall, compile_s=compile_s,
+        T=system.T if system.rule.uses_dwell else 0.0, h=system.h, wall_s=wall, compile_s=compile_s,
         devices=m0.get("devices", ndev), hist=pooled_hist,
         meta={"seed": spec["seed"], "radius": spec["radius"], "chunk": m0.get("lanes"), "queue": m0.get("queue"),
               "capacity": m0.get("capacity"), "dtype": dtype, "pooled_histogram": bool(histogram), "chunks": pl.chunks,

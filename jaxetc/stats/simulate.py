@@ -169,7 +169,7 @@ def simulate(design, z0, horizon: float = 20.0, mode: str | None = None, h: floa
         if n > max_events:
             raise InputError(f"dt: the trajectory has {n} transmissions, more than max_events = {max_events}; raise it")
         traj = _sample(system, z[0], ev, None if nodes is None else nodes[0, : ev.size], horizon, dt)
-    T = system.T if system.kind == "continuous" else (system.h if system.kind == "periodic" else 0.0)
+    T = system.T if system.rule.uses_dwell else (system.h if system.rule.always else 0.0)
     return SimulationResult(event_times=ev, status=STATUS[int(rows["status"][0])], horizon=horizon, mode=system.kind,
                             T=T, n_events=n, unresolved_scans=int(rows["unresolved_scans"][0]),
                             cost=float(rows["cost"][0]), cost_continuous=float(rows["cost_continuous"][0]),

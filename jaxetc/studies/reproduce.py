@@ -41,7 +41,7 @@ class Row:
     slug: str
     description: str
     design: Design
-    mode: str = "continuous"
+    mode: str = "rule14"
     h: float | None = None
     paper: dict | None = None
     large_cap: int | None = None  # evaluate the large sample with at most this many conditions
@@ -128,7 +128,7 @@ def _row_values(row: Row) -> dict:
     d = row.design
     r100, rl = row.results["r100"], row.results["rl"]
     lmi = d.lmi or {}
-    cont = row.mode == "continuous"
+    cont = row.mode == "rule14"
     T = d.T if cont else (row.h if row.mode in ("periodic", "petc") else None)
     vals = {
         "row": row.slug, "description": row.description, "mode": row.mode,
@@ -202,7 +202,7 @@ def _report(values, rows, args_d, wall, out: Path) -> str:
              "equals T, so the trigger never waits past the dwell time. † the decay rate's window (the second half, 10 s) "
              "is shorter than the slowest closed-loop mode's time constant or period (`slowest_mode_s`, "
              "`slowest_period_s` in table1.csv): that rate is of a transient, not of the asymptotic decay.\n")
-    cert = [v for v in values if v["mode"] == "continuous" and v["certified"]]
+    cert = [v for v in values if v["mode"] == "rule14" and v["certified"]]
     best = max(cert, key=lambda v: v["tau_avg_large"])
     p21b = next(v for v in values if v["row"] == "paper_21b")
     L.append(f"Fewest transmissions with the same guarantee (global asymptotic stability and a certified dwell time): "

@@ -121,7 +121,7 @@ def tune(design, eps1_grid=None, samples: int = 100, radius: float = 25.0, horiz
         max_decay_rate = checks.finite_number(max_decay_rate, "max_decay_rate")
     grid = parse_grid(eps1_grid, center=design.eps1)
     t_safety = DEFAULT_T_SAFETY if t_safety is None else checks.fraction(t_safety, "t_safety")
-    gd = guarantee(design, "continuous")
+    gd = guarantee(design, "rule14")
     if any("not stable" in r for r in gd["reasons"]):
         raise InputError(f"tune: {gd['reasons'][0]}; no trigger of (8) can be certified for this controller")
     rows: list[dict[str, Any]] = []

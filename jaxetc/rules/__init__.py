@@ -1,0 +1,90 @@
+"""Triggering rules as plug-ins: one class a rule, each in its own file, in one registry (no JAX, no cvxpy).
+
+A rule owns everything about itself: its parameters and their checks (one-line errors naming the design
+document's field or the option), their round trip through the document's `trigger` section, what its
+guarantee rests on (`guarantee`: Theorem 1's float64 checks with the rule's dwell time or period, nothing, or
+"uncertified"), whether it uses the dwell time of (14), whether it is homogeneous, its default step, and
+what the simulator's kernel needs of it: its trigger functions as quadratic forms of `z = (x, e)` (one a
+node: `phi_q = z' Q_q z - offset_q`, the node transmits when `phi_q >= 0`), which parts of `e` a node's
+transmission resets, whether it is checked continuously (localised inside each step) or at multiples of `h`.
+
+The built-in rules: `rule14` (the paper's (14); `continuous` is the same rule under its former name),
+`periodic` (time-triggered at the MASP), `petc` (rule (14)'s condition checked every `h`), `decentralized`
+(Donkers & Heemels 2012) and `quadratic` (a user's own form over `z`, from the design document).
+
+Adding a rule is one class (a subclass of `Rule`) and `register(TheRule)`; the list of kinds exists only
+here (`kinds()`), and `canonical(kind)` resolves an alias or refuses an unknown kind in one line.
+"""
+
+from __future__ import annotations
+
+from ..errors import InputError
+from .base import Rule
+
+__all__ = ["Rule", "register", "unregister", "kinds", "canonical", "rule_class", "rule_for", "DEFAULT"]
+
+_RULES: dict[str, type[Rule]] = {}
+_ALIASES: dict[str, str] = {}
+DEFAULT = "rule14"
+
+
+def register(cls: type[Rule]) -> type[Rule]:
+    """Register a rule class under its `kind` (and its `aliases`). Usable as a class decorator."""
+    if not (isinstance(cls, type) and issubclass(cls, Rule)) or not cls.kind:
+        raise InputError(f"register: expected a subclass of jaxetc.rules.Rule with a kind, got {cls!r}")
+    for name in (cls.kind, *cls.aliases):
+        owner = _ALIASES.get(name)
+        if owner is not None and owner != cls.kind:
+            raise InputError(f"register: the kind {name!r} is taken by the rule {owner!r}")
+        if name in _RULES and _RULES[name] is not cls and name == cls.kind:
+            raise InputError(f"register: a rule of kind {name!r} is registered already")
+    _RULES[cls.kind] = cls
+    for name in (cls.kind, *cls.aliases):
+        _ALIASES[name] = cls.kind
+    return cls
+
+
+def unregister(kind: str) -> None:
+    """Remove a rule that was registered (a test's, a session's); jaxetc's own stay."""
+    if kind in _BUILTIN:
+        raise InputError(f"unregister: {kind!r} is one of jaxetc's own rules")
+    cls = _RULES.pop(kind, None)
+    if cls is not None:
+        for name in (cls.kind, *cls.aliases):
+            _ALIASES.pop(name, None)
+
+
+def kinds() -> tuple[str, ...]:
+    """The registered kinds (canonical names), in registration order."""
+    return tuple(_RULES)
+
+
+def names() -> tuple[str, ...]:
+    """Every name a kind is accepted under (aliases too)."""
+    return tuple(_ALIASES)
+
+
+def canonical(kind, what: str = "mode") -> str:
+    """The canonical kind of `kind` (an alias resolved); an unknown kind is refused in one line."""
+    if not isinstance(kind, str) or kind not in _ALIASES:
+        raise InputError(f"{what}: expected one of {', '.join(kinds())}, got {kind!r}")
+    return _ALIASES[kind]
+
+
+def rule_class(kind, what: str = "mode") -> type[Rule]:
+    return _RULES[canonical(kind, what)]
+
+
+def rule_for(kind, trigger: dict | None = None, where: str = "trigger", **options) -> Rule:
+    """The rule of `kind` with its parameters from a document's `trigger` section, and `options` given on the
+    command line or in Python (they take precedence; None means not given)."""
+    return rule_class(kind).from_trigger(dict(trigger or {}), where, {k: v for k, v in options.items() if v is not None})
+
+
+from .decentralized import Decentralized  # noqa: E402
+from .periodic import Periodic  # noqa: E402
+from .petc import PETC  # noqa: E402
+from .quadratic import Quadratic  # noqa: E402
+from .rule14 import Rule14  # noqa: E402
+
+_BUILTIN = tuple(register(cls).kind for cls in (Rule14, Periodic, PETC, Decentralized, Quadratic))
