@@ -118,8 +118,10 @@ class Design:
     def summary(self) -> str:
         lines = [f"jaxetc design ({self.method})"]
         lines.append(f"  plant: n = {self.plant.n}, nu = {self.plant.nu}, ny = {self.plant.ny}")
-        for k in ("A", "B", "C"):
-            lines.append(f"  controller {k}c = {np.array2string(getattr(self.controller, k), precision=5, separator=', ')}")
+        for k in ("A", "B", "C"):  # one row a line, the columns aligned under each other
+            text = np.array2string(getattr(self.controller, k), precision=5, separator=", ")
+            head = f"  controller {k}c = "
+            lines.append(head + text.replace("\n", "\n" + " " * len(head)))
         lines.append(
             f"  trigger: gamma = {self.gamma:.6g} (mu = {self.mu:.6g}), eps1 = {self.eps1:.6g}, "
             f"T = {self.T:.6g} (MASP {self.masp:.6g}), L = {self.L:.6g}"
@@ -130,7 +132,7 @@ class Design:
             eps_mu = "—" if l.get("mu") is None or l.get("eps") is None else f"{l['mu'] * l['eps']:.6g}"
             lines.append(
                 f"  LMIs: mu = {g('mu')}, eps = {g('eps')}, alpha = {g('alpha')}, beta = {g('beta')}, eps*mu = {eps_mu}, "
-                f"weights = {l.get('weights')}, time scale = {l.get('time_scale', 1)}, status = {l.get('status')}"
+                f"weights = {l.get('weights')}, time scale = {_short(l.get('time_scale', 1))}, status = {l.get('status')}"
             )
         if self.trigger_codesign:
             t = self.trigger_codesign
@@ -144,6 +146,11 @@ class Design:
                 f"Hurwitz {cd['hurwitz_margin']:.3g}, 1 - T/MASP {cd['T_margin']:.3g}; tol {cd['tol']:.2g})"
             )
         return "\n".join(lines)
+
+
+def _short(v):
+    """A number to 4 significant digits for the eye (the document keeps every digit)."""
+    return f"{v:.4g}" if isinstance(v, int | float) and not isinstance(v, bool) else v
 
 
 def _num(d, key, where, positive=False, nonneg=False, maximum=None):

@@ -95,7 +95,7 @@ OPTIONS = {  # option -> (its bad values, the commands that have it)
     "--max-events": (INTEGER + ["1e12"], ["simulate"]),
     "--max-steps": (INTEGER + ["1e12"], ["simulate", "evaluate"]),
     "--first-events": ([x for x in INTEGER if x != "0"] + ["1e8"], ["evaluate"]),
-    "--chunk": (INTEGER, ["evaluate"]),
+    "--lanes": (INTEGER, ["evaluate"]),
     "--chunk-size": (INTEGER, ["evaluate"]),
     "--devices": (INTEGER + ["99"], ["evaluate"]),
     "--seed": ([x for x in INTEGER if x != "0"] + ["1e19"], ["evaluate", "tune", "sweep"]),

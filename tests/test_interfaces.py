@@ -41,3 +41,23 @@ def test_api_misuse_names_the_argument():
     for call, match in cases:
         with pytest.raises(jaxetc.InputError, match=match):
             call()
+
+
+def test_design_summary_aligns_matrices_and_rounds_the_time_scale(paper_designs):
+    import dataclasses
+
+    d = paper_designs[(1.0, 0.0, 0.0, 1e4)]
+    d = dataclasses.replace(d, lmi={**d.lmi, "time_scale": 0.6601764074433829})
+    lines = d.summary().splitlines()
+    i = next(k for k, line in enumerate(lines) if "controller Ac = [[" in line)
+    assert lines[i + 1].index("[") == lines[i].index("[[") + 1  # the second row under the first
+    assert "time scale = 0.6602," in d.summary()
+
+
+def test_lanes_is_the_option_and_chunk_its_former_name(capsys):
+    from .helpers import cli
+
+    rc, _, err = cli(capsys, "evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2", "--quiet", "--chunk", "4")
+    assert rc == 0 and "--chunk is deprecated, use --lanes" in err
+    rc, _, err = cli(capsys, "evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2", "--quiet", "--lanes", "4")
+    assert rc == 0 and err == ""

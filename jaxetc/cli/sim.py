@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -230,7 +231,9 @@ def add_parsers(sub):
     p.add_argument("--radius", type=A.positive_number, default=25.0, help="radius of the ball of initial conditions in (x, e) (default 25)")
     p.add_argument("--seed", type=A.seed, default=0, help="seed of the initial conditions (default 0)")
     p.add_argument("--z0-file", default=None, help="initial conditions from a .npy or CSV file (one per row), instead of the ball")
-    p.add_argument("--chunk", type=A.lanes, default=None, help="lanes per device (default 1024, fewer for small batches)")
+    p.add_argument("--lanes", dest="chunk", type=A.lanes, default=None,
+                   help="lanes per device: conditions simulated side by side (default 1024, fewer for small batches)")
+    p.add_argument("--chunk", dest="chunk", type=A.lanes, action=A.deprecated, new="--lanes", help=argparse.SUPPRESS)
     p.add_argument("--chunk-size", type=A.chunk_size, default=None,
                    help="conditions per chunk (the unit of resuming and of work on a cluster; default: one launch of all devices)")
     p.add_argument("--devices", type=A.positive_int, default=None, help="XLA devices to shard over (default all)")
