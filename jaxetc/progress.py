@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-__all__ = ["Progress", "say", "line_open"]
+__all__ = ["Progress", "say", "note", "line_open"]
 
 _OPEN: set = set()  # the bars on the screen now
 
@@ -13,6 +13,13 @@ def line_open() -> bool:
     """Whether a bar is on the screen, its line not ended: a message written now (the interrupt's, from
     `jaxetc.cli`) has to start a new line first."""
     return bool(_OPEN)
+
+
+def note(msg: str) -> None:
+    """One line on stderr about something jaxetc repaired on its own (a bad chunk recomputed, a cache entry
+    rebuilt): `jaxetc: note: ...`, on a line of its own even while a bar is on the screen."""
+    sys.stderr.write(("\n" if line_open() else "") + f"jaxetc: note: {msg}\n")
+    sys.stderr.flush()
 
 
 def say(msg: str, enabled: bool = True) -> None:

@@ -76,7 +76,7 @@ def default_max_steps(system: HybridSystem, horizon: float) -> int:
     return int(4 * est + 1000)
 
 
-_EXPORT_VERSION = 1
+_EXPORT_VERSION = 2  # 2: a checksum before the serialised module
 _SOURCE_DIGEST: list = []
 
 
@@ -132,20 +132,42 @@ def exported(name: str, cfg: Cfg, fn, args):
     _register_pytrees(export)
     ex = None
     if path.is_file():
-        try:
-            ex = export.deserialize(bytearray(path.read_bytes()))
-        except Exception:  # a truncated or foreign file: exported again below
-            ex = None
+        ex = _read_exported(export, path, args)
+        if ex is None:
+            from ..progress import note
+
+            note(f"the kernel cache entry {path} is damaged or not this kernel's; it is exported again")
     if ex is None:
         try:
             ex = export.export(jax.jit(fn))(*args)
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            tmp.write_bytes(ex.serialize())
+            blob = ex.serialize()
+            tmp.write_bytes(hashlib.sha256(blob).digest() + blob)
             os.replace(tmp, path)
         except Exception:  # not exportable here, or a read-only cache: trace as before
             return fn
     return ex.call
+
+
+def _read_exported(export, path, args):
+    """The exported module in `path` if it is intact (its checksum) and takes these arguments (a foreign but valid
+    module at the key failed every run with a pytree error), else None."""
+    import hashlib
+
+    try:
+        data = path.read_bytes()
+        digest, blob = data[:32], data[32:]
+        if hashlib.sha256(blob).digest() != digest:
+            return None
+        ex = export.deserialize(bytearray(blob))
+        want = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in jax.tree_util.tree_leaves(args)]
+        have = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in ex.in_avals]
+        if ex.in_tree != jax.tree_util.tree_structure((tuple(args), {})) or want != have:
+            return None
+        return ex
+    except Exception:  # unreadable, truncated, not a module
+        return None
 
 
 def compiled(cfg: Cfg, ndev: int, p: dict, z0, valid):

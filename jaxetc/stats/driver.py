@@ -242,21 +242,47 @@ class ChunkStore:
     def has(self, i: int) -> bool:
         return self.path(i).exists()
 
+    @staticmethod
+    def _digest(arrays: dict) -> str:
+        """A checksum of the chunk's arrays (names, dtypes, shapes and bytes) and of the store's key."""
+        h = hashlib.sha256()
+        for k in sorted(arrays):
+            a = np.ascontiguousarray(arrays[k])
+            h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+            h.update(a.tobytes())
+        return h.hexdigest()
+
     def save(self, res: dict) -> None:
         buf = io.BytesIO()
         arrays = {f"rows.{k}": v for k, v in res["rows"].items()}
         arrays.update({f"pooled.{k}": v for k, v in res["pooled"].items()})
         meta = {k: res[k] for k in ("index", "start", "count", "wall_s", "compile_s", "iterations", "devices", "lanes",
                                     "queue", "capacity")}
+        meta["key"] = self.key
+        meta["sha256"] = self._digest(arrays)
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
         np.savez(buf, **arrays)
         write_bytes(self.path(res["index"]), buf.getvalue())
 
-    def load(self, i: int) -> dict:
-        with np.load(self.path(i), allow_pickle=False) as f:
-            meta = json.loads(bytes(f["meta"]).decode())
-            rows = {k[5:]: f[k] for k in f.files if k.startswith("rows.")}
-            pooled = {k[7:]: f[k] for k in f.files if k.startswith("pooled.")}
+    def load(self, i: int, start: int | None = None, count: int | None = None) -> dict | None:
+        """Chunk `i` as it was saved, or None where the file is not that chunk of this run: unreadable, another
+        chunk's or another run's (index, start, count, key), or its arrays not those saved (checksum)."""
+        try:
+            with np.load(self.path(i), allow_pickle=False) as f:
+                meta = json.loads(bytes(f["meta"]).decode())
+                arrays = {k: f[k] for k in f.files if k != "meta"}
+        except Exception:  # truncated, not an npz, not JSON: recomputed
+            return None
+        want = {"index": i, "key": self.key}
+        if start is not None:
+            want["start"] = start
+        if count is not None:
+            want["count"] = count
+        if not isinstance(meta, dict) or any(meta.get(k) != v for k, v in want.items()) \
+                or meta.get("sha256") != self._digest(arrays):
+            return None
+        rows = {k[5:]: v for k, v in arrays.items() if k.startswith("rows.")}
+        pooled = {k[7:]: v for k, v in arrays.items() if k.startswith("pooled.")}
         return {**meta, "rows": rows, "pooled": pooled, "wall_s": 0.0, "compile_s": 0.0}
 
 
@@ -397,7 +423,7 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         store = ChunkStore(store, spec["key"], spec["chunk_size_eff"], force=force_store)
     elif store is not None and not isinstance(store, ChunkStore):
         raise InputError(f"store: expected a folder's path or a ChunkStore, got {type(store).__name__} {store!r}"[:200])
-    from ..progress import Progress
+    from ..progress import Progress, note
 
     bar = Progress(n, f"{system.kind}: {n:,} conditions", enabled=progress)
     partial, rows_acc, meta_runs = None, [], []
@@ -426,13 +452,20 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
             nxt += 1
 
     try:
-        todo = []
+        todo, bad = [], []
         for i in range(pl.chunks):
-            if store is not None and store.has(i):
-                arrive(store.load(i))
+            kept = store.load(i, i * pl.chunk, min(pl.chunk, n - i * pl.chunk)) if store is not None and store.has(i) else None
+            if kept is not None:
+                arrive(kept)
                 bar.update_to(min(n, (i + 1) * pl.chunk))
             else:
+                if store is not None and store.has(i):
+                    bad.append(i)
                 todo.append(i)
+        if bad:
+            shown = ", ".join(map(str, bad[:5])) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+            note(f"the chunk store {store.folder} held {len(bad)} chunk file(s) that are not this run's "
+                 f"(corrupted, or another chunk's): chunk {shown} recomputed")
         if len(todo) < pl.chunks:
             bar.status(f"resuming: {pl.chunks - len(todo)} of {pl.chunks} chunks kept")
         if ex is None:
