@@ -240,7 +240,8 @@ def test_ctrl_c_on_a_local_cluster_run(tmp_path):
     _, err = p.communicate(timeout=60)
     took = time.time() - t1
     assert p.returncode == 130 and took < 5.0, (p.returncode, took, err[-2000:])
-    assert err.decode().strip().splitlines() == ["jaxetc: interrupted"], err.decode()[-3000:]
+    lines = err.decode().strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxetc: interrupted; the finished chunks are kept in"), err.decode()[-3000:]
     t2 = time.time()
     while time.time() - t2 < 15:  # multiprocessing's resource tracker takes a moment to notice
         left = subprocess.run(["ps", "-o", "pid=,args=", "-g", str(p.pid)], capture_output=True, text=True).stdout

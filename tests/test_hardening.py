@@ -471,7 +471,8 @@ def _stop_and_check(p, sig, code, seen, children=()):
     lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and "|" not in ln]
     assert p.returncode == code, (p.returncode, err[-2000:])
     assert took < 5.0, took
-    assert lines == ["jaxetc: interrupted" if sig == signal.SIGINT else "jaxetc: terminated"], err[-2000:]
+    # one line; an evaluate --out adds where its chunks are and that rerunning resumes
+    assert [ln.split(";")[0] for ln in lines] == ["jaxetc: interrupted" if sig == signal.SIGINT else "jaxetc: terminated"], err[-2000:]
     time.sleep(1.0)
     assert not [c for c in children if _busy(c)], "worker processes left running"
 

@@ -10,6 +10,7 @@ figures (cost, decay rate) against the same run without them, and the fixed over
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import resource
@@ -39,8 +40,7 @@ def _jaxetc(design, z, horizon, devices=None, keep=KEEP, repeat=2, cost=True):
         r = monte_carlo(design, z0=z, horizon=horizon, devices=devices, first_events=keep, cost=cost, keep_rows=keep > 0)
         if best is None or r.wall_s < best.wall_s:
             comp = best.compile_s if best is not None else r.compile_s
-            best = r
-            best.compile_s = max(comp, r.compile_s)
+            best = dataclasses.replace(r, compile_s=max(comp, r.compile_s))
     return best
 
 
