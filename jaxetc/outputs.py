@@ -50,6 +50,18 @@ __all__ = ["check_output_file", "write_text", "write_bytes", "save_figure", "Out
 MARK = ".jaxetc.json"  # written into every output folder jaxetc owns
 
 
+def cache_dir() -> Path | None:
+    """The folder of jaxetc's caches (JAX's compilation cache, the exported kernels, the guarantee's Lyapunov
+    matrices): `$JAXETC_CACHE_DIR`, else `$XDG_CACHE_HOME/jaxetc/jax`, else `~/.cache/jaxetc/jax`; None with
+    `JAXETC_NO_CACHE=1`. Nothing read from it is trusted: it only saves work that is checked again."""
+    if os.environ.get("JAXETC_NO_CACHE"):
+        return None
+    if os.environ.get("JAXETC_CACHE_DIR"):
+        return Path(os.environ["JAXETC_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "jaxetc" / "jax"
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -98,3 +98,29 @@ def test_gamma_zero_is_not_certified():
     g = guarantee(load_design(d))
     assert g["status"] == "fails" and any("gamma > 0" in r for r in g["reasons"])
     assert np.isfinite(guarantee(load_design("paper-21b"), "periodic", 0.005)["margins"]["T"])
+
+
+def test_the_search_is_cached_but_its_P_is_certified_again(tmp_path, monkeypatch):
+    """A repeated run of a printed design reuses the P an earlier search found (no cvxpy import), and certifies it
+    again in float64: a cache entry that does not certify is searched for anew."""
+    import json as _json
+
+    from jaxetc.design import guarantee as G
+    from jaxetc.design import trigger
+
+    monkeypatch.setenv("JAXETC_CACHE_DIR", str(tmp_path))
+    calls = []
+    real = trigger.certify
+    monkeypatch.setattr(trigger, "certify", lambda d, *a, **k: calls.append(1) or real(d, *a, **k))
+    d = load_design("paper-21b")
+    first = guarantee(d)
+    assert first["status"] == "holds" and calls == [1]
+    again = guarantee(d)
+    assert again["status"] == "holds" and calls == [1] and again["margins"] == first["margins"]
+    entry = next((tmp_path / "guarantee").glob("*.json"))
+    rec = _json.loads(entry.read_text())
+    rec["P"] = (-np.asarray(rec["P"])).tolist()  # not positive definite: must not pass
+    entry.write_text(_json.dumps(rec))
+    third = guarantee(d)
+    assert third["status"] == "holds" and calls == [1, 1]
+    assert G._cached_P(d) is not None  # stored again

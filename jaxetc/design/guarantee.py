@@ -21,12 +21,16 @@ PETC and the decentralised rule are not covered by Theorem 1: nothing is claimed
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 
 import numpy as np
 
 from .. import rules
 from ..document import Design
+from ..errors import InputError
+from ..outputs import cache_dir, dumps, write_text
 from ..model import masp
 from .certificate import Certificate, check_certificate
 
@@ -40,8 +44,6 @@ def covered() -> tuple[str, ...]:
 
 def _lmi8(design: Design, T: float) -> tuple[str, list[str], Certificate | None]:
     """Condition (8) for the design's trigger: ("verified" | "found" | "failed", reasons, certificate)."""
-    from .trigger import certify  # deferred on purpose: the Lyapunov search imports cvxpy
-
     cl = design.closed_loop
     if not (design.mu > 0 and design.eps1 > 0 and math.isfinite(design.mu) and math.isfinite(design.eps1)):
         return "failed", [f"condition (8) needs gamma > 0 and eps1 > 0, got gamma = {design.gamma:.6g}, "
@@ -59,8 +61,17 @@ def _lmi8(design: Design, T: float) -> tuple[str, list[str], Certificate | None]
             if _lmi_ok(cert):
                 return "verified", [], cert
             notes.append("the document's P does not certify this trigger")
+    cached = _cached_P(design)
+    if cached is not None:  # a P found by an earlier search: a candidate, certified again here in float64
+        P, d = cached
+        cert = check_certificate(cl, P, design.mu, design.eps1, T, P_source="lyapunov search (cached)", state_scaling=d)
+        if _lmi_ok(cert):
+            return "found", notes, cert
+    from .trigger import certify  # deferred on purpose: the Lyapunov search imports cvxpy
+
     cert = certify(design.with_trigger(T=T))
     if cert.P is not None and _lmi_ok(cert):
+        _store_P(design, cert)
         return "found", [], cert
     if cert.P is None:
         why = "no P > 0 satisfies it (the Lyapunov search is infeasible)"
@@ -69,6 +80,44 @@ def _lmi8(design: Design, T: float) -> tuple[str, list[str], Certificate | None]
                f"below the certification threshold {cert.tol:.2g}")
     return "failed", notes + [f"condition (8) does not hold for gamma = {design.gamma:.6g}, eps1 = {design.eps1:.6g}: "
                               f"{why}"], cert
+
+
+def _cache_path(design: Design):
+    d = cache_dir()
+    if d is None:
+        return None
+    blob = dumps({"plant": design.plant.to_dict(), "controller": design.controller.to_dict(), "mu": design.mu,
+                  "eps1": design.eps1})
+    return d / "guarantee" / f"{hashlib.sha256(blob.encode()).hexdigest()[:32]}.json"
+
+
+def _cached_P(design: Design):
+    """`(P, state_scaling)` of an earlier Lyapunov search for this loop and trigger, or None (the search imports
+    cvxpy, half a second of a repeated evaluate of a printed design). Only a candidate: it is certified again."""
+    p = _cache_path(design)
+    if p is None or not p.is_file():
+        return None
+    try:
+        rec = json.loads(p.read_text())
+        P = np.asarray(rec["P"], float)
+        d = None if rec.get("state_scaling") is None else np.asarray(rec["state_scaling"], float)
+        n = design.closed_loop.A1.shape[0]
+        if P.shape != (n, n) or (d is not None and d.shape != (design.plant.n,)):
+            return None
+        return P, d
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _store_P(design: Design, cert: Certificate) -> None:
+    p = _cache_path(design)
+    if p is None:
+        return
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        write_text(p, dumps({"P": cert.P, "state_scaling": cert.state_scaling}) + "\n")
+    except (OSError, InputError):  # a read-only cache: nothing saved
+        pass
 
 
 def _lmi_ok(cert: Certificate) -> bool:

@@ -20,13 +20,7 @@ from pathlib import Path
 _DONE = {"configured": False}
 
 
-def cache_dir() -> Path | None:
-    if os.environ.get("JAXETC_NO_CACHE"):
-        return None
-    if os.environ.get("JAXETC_CACHE_DIR"):
-        return Path(os.environ["JAXETC_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "jaxetc" / "jax"
+from ..outputs import cache_dir  # noqa: E402  (where every cache of jaxetc lives)
 
 
 DEVICE_FLAG = "--xla_force_host_platform_device_count"
