@@ -61,3 +61,26 @@ def test_lanes_is_the_option_and_chunk_its_former_name(capsys):
     assert rc == 0 and "--chunk is deprecated, use --lanes" in err
     rc, _, err = cli(capsys, "evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2", "--quiet", "--lanes", "4")
     assert rc == 0 and err == ""
+
+
+import pytest  # noqa: E402
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "paper-21b", "--z0", "1,2"],
+    ["simulate", "paper-21b", "--z0", "1,2,3,4,5,6", "--dt", "1e-9"],
+    ["simulate", "paper-21b", "--z0", "1,a"],
+    ["evaluate", "paper-21b", "--z0-file", "no-such-file.csv"],
+    ["sweep", "donkers2012"],
+    ["evaluate", "paper-21b", "--mode", "nonesuch"],
+])
+def test_bad_inputs_are_refused_before_the_heavy_imports(tmp_path, argv):
+    """Refused without importing JAX or cvxpy (which took 2-8 s): checked in a fresh process."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from jaxetc.cli import main; rc = main(sys.argv[1:]); "
+            "print(rc, 'jax' in sys.modules, 'cvxpy' in sys.modules)")
+    p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert p.stdout.split() == ["2", "False", "False"], (p.stdout, p.stderr[-500:])
+    assert len(p.stderr.strip().splitlines()) == 1 and p.stderr.startswith("jaxetc: error: ")

@@ -60,6 +60,15 @@ def load_z0_file(path) -> np.ndarray:
     return a
 
 
+def _sizes(src) -> tuple[int, int]:
+    """`(nx, nz)` of a design from its document alone (NumPy): `x = (xp, xc)`, `z = (x, e)`."""
+    from ..document import load_design
+
+    d = load_design(src)
+    nx = 2 * d.plant.n
+    return nx, nx + d.plant.ny + d.plant.nu
+
+
 def design_and_system(a):
     """The design, its guarantee for the chosen scheme (refused unless --allow-uncertified when it does not
     hold), and the simulator's system."""
@@ -92,12 +101,17 @@ def cmd_simulate(a):
     csvp = check_output_file(a.csv, a.force, "--csv") if a.csv is not None else None
     if plot is not None and csvp is not None and plot.resolve() == csvp.resolve():
         raise InputError("--csv: the same file as --plot")
+    # the inputs that need no simulator, checked before the heavy imports (a bad --z0 took 5 s to be refused)
+    z0 = checks.numbers_list(a.z0, "--z0")
+    nx, nz = _sizes(a.design)
+    if len(z0) != nz:
+        raise InputError(f"--z0: expected {nz} values (x = (xp, xc): {nx}, then e = (e_y, e_u): {nz - nx}), got {len(z0)}")
+    if a.dt is not None and a.horizon / a.dt > MAX_SAMPLED_POINTS:
+        raise InputError(f"--dt: {a.horizon / a.dt:.3g} points on the grid over {a.horizon:g} s; at most "
+                         f"{MAX_SAMPLED_POINTS:,} (a larger --dt or a shorter --horizon)")
     design, g, system = design_and_system(a)
     from ..stats.simulate import simulate
 
-    z0 = checks.numbers_list(a.z0, "--z0")
-    if len(z0) != system.nz:
-        raise InputError(f"--z0: expected {system.nz} values (x: {system.nx}, then e: {system.nz - system.nx}), got {len(z0)}")
     checks.initial_size(max(abs(v) for v in z0), system.homogeneous, system.kind, "--z0", a.dtype)
     dt = a.dt
     if dt is None and (plot is not None or csvp is not None):
@@ -137,13 +151,14 @@ def cmd_evaluate(a):
     od = None
     if a.out is not None:
         OutputDir.check(a.out, EVALUATE_FILES, a.force)  # before any work
+    z0 = load_z0_file(a.z0_file) if a.z0_file is not None else None  # before the heavy imports
+    if z0 is not None and z0.shape[1] != _sizes(a.design)[1]:
+        raise InputError(f"--z0-file: expected {_sizes(a.design)[1]} columns (x = (xp, xc), then e = (e_y, e_u)), "
+                         f"got {z0.shape[1]}")
     design, g, system = design_and_system(a)
     from ..stats.driver import monte_carlo
     from ..stats.export import CsvWriter
 
-    z0 = load_z0_file(a.z0_file) if a.z0_file is not None else None
-    if z0 is not None and z0.shape[1] != system.nz:
-        raise InputError(f"--z0-file: expected {system.nz} columns (x then e), got {z0.shape[1]}")
     if z0 is not None:
         checks.initial_size(float(np.max(np.abs(z0))), system.homogeneous, system.kind, "--z0-file", a.dtype)
     else:

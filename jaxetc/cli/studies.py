@@ -172,8 +172,9 @@ def add_parsers(sub):
 
     p = sub.add_parser("sweep", help="co-design and evaluate over a list or grid of weights (and time scales)")
     p.add_argument("plant", metavar="PLANT", help="plant JSON {A, B, C}, a design document, or donkers2012")
-    p.add_argument("--weights", default=None, help='LMI weights "l1,l2,l3,l4;l1,l2,l3,l4;..."')
-    p.add_argument("--grid", default=None, help='a template with one log range, e.g. "1,0,0,{1e-2..1e4:7}"')
+    which = p.add_mutually_exclusive_group(required=True)  # refused by argparse, before any heavy import
+    which.add_argument("--weights", default=None, help='LMI weights "l1,l2,l3,l4;l1,l2,l3,l4;..."')
+    which.add_argument("--grid", default=None, help='a template with one log range, e.g. "1,0,0,{1e-2..1e4:7}"')
     p.add_argument("--time-scales", default="1", help="comma-separated time scales (relative to the plant's) crossed with the weights (default 1)")
     _add_common_sample(p)
     p.add_argument("--polish", action="store_true", help="polish each co-designed trigger through (8)")
