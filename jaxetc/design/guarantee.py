@@ -30,8 +30,8 @@ import numpy as np
 from .. import rules
 from ..document import Design
 from ..errors import InputError
-from ..outputs import cache_dir, dumps, write_text
 from ..model import masp
+from ..outputs import cache_dir, dumps, write_text
 from .certificate import Certificate, check_certificate
 
 __all__ = ["guarantee", "describe", "covered"]

@@ -15,13 +15,11 @@ from __future__ import annotations
 import os
 import re
 import sys
-from pathlib import Path
 
 _DONE = {"configured": False}
 
 
 from ..outputs import cache_dir  # noqa: E402  (where every cache of jaxetc lives)
-
 
 DEVICE_FLAG = "--xla_force_host_platform_device_count"
 
