@@ -68,6 +68,7 @@ _LAZY = {
     "optimize": ".studies.optimize",
     "reproduce": ".studies.reproduce",
     "bench": ".studies.bench",
+    "compare": ".studies.compare",
 }
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 
 from .. import checks
@@ -105,6 +106,49 @@ def cmd_reproduce(a):
     return 0
 
 
+COMPARE_FILES = ["compare.csv", "compare.json", "compare.png"]
+
+
+def cmd_compare(a):
+    import csv
+    import io
+
+    from ..studies.compare import COLUMNS, compare, parse_rule
+
+    specs = [s for s in a.rules.split(",") if s.strip()]
+    for s in specs:  # unknown kinds and bad parameters, before any work
+        parse_rule(s)
+    od = OutputDir(a.out, COMPARE_FILES, a.force) if a.out is not None else None
+    with _cluster(a) as executor:
+        res = compare(a.design, specs, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed,
+                      cost_q=a.cost_q, cost_r=a.cost_r, executor=executor, progress=not a.quiet)
+    if od is not None:
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(COLUMNS)
+        for r in res.rows:
+            w.writerow(["" if r[c] is None else (repr(float(r[c])) if isinstance(r[c], float) else r[c]) for c in COLUMNS])
+        write_text(od.path("compare.csv"), buf.getvalue())
+        write_text(od.path("compare.json"), dumps(res.to_dict(), indent=2) + "\n")
+        res.plot(od.path("compare.png"))
+        od.commit()
+    if a.json:
+        print(dumps(res.to_dict()))
+        return 0
+    print(f"jaxetc compare: {len(res.rows)} rules on the same {res.samples} initial conditions (seed {res.seed}, radius "
+          f"{res.radius:g}), {res.horizon:g} s")
+    print(f"  {'rule':<34} {'guarantee':>12} {'T':>9} {'tau_min':>9} {'tau_avg [95% CI]':>28} {'cost':>9} {'cost/cont':>9} "
+          f"{'decay':>7}")
+    g = lambda v, f=".4g": "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, f)  # noqa: E731
+    for r in res.rows:
+        ci = f"{g(r['tau_avg'])} [{g(r['tau_avg_lo'])}, {g(r['tau_avg_hi'])}]"
+        print(f"  {r['rule']:<34} {r['guarantee']:>12} {g(r['T']):>9} {g(r['tau_min']):>9} {ci:>28} {g(r['cost']):>9} "
+              f"{g(r['cost_ratio']):>9} {g(r['decay_rate'], '.3g'):>7}")
+    if od is not None:
+        print(f"  written: {od.target}/compare.csv, compare.json, compare.png")
+    return 0
+
+
 def cmd_bench(a):
     from ..plots import bench as plot_bench
     from ..studies.bench import FLOOR_FILE, bench, table
@@ -195,6 +239,17 @@ def add_parsers(sub):
     A.add_cost_options(p)
     _add_run_flags(p, "overwrite a previous report in --out", "print the table as JSON", "no progress messages")
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("compare", help="one design under several triggering rules, on common random numbers")
+    p.add_argument("design", metavar="DESIGN", help="design document (JSON) or a shipped design")
+    p.add_argument("--rules", default="rule14,periodic,decentralized",
+                   help="comma-separated rules kind[:key=value...], e.g. rule14,petc:h=0.01,periodic,decentralized:sigma=1e-3 "
+                        "(default rule14,periodic,decentralized)")
+    _add_common_sample(p)
+    A.add_cost_options(p)
+    p.add_argument("--out", default=None, metavar="DIR", help="folder for compare.csv, compare.json, compare.png, written whole")
+    _add_run_flags(p, "overwrite a previous comparison in --out", "print the table as JSON", "no progress bar")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("bench", help="throughput against SciPy, diffrax and a NumPy reference, side by side")
     p.add_argument("--quick", action="store_true", help="a short run for CI (a minute)")

@@ -16,10 +16,11 @@ import os
 import re
 import sys
 
+from ..outputs import cache_dir  # where every cache of jaxetc lives
+
+__all__ = ["configure", "cache_dir", "cores", "xla_flags", "worker_cores", "pin_process", "DEVICE_FLAG"]
+
 _DONE = {"configured": False}
-
-
-from ..outputs import cache_dir  # noqa: E402  (where every cache of jaxetc lives)
 
 DEVICE_FLAG = "--xla_force_host_platform_device_count"
 

@@ -1,0 +1,108 @@
+"""`compare`: one design under several triggering rules, on common random numbers.
+
+Every rule runs the same initial conditions (the same seed and radius: point `i` depends on `(seed, i)`
+alone), so the differences between rows are the rules', not the samples'. A row has the rule's transmissions
+(`tau_min`, `tau_avg` with its 95% interval, transmissions per condition), its control figures (cost, its
+ratio to continuous feedback, decay rate) and its guarantee (`jaxetc.guarantee`: holds, fails, not covered or
+uncertified, with the margin of `T < MASP` where it applies).
+
+A rule is given as `kind[:key=value...]`: `rule14`, `periodic`, `periodic:h=0.01`, `petc:h=0.01`,
+`decentralized:sigma=1e-3:eps=1e-3`, or a registered rule's kind with its parameters (written into the
+design's `trigger`, where the rule reads them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from .. import checks, rules
+from ..design.guarantee import guarantee
+from ..document import Design, load_design
+from ..errors import InputError
+
+__all__ = ["compare", "parse_rule", "CompareResult", "COLUMNS"]
+
+COLUMNS = ["rule", "kind", "guarantee", "T_margin", "T", "tau_min", "tau_avg", "tau_avg_lo", "tau_avg_hi",
+           "events_per_ic", "cost", "cost_ratio", "decay_rate", "samples"]
+
+
+def parse_rule(spec: str, what: str = "--rules") -> tuple[str, dict]:
+    """`kind[:key=value...]` -> `(kind, {key: number})`; one-line errors naming `what`."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise InputError(f"{what}: expected a rule such as rule14 or petc:h=0.01, got {spec!r}")
+    head, *rest = spec.strip().split(":")
+    kind = rules.canonical(head.strip(), what)
+    params = {}
+    for item in rest:
+        if "=" not in item:
+            raise InputError(f"{what}: expected key=value after {head}:, got {item!r} in {spec!r}")
+        k, v = (x.strip() for x in item.split("=", 1))
+        if not k.isidentifier() or k in ("kind", "gamma", "eps1", "mu"):
+            raise InputError(f"{what}: {k!r} is not a parameter that can be given here ({spec!r})")
+        params[k] = checks.finite_number(v, f"{what} {head}:{k}")
+    return kind, params
+
+
+@dataclasses.dataclass(frozen=True)
+class CompareResult:
+    rows: list  # one dict a rule, COLUMNS; T is the smallest time between transmissions by construction
+    samples: int
+    horizon: float
+    seed: int
+    radius: float
+
+    def to_dict(self) -> dict:
+        return {"rows": self.rows, "samples": self.samples, "horizon": self.horizon, "seed": self.seed,
+                "radius": self.radius}
+
+    def plot(self, path=None):
+        from ..plots import tradeoff
+
+        pts = [(f"{r['rule']} (T = {r['T']:.3g} s)" if r["T"] else r["rule"], r["tau_avg"], r["cost"]) for r in self.rows]
+        return tradeoff(pts, path, title=f"rules compared on common random numbers: {self.samples} initial conditions, "
+                                         f"{self.horizon:g} s")
+
+
+def _design_for(design: Design, kind: str, params: dict) -> Design:
+    return design.with_trigger(kind=kind, **params)
+
+
+def compare(design, rule_specs, samples: int = 1000, radius: float = 25.0, horizon: float = 20.0, seed: int = 0,
+            cost_q=None, cost_r=None, executor=None, progress: bool = False) -> CompareResult:
+    """The design under each rule of `rule_specs` (strings `kind[:key=value...]`), on the same initial conditions.
+
+    Arguments:
+        design: a design (or what `load_design` reads).
+        rule_specs: the rules, e.g. `["rule14", "petc:h=0.01", "periodic", "decentralized"]`.
+        samples, radius, horizon, seed: the initial conditions and the simulated time, common to every rule.
+        cost_q, cost_r: the cost's weights, as in `monte_carlo`.
+        executor: where the chunks run (`jaxetc.executors`).
+
+    Returns:
+        A `CompareResult`, one row a rule in the order given.
+    """
+    from ..stats.driver import monte_carlo
+
+    design = load_design(design)
+    if isinstance(rule_specs, str):
+        rule_specs = [s for s in rule_specs.split(",") if s.strip()]
+    if not rule_specs:
+        raise InputError("--rules: expected at least one rule")
+    parsed = [(s.strip(), *parse_rule(s)) for s in rule_specs]
+    samples = checks.positive_int(samples, "--samples")
+    rows = []
+    for spec, kind, params in parsed:
+        d = _design_for(design, kind, params)
+        g = guarantee(d, kind, params.get("h"))
+        r = monte_carlo(d, samples=samples, radius=radius, horizon=horizon, seed=seed, cost_q=cost_q, cost_r=cost_r,
+                        keep_rows=False, executor=executor, progress=progress)
+        rule = r.system.rule  # the smallest time between transmissions by construction: the dwell time, the period
+        T = r.T if rule.uses_dwell else (r.h if rule.sampled else 0.0)
+        lo, hi = r.tau_avg_ci
+        rows.append({"rule": spec, "kind": kind, "guarantee": g["status"], "T_margin": g["margins"].get("T", math.nan),
+                     "T": float(T), "tau_min": r.tau_min, "tau_avg": r.tau_avg, "tau_avg_lo": lo, "tau_avg_hi": hi,
+                     "events_per_ic": r.events_per_ic, "cost": r.summary("cost")["mean"],
+                     "cost_ratio": r.summary("cost_ratio")["mean"], "decay_rate": r.summary("decay_rate")["mean"],
+                     "samples": r.samples})
+    return CompareResult(rows=rows, samples=samples, horizon=float(horizon), seed=int(seed), radius=float(radius))
