@@ -84,3 +84,22 @@ def test_bad_inputs_are_refused_before_the_heavy_imports(tmp_path, argv):
     p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert p.stdout.split() == ["2", "False", "False"], (p.stdout, p.stderr[-500:])
     assert len(p.stderr.strip().splitlines()) == 1 and p.stderr.startswith("jaxetc: error: ")
+
+
+@pytest.mark.parametrize("flags, match", [
+    ("--xla_no_such_flag=1", r"XLA_FLAGS: XLA does not start with '--xla_no_such_flag=1'"),
+    ("--xla_force_host_platform_device_count=abc", r"XLA_FLAGS: --xla_force_host_platform_device_count expects a positive"),
+    ("--xla_force_host_platform_device_count=0", r"expects a positive integer, got '0'"),
+])
+def test_xla_flags_xla_would_abort_on_are_one_line(tmp_path, flags, match):
+    import os
+    import re
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": flags}
+    env.pop("JAXETC_XLA_FLAGS_CHECKED", None)
+    p = subprocess.run([sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2",
+                        "--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and re.search(match, lines[0]), p.stderr[-1500:]

@@ -58,9 +58,43 @@ def _backend_started() -> bool:
     return True if backends is None else bool(backends)
 
 
+_CHECKED = "JAXETC_XLA_FLAGS_CHECKED"  # the XLA_FLAGS a parent process has already had XLA accept
+
+
+def check_xla_flags() -> None:
+    """`XLA_FLAGS` that XLA would abort on (its fatal log, 93 lines for a device count of 'abc') are refused in one
+    line before XLA starts: the device count must be a positive integer, and other flags are tried once in a
+    child process (about a second, only where the environment sets flags of its own)."""
+    import subprocess
+
+    from ..errors import InputError
+
+    flags = os.environ.get("XLA_FLAGS", "").strip()
+    if not flags or os.environ.get(_CHECKED) == flags:
+        return
+    for m in re.finditer(re.escape(DEVICE_FLAG) + r"(=(\S*))?", flags):
+        v = m.group(2)
+        if v is None or not re.fullmatch(r"[0-9]+", v) or int(v) < 1:
+            raise InputError(f"XLA_FLAGS: {DEVICE_FLAG} expects a positive integer, got {v!r}")
+    others = [f for f in flags.split() if not f.startswith(DEVICE_FLAG)]
+    if others:
+        env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+        try:
+            p = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env, capture_output=True,
+                               text=True, timeout=120)
+        except (OSError, subprocess.SubprocessError):
+            return  # nothing learnt: XLA decides
+        if p.returncode != 0:
+            lines = [ln.strip() for ln in p.stderr.splitlines() if ln.strip()]
+            why = next((ln for ln in lines if "flag" in ln.lower()), lines[-1] if lines else f"exit {p.returncode}")
+            raise InputError(f"XLA_FLAGS: XLA does not start with {' '.join(others)!r} ({why[:200]})")
+    os.environ[_CHECKED] = flags
+
+
 def configure() -> None:
     if _DONE["configured"]:
         return
+    check_xla_flags()
     if not _backend_started() and not os.environ.get("JAXETC_NO_HOST_DEVICES"):
         if DEVICE_FLAG not in os.environ.get("XLA_FLAGS", ""):
             os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {DEVICE_FLAG}={cores()}").strip()
