@@ -74,10 +74,9 @@ _LAZY = {
 
 def __getattr__(name):
     if name in _LAZY:
-        import importlib
+        from .imports import import_whole  # an interrupted import leaves nothing half-imported
 
-        mod = importlib.import_module(_LAZY[name], __name__)
-        return getattr(mod, name)
+        return getattr(import_whole(_LAZY[name], __name__), name)
     raise AttributeError(f"module 'jaxetc' has no attribute {name!r}")
 
 

@@ -103,3 +103,25 @@ def test_xla_flags_xla_would_abort_on_are_one_line(tmp_path, flags, match):
                         "--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
     lines = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(lines) == 1 and re.search(match, lines[0]), p.stderr[-1500:]
+
+
+def test_an_interrupted_import_leaves_nothing_half_imported(tmp_path, monkeypatch):
+    """A package whose import is interrupted after its first submodule (as cvxpy's by Ctrl-C): nothing of it stays
+    in sys.modules, so the next import runs afresh (it had left 'cvxpy' without its attributes for good)."""
+    import sys
+
+    from jaxetc.imports import import_whole
+
+    pkg = tmp_path / "halfpkg"
+    pkg.mkdir()
+    (pkg / "a.py").write_text("X = 1\n")
+    (pkg / "__init__.py").write_text("import os\nfrom . import a\nif os.environ.get('HALF'):\n    raise KeyboardInterrupt\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("HALF", "1")
+    with pytest.raises(KeyboardInterrupt):
+        import_whole("halfpkg")
+    assert "halfpkg" not in sys.modules and "halfpkg.a" not in sys.modules
+    monkeypatch.delenv("HALF")
+    assert import_whole("halfpkg").a.X == 1
+    for k in ("halfpkg", "halfpkg.a"):
+        sys.modules.pop(k, None)

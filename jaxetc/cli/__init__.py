@@ -5,7 +5,6 @@ is lost or half-written (`jaxetc.outputs`)."""
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import re
 import signal
@@ -14,6 +13,7 @@ import threading
 import warnings
 
 from ..errors import InputError, JaxetcError
+from ..imports import import_whole
 from ..outputs import release_outputs
 from ..progress import line_open
 
@@ -162,7 +162,7 @@ def shielded_import(*names: str) -> None:
     try:
         for name in names:
             try:
-                importlib.import_module(name)
+                import_whole(name)
             except ImportError:  # reported, in one line, where the command uses it
                 pass
     finally:

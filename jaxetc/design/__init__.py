@@ -23,7 +23,7 @@ _LAZY = {
 
 def __getattr__(name):
     if name in _LAZY:
-        import importlib
+        from ..imports import import_whole  # an interrupted import leaves nothing half-imported
 
-        return getattr(importlib.import_module(_LAZY[name], __name__), name)
+        return getattr(import_whole(_LAZY[name], __name__), name)
     raise AttributeError(f"module 'jaxetc.design' has no attribute {name!r}")
