@@ -9,7 +9,11 @@ p = argparse.ArgumentParser()
 p.add_argument("--smoke", action="store_true")
 a = p.parse_args()
 d = jaxetc.load_design("paper-21b")
-sizes = [(100, 20.0), (1000, 20.0)] if a.smoke else [(100, 20.0), (1000, 20.0), (10_000, 20.0), (100_000, 20.0), (1_000_000, 2.0)]
+sizes = (
+    [(100, 20.0), (1000, 20.0)]
+    if a.smoke
+    else [(100, 20.0), (1000, 20.0), (10_000, 20.0), (100_000, 20.0), (1_000_000, 2.0)]
+)
 print(f"{'ICs':>9} {'horizon':>7} {'compile s':>9} {'wall s':>8} {'IC-s/s':>10}")
 for n, hz in sizes:
     r = jaxetc.monte_carlo(d, samples=n, horizon=hz, seed=0)

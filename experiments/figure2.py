@@ -20,8 +20,12 @@ horizon = 2.0 if a.smoke else 20.0
 fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
 for ax, (name, row) in zip(axes, PAPER_ROWS.items()):
     printed = jaxetc.simulate(jaxetc.load_design(name), [10, -10, 0, 0, 0, 0], horizon=horizon)
-    ours = jaxetc.simulate(jaxetc.codesign(jaxetc.donkers2012(), row["weights"], polish=True), [10, -10, 0, 0, 0, 0], horizon=horizon)
-    ax.plot(printed.event_times[1:], printed.inter_event_times, ".", ms=2, label=f"{name} as printed ({printed.n_events})")
+    ours = jaxetc.simulate(
+        jaxetc.codesign(jaxetc.donkers2012(), row["weights"], polish=True), [10, -10, 0, 0, 0, 0], horizon=horizon
+    )
+    ax.plot(
+        printed.event_times[1:], printed.inter_event_times, ".", ms=2, label=f"{name} as printed ({printed.n_events})"
+    )
     ax.plot(ours.event_times[1:], ours.inter_event_times, ".", ms=2, label=f"ours + polish ({ours.n_events})")
     ax.set_ylabel("t_i - t_(i-1) (s)")
     ax.legend(fontsize=7)

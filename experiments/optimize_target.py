@@ -41,8 +41,10 @@ facts = {}
 
 
 def row(name, f):
-    return (f"  {name:<22} T {f['T']:.4g}  tau_avg {f['tau_avg']:.4g}  tau_min {f['tau_min']:.4g}  cost {f['cost']:.4g}  "
-            f"cost/cont {f['cost_ratio']:.3g}  decay {f['decay_rate']:.3g}")
+    return (
+        f"  {name:<22} T {f['T']:.4g}  tau_avg {f['tau_avg']:.4g}  tau_min {f['tau_min']:.4g}  cost {f['cost']:.4g}  "
+        f"cost/cont {f['cost_ratio']:.3g}  decay {f['decay_rate']:.3g}"
+    )
 
 
 def fresh_db(name):
@@ -66,18 +68,28 @@ print(f"  wall time {wall:.0f} s (limit 600 s)")
 if res is not None:
     b = res.best
     o = b.info["optimize"]
-    print(f"  winner: trial #{o['trial']}, weights {o['params']['weights']}, time scale {o['params']['time_scale']:.4g}, "
-          f"eps1 {b.eps1:.6g}, mu {b.mu:.6g}, T {b.T:.6g} (MASP {b.masp:.6g}), certified {b.certified}")
+    print(
+        f"  winner: trial #{o['trial']}, weights {o['params']['weights']}, time scale {o['params']['time_scale']:.4g}, "
+        f"eps1 {b.eps1:.6g}, mu {b.mu:.6g}, T {b.T:.6g} (MASP {b.masp:.6g}), certified {b.certified}"
+    )
     print(row(f"winner, fresh ({res.fresh['samples']})", res.fresh))
     print(row("winner, search", res.search))
     for k, v in res.paper.items():
         print(row(f"{k}, fresh", v["fresh"]) + ("" if v["fresh_feasible"] else "  (constraints not met)"))
     met = all(o["fresh"]["constraints_met"].values())
-    print(f"  target tau_avg >= 0.2 s on fresh conditions: {'REACHED' if res.fresh['tau_avg'] >= 0.2 and met else 'not reached'} "
-          f"(tau_avg {res.fresh['tau_avg']:.4g} s, constraints met on fresh conditions: {met})")
+    print(
+        f"  target tau_avg >= 0.2 s on fresh conditions: {'REACHED' if res.fresh['tau_avg'] >= 0.2 and met else 'not reached'} "
+        f"(tau_avg {res.fresh['tau_avg']:.4g} s, constraints met on fresh conditions: {met})"
+    )
     b.save(out / "target.json")
-    facts["target"] = {"fresh": res.fresh, "params": o["params"], "T": b.T, "eps1": b.eps1, "mu": b.mu,
-                       "trials": res.trials}
+    facts["target"] = {
+        "fresh": res.fresh,
+        "params": o["params"],
+        "T": b.T,
+        "eps1": b.eps1,
+        "mu": b.mu,
+        "trials": res.trials,
+    }
 
 # the largest certified T of the LMIs' controllers in the study
 import optuna  # noqa: E402
@@ -87,19 +99,29 @@ designs = [t.user_attrs["design"] for t in st.get_trials() if t.user_attrs.get("
 if designs:
     tmax = max(d["T_max"] for d in designs)
     n70 = sum(d["T_max"] >= 0.07 for d in designs)
-    print(f"  the LMIs' controllers of the study: largest certified T (eps1 -> 0) {tmax:.4g} s; {n70} of {len(designs)} "
-          "certified candidates have a trigger family that reaches T >= 0.07")
+    print(
+        f"  the LMIs' controllers of the study: largest certified T (eps1 -> 0) {tmax:.4g} s; {n70} of {len(designs)} "
+        "certified candidates have a trigger family that reaches T >= 0.07"
+    )
     facts["lmi_T_max"] = tmax
 
 # 2. the trade-off under the cost and decay constraints, and the target without its bound on T
 print("\n2. tau_avg against T under cost<=3700, decay_rate<=-0.2 (pareto tau_avg,T, NSGA-II)")
 try:
-    pr = O.optimize("donkers2012", pareto=("tau_avg", "T"), constraints=TARGET[1:], trials=trials,
-                    storage=fresh_db("tradeoff.optuna.db"), **small)
+    pr = O.optimize(
+        "donkers2012",
+        pareto=("tau_avg", "T"),
+        constraints=TARGET[1:],
+        trials=trials,
+        storage=fresh_db("tradeoff.optuna.db"),
+        **small,
+    )
     print(f"  {len(pr.pareto)} non-dominated certified designs (search conditions; fresh tau_avg beside):")
     for r in pr.pareto:
-        print(f"  T {r['T']:.4g}  tau_avg {r['tau_avg']:.4g} (fresh {r['fresh_tau_avg']:.4g})  cost {r['cost']:.4g}  "
-              f"decay {r['decay_rate']:.3g}  s {r['time_scale']:.3g}  eps1/mu0 {r['eps1_rel']:.3g}")
+        print(
+            f"  T {r['T']:.4g}  tau_avg {r['tau_avg']:.4g} (fresh {r['fresh_tau_avg']:.4g})  cost {r['cost']:.4g}  "
+            f"decay {r['decay_rate']:.3g}  s {r['time_scale']:.3g}  eps1/mu0 {r['eps1_rel']:.3g}"
+        )
     O.pareto_csv(pr.pareto, out / "tradeoff.csv")
     ok = [r for r in pr.pareto if r["T"] >= 0.07]
     if ok:
@@ -110,7 +132,9 @@ except jaxetc.InputError as exc:
 
 print("\n3. without the bound on T: maximize tau_avg subject to cost<=3700, decay_rate<=-0.2")
 try:
-    rr = O.optimize("donkers2012", constraints=TARGET[1:], trials=trials, storage=fresh_db("relaxed.optuna.db"), **small)
+    rr = O.optimize(
+        "donkers2012", constraints=TARGET[1:], trials=trials, storage=fresh_db("relaxed.optuna.db"), **small
+    )
     print(row(f"winner, fresh ({rr.fresh['samples']})", rr.fresh))
     facts["relaxed"] = {"fresh": rr.fresh, "params": rr.best.info["optimize"]["params"]}
 except jaxetc.InputError as exc:
@@ -130,8 +154,10 @@ if a.bound:
         if np.max(np.linalg.eigvals(A).real) >= -1e-6 * np.linalg.norm(A, 2):
             return math.inf
         n = A.shape[0]
-        lo = max(np.linalg.norm(C @ np.linalg.solve(1j * w * np.eye(n) - A, B), 2)
-                 for w in np.r_[0.0, np.geomspace(1e-2, 1e3, 60)])
+        lo = max(
+            np.linalg.norm(C @ np.linalg.solve(1j * w * np.eye(n) - A, B), 2)
+            for w in np.r_[0.0, np.geomspace(1e-2, 1e3, 60)]
+        )
         hi = 2 * lo + 1e-9
 
         def crosses(g):
@@ -167,8 +193,12 @@ if a.bound:
         x = np.r_[c.A.ravel(), c.B.ravel(), c.C.ravel()]
         T0 = T_of(x)[0]
         for _ in range(1 if a.smoke else 3):
-            x = minimize(lambda z: -T_of(z)[0], x, method="Nelder-Mead",
-                         options={"maxfev": 200 if a.smoke else 4000, "xatol": 1e-9, "fatol": 1e-12, "adaptive": True}).x
+            x = minimize(
+                lambda z: -T_of(z)[0],
+                x,
+                method="Nelder-Mead",
+                options={"maxfev": 200 if a.smoke else 4000, "xatol": 1e-9, "fatol": 1e-12, "adaptive": True},
+            ).x
         T1, g, L = T_of(x)
         print(f"  from weights {w}, s = {s}: T {T0:.4g} -> {T1:.4g} s (gamma_min {g:.4g}, L {L:.4g})")
         if best is None or T1 > best[0]:
@@ -183,13 +213,23 @@ if a.bound:
         except jaxetc.JaxetcError as exc:
             print(f"  eps1/mu0 = {r:g}: {exc}")
             continue
-        m = monte_carlo(d, samples=small.get("samples", 1000), horizon=small.get("horizon", 20.0), seed=1, keep_rows=False)
-        f = {"T": d.T, "tau_avg": m.tau_avg, "tau_min": m.tau_min, "cost": m.summary("cost")["mean"],
-             "cost_ratio": m.summary("cost_ratio")["mean"], "decay_rate": m.summary("decay_rate")["mean"]}
+        m = monte_carlo(
+            d, samples=small.get("samples", 1000), horizon=small.get("horizon", 20.0), seed=1, keep_rows=False
+        )
+        f = {
+            "T": d.T,
+            "tau_avg": m.tau_avg,
+            "tau_min": m.tau_min,
+            "cost": m.summary("cost")["mean"],
+            "cost_ratio": m.summary("cost_ratio")["mean"],
+            "decay_rate": m.summary("decay_rate")["mean"],
+        }
         fam.append({"eps1_rel": r, **f})
         print(row(f"eps1/mu0 = {r:g}", f))
     facts["beyond_lmis"] = {"controller": K.to_dict(), "T_max": best[0], "family": fam}
 
 write_text(out / "facts.json", dumps(facts, indent=2) + "\n")
-print(f"\nwritten {out}/facts.json, target.optuna.db, tradeoff.optuna.db, tradeoff.csv, relaxed.optuna.db"
-      + (", target.json" if res is not None else ""))
+print(
+    f"\nwritten {out}/facts.json, target.optuna.db, tradeoff.optuna.db, tradeoff.csv, relaxed.optuna.db"
+    + (", target.json" if res is not None else "")
+)

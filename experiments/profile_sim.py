@@ -52,14 +52,22 @@ it = o_off["iterations"]
 per = HybridSystem.from_design(d, mode="periodic", h=horizon / it)
 t_p, _, _ = run(per, False)
 ev = o_off["per"]["n_ev"].mean()
-print(f"lanes {N}, horizon {horizon:g} s, step h = {cont.h:.4g} s, trigger polynomial degree {cont.degree}, series terms {cont.taylor}")
-print(f"rule (14), control figures off: {t_off:.3f} s, {it} iterations ({it / ev:.2f} per transmission), "
-      f"{t_off / it * 1e6:.0f} us per iteration, {t_off / it / N * 1e9:.0f} ns per lane-step")
+print(
+    f"lanes {N}, horizon {horizon:g} s, step h = {cont.h:.4g} s, trigger polynomial degree {cont.degree}, series terms {cont.taylor}"
+)
+print(
+    f"rule (14), control figures off: {t_off:.3f} s, {it} iterations ({it / ev:.2f} per transmission), "
+    f"{t_off / it * 1e6:.0f} us per iteration, {t_off / it / N * 1e9:.0f} ns per lane-step"
+)
 print(f"rule (14), control figures on: {t_on:.3f} s ({t_on / t_off - 1:+.0%})")
 print(f"time-triggered, same iteration count: {t_p:.3f} s ({t_p / t_off:.0%} of the rule's time: the loop's floor)")
-print(f"event logic (polynomial, Bernstein, Newton, event state, slow path): {t_off - t_p:.3f} s ({(t_off - t_p) / t_off:.0%})")
-print(f"unresolved slow-path sub-intervals: {o_off['per']['unresolved'].sum() / (it * N):.2e} of lane-steps; "
-      f"max localisation error estimate {o_off['per']['loc_err'].max():.1e} s")
+print(
+    f"event logic (polynomial, Bernstein, Newton, event state, slow path): {t_off - t_p:.3f} s ({(t_off - t_p) / t_off:.0%})"
+)
+print(
+    f"unresolved slow-path sub-intervals: {o_off['per']['unresolved'].sum() / (it * N):.2e} of lane-steps; "
+    f"max localisation error estimate {o_off['per']['loc_err'].max():.1e} s"
+)
 if a.trace:
     from jax._src.profiler import ProfileData
 

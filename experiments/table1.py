@@ -16,5 +16,7 @@ print(f"{'problem':<22} {'T':>8} {'mu':>9} {'eps':>10} {'L':>7} {'tau_min':>8} {
 for name, row in PAPER_ROWS.items():
     d = jaxetc.codesign(plant, row["weights"])
     r = jaxetc.monte_carlo(d, samples=samples, radius=25.0, horizon=horizon, seed=0)
-    print(f"{name:<22} {d.T:8.4g} {d.mu:9.5g} {1 / d.eps1:10.4g} {d.L:7.4g} {r.tau_min:8.4g} {r.tau_avg:8.4g}"
-          f"   {row['T']}, {row['tau_avg']}")
+    print(
+        f"{name:<22} {d.T:8.4g} {d.mu:9.5g} {1 / d.eps1:10.4g} {d.L:7.4g} {r.tau_min:8.4g} {r.tau_avg:8.4g}"
+        f"   {row['T']}, {row['tau_avg']}"
+    )

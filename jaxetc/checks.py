@@ -18,11 +18,34 @@ import numpy as np
 from .errors import InputError
 
 __all__ = [
-    "MAX_ORDER", "MAX_IO", "MAX_GAMMA", "MAX_SAMPLES", "MAX_STATE_NOT_HOMOGENEOUS", "MAX_STEPS", "MAX_GRID",
-    "MAX_FIRST_EVENTS", "MAX_BUFFER_BYTES",
-    "finite_number", "positive_number", "nonneg_number", "fraction", "positive_int", "nonneg_int", "seed",
-    "numbers_list", "pair", "time_scale", "weights", "matrix", "psd_matrix", "cost_weight", "continuous_time",
-    "zero_feedthrough", "initial_size", "state_bound", "initial_conditions",
+    "MAX_ORDER",
+    "MAX_IO",
+    "MAX_GAMMA",
+    "MAX_SAMPLES",
+    "MAX_STATE_NOT_HOMOGENEOUS",
+    "MAX_STEPS",
+    "MAX_GRID",
+    "MAX_FIRST_EVENTS",
+    "MAX_BUFFER_BYTES",
+    "finite_number",
+    "positive_number",
+    "nonneg_number",
+    "fraction",
+    "positive_int",
+    "nonneg_int",
+    "seed",
+    "numbers_list",
+    "pair",
+    "time_scale",
+    "weights",
+    "matrix",
+    "psd_matrix",
+    "cost_weight",
+    "continuous_time",
+    "zero_feedthrough",
+    "initial_size",
+    "state_bound",
+    "initial_conditions",
 ]
 
 # plant order: the LMIs grow as (4 n)^2 and the simulator's quadratic forms as n^4 (a 200-state plant
@@ -224,7 +247,9 @@ def weights(value, n: int = 4, what: str = "weights") -> tuple:
     if not any(x > 0 for x in w):
         raise InputError(f"{what}: expected at least one positive weight, got all zero")
     if max(w) > 1e12 or min(x for x in w if x > 0) < 1e-12 * max(w):
-        raise InputError(f"{what}: expected positive weights within a ratio of 1e12 of each other and at most 1e12, got {w}")
+        raise InputError(
+            f"{what}: expected positive weights within a ratio of 1e12 of each other and at most 1e12, got {w}"
+        )
     return tuple(w)
 
 
@@ -291,8 +316,10 @@ def continuous_time(dt, what: str) -> None:
     if dt is None:
         return
     if _is_bool(dt) or not isinstance(dt, numbers.Real) or not dt == 0:
-        raise InputError(f"{what}: a discrete-time system (dt = {dt!r}) is not supported; the paper's model is "
-                         "continuous-time (dt = 0 or null)")
+        raise InputError(
+            f"{what}: a discrete-time system (dt = {dt!r}) is not supported; the paper's model is "
+            "continuous-time (dt = 0 or null)"
+        )
 
 
 def zero_feedthrough(D, ny: int, nu: int, what: str) -> None:
@@ -323,8 +350,10 @@ def initial_size(size: float, homogeneous: bool, kind: str, what: str, dtype: st
     (1e18 in float32)."""
     bound = state_bound(dtype)
     if not homogeneous and size > bound:
-        raise InputError(f"{what}: initial size {size:.3g} is above {bound:g}, where the {kind} rule's trigger "
-                         f"(absolute thresholds, not homogeneous) overflows {dtype}; rescale the problem")
+        raise InputError(
+            f"{what}: initial size {size:.3g} is above {bound:g}, where the {kind} rule's trigger "
+            f"(absolute thresholds, not homogeneous) overflows {dtype}; rescale the problem"
+        )
 
 
 def cost_weight(value, what: str) -> float:
@@ -343,7 +372,9 @@ def initial_conditions(z0, nz: int, what: str = "z0") -> np.ndarray:
     if a.ndim == 1:
         a = a[None, :]
     if a.ndim != 2 or a.shape[1] != nz or a.shape[0] == 0:
-        raise InputError(f"{what}: expected {nz} values (x then e, as in (5)) per initial condition, got shape {np.shape(z0)}")
+        raise InputError(
+            f"{what}: expected {nz} values (x then e, as in (5)) per initial condition, got shape {np.shape(z0)}"
+        )
     if not np.all(np.isfinite(a)):
         raise InputError(f"{what}: expected finite values, got NaN or inf")
     return a

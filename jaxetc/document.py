@@ -31,7 +31,6 @@ from .outputs import jsonable, read_json, write_text
 __all__ = ["Design", "load_design", "load_plant", "load_controller", "design_from_dict", "plant_from_dict"]
 
 
-
 @dataclasses.dataclass(frozen=True, eq=False)
 class Design:
     """A controller with its triggering rule (14) for a plant, and how it was obtained."""
@@ -136,7 +135,9 @@ class Design:
             )
         if self.trigger_codesign:
             t = self.trigger_codesign
-            lines.append(f"  co-designed trigger: mu = {t['mu']:.6g}, T = {t['T']:.6g}; polished: mu = {self.mu:.6g}, T = {self.T:.6g}")
+            lines.append(
+                f"  co-designed trigger: mu = {t['mu']:.6g}, T = {t['T']:.6g}; polished: mu = {self.mu:.6g}, T = {self.T:.6g}"
+            )
         c = self.certificate
         if c is not None:
             cd = c if isinstance(c, dict) else c.to_dict()
@@ -194,11 +195,15 @@ def _abc(d, where, cls):
         raise InputError(f"{where}: unexpected field(s) {', '.join(map(repr, unknown))} (expected 'A', 'B', 'C')")
     checks.continuous_time(d.get("dt"), f"{where}.dt")
     try:
-        obj = cls(checks.matrix(d["A"], f"{where}.A"), checks.matrix(d["B"], f"{where}.B"), checks.matrix(d["C"], f"{where}.C"))
+        obj = cls(
+            checks.matrix(d["A"], f"{where}.A"),
+            checks.matrix(d["B"], f"{where}.B"),
+            checks.matrix(d["C"], f"{where}.C"),
+        )
     except InputError as exc:  # the shapes, the order: named as the document's fields
         text, prefix = str(exc), f"{cls.__name__}."
         if text.startswith(prefix):
-            raise InputError(f"{where}.{text[len(prefix):]}") from None
+            raise InputError(f"{where}.{text[len(prefix) :]}") from None
         raise
     checks.zero_feedthrough(d.get("D"), obj.C.shape[0], obj.B.shape[1], f"{where}.D")
     return obj
@@ -242,7 +247,9 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
             if "mu" in tr:  # written beside gamma by every jaxetc document: an edit of one of them only is refused
                 mu = _num(tr, "mu", f"{where}.trigger", nonneg=True)
                 if not abs(mu - gamma * gamma) <= 4 * np.finfo(float).eps * max(mu, gamma * gamma):
-                    raise InputError(f"{where}.trigger: mu = {mu!r} is not gamma^2 = {gamma * gamma!r}; give one of them")
+                    raise InputError(
+                        f"{where}.trigger: mu = {mu!r} is not gamma^2 = {gamma * gamma!r}; give one of them"
+                    )
         elif "mu" in tr:
             gamma = math.sqrt(_num(tr, "mu", f"{where}.trigger", nonneg=True, maximum=1e300))
         else:
@@ -267,9 +274,18 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
     if not isinstance(d.get("method", "given"), str):
         raise InputError(f"{where}.method: expected a string, got {d['method']!r}")
     return Design(
-        plant=plant, controller=controller, gamma=gamma, eps1=eps1, T=T, trigger_extra=extra,
-        lmi=d.get("lmi"), certificate=d.get("certificate"), polish=d.get("polish"),
-        trigger_codesign=d.get("trigger_codesign"), method=d.get("method", "given"), info=d.get("info") or {},
+        plant=plant,
+        controller=controller,
+        gamma=gamma,
+        eps1=eps1,
+        T=T,
+        trigger_extra=extra,
+        lmi=d.get("lmi"),
+        certificate=d.get("certificate"),
+        polish=d.get("polish"),
+        trigger_codesign=d.get("trigger_codesign"),
+        method=d.get("method", "given"),
+        info=d.get("info") or {},
         cost=cost,
     )
 
@@ -293,8 +309,10 @@ def _source(src, what: str, kinds: str) -> None:
     """A document's source must be one of what the loaders read: refused in one line naming the argument (a
     None or a list reached pathlib, which raised TypeError)."""
     if not isinstance(src, (str, Path, dict)):
-        raise InputError(f"{what}: expected {kinds}, a dict, a JSON file's path or a shipped example's name, got "
-                         f"{type(src).__name__}"[:200])
+        raise InputError(
+            f"{what}: expected {kinds}, a dict, a JSON file's path or a shipped example's name, got "
+            f"{type(src).__name__}"[:200]
+        )
 
 
 def load_design(src, require_trigger: bool = True) -> Design:

@@ -126,5 +126,7 @@ def as_executor(x, what: str = "executor") -> Executor | None:
         return Futures(x)
     if _is_dask_client(x):
         return Dask(x, devices_per_worker=getattr(x, "_jaxetc_devices", None))
-    raise InputError(f"{what}: expected a jaxetc.executors.Executor, a concurrent.futures.Executor or a "
-                     f"dask.distributed.Client, got {type(x).__name__} {x!r}"[:240])
+    raise InputError(
+        f"{what}: expected a jaxetc.executors.Executor, a concurrent.futures.Executor or a "
+        f"dask.distributed.Client, got {type(x).__name__} {x!r}"[:240]
+    )

@@ -38,8 +38,9 @@ def _from_state_space(obj, cls_name):
         zero_feedthrough(getattr(obj, "D", None), C.shape[0], B.shape[1], f"{cls_name}.D")
     except InputError as exc:
         if "nonzero" in str(exc):
-            raise InputError(f"{cls_name}: a state-space model with nonzero D is not supported (the paper's model (2) "
-                             "has D = 0)") from None
+            raise InputError(
+                f"{cls_name}: a state-space model with nonzero D is not supported (the paper's model (2) has D = 0)"
+            ) from None
         raise
     return A, B, C
 
@@ -64,11 +65,17 @@ def is_state_space(obj) -> bool:
 def _check_shapes(A, B, C, cls_name):
     n = A.shape[0]
     if n > MAX_ORDER:
-        raise InputError(f"{cls_name}.A: order {n} is above the supported maximum of {MAX_ORDER} (jaxetc.checks.MAX_ORDER)")
+        raise InputError(
+            f"{cls_name}.A: order {n} is above the supported maximum of {MAX_ORDER} (jaxetc.checks.MAX_ORDER)"
+        )
     if B.shape[1] > MAX_IO:
-        raise InputError(f"{cls_name}.B: {B.shape[1]} inputs, above the supported maximum of {MAX_IO} (jaxetc.checks.MAX_IO)")
+        raise InputError(
+            f"{cls_name}.B: {B.shape[1]} inputs, above the supported maximum of {MAX_IO} (jaxetc.checks.MAX_IO)"
+        )
     if C.shape[0] > MAX_IO:
-        raise InputError(f"{cls_name}.C: {C.shape[0]} outputs, above the supported maximum of {MAX_IO} (jaxetc.checks.MAX_IO)")
+        raise InputError(
+            f"{cls_name}.C: {C.shape[0]} outputs, above the supported maximum of {MAX_IO} (jaxetc.checks.MAX_IO)"
+        )
     if A.shape[1] != n:
         raise InputError(f"{cls_name}.A: expected a square matrix, got shape {A.shape}")
     if B.shape[0] != n:
@@ -190,7 +197,9 @@ class Controller:
         if self.n != plant.n:
             raise InputError(f"controller: expected order {plant.n} (the plant's, as in the paper), got order {self.n}")
         if self.B.shape[1] != plant.ny:
-            raise InputError(f"controller.B: expected {plant.ny} columns (the plant's outputs), got shape {self.B.shape}")
+            raise InputError(
+                f"controller.B: expected {plant.ny} columns (the plant's outputs), got shape {self.B.shape}"
+            )
         if self.C.shape[0] != plant.nu:
             raise InputError(f"controller.C: expected {plant.nu} rows (the plant's inputs), got shape {self.C.shape}")
 

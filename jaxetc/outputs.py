@@ -44,8 +44,18 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["check_output_file", "write_text", "write_bytes", "save_figure", "OutputDir", "dumps", "jsonable",
-           "read_json", "lock_output", "release_outputs"]
+__all__ = [
+    "check_output_file",
+    "write_text",
+    "write_bytes",
+    "save_figure",
+    "OutputDir",
+    "dumps",
+    "jsonable",
+    "read_json",
+    "lock_output",
+    "release_outputs",
+]
 
 MARK = ".jaxetc.json"  # written into every output folder jaxetc owns
 
@@ -86,7 +96,9 @@ def _check_name(p: Path, what: str) -> None:
     limit = _name_max(p.parent if str(p.parent) else Path("."))
     n = len(os.fsencode(p.name))
     if n > limit:
-        raise InputError(f"{what}: the name {p.name[:40]}... is {n} bytes long; this file system allows at most {limit}")
+        raise InputError(
+            f"{what}: the name {p.name[:40]}... is {n} bytes long; this file system allows at most {limit}"
+        )
 
 
 def _sibling(p: Path, tag: str) -> Path:
@@ -122,8 +134,9 @@ def lock_output(p: Path, what: str, overwrite: bool) -> None:
         try:
             fd = os.open(lp, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666 & ~_umask())
         except OSError as exc:
-            raise InputError(f"{what}: cannot create files in {p.parent if str(p.parent) else '.'} "
-                             f"({exc.strerror})") from None
+            raise InputError(
+                f"{what}: cannot create files in {p.parent if str(p.parent) else '.'} ({exc.strerror})"
+            ) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -131,8 +144,10 @@ def lock_output(p: Path, what: str, overwrite: bool) -> None:
                 pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
             finally:
                 os.close(fd)
-            raise InputError(f"{what}: another jaxetc process (pid {pid}) is writing {p}; wait for it to finish or "
-                             "choose another path") from None
+            raise InputError(
+                f"{what}: another jaxetc process (pid {pid}) is writing {p}; wait for it to finish or "
+                "choose another path"
+            ) from None
         try:  # the lock file may have been removed and created again by its last holder: lock the one at the path
             same = os.stat(lp).st_ino == os.fstat(fd).st_ino
         except FileNotFoundError:
@@ -180,8 +195,10 @@ def _real_target(path, what: str) -> Path:
     p = Path(path)
     for q in {os.path.abspath(p), os.path.realpath(p)}:
         if (q + "/").startswith(_SPECIAL) and not q.startswith("/dev/shm/"):
-            raise InputError(f"{what}: {path} is in /{q.split('/')[1]}, where jaxetc creates or replaces nothing (devices, "
-                             "terminals, pipes); give the path of a file")
+            raise InputError(
+                f"{what}: {path} is in /{q.split('/')[1]}, where jaxetc creates or replaces nothing (devices, "
+                "terminals, pipes); give the path of a file"
+            )
     if os.path.islink(p):
         return Path(os.path.realpath(p))
     return p
@@ -212,7 +229,9 @@ def _check_existing(p: Path, what: str, overwrite: bool, hint: str = "refusing t
         if stat.S_ISDIR(st.st_mode):
             raise InputError(f"{what}: {p} is a directory, expected a file path")
         if not stat.S_ISREG(st.st_mode):
-            raise InputError(f"{what}: {p} exists and is not a regular file (a device, FIFO or socket); refusing to replace it")
+            raise InputError(
+                f"{what}: {p} exists and is not a regular file (a device, FIFO or socket); refusing to replace it"
+            )
         if not overwrite:
             raise InputError(f"{what}: {p} exists already; {hint}")
 
@@ -261,8 +280,10 @@ def _atomic(path, write, overwrite: bool = True) -> None:
                 _rename_noreplace(tmp_name, path)
             except FileExistsError:
                 kept, tmp = tmp_name, None
-                raise InputError(f"{path} was created by another program while this run was under way; it is left "
-                                 f"as it is, and this run's result is kept in {kept}") from None
+                raise InputError(
+                    f"{path} was created by another program while this run was under way; it is left "
+                    f"as it is, and this run's result is kept in {kept}"
+                ) from None
     except BaseException:
         if tmp is not None:
             try:
@@ -345,7 +366,6 @@ def read_json(path, what: str) -> dict:
 # output folders
 
 
-
 def _exchange(a: Path, b: Path) -> bool:
     """Swap two paths atomically (Linux renameat2); False where that is not available."""
     try:
@@ -382,8 +402,9 @@ class OutputDir:
         real = os.path.realpath(t)
         if here == real or here.startswith(real.rstrip("/") + "/"):
             # the swap of the committed set would move the folder this process (and the user's shell) is in
-            raise InputError(f"{what}: {target} is the current folder or one above it; give the name of a folder for "
-                             "the results")
+            raise InputError(
+                f"{what}: {target} is the current folder or one above it; give the name of a folder for the results"
+            )
         if not t.parent.is_dir():
             raise InputError(f"{what}: the directory {t.parent} does not exist")
         _check_name(t, what)
@@ -398,7 +419,9 @@ class OutputDir:
             raise InputError(f"{what}: {t} exists and is not a directory")
         if t.is_dir():
             if os.path.ismount(t):
-                raise InputError(f"{what}: {t} is a mount point; the results are swapped in whole, give a folder inside it")
+                raise InputError(
+                    f"{what}: {t} is a mount point; the results are swapped in whole, give a folder inside it"
+                )
             entries = [e for e in os.listdir(t)]
             if entries and MARK not in entries:
                 raise InputError(f"{what}: {t} holds files jaxetc did not write; choose a new or empty folder")
@@ -422,8 +445,10 @@ class OutputDir:
                 pass
             if old != jsonable(self.key):
                 if not force:
-                    raise InputError(f"{what}: {self.staging} holds an unfinished run with other arguments; "
-                                     "rerun with those, or pass --force to discard it")
+                    raise InputError(
+                        f"{what}: {self.staging} holds an unfinished run with other arguments; "
+                        "rerun with those, or pass --force to discard it"
+                    )
                 shutil.rmtree(self.staging)
         self.resumed = self.staging.exists()
         self.staging.mkdir(exist_ok=True)
@@ -451,8 +476,10 @@ class OutputDir:
                 shutil.rmtree(p)
         write_text(self.staging / MARK, dumps({"jaxetc": "output folder", "key": self.key}, indent=2) + "\n")
         t = self.target
-        kept = (f"; this run's results are kept in {self.staging} (rerun the same command once the path is free, "
-                "or move them)")
+        kept = (
+            f"; this run's results are kept in {self.staging} (rerun the same command once the path is free, "
+            "or move them)"
+        )
         try:
             self._check_contents(t, self.names, self.force, self.what)
         except InputError as exc:
@@ -461,8 +488,10 @@ class OutputDir:
             try:
                 _rename_noreplace(str(self.staging), t)
             except FileExistsError:
-                raise InputError(f"{self.what}: {t} was created by another program while this run was under way; "
-                                 f"it is left as it is{kept}") from None
+                raise InputError(
+                    f"{self.what}: {t} was created by another program while this run was under way; "
+                    f"it is left as it is{kept}"
+                ) from None
         elif _exchange(self.staging, t):
             old = self.staging  # now holds what was at the target
             if (old / MARK).exists():
@@ -472,8 +501,10 @@ class OutputDir:
                     os.rmdir(old)  # an empty folder
                 except OSError:  # replaced between the check and the exchange: put it back
                     _exchange(self.staging, t)
-                    raise InputError(f"{self.what}: {t} was replaced by another program while this run was under "
-                                     f"way; it is left as it is{kept}") from None
+                    raise InputError(
+                        f"{self.what}: {t} was replaced by another program while this run was under "
+                        f"way; it is left as it is{kept}"
+                    ) from None
         else:  # no atomic exchange here: move the old set aside first
             old = _sibling(t, "jaxetc-old")
             if old.exists():

@@ -9,8 +9,16 @@ import math
 
 import numpy as np
 
-__all__ = ["figure", "montecarlo_histograms", "trajectory", "tune_family", "sweep_front", "tradeoff", "bench",
-           "pareto_mask"]
+__all__ = [
+    "figure",
+    "montecarlo_histograms",
+    "trajectory",
+    "tune_family",
+    "sweep_front",
+    "tradeoff",
+    "bench",
+    "pareto_mask",
+]
 
 
 def _plt():
@@ -40,8 +48,10 @@ def _plain_axes(fig) -> None:
     for ax in fig.axes:
         if not ax.has_data():
             continue
-        for axis, scale, lim in ((ax.xaxis, ax.get_xscale(), ax.dataLim.intervalx),
-                                 (ax.yaxis, ax.get_yscale(), ax.dataLim.intervaly)):
+        for axis, scale, lim in (
+            (ax.xaxis, ax.get_xscale(), ax.dataLim.intervalx),
+            (ax.yaxis, ax.get_yscale(), ax.dataLim.intervaly),
+        ):
             if scale != "linear" or not isinstance(axis.get_major_formatter(), ScalarFormatter):
                 continue
             fmt = ScalarFormatter(useOffset=False)
@@ -83,7 +93,9 @@ def montecarlo_histograms(res, path=None, title=None):
     from the merged histograms (no per-condition rows needed)."""
     from .summaries import hist_edges
 
-    panels = [("iet_mean", "average inter-transmission time per condition (s)", res.partial["transmissions"]["iet_mean"])]
+    panels = [
+        ("iet_mean", "average inter-transmission time per condition (s)", res.partial["transmissions"]["iet_mean"])
+    ]
     if "cost_ratio" in res.partial["figures"]:
         panels.append(("cost_ratio", "cost / continuous-feedback cost", res.partial["figures"]["cost_ratio"]))
         panels.append(("decay_rate", "decay rate, second half (1/s)", res.partial["figures"]["decay_rate"]))
@@ -94,11 +106,17 @@ def montecarlo_histograms(res, path=None, title=None):
         edges = hist_edges()
         nz = np.nonzero(res.hist)[0]
         lo, hi = max(nz[0] - 2, 0), min(nz[-1] + 3, res.hist.size)
-        ax.stairs(res.hist[lo:hi], edges[lo:hi + 1], fill=True, alpha=0.7)
+        ax.stairs(res.hist[lo:hi], edges[lo : hi + 1], fill=True, alpha=0.7)
         _log_axis(ax.xaxis, ax.set_xscale, edges[lo], edges[hi])
     else:
-        ax.text(0.5, 0.5, "pooled histogram not computed\n(monte_carlo(..., histogram=True))", ha="center",
-                va="center", transform=ax.transAxes)
+        ax.text(
+            0.5,
+            0.5,
+            "pooled histogram not computed\n(monte_carlo(..., histogram=True))",
+            ha="center",
+            va="center",
+            transform=ax.transAxes,
+        )
     if res.T > 0:
         ax.axvline(res.T, color="C3", ls="--", lw=1, label=f"T = {res.T:.4g} s")
     if math.isfinite(res.tau_avg):
@@ -153,8 +171,9 @@ def _summary_histogram(ax, part, bins: int = 20) -> None:
         pad = 0.01 * max(abs(vmin), abs(vmax)) or 1.0
         vmin, vmax = vmin - pad, vmax + pad
     grid = np.linspace(vmin, vmax, bins + 1)
-    counts = np.bincount(np.clip(np.searchsorted(grid, centers, side="right") - 1, 0, bins - 1), weights=h[nzb],
-                         minlength=bins)
+    counts = np.bincount(
+        np.clip(np.searchsorted(grid, centers, side="right") - 1, 0, bins - 1), weights=h[nzb], minlength=bins
+    )
     ax.stairs(counts, grid, fill=True, color="C1", alpha=0.7)
     ax.xaxis.set_major_locator(MaxNLocator(nbins=4))
 
@@ -194,9 +213,12 @@ def trajectory(res, path=None, title=None):
     ax.legend(loc="upper right", fontsize=8)
     for a in np.atleast_1d(fig.axes):
         a.grid(alpha=0.3)
-    fig.suptitle(title or f"{res.mode}: {res.n_events} transmissions in {res.horizon:g} s; "
-                 f"cost {res.cost:.4g} ({res.cost_ratio:.3g} x continuous), decay rate {res.decay_rate:.3g} /s",
-                 fontsize=9)
+    fig.suptitle(
+        title
+        or f"{res.mode}: {res.n_events} transmissions in {res.horizon:g} s; "
+        f"cost {res.cost:.4g} ({res.cost_ratio:.3g} x continuous), decay rate {res.decay_rate:.3g} /s",
+        fontsize=9,
+    )
     return _finish(fig, path)
 
 
@@ -239,8 +261,15 @@ def tune_family(res, path=None):
     return _finish(fig, path)
 
 
-def tradeoff(points, path=None, title=None, reference=None, xlabel="measured tau_avg (s)", ylabel="mean cost J",
-             maximize=(True, False)):
+def tradeoff(
+    points,
+    path=None,
+    title=None,
+    reference=None,
+    xlabel="measured tau_avg (s)",
+    ylabel="mean cost J",
+    maximize=(True, False),
+):
     """tau_avg against cost for labelled points (`[(label, tau_avg, cost)]`), the non-dominated ones
     (by default largest tau_avg, smallest cost; `maximize` per axis) marked; `reference` points (the
     paper's rows) drawn apart."""
@@ -285,8 +314,14 @@ def _labels(fig, ax, texts) -> None:
     _plain_axes(fig)
     fig.tight_layout()
     arts = [ax.text(px, py, name, fontsize=6) for name, px, py in texts]
-    adjust_text(arts, ax=ax, arrowprops=dict(arrowstyle="-", color="0.5", lw=0.5), expand=(1.2, 1.4),
-                max_move=None, ensure_inside_axes=True)
+    adjust_text(
+        arts,
+        ax=ax,
+        arrowprops=dict(arrowstyle="-", color="0.5", lw=0.5),
+        expand=(1.2, 1.4),
+        max_move=None,
+        ensure_inside_axes=True,
+    )
     fig.canvas.draw()
     r = fig.canvas.get_renderer()
     boxes = [a.get_window_extent(r) for a in arts]
@@ -297,13 +332,22 @@ def _labels(fig, ax, texts) -> None:
             a.set_text(str(len(listed)))
             boxes[i] = a.get_window_extent(r)
     if listed:
-        ax.annotate("   ".join(listed), (0, 0), xycoords="axes fraction", xytext=(0, -42), textcoords="offset points",
-                    fontsize=6, va="top", wrap=True)
+        ax.annotate(
+            "   ".join(listed),
+            (0, 0),
+            xycoords="axes fraction",
+            xytext=(0, -42),
+            textcoords="offset points",
+            fontsize=6,
+            va="top",
+            wrap=True,
+        )
 
 
 def sweep_front(rows, path):
     """`sweep`: tau_avg against the guaranteed T and against the cost (non-dominated points marked),
     coloured by the time scale; and tau_avg against eps*mu and L (the paper's proxies)."""
+
     def f(r, k):
         try:
             return float(r[k])
@@ -362,8 +406,14 @@ def bench(res, path):
     for k, r in res["peers"].items():
         ax.loglog([r["samples"]], [r["ic_s_per_s"]], "s", label=k)
     if "million" in res and "ic_s_per_s" in res["million"]:
-        ax.loglog([1e6], [res["million"]["ic_s_per_s"]], "o", color="C0", mfc="none",
-                  label=f"jaxetc 1e6 ({res['million']['horizon']:g} s horizon)")
+        ax.loglog(
+            [1e6],
+            [res["million"]["ic_s_per_s"]],
+            "o",
+            color="C0",
+            mfc="none",
+            label=f"jaxetc 1e6 ({res['million']['horizon']:g} s horizon)",
+        )
     ax.axhline(res["target_ic_s_per_s"], color="k", ls=":", label="target 1e5")
     ax.set_xlabel("initial conditions")
     ax.set_ylabel("IC-seconds simulated per wall second")

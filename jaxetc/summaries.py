@@ -18,9 +18,26 @@ import math
 
 import numpy as np
 
-__all__ = ["moments", "merge_moments", "t_interval", "comoments", "merge_comoments", "histogram", "quantile",
-           "merge_sum", "Z95", "HIST_LO", "HIST_HI", "HIST_PER_DECADE", "HIST_BINS", "hist_edges", "QUANTILES",
-           "figure_partial", "figure_merge", "figure_final"]
+__all__ = [
+    "moments",
+    "merge_moments",
+    "t_interval",
+    "comoments",
+    "merge_comoments",
+    "histogram",
+    "quantile",
+    "merge_sum",
+    "Z95",
+    "HIST_LO",
+    "HIST_HI",
+    "HIST_PER_DECADE",
+    "HIST_BINS",
+    "hist_edges",
+    "QUANTILES",
+    "figure_partial",
+    "figure_merge",
+    "figure_final",
+]
 
 QUANTILES = (0.0, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 1.0)  # reported for every summarised figure
 
@@ -31,6 +48,7 @@ HIST_BINS = int((HIST_HI - HIST_LO) * HIST_PER_DECADE)
 
 def hist_edges() -> np.ndarray:
     return 10.0 ** np.linspace(HIST_LO, HIST_HI, HIST_BINS + 1)
+
 
 Z95 = 1.959963984540054
 LO, HI, PER_DECADE = -15.0, 15.0, 100
@@ -54,8 +72,13 @@ def merge_moments(a: dict, b: dict) -> dict:
         return dict(a)
     n = a["n"] + b["n"]
     d = b["mean"] - a["mean"]
-    return {"n": n, "mean": a["mean"] + d * b["n"] / n, "m2": a["m2"] + b["m2"] + d * d * a["n"] * b["n"] / n,
-            "min": min(a["min"], b["min"]), "max": max(a["max"], b["max"])}
+    return {
+        "n": n,
+        "mean": a["mean"] + d * b["n"] / n,
+        "m2": a["m2"] + b["m2"] + d * d * a["n"] * b["n"] / n,
+        "min": min(a["min"], b["min"]),
+        "max": max(a["max"], b["max"]),
+    }
 
 
 def t_interval(m: dict, level: float = 0.95) -> tuple:
@@ -90,9 +113,14 @@ def merge_comoments(a: dict, b: dict) -> dict:
     f = a["n"] * b["n"] / n
     dS = b["ms"] - a["ms"]
     dM = b["mm"] - a["mm"]
-    return {"n": n, "ms": a["ms"] + dS * b["n"] / n, "mm": a["mm"] + dM * b["n"] / n,
-            "css": a["css"] + b["css"] + dS * dS * f, "cmm": a["cmm"] + b["cmm"] + dM * dM * f,
-            "csm": a["csm"] + b["csm"] + dS * dM * f}
+    return {
+        "n": n,
+        "ms": a["ms"] + dS * b["n"] / n,
+        "mm": a["mm"] + dM * b["n"] / n,
+        "css": a["css"] + b["css"] + dS * dS * f,
+        "cmm": a["cmm"] + b["cmm"] + dM * dM * f,
+        "csm": a["csm"] + b["csm"] + dS * dM * f,
+    }
 
 
 def ratio_interval(c: dict) -> tuple:
@@ -163,6 +191,7 @@ def quantile(hist: np.ndarray, m: dict, q: float):
 
 # one per-condition figure summarised over conditions: its moments and its histogram, merged exactly
 
+
 def figure_partial(v) -> dict:
     """The partial summary of one chunk's values of a figure (non-finite values are left out)."""
     return {"m": moments(v), "hist": histogram(v)}
@@ -175,8 +204,11 @@ def figure_merge(a: dict, b: dict) -> dict:
 def figure_final(p: dict, ci: bool = True) -> dict:
     """`{"mean", "n", "quantiles"[, "ci"]}` of a merged summary (`quantiles` keyed by `f"{q:g}"`)."""
     m = p["m"]
-    out = {"mean": m["mean"] if m["n"] else math.nan, "n": m["n"],
-           "quantiles": {f"{q:g}": quantile(p["hist"], m, q) for q in QUANTILES}}
+    out = {
+        "mean": m["mean"] if m["n"] else math.nan,
+        "n": m["n"],
+        "quantiles": {f"{q:g}": quantile(p["hist"], m, q) for q in QUANTILES},
+    }
     if ci:
         out["ci"] = list(t_interval(m))
     return out

@@ -20,10 +20,7 @@ def paper_designs(paper_plant):
     """Our three co-designs of Table I (weights of the paper, time scale 1)."""
     from jaxetc import codesign
 
-    return {
-        w: codesign(paper_plant, w)
-        for w in [(1.0, 1.0, 1.0, 0.0), (1.0, 1.0, 1.0, 1.0), (1.0, 0.0, 0.0, 1e4)]
-    }
+    return {w: codesign(paper_plant, w) for w in [(1.0, 1.0, 1.0, 0.0), (1.0, 1.0, 1.0, 1.0), (1.0, 0.0, 0.0, 1e4)]}
 
 
 def random_plant(rng, n, nu, ny):

@@ -32,6 +32,7 @@ def refused(capsys, *argv, match=None):
 
 def strict_json(text):
     """JSON that must not hold NaN or infinities (not JSON)."""
+
     def bad(token):
         raise AssertionError(f"{token} in a JSON output")
 
@@ -47,5 +48,3 @@ def design_doc(name="paper-21a", **trigger):
     d = paper_design(name)
     d["trigger"].update(trigger)
     return d
-
-

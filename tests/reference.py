@@ -68,8 +68,10 @@ def reference_decentralized(design, z0, n_events=10, sigma=(1e-3, 1e-3), eps=(1e
     Cu = np.hstack([np.zeros((cl.nu, nx // 2)), design.controller.C])
 
     def phis(z):
-        x, ey, eu = z[:nx], z[nx:nx + ny], z[nx + ny:]
-        return np.array([ey @ ey - sigma[0] * (Cy @ x) @ (Cy @ x) - eps[0], eu @ eu - sigma[1] * (Cu @ x) @ (Cu @ x) - eps[1]])
+        x, ey, eu = z[:nx], z[nx : nx + ny], z[nx + ny :]
+        return np.array(
+            [ey @ ey - sigma[0] * (Cy @ x) @ (Cy @ x) - eps[0], eu @ eu - sigma[1] * (Cu @ x) @ (Cu @ x) - eps[1]]
+        )
 
     def flow(z, s):
         return scipy.linalg.expm(F * s) @ z
@@ -84,6 +86,7 @@ def reference_decentralized(design, z0, n_events=10, sigma=(1e-3, 1e-3), eps=(1e
             if np.max(phis(flow(z, b))) >= 0:
                 break
             a = b
+
         def f(s):
             return np.max(phis(flow(z, s)))  # noqa: B023 (called within the iteration)
 
@@ -94,7 +97,7 @@ def reference_decentralized(design, z0, n_events=10, sigma=(1e-3, 1e-3), eps=(1e
         z = flow(z, tau)
         hit = phis(z) >= -1e-12 * (1 + np.abs(phis(z)))
         if hit[0]:
-            z[nx:nx + ny] = 0.0
+            z[nx : nx + ny] = 0.0
         if hit[1]:
-            z[nx + ny:] = 0.0
+            z[nx + ny :] = 0.0
     return np.array(events)

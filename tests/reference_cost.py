@@ -26,7 +26,7 @@ def _blocks(design, Q, R):
     Sx[:, :n] = np.eye(n)
     Su = np.zeros((nu, nz))
     Su[:, n:nx] = design.controller.C
-    Su[:, nx + ny:] = np.eye(nu)
+    Su[:, nx + ny :] = np.eye(nu)
     Qc = Sx.T @ Q @ Sx + Su.T @ R @ Su
     return F, Qc, nx, ny, nu, cl
 
@@ -62,9 +62,9 @@ def replay(design, z0, events, horizon, Q=1.0, R=0.0, nodes=None):
         z = scipy.linalg.expm(F * (te - t)) @ z
         bits = 3 if nodes is None else int(nodes[i])
         if bits & 1:
-            z[nx:nx + ny] = 0.0
+            z[nx : nx + ny] = 0.0
         if bits & 2:
-            z[nx + ny:] = 0.0
+            z[nx + ny :] = 0.0
         t = te
     decay = (np.log(probes["end"]) - np.log(probes["half"])) / (0.5 * horizon)
     return cost, decay
@@ -80,8 +80,14 @@ def dense_cost(design, z0, events, horizon, Q=1.0, R=0.0):
         s = min(te, horizon) - t
         if s > 0:
             zz = z
-            val, _ = scipy.integrate.quad(lambda r: float((v := scipy.linalg.expm(F * r) @ zz) @ Qc @ v), 0.0, s,  # noqa: B023
-                                          epsabs=0.0, epsrel=1e-13, limit=200)
+            val, _ = scipy.integrate.quad(
+                lambda r: float((v := scipy.linalg.expm(F * r) @ zz) @ Qc @ v),  # noqa: B023 (called within the iteration)
+                0.0,
+                s,
+                epsabs=0.0,
+                epsrel=1e-13,
+                limit=200,
+            )
             cost += val
         if te >= horizon:
             break

@@ -69,8 +69,9 @@ def test_a_worker_killed_mid_run_loses_nothing(client, local):
             os.kill(victim, signal.SIGKILL)
             killed.append(victim)
 
-    r = jaxetc.monte_carlo("paper-21b", samples=4 * CHUNK, horizon=HORIZON, client=client, chunk_size=CHUNK,
-                           rows_sink=kill_one)
+    r = jaxetc.monte_carlo(
+        "paper-21b", samples=4 * CHUNK, horizon=HORIZON, client=client, chunk_size=CHUNK, rows_sink=kill_one
+    )
     assert killed
     _same(r, local)
     client.wait_for_workers(2, timeout=60)  # the nanny restarts the worker
@@ -120,9 +121,11 @@ def test_optimize_worker_pins_itself(monkeypatch):
     from jaxetc.sim.jaxconf import worker_cores
 
     monkeypatch.delenv("JAXETC_NO_PIN", raising=False)
-    code = ("import os, threading; from jaxetc.studies.optimize import _worker_env; _worker_env(1, 2); "
-            "t = threading.Thread(target=lambda: print(sorted(os.sched_getaffinity(0)))); t.start(); t.join(); "
-            "print(os.environ['XLA_FLAGS'])")
+    code = (
+        "import os, threading; from jaxetc.studies.optimize import _worker_env; _worker_env(1, 2); "
+        "t = threading.Thread(target=lambda: print(sorted(os.sched_getaffinity(0)))); t.start(); t.join(); "
+        "print(os.environ['XLA_FLAGS'])"
+    )
     env = {k: v for k, v in os.environ.items() if k not in ("JAXETC_NO_PIN",)}
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120, check=True)
@@ -143,7 +146,6 @@ def test_sweep_on_a_cluster_equals_serial(client):
     assert strip(remote) == strip(serial)
 
 
-
 def test_small_optimize_on_a_cluster_equals_one_machine(client, tmp_path):
     """Trials run as Dask tasks against the shared storage; every trial the workers finished has the
     design and the figures that this process computes for its parameters (the sampler's draws depend on
@@ -151,8 +153,15 @@ def test_small_optimize_on_a_cluster_equals_one_machine(client, tmp_path):
     pytest.importorskip("optuna")
     from jaxetc.studies import optimize as O
 
-    res = O.optimize("donkers2012", trials=6, client=client, seed=0, samples=20, horizon=HORIZON,
-                     storage=f"sqlite:///{tmp_path / 'c.db'}")
+    res = O.optimize(
+        "donkers2012",
+        trials=6,
+        client=client,
+        seed=0,
+        samples=20,
+        horizon=HORIZON,
+        storage=f"sqlite:///{tmp_path / 'c.db'}",
+    )
     import optuna
 
     done = [t for t in optuna.load_study(study_name="optimize", storage=res.storage).get_trials() if O._counted(t)]
@@ -168,10 +177,26 @@ def test_small_optimize_on_a_cluster_equals_one_machine(client, tmp_path):
         for k in O.FIGURES:
             assert here[k] == pytest.approx(t.user_attrs["figures"][k], rel=1e-12), k
 
+
 def _evaluate(out, samples=4 * CHUNK, extra=(), chunks=True):
     planned = ["--chunk-size", str(CHUNK), "--devices", "1"] if chunks else []
-    return [sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--samples", str(samples), "--horizon",
-            str(HORIZON), *planned, "--out", str(out), "--quiet", "--json", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "jaxetc",
+        "evaluate",
+        "paper-21b",
+        "--samples",
+        str(samples),
+        "--horizon",
+        str(HORIZON),
+        *planned,
+        "--out",
+        str(out),
+        "--quiet",
+        "--json",
+        *extra,
+    ]
 
 
 def test_evaluate_killed_and_resumed(tmp_path):
@@ -191,16 +216,22 @@ def test_evaluate_killed_and_resumed(tmp_path):
     assert 2 <= len(done) < 8, "the run was not killed in the middle"
     assert not out.exists()  # nothing but the staging folder: the old set (none) is intact
     # other arguments do not mix with the unfinished run
-    for cmd in (_evaluate(out, samples=6 * CHUNK), _evaluate(out, samples=6 * CHUNK, chunks=False),
-                _evaluate(out, samples=8 * CHUNK, chunks=False, extra=("--chunk-size", str(2 * CHUNK)))):
+    for cmd in (
+        _evaluate(out, samples=6 * CHUNK),
+        _evaluate(out, samples=6 * CHUNK, chunks=False),
+        _evaluate(out, samples=8 * CHUNK, chunks=False, extra=("--chunk-size", str(2 * CHUNK))),
+    ):
         r = subprocess.run(cmd, capture_output=True, text=True)
         assert r.returncode == 2 and "other arguments" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     # --force with another chunk size discards the unfinished run's chunks (on a copy of it)
     import shutil
 
     shutil.copytree(tmp_path / ".ev.jaxetc-partial", tmp_path / ".ev2.jaxetc-partial")
-    r = subprocess.run(_evaluate(tmp_path / "ev2", samples=8 * CHUNK, chunks=False,
-                                 extra=("--chunk-size", str(2 * CHUNK), "--force")), capture_output=True, text=True)
+    r = subprocess.run(
+        _evaluate(tmp_path / "ev2", samples=8 * CHUNK, chunks=False, extra=("--chunk-size", str(2 * CHUNK), "--force")),
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["resumed_chunks"] == 0
     # the same arguments: only the missing chunks are computed, also where the default chunk size differs
@@ -208,18 +239,29 @@ def test_evaluate_killed_and_resumed(tmp_path):
     # the conditions; on a cluster: another number of workers): the resumed run keeps the store's chunks.
     # One device, as the interrupted run and the uninterrupted one: the same arithmetic, so per_ic.csv
     # compares as text (another batch width may change the last bits, see the API test below)
-    r = subprocess.run(_evaluate(out, samples=8 * CHUNK, chunks=False, extra=("--devices", "1")),
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        _evaluate(out, samples=8 * CHUNK, chunks=False, extra=("--devices", "1")), capture_output=True, text=True
+    )
     assert r.returncode == 0, r.stderr
     resumed = json.loads(r.stdout)
     assert resumed["resumed_chunks"] == len(done)
     assert not (tmp_path / ".ev.jaxetc-partial").exists() and sorted(os.listdir(out)) == sorted(
-        [".jaxetc.json", "summary.json", "per_ic.csv", "histogram.png"])
+        [".jaxetc.json", "summary.json", "per_ic.csv", "histogram.png"]
+    )
     r = subprocess.run(_evaluate(tmp_path / "whole", samples=8 * CHUNK), capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     whole = json.loads(r.stdout)
-    for k in ("tau_avg", "tau_min", "tau_avg_ci", "events_per_ic", "transmissions", "quantiles", "status_counts",
-              "cost", "decay_rate"):
+    for k in (
+        "tau_avg",
+        "tau_min",
+        "tau_avg_ci",
+        "events_per_ic",
+        "transmissions",
+        "quantiles",
+        "status_counts",
+        "cost",
+        "decay_rate",
+    ):
         assert resumed[k] == whole[k], k
     assert (out / "per_ic.csv").read_text() == (tmp_path / "whole" / "per_ic.csv").read_text()
 
@@ -241,7 +283,9 @@ def test_ctrl_c_on_a_local_cluster_run(tmp_path):
     took = time.time() - t1
     assert p.returncode == 130 and took < 5.0, (p.returncode, took, err[-2000:])
     lines = err.decode().strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("jaxetc: interrupted; the finished chunks are kept in"), err.decode()[-3000:]
+    assert len(lines) == 1 and lines[0].startswith("jaxetc: interrupted; the finished chunks are kept in"), (
+        err.decode()[-3000:]
+    )
     t2 = time.time()
     while time.time() - t2 < 15:  # multiprocessing's resource tracker takes a moment to notice
         left = subprocess.run(["ps", "-o", "pid=,args=", "-g", str(p.pid)], capture_output=True, text=True).stdout
@@ -287,13 +331,44 @@ def test_a_resumed_run_keeps_its_stores_chunks(tmp_path):
     assert len(list(store.glob("chunk_*.npz"))) == f.meta["chunks"]
 
 
-@pytest.mark.parametrize("address", ["tcp://", "tcp://localhost", "tcp://host:0", "tcp://host:99999", "ftp://h:1",
-                                     "local:0", "local:-1", "local:x", "local:", "local:9999", "", "head:8786"])
+@pytest.mark.parametrize(
+    "address",
+    [
+        "tcp://",
+        "tcp://localhost",
+        "tcp://host:0",
+        "tcp://host:99999",
+        "ftp://h:1",
+        "local:0",
+        "local:-1",
+        "local:x",
+        "local:",
+        "local:9999",
+        "",
+        "head:8786",
+    ],
+)
 def test_cluster_addresses_are_checked_before_anything_starts(address, tmp_path):
     from jaxetc.cli import main
 
-    r = subprocess.run([sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--samples", "10", "--cluster", address,
-                        "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "jaxetc",
+            "evaluate",
+            "paper-21b",
+            "--samples",
+            "10",
+            "--cluster",
+            address,
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--cluster" in r.stderr, r.stderr
     assert os.listdir(tmp_path) == []  # no output folder, no staging folder
     assert main(["bench", "--quick", "--cluster", address]) == 2  # refused before the bench runs

@@ -18,10 +18,12 @@ KW = dict(samples=48, horizon=4.0, seed=3, radius=25.0)
 
 def test_each_row_is_its_rule_alone():
     res = compare("paper-21b", ["rule14", "petc:h=0.01", "periodic", "decentralized:sigma=1e-3:eps=1e-3"], **KW)
-    alone = [jaxetc.monte_carlo("paper-21b", **KW),
-             jaxetc.monte_carlo("paper-21b", mode="petc", h=0.01, **KW),
-             jaxetc.monte_carlo("paper-21b", mode="periodic", **KW),
-             jaxetc.monte_carlo("paper-21b", mode="decentralized", sigma=1e-3, eps=1e-3, **KW)]
+    alone = [
+        jaxetc.monte_carlo("paper-21b", **KW),
+        jaxetc.monte_carlo("paper-21b", mode="petc", h=0.01, **KW),
+        jaxetc.monte_carlo("paper-21b", mode="periodic", **KW),
+        jaxetc.monte_carlo("paper-21b", mode="decentralized", sigma=1e-3, eps=1e-3, **KW),
+    ]
     for row, r in zip(res.rows, alone):
         assert row["tau_avg"] == r.tau_avg and row["tau_min"] == r.tau_min, row["rule"]
         assert row["cost"] == r.summary("cost")["mean"] and row["decay_rate"] == r.summary("decay_rate")["mean"]
@@ -33,8 +35,22 @@ def test_each_row_is_its_rule_alone():
 
 def test_the_command_writes_its_table(tmp_path, capsys):
     out = tmp_path / "cmp"
-    rc, text, err = cli(capsys, "compare", "paper-21b", "--rules", "rule14,petc:h=0.01", "--samples", "48",
-                        "--horizon", "4", "--seed", "3", "--quiet", "--out", out)
+    rc, text, err = cli(
+        capsys,
+        "compare",
+        "paper-21b",
+        "--rules",
+        "rule14,petc:h=0.01",
+        "--samples",
+        "48",
+        "--horizon",
+        "4",
+        "--seed",
+        "3",
+        "--quiet",
+        "--out",
+        out,
+    )
     assert rc == 0, err
     with open(out / "compare.csv") as f:
         rows = list(csv.DictReader(f))
@@ -43,13 +59,16 @@ def test_the_command_writes_its_table(tmp_path, capsys):
     assert json.loads((out / "compare.json").read_text())["samples"] == 48 and (out / "compare.png").is_file()
 
 
-@pytest.mark.parametrize("spec, match", [
-    ("nonesuch", r"--rules: expected one of rule14"),
-    ("petc:h", r"expected key=value"),
-    ("petc:h=abc", r"--rules petc:h"),
-    ("rule14:gamma=3", r"'gamma' is not a parameter"),
-    ("", r"expected at least one rule"),
-])
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ("nonesuch", r"--rules: expected one of rule14"),
+        ("petc:h", r"expected key=value"),
+        ("petc:h=abc", r"--rules petc:h"),
+        ("rule14:gamma=3", r"'gamma' is not a parameter"),
+        ("", r"expected at least one rule"),
+    ],
+)
 def test_bad_specs(capsys, spec, match):
     refused(capsys, "compare", "paper-21b", "--rules", spec, "--samples", "8", match=match)
 

@@ -87,9 +87,11 @@ def test_closed_form_integrator_loop():
     # xp' = u, y = xp; xc' = 0, u = xc = 1: uhat = 1 throughout, so xp(t) = 1 + t whatever the
     # transmissions: J = int_0^H (1 + t)^2 + r dt = ((1 + H)^3 - 1) / 3 + r H, the same with continuous
     # feedback, and |x(t)| = sqrt((1 + t)^2 + 1)
-    doc = {"plant": {"A": [[0.0]], "B": [[1.0]], "C": [[1.0]]},
-           "controller": {"A": [[0.0]], "B": [[0.0]], "C": [[1.0]]},
-           "trigger": {"gamma": 2.0, "eps1": 1.0, "T": 0.01}}
+    doc = {
+        "plant": {"A": [[0.0]], "B": [[1.0]], "C": [[1.0]]},
+        "controller": {"A": [[0.0]], "B": [[0.0]], "C": [[1.0]]},
+        "trigger": {"gamma": 2.0, "eps1": 1.0, "T": 0.01},
+    }
     H, rr = 40.0, 0.25
     r = simulate(doc, [1.0, 1.0, 0.0, 0.0], horizon=H, cost_r=rr)
     np.testing.assert_allclose(r.event_times, [1, 3, 7, 15, 31], rtol=0, atol=1e-10)
@@ -157,15 +159,18 @@ def test_float32_accuracy():
         assert abs(b.decay_rate - a.decay_rate) <= 1e-2
 
 
-@pytest.mark.parametrize("cost,match", [
-    ({"Q": [[1.0]], "R": [[0.0]]}, "2 x 2"),
-    ({"Q": [[1.0, 2.0], [0.0, 1.0]]}, "symmetric"),
-    ({"Q": [[-1.0, 0.0], [0.0, 1.0]]}, "semidefinite"),
-    ({"Q": [[float("nan"), 0.0], [0.0, 1.0]]}, "finite"),
-    ({"R": [[-0.5]]}, "semidefinite"),
-    ({"S": [[1.0]]}, "unexpected"),
-    ([1, 2], "object"),
-])
+@pytest.mark.parametrize(
+    "cost,match",
+    [
+        ({"Q": [[1.0]], "R": [[0.0]]}, "2 x 2"),
+        ({"Q": [[1.0, 2.0], [0.0, 1.0]]}, "symmetric"),
+        ({"Q": [[-1.0, 0.0], [0.0, 1.0]]}, "semidefinite"),
+        ({"Q": [[float("nan"), 0.0], [0.0, 1.0]]}, "finite"),
+        ({"R": [[-0.5]]}, "semidefinite"),
+        ({"S": [[1.0]]}, "unexpected"),
+        ([1, 2], "object"),
+    ],
+)
 def test_bad_cost_weights_are_one_line_errors(cost, match, tmp_path):
     doc = paper_design("paper-21b")
     doc["cost"] = cost
@@ -173,8 +178,9 @@ def test_bad_cost_weights_are_one_line_errors(cost, match, tmp_path):
         jaxetc.load_design(doc)
     f = tmp_path / "d.json"
     f.write_text(json.dumps(doc).replace("NaN", "NaN"))
-    r = subprocess.run([sys.executable, "-m", "jaxetc", "evaluate", str(f), "--samples", "5"], capture_output=True,
-                       text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxetc", "evaluate", str(f), "--samples", "5"], capture_output=True, text=True
+    )
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     with pytest.raises(jaxetc.InputError, match="cost Q"):
         monte_carlo("paper-21b", samples=4, horizon=0.1, cost_q=-1.0)
@@ -182,8 +188,23 @@ def test_bad_cost_weights_are_one_line_errors(cost, match, tmp_path):
 
 def test_cli_figures_and_trajectory(tmp_path):
     run = lambda *a: subprocess.run([sys.executable, "-m", "jaxetc", *a], capture_output=True, text=True, cwd=tmp_path)  # noqa: E731
-    r = run("simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--horizon", "2", "--dt", "0.05", "--json",
-            "--csv", "traj.csv", "--plot", "traj.png", "--cost-r", "0.1")
+    r = run(
+        "simulate",
+        "paper-21b",
+        "--z0",
+        "10,-10,0,0,0,0",
+        "--horizon",
+        "2",
+        "--dt",
+        "0.05",
+        "--json",
+        "--csv",
+        "traj.csv",
+        "--plot",
+        "traj.png",
+        "--cost-r",
+        "0.1",
+    )
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     for k in ("cost", "cost_continuous", "cost_ratio", "decay_rate", "trajectory", "guarantee"):
@@ -195,9 +216,13 @@ def test_cli_figures_and_trajectory(tmp_path):
     # at a transmission the error is reset and the held input is the controller's output
     i = tr["transmission"].index(1)
     assert tr["e"][i] == [0.0, 0.0] and tr["uhat"][i][0] == pytest.approx(
-        float(np.dot(jaxetc.load_design("paper-21b").controller.C[0], tr["xc"][i])), abs=1e-12)
+        float(np.dot(jaxetc.load_design("paper-21b").controller.C[0], tr["xc"][i])), abs=1e-12
+    )
     lines = (tmp_path / "traj.csv").read_text().splitlines()
-    assert lines[0].startswith("t,transmission,xp_0,xp_1,xc_0,xc_1,y_0,uhat_0,e_0,e_1,norm_z") and len(lines) == len(tr["t"]) + 1
+    assert (
+        lines[0].startswith("t,transmission,xp_0,xp_1,xc_0,xc_1,y_0,uhat_0,e_0,e_1,norm_z")
+        and len(lines) == len(tr["t"]) + 1
+    )
     assert (tmp_path / "traj.png").stat().st_size > 20_000
     r = run("evaluate", "paper-21b", "--samples", "40", "--horizon", "2", "--json", "--out", "ev", "--quiet")
     assert r.returncode == 0, r.stderr

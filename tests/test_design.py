@@ -133,7 +133,9 @@ def test_random_plants_certify_or_raise(n, io):
             assert "only sufficient" in str(exc)
             outcomes.append("infeasible")
             continue
-        cert = check_certificate(closed_loop(p, d.controller), d.certificate.P, d.mu, d.eps1, d.T, state_scaling=d.certificate.state_scaling)
+        cert = check_certificate(
+            closed_loop(p, d.controller), d.certificate.P, d.mu, d.eps1, d.T, state_scaling=d.certificate.state_scaling
+        )
         assert cert.certified, cert.reasons
         outcomes.append("certified")
     assert outcomes

@@ -48,7 +48,9 @@ def _same(a, b):
     assert a.figures == b.figures
 
 
-@pytest.mark.parametrize("make", [Reversed, InProcess, lambda: Futures(ThreadPoolExecutor(2))], ids=["user", "inprocess", "threads"])
+@pytest.mark.parametrize(
+    "make", [Reversed, InProcess, lambda: Futures(ThreadPoolExecutor(2))], ids=["user", "inprocess", "threads"]
+)
 def test_an_executor_gives_the_drivers_results(reference, make):
     ex = make()
     r = _run(executor=ex)
@@ -66,12 +68,15 @@ def test_the_chunk_size_follows_the_executors_workers():
     assert r.meta["chunk_size"] == cluster_chunk(N, Reversed.workers)
 
 
-@pytest.mark.parametrize("kw, match", [
-    ({"executor": "x"}, r"executor: expected a jaxetc\.executors\.Executor"),
-    ({"client": "tcp://127.0.0.1:8786"}, r"client: expected a jaxetc\.executors\.Executor"),
-    ({"executor": 3}, r"executor: expected .* got int 3"),
-    ({"max_steps": 0}, r"max_steps: expected a positive integer"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"executor": "x"}, r"executor: expected a jaxetc\.executors\.Executor"),
+        ({"client": "tcp://127.0.0.1:8786"}, r"client: expected a jaxetc\.executors\.Executor"),
+        ({"executor": 3}, r"executor: expected .* got int 3"),
+        ({"max_steps": 0}, r"max_steps: expected a positive integer"),
+    ],
+)
 def test_api_misuse_is_one_input_error(kw, match):
     with pytest.raises(jaxetc.InputError, match=match):
         jaxetc.monte_carlo("paper-21b", samples=8, horizon=0.2, **kw)

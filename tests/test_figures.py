@@ -15,10 +15,15 @@ from jaxetc.status import Status
 
 from .helpers import cli
 
-RATE = F.Figure("transmission_rate", "transmissions per second of horizon", summary=True,
-                compute=lambda rows, info: rows["n_events"] / info["horizon"])
-SPAN = F.Figure("event_span", "t_last - t_first (s)", horizon=True,
-                compute=lambda rows, info: rows["t_last"] - rows["t_first"])
+RATE = F.Figure(
+    "transmission_rate",
+    "transmissions per second of horizon",
+    summary=True,
+    compute=lambda rows, info: rows["n_events"] / info["horizon"],
+)
+SPAN = F.Figure(
+    "event_span", "t_last - t_first (s)", horizon=True, compute=lambda rows, info: rows["t_last"] - rows["t_first"]
+)
 
 
 @pytest.fixture
@@ -31,8 +36,20 @@ def extra_figures():
 
 
 def test_the_builtin_columns_are_unchanged():
-    assert F.csv_columns() == ["ic", "n_events", "t_first", "iet_min", "iet_mean", "iet_max", "status",
-                               "unresolved_scans", "cost", "cost_continuous", "cost_ratio", "decay_rate"]
+    assert F.csv_columns() == [
+        "ic",
+        "n_events",
+        "t_first",
+        "iet_min",
+        "iet_mean",
+        "iet_max",
+        "status",
+        "unresolved_scans",
+        "cost",
+        "cost_continuous",
+        "cost_ratio",
+        "decay_rate",
+    ]
     assert F.summarised() == ("cost", "cost_continuous", "cost_ratio", "decay_rate")
     assert F.row_bytes() == 12 * 8
 
@@ -46,8 +63,9 @@ def test_a_registered_figure_is_in_the_result_the_json_and_the_csv(extra_figures
     assert r.to_dict()["transmission_rate"]["mean"] == s["mean"]
     np.testing.assert_array_equal(r.row("event_span"), r.t_last - r.t_first)
     out = tmp_path / "ev"
-    rc, _, err = cli(capsys, "evaluate", "paper-21b", "--samples", "40", "--horizon", H, "--seed", "1", "--quiet",
-                     "--out", out)
+    rc, _, err = cli(
+        capsys, "evaluate", "paper-21b", "--samples", "40", "--horizon", H, "--seed", "1", "--quiet", "--out", out
+    )
     assert rc == 0, err
     with open(out / "per_ic.csv") as f:
         table = list(csv.DictReader(f))

@@ -29,8 +29,21 @@ PLANT = {"A": [[0, 1], [-2, 3]], "B": [[0], [1]], "C": [[-1, 4]]}
 NAN, INF = float("nan"), float("inf")
 
 # values that no matrix field accepts
-BAD_MATRICES = [[[True]], "A", 5, [], [[]], [[1, 2], [3]], [[None, 0], [0, 0]], [["1", "0"], ["0", "1"]], [[INF, 0], [0, 1]],
-                [[NAN, 0], [0, 1]], {"a": 1}, [[[1]]], None]
+BAD_MATRICES = [
+    [[True]],
+    "A",
+    5,
+    [],
+    [[]],
+    [[1, 2], [3]],
+    [[None, 0], [0, 0]],
+    [["1", "0"], ["0", "1"]],
+    [[INF, 0], [0, 1]],
+    [[NAN, 0], [0, 1]],
+    {"a": 1},
+    [[[1]]],
+    None,
+]
 # values that no number field of a trigger accepts (gamma, eps1 and T are numbers; eps1 > 0; gamma, T >= 0)
 BAD_NUMBERS = [True, False, "1", None, -1.0, NAN, INF, [], {}, [1.0]]
 MUTATIONS = {
@@ -53,25 +66,52 @@ MUTATIONS = {
     "trigger.kind": (["x", 3, True, None, ""], "trigger"),
     "trigger.h": ([0.0, -1.0, True, "0.1", NAN, []], "trigger-h"),
     "trigger.sigma": (["0.1", [True], [-1.0], [1, 2, 3], {}], "trigger-dh"),
-    "cost": (["x", 5, {"Q": -1.0}, {"Q": [[1, 2], [3, 4]]}, {"Z": 1}, {"R": [[True]]}, {"Q": [[1, 0], [0, NAN]]}], "trigger"),
+    "cost": (
+        ["x", 5, {"Q": -1.0}, {"Q": [[1, 2], [3, 4]]}, {"Z": 1}, {"R": [[True]]}, {"Q": [[1, 0], [0, NAN]]}],
+        "trigger",
+    ),
     "certificate": (["x", 5, [], {"certified": "yes"}, {}], "trigger"),
     "lmi": ([5, "x", []], "trigger"),
     "method": ([5, None, []], "trigger"),
 }
-DELETIONS = [("plant", "plant"), ("plant.A", "plant"), ("controller", "controller"), ("controller.C", "controller"),
-             ("trigger", "trigger"), ("trigger.eps1", "trigger"), ("trigger.gamma", "trigger")]
+DELETIONS = [
+    ("plant", "plant"),
+    ("plant.A", "plant"),
+    ("controller", "controller"),
+    ("controller.C", "controller"),
+    ("trigger", "trigger"),
+    ("trigger.eps1", "trigger"),
+    ("trigger.gamma", "trigger"),
+]
 # whole-file corruptions, refused by every reader
-CORRUPT = [b"", b"{", b"[1, 2, 3]", b"42", b'"a string"', b"null", b"\xff\xfe\x00garbage", b"[" * 100_000,
-           b'{"plant": 1e999999}', b'{"plant": {"A": [[0, 1], [-2, 3]]}}']
+CORRUPT = [
+    b"",
+    b"{",
+    b"[1, 2, 3]",
+    b"42",
+    b'"a string"',
+    b"null",
+    b"\xff\xfe\x00garbage",
+    b"[" * 100_000,
+    b'{"plant": 1e999999}',
+    b'{"plant": {"A": [[0, 1], [-2, 3]]}}',
+]
 
 ARGS_FOR = {  # the commands that read each part of a design document, with their other (valid) arguments
-    "plant": [["design", "{doc}"], ["sweep", "{doc}", "--weights", "1,1,1,1", "--samples", "4", "--quiet", "--out", "sw"],
-              ["simulate", "{doc}", "--z0", "1,0,0,0,0,0", "--horizon", "0.1"]],
-    "controller": [["emulate", "donkers2012", "--controller", "{doc}"],
-                   ["evaluate", "{doc}", "--samples", "4", "--horizon", "0.1", "--quiet"]],
-    "trigger": [["simulate", "{doc}", "--z0", "1,0,0,0,0,0", "--horizon", "0.1"],
-                ["evaluate", "{doc}", "--samples", "4", "--horizon", "0.1", "--quiet", "--out", "ev"],
-                ["tune", "{doc}", "--samples", "4", "--horizon", "0.1", "--eps1-grid", "rel:1:1:1", "--quiet"]],
+    "plant": [
+        ["design", "{doc}"],
+        ["sweep", "{doc}", "--weights", "1,1,1,1", "--samples", "4", "--quiet", "--out", "sw"],
+        ["simulate", "{doc}", "--z0", "1,0,0,0,0,0", "--horizon", "0.1"],
+    ],
+    "controller": [
+        ["emulate", "donkers2012", "--controller", "{doc}"],
+        ["evaluate", "{doc}", "--samples", "4", "--horizon", "0.1", "--quiet"],
+    ],
+    "trigger": [
+        ["simulate", "{doc}", "--z0", "1,0,0,0,0,0", "--horizon", "0.1"],
+        ["evaluate", "{doc}", "--samples", "4", "--horizon", "0.1", "--quiet", "--out", "ev"],
+        ["tune", "{doc}", "--samples", "4", "--horizon", "0.1", "--eps1-grid", "rel:1:1:1", "--quiet"],
+    ],
 }
 
 BASE = {
@@ -80,7 +120,19 @@ BASE = {
     "simulate": ["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", "0.1"],
     "evaluate": ["evaluate", "paper-21a", "--samples", "4", "--horizon", "0.1", "--quiet"],
     "tune": ["tune", "paper-21a", "--samples", "4", "--horizon", "0.1", "--eps1-grid", "rel:1:1:1", "--quiet"],
-    "sweep": ["sweep", "donkers2012", "--weights", "1,1,1,1", "--samples", "4", "--horizon", "0.1", "--quiet", "--out", "sw"],
+    "sweep": [
+        "sweep",
+        "donkers2012",
+        "--weights",
+        "1,1,1,1",
+        "--samples",
+        "4",
+        "--horizon",
+        "0.1",
+        "--quiet",
+        "--out",
+        "sw",
+    ],
 }
 POSITIVE = ["0", "-1", "-0.0", "nan", "inf", "-inf", "abc", "", "1e400", "0x10", "1,2", "true", "--", "1e-400"]
 INTEGER = ["0", "-1", "1.5", "1e30", "abc", "", "nan", "inf", "1e400", "2**10", "1__0.5", "--"]
@@ -195,8 +247,12 @@ def _snapshot(root):
     out = {}
     for p in sorted(Path(root).rglob("*"), key=str):
         st = os.lstat(p)
-        out[str(p.relative_to(root))] = (st.st_mode, st.st_size, st.st_mtime_ns,
-                                         hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() and not p.is_fifo() else None)
+        out[str(p.relative_to(root))] = (
+            st.st_mode,
+            st.st_size,
+            st.st_mtime_ns,
+            hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() and not p.is_fifo() else None,
+        )
     return out
 
 
@@ -236,6 +292,8 @@ def test_fuzz_malformed_documents_and_arguments(workdir, capfd):
     # a few of them as processes: the whole path from the console script, interpreter exit included
     for k in rng.choice(len(cases), N_PROCESSES, replace=False):
         argv, what = cases[int(k)]
-        r = subprocess.run([sys.executable, "-m", "jaxetc", *argv], cwd=workdir, capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            [sys.executable, "-m", "jaxetc", *argv], cwd=workdir, capture_output=True, text=True, timeout=120
+        )
         _check(r.returncode, r.stdout, r.stderr, f"{what} (process)")
     assert _snapshot(workdir) == before

@@ -69,10 +69,21 @@ def test_the_documents_P_is_verified_and_an_edited_trigger_is_searched_again(pap
 
 def test_evaluate_refuses_the_diverging_design_and_reports_it_when_allowed(tmp_path, capsys):
     f = write(tmp_path / "adv.json", adversary_doc())
-    refused(capsys, "evaluate", f, "--samples", "8", "--horizon", "2", "--quiet",
-            match=r"condition \(8\) does not hold for gamma = 0\.001.*--allow-uncertified")
+    refused(
+        capsys,
+        "evaluate",
+        f,
+        "--samples",
+        "8",
+        "--horizon",
+        "2",
+        "--quiet",
+        match=r"condition \(8\) does not hold for gamma = 0\.001.*--allow-uncertified",
+    )
     refused(capsys, "simulate", f, "--z0", "1,0,0,0,0,0", "--horizon", "1", match=r"condition \(8\) does not hold")
-    rc, out, _ = cli(capsys, "evaluate", f, "--samples", "16", "--horizon", "5", "--quiet", "--json", "--allow-uncertified")
+    rc, out, _ = cli(
+        capsys, "evaluate", f, "--samples", "16", "--horizon", "5", "--quiet", "--json", "--allow-uncertified"
+    )
     s = strict_json(out)
     assert rc == 0 and s["guarantee"]["holds"] is False and s["guarantee"]["status"] == "fails"
     assert s["decay_rate"]["mean"] > 0  # the simulation agrees: the state grows
@@ -86,8 +97,9 @@ def test_a_design_said_to_hold_decays_in_simulation(capsys):
 
 
 def test_uncovered_schemes_print_no_guarantee(capsys):
-    rc, out, _ = cli(capsys, "evaluate", "paper-21b", "--mode", "petc", "--h", "0.01", "--samples", "8",
-                     "--horizon", "1", "--quiet")
+    rc, out, _ = cli(
+        capsys, "evaluate", "paper-21b", "--mode", "petc", "--h", "0.01", "--samples", "8", "--horizon", "1", "--quiet"
+    )
     line = next(x for x in out.splitlines() if "guarantee:" in x)
     assert rc == 0 and "not covered" in line and "holds" not in line
 

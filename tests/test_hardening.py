@@ -48,8 +48,11 @@ def event_time_bound(times, loc_tol=LOC_TOL):
     return 2 * k * (loc_tol + U * np.abs(times))
 
 
-UNSTABLE = {"plant": PLANT, "controller": {"A": [[-1, 0], [0, -1]], "B": [[0], [0]], "C": [[0, 0]]},
-            "trigger": {"gamma": 10, "eps1": 0.1, "T": 0.001}}
+UNSTABLE = {
+    "plant": PLANT,
+    "controller": {"A": [[-1, 0], [0, -1]], "B": [[0], [0]], "C": [[0, 0]]},
+    "trigger": {"gamma": 10, "eps1": 0.1, "T": 0.001},
+}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -83,8 +86,14 @@ def test_plant_feedthrough_discrete_time_and_booleans_are_refused_everywhere(tmp
         jaxetc.load_plant(plant)
     if "C" not in fields:  # the controller section of a document, and --controller
         ctrl = {**paper_design("paper-21a")["controller"], **fields}
-        refused(capsys, "simulate", write(tmp_path / "c.json", {**design_doc(), "controller": ctrl}),
-                "--z0", "1,0,0,0,0,0", match=match)
+        refused(
+            capsys,
+            "simulate",
+            write(tmp_path / "c.json", {**design_doc(), "controller": ctrl}),
+            "--z0",
+            "1,0,0,0,0,0",
+            match=match,
+        )
         refused(capsys, "emulate", "donkers2012", "--controller", write(tmp_path / "k.json", ctrl), match=match)
 
 
@@ -104,21 +113,28 @@ class StateSpace:
             setattr(self, k, v)
 
 
-@pytest.mark.parametrize("kw,match", [
-    (dict(D=np.ones((1, 1))), "nonzero D"),
-    (dict(D=np.array([[np.nan]])), r"\.D: expected finite"),
-    (dict(D=np.zeros((2, 3))), r"\.D: expected a 1 x 1"),
-    (dict(D=np.array([[False]])), r"\.D: .*booleans"),
-    (dict(dt=0.1), r"\.dt: a discrete-time"),
-    (dict(dt=True), r"\.dt: a discrete-time"),
-    (dict(dt=False), r"\.dt: a discrete-time"),
-    (dict(dt=float("nan")), r"\.dt: a discrete-time"),
-    (dict(A=np.array([[True, False], [False, True]])), r"\.A: .*booleans"),
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(D=np.ones((1, 1))), "nonzero D"),
+        (dict(D=np.array([[np.nan]])), r"\.D: expected finite"),
+        (dict(D=np.zeros((2, 3))), r"\.D: expected a 1 x 1"),
+        (dict(D=np.array([[False]])), r"\.D: .*booleans"),
+        (dict(dt=0.1), r"\.dt: a discrete-time"),
+        (dict(dt=True), r"\.dt: a discrete-time"),
+        (dict(dt=False), r"\.dt: a discrete-time"),
+        (dict(dt=float("nan")), r"\.dt: a discrete-time"),
+        (dict(A=np.array([[True, False], [False, True]])), r"\.A: .*booleans"),
+    ],
+)
 def test_state_space_objects_are_refused_unless_continuous_without_feedthrough(kw, match):
     bad = StateSpace(**kw)
-    for call in (lambda: jaxetc.codesign(bad), lambda: jaxetc.Plant(bad), lambda: jaxetc.load_plant(bad),
-                 lambda: jaxetc.emulate(jaxetc.donkers2012(), StateSpace(**{**kw, "B": np.ones((2, 1))}))):
+    for call in (
+        lambda: jaxetc.codesign(bad),
+        lambda: jaxetc.Plant(bad),
+        lambda: jaxetc.load_plant(bad),
+        lambda: jaxetc.emulate(jaxetc.donkers2012(), StateSpace(**{**kw, "B": np.ones((2, 1))})),
+    ):
         with pytest.raises(jaxetc.InputError, match=match) as e:
             call()
         assert len(str(e.value).splitlines()) == 1
@@ -159,7 +175,9 @@ def test_extreme_initial_sizes_give_the_same_transmissions():
         np.testing.assert_array_equal(b.n_events, a.n_events)
         np.testing.assert_array_equal(b.t_last, a.t_last)
         assert b.tau_avg == a.tau_avg and b.tau_min == a.tau_min
-    assert set(b.status_counts) == {"cost beyond float64 at this initial size (reported as inf); transmissions unaffected"}
+    assert set(b.status_counts) == {
+        "cost beyond float64 at this initial size (reported as inf); transmissions unaffected"
+    }
 
 
 def test_cli_extreme_sizes_say_what_overflows(capsys):
@@ -168,8 +186,9 @@ def test_cli_extreme_sizes_say_what_overflows(capsys):
     assert rc == 1 and err == ""  # not "ok": the status says what overflowed
     d = strict_json(out)
     assert d["status"].startswith("cost beyond float64") and d["cost"] is None and d["n_events"] > 0
-    rc, out, err = cli(capsys, "evaluate", "paper-21b", "--samples", "16", "--radius", "1e300", "--horizon", "1",
-                       "--json", "--quiet")
+    rc, out, err = cli(
+        capsys, "evaluate", "paper-21b", "--samples", "16", "--radius", "1e300", "--horizon", "1", "--json", "--quiet"
+    )
     s = strict_json(out)
     assert rc == 0 and "ok" not in s["status_counts"] and math.isfinite(s["tau_avg"])
 
@@ -183,12 +202,35 @@ def test_cost_of_a_tiny_initial_condition_does_not_underflow_silently():
 
 def test_decentralized_rule_refuses_sizes_its_squares_overflow(capsys):
     z = ",".join(repr(1e155 * v) for v in Z0)
-    refused(capsys, "simulate", "paper-21a", "--mode", "decentralized", "--z0", z, match=r"--z0: initial size .* above 1e\+150")
-    refused(capsys, "evaluate", "paper-21a", "--mode", "decentralized", "--radius", "1e200", match="--radius: initial size")
-    refused(capsys, "simulate", "paper-21a", "--mode", "decentralized", "--dtype", "float32", "--z0", "1e19,0,0,0,0,0",
-            match="overflows float32")
+    refused(
+        capsys,
+        "simulate",
+        "paper-21a",
+        "--mode",
+        "decentralized",
+        "--z0",
+        z,
+        match=r"--z0: initial size .* above 1e\+150",
+    )
+    refused(
+        capsys, "evaluate", "paper-21a", "--mode", "decentralized", "--radius", "1e200", match="--radius: initial size"
+    )
+    refused(
+        capsys,
+        "simulate",
+        "paper-21a",
+        "--mode",
+        "decentralized",
+        "--dtype",
+        "float32",
+        "--z0",
+        "1e19,0,0,0,0,0",
+        match="overflows float32",
+    )
     # homogeneous schemes take any finite size
-    rc, out, _ = cli(capsys, "simulate", "paper-21a", "--mode", "petc", "--h", "0.005", "--z0", z, "--horizon", "0.5", "--json")
+    rc, out, _ = cli(
+        capsys, "simulate", "paper-21a", "--mode", "petc", "--h", "0.005", "--z0", z, "--horizon", "0.5", "--json"
+    )
     assert strict_json(out)["n_events"] > 0
 
 
@@ -203,11 +245,14 @@ def test_api_decentralized_huge_state_is_refused():
     assert r.n_events[0] > 0
 
 
-@pytest.mark.parametrize("cmd", [
-    ["simulate", "--z0", "1,0,0,0,0,0", "--horizon", "0.5"],
-    ["evaluate", "--samples", "8", "--horizon", "0.5", "--quiet"],
-    ["tune", "--samples", "8", "--horizon", "0.5", "--eps1-grid", "rel:1:1:1", "--quiet"],
-])
+@pytest.mark.parametrize(
+    "cmd",
+    [
+        ["simulate", "--z0", "1,0,0,0,0,0", "--horizon", "0.5"],
+        ["evaluate", "--samples", "8", "--horizon", "0.5", "--quiet"],
+        ["tune", "--samples", "8", "--horizon", "0.5", "--eps1-grid", "rel:1:1:1", "--quiet"],
+    ],
+)
 def test_uncertified_designs_are_refused_unless_allowed(tmp_path, capsys, cmd):
     unstable = write(tmp_path / "u.json", UNSTABLE)
     for doc, why in (("paper-19", r"T = 0\.0114 is not in \(0, MASP"), (unstable, "closed loop is not stable")):
@@ -230,12 +275,36 @@ def test_json_outputs_hold_null_not_nan(capsys):
     rc, out, _ = cli(capsys, "simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", "0.005", "--json")
     d = strict_json(out)
     assert d["n_events"] == 0 and d["inter_event_times"] == []
-    rc, out, _ = cli(capsys, "tune", "paper-21a", "--samples", "8", "--horizon", "0.015", "--eps1-grid", "rel:1:1:1",
-                     "--criterion", "T", "--json", "--quiet")
+    rc, out, _ = cli(
+        capsys,
+        "tune",
+        "paper-21a",
+        "--samples",
+        "8",
+        "--horizon",
+        "0.015",
+        "--eps1-grid",
+        "rel:1:1:1",
+        "--criterion",
+        "T",
+        "--json",
+        "--quiet",
+    )
     assert rc == 0 and strict_json(out)["rows"][0]["tau_avg"] is None
     # ranking by tau_avg needs an average: refused rather than an arbitrary choice
-    refused(capsys, "tune", "paper-21a", "--samples", "8", "--horizon", "0.015", "--eps1-grid", "rel:0.1:10:3", "--quiet",
-            match="tau_avg is undefined")
+    refused(
+        capsys,
+        "tune",
+        "paper-21a",
+        "--samples",
+        "8",
+        "--horizon",
+        "0.015",
+        "--eps1-grid",
+        "rel:0.1:10:3",
+        "--quiet",
+        match="tau_avg is undefined",
+    )
 
 
 def test_sweep_row_is_never_certified_beside_an_error(monkeypatch):
@@ -245,6 +314,7 @@ def test_sweep_row_is_never_certified_beside_an_error(monkeypatch):
     opts = {"samples": 8, "radius": 25.0, "horizon": 0.5, "seed": 0, "polish": False, "cost_q": None, "cost_r": None}
     args = (jaxetc.donkers2012().to_dict(), (1.0, 1.0, 1.0, 1.0), 1.0, opts, 0, "k")
     for exc in (RuntimeError("boom"), jaxetc.InputError("bad")):
+
         def fail(*a, exc=exc, **k):
             raise exc
 
@@ -312,7 +382,9 @@ def test_design_document_fields_are_checked_where_they_are_read(tmp_path, capsys
     doc = {**paper_design("paper-21a"), **fields}
     with pytest.raises(jaxetc.InputError, match=match):
         jaxetc.load_design(doc)
-    refused(capsys, "simulate", write(tmp_path / "d.json", doc), "--z0", "1,0,0,0,0,0", "--allow-uncertified", match=match)
+    refused(
+        capsys, "simulate", write(tmp_path / "d.json", doc), "--z0", "1,0,0,0,0,0", "--allow-uncertified", match=match
+    )
 
 
 def test_shipped_design_names_work_as_controller(capsys):
@@ -324,6 +396,7 @@ def test_shipped_design_names_work_as_controller(capsys):
 
 # ------------------------------------------------------------------------------------------------
 # 2. bounded resources
+
 
 def test_plant_order_is_refused_before_anything_is_built(tmp_path, capsys):
     n = 200
@@ -342,34 +415,44 @@ def test_plant_order_is_refused_within_a_small_memory_limit(tmp_path):
     """In a process limited to 1 GiB of address space, and quickly: the refusal comes before any import of the
     solver or the simulator."""
     n = 200
-    f = write(tmp_path / "big.json", {"A": np.eye(n).tolist(), "B": np.ones((n, 1)).tolist(), "C": np.ones((1, n)).tolist()})
+    f = write(
+        tmp_path / "big.json", {"A": np.eye(n).tolist(), "B": np.ones((n, 1)).tolist(), "C": np.ones((1, n)).tolist()}
+    )
 
-    code = ("import resource, runpy, sys; resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30)); "
-            "sys.argv = ['jaxetc', 'design', sys.argv[1]]; runpy.run_module('jaxetc', run_name='__main__')")
+    code = (
+        "import resource, runpy, sys; resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30)); "
+        "sys.argv = ['jaxetc', 'design', sys.argv[1]]; runpy.run_module('jaxetc', run_name='__main__')"
+    )
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-c", code, f], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "order 200 is above" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert time.perf_counter() - t0 < 20
 
 
-@pytest.mark.parametrize("argv,match", [
-    (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--max-events", "1e12"], "--max-events.*at most 1,000,000"),
-    (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--max-events", "1e9"], "--max-events.*at most"),
-    (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--max-steps", "1e12"], "--max-steps.*at most"),
-    (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--dt", "1e-300"], "--dt: .* points on the grid"),
-    (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--dt", "1e-4"], r"--dt: 2e\+05 points .* at most 100,000"),
-    (["evaluate", "paper-21a", "--first-events", "-1"], "--first-events.*>= 0"),
-    (["evaluate", "paper-21a", "--first-events", "1e8"], "--first-events.*at most"),
-    (["evaluate", "paper-21a", "--samples", "1e300"], "--samples.*at most"),
-    (["evaluate", "paper-21a", "--chunk-size", "1e30"], "--chunk-size.*at most"),
-    (["evaluate", "paper-21a", "--samples", "1e5", "--first-events", "1e6", "--out", "ev", "--quiet"], "first_events: .* GiB"),
-    (["evaluate", "paper-21a", "--horizon", "1e9", "--out", "ev", "--quiet"], "steps of the simulator"),
-    (["tune", "paper-21a", "--eps1-grid", "log:1e-3:1:1e8"], "--eps1-grid N.*at most 100,000"),
-    (["tune", "paper-21a", "--eps1-grid", "rel:1:1:1e8"], "--eps1-grid N.*at most"),
-    (["tune", "paper-21a", "--samples", "1e300"], "--samples.*at most"),
-    (["sweep", "donkers2012", "--grid", "1,0,0,{1e-2..1e4:1e8}"], "--grid N.*at most"),
-    (["sweep", "donkers2012", "--weights", "1,1,1,1", "--workers", "1e9"], "--workers.*at most"),
-])
+@pytest.mark.parametrize(
+    "argv,match",
+    [
+        (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--max-events", "1e12"], "--max-events.*at most 1,000,000"),
+        (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--max-events", "1e9"], "--max-events.*at most"),
+        (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--max-steps", "1e12"], "--max-steps.*at most"),
+        (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--dt", "1e-300"], "--dt: .* points on the grid"),
+        (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--dt", "1e-4"], r"--dt: 2e\+05 points .* at most 100,000"),
+        (["evaluate", "paper-21a", "--first-events", "-1"], "--first-events.*>= 0"),
+        (["evaluate", "paper-21a", "--first-events", "1e8"], "--first-events.*at most"),
+        (["evaluate", "paper-21a", "--samples", "1e300"], "--samples.*at most"),
+        (["evaluate", "paper-21a", "--chunk-size", "1e30"], "--chunk-size.*at most"),
+        (
+            ["evaluate", "paper-21a", "--samples", "1e5", "--first-events", "1e6", "--out", "ev", "--quiet"],
+            "first_events: .* GiB",
+        ),
+        (["evaluate", "paper-21a", "--horizon", "1e9", "--out", "ev", "--quiet"], "steps of the simulator"),
+        (["tune", "paper-21a", "--eps1-grid", "log:1e-3:1:1e8"], "--eps1-grid N.*at most 100,000"),
+        (["tune", "paper-21a", "--eps1-grid", "rel:1:1:1e8"], "--eps1-grid N.*at most"),
+        (["tune", "paper-21a", "--samples", "1e300"], "--samples.*at most"),
+        (["sweep", "donkers2012", "--grid", "1,0,0,{1e-2..1e4:1e8}"], "--grid N.*at most"),
+        (["sweep", "donkers2012", "--weights", "1,1,1,1", "--workers", "1e9"], "--workers.*at most"),
+    ],
+)
 def test_sizes_are_validated_before_anything_is_allocated(tmp_path, monkeypatch, capsys, argv, match):
     monkeypatch.chdir(tmp_path)
     t0 = time.perf_counter()
@@ -380,8 +463,17 @@ def test_sizes_are_validated_before_anything_is_allocated(tmp_path, monkeypatch,
 
 def test_samples_beyond_memory_are_refused_with_an_estimate(capsys):
     t0 = time.perf_counter()
-    refused(capsys, "evaluate", "paper-21a", "--samples", "1e9", "--horizon", "1", "--quiet",
-            match=r"1,000,000,000 conditions need about [\d.]+ GiB .*evaluate --out DIR")
+    refused(
+        capsys,
+        "evaluate",
+        "paper-21a",
+        "--samples",
+        "1e9",
+        "--horizon",
+        "1",
+        "--quiet",
+        match=r"1,000,000,000 conditions need about [\d.]+ GiB .*evaluate --out DIR",
+    )
     with pytest.raises(jaxetc.InputError, match="GiB"):
         jaxetc.monte_carlo("paper-21a", samples=10**9, horizon=1.0)
     with pytest.raises(jaxetc.InputError, match="first_events"):
@@ -389,8 +481,16 @@ def test_samples_beyond_memory_are_refused_with_an_estimate(capsys):
     assert time.perf_counter() - t0 < 30.0  # refused, not run
 
 
-@pytest.mark.parametrize("kw", [dict(horizon=1e300), dict(horizon=1e9), dict(horizon=20.0, h=1e-300),
-                                dict(horizon=1e300, mode="periodic"), dict(horizon=20.0, mode="petc", h=1e-12)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(horizon=1e300),
+        dict(horizon=1e9),
+        dict(horizon=20.0, h=1e-300),
+        dict(horizon=1e300, mode="periodic"),
+        dict(horizon=20.0, mode="petc", h=1e-12),
+    ],
+)
 def test_step_counts_are_bounded(kw, capsys):
     d = jaxetc.load_design("paper-21a")
     t0 = time.perf_counter()
@@ -422,8 +522,9 @@ def test_sweep_api_checks_its_points_before_running(monkeypatch):
 
 def _spawn(argv, cwd, env=None):
     env = {**os.environ, **(env or {})}
-    return subprocess.Popen([sys.executable, "-m", "jaxetc", *argv], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, env=env)
+    return subprocess.Popen(
+        [sys.executable, "-m", "jaxetc", *argv], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env
+    )
 
 
 def _wait_for(p, predicate, timeout):
@@ -472,7 +573,9 @@ def _stop_and_check(p, sig, code, seen, children=()):
     assert p.returncode == code, (p.returncode, err[-2000:])
     assert took < 5.0, took
     # one line; an evaluate --out adds where its chunks are and that rerunning resumes
-    assert [ln.split(";")[0] for ln in lines] == ["jaxetc: interrupted" if sig == signal.SIGINT else "jaxetc: terminated"], err[-2000:]
+    assert [ln.split(";")[0] for ln in lines] == [
+        "jaxetc: interrupted" if sig == signal.SIGINT else "jaxetc: terminated"
+    ], err[-2000:]
     time.sleep(1.0)
     assert not [c for c in children if _busy(c)], "worker processes left running"
 
@@ -484,16 +587,34 @@ def test_signals_stop_an_evaluation_within_seconds(tmp_path, sig, code, when):
     fresh = {"JAXETC_CACHE_DIR": str(tmp_path / "cache")} if when == "compiling" else {}
     p = _spawn(["evaluate", "paper-21a", "--samples", "200000", "--horizon", "20", "--out", "ev"], tmp_path, env=fresh)
     running = re.compile(r"\|\s*(?!0\.00/)[\d.]+k?/200k")  # conditions done: the kernel runs
-    seen = _wait_for(p, (lambda t: "compiling the kernel" in t) if when == "compiling" else
-                     (lambda t: running.search(t) is not None), 120)
+    seen = _wait_for(
+        p,
+        (lambda t: "compiling the kernel" in t) if when == "compiling" else (lambda t: running.search(t) is not None),
+        120,
+    )
     assert p.poll() is None, seen
     _stop_and_check(p, sig, code, seen)
     assert not (tmp_path / "ev").exists()  # the old set (none) is kept; the staging folder stays for a resume
 
 
 def test_sigint_stops_a_sweep_and_its_workers(tmp_path):
-    p = _spawn(["sweep", "donkers2012", "--grid", "1,0,0,{1e-2..1e4:8}", "--samples", "200", "--horizon", "10",
-                "--workers", "2", "--out", "sw"], tmp_path)
+    p = _spawn(
+        [
+            "sweep",
+            "donkers2012",
+            "--grid",
+            "1,0,0,{1e-2..1e4:8}",
+            "--samples",
+            "200",
+            "--horizon",
+            "10",
+            "--workers",
+            "2",
+            "--out",
+            "sw",
+        ],
+        tmp_path,
+    )
     t0, kids = time.time(), []
     seen = ""
     while time.time() - t0 < 60 and len(kids) < 2 and p.poll() is None:
@@ -558,7 +679,7 @@ def test_progress_from_the_start(capsys):
 
 
 def test_a_status_is_cleared_when_the_bar_moves(capsys):
-    """"compiling the kernel" stayed on the bar for the whole first chunk (seconds to minutes of running)."""
+    """ "compiling the kernel" stayed on the bar for the whole first chunk (seconds to minutes of running)."""
     from jaxetc.progress import Progress
 
     bar = Progress(10, "x")
@@ -573,6 +694,7 @@ def test_a_status_is_cleared_when_the_bar_moves(capsys):
 
 # ------------------------------------------------------------------------------------------------
 # 3. tracebacks and panics
+
 
 class PanicException(BaseException):
     """What a Rust panic in Clarabel arrives as (pyo3's PanicException derives from BaseException)."""
@@ -595,13 +717,16 @@ def test_solver_panic_is_a_one_line_error(monkeypatch, capsys):
     refused(capsys, "emulate", "donkers2012", "--controller", "paper-21a", match="PanicException")
 
 
-@pytest.mark.parametrize("argv", [
-    ["design", "donkers2012", "--time-scale", "1e-12"],
-    ["design", "donkers2012", "--time-scale", "1e12"],
-    ["emulate", "donkers2012", "--controller", "paper-21a", "--time-scale", "1e-12"],
-    ["emulate", "donkers2012", "--controller", "paper-21a", "--eps1", "1e-12", "--time-scale", "1e-12"],
-    ["design", "donkers2012", "--time-scale", "1e-13"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["design", "donkers2012", "--time-scale", "1e-12"],
+        ["design", "donkers2012", "--time-scale", "1e12"],
+        ["emulate", "donkers2012", "--controller", "paper-21a", "--time-scale", "1e-12"],
+        ["emulate", "donkers2012", "--controller", "paper-21a", "--eps1", "1e-12", "--time-scale", "1e-12"],
+        ["design", "donkers2012", "--time-scale", "1e-13"],
+    ],
+)
 def test_extreme_time_scales_are_one_line_errors(capsys, argv):
     refused(capsys, *argv)
 
@@ -616,8 +741,11 @@ def test_plant_entries_that_overflow_the_working_frame(tmp_path, capsys):
 
 
 def test_huge_gamma_T_or_period_are_one_line_errors(tmp_path, capsys):
-    for trig, match in (({"gamma": 1e300, "eps1": 0.03}, r"trigger\.gamma"), ({"T": 1e300}, r"trigger\.T: the flow over the dwell time .* overflows float64"),
-                        ({"kind": "petc", "h": 1e300}, r"trigger\.h: the flow over a step of 1e\+300 s overflows float64")):
+    for trig, match in (
+        ({"gamma": 1e300, "eps1": 0.03}, r"trigger\.gamma"),
+        ({"T": 1e300}, r"trigger\.T: the flow over the dwell time .* overflows float64"),
+        ({"kind": "petc", "h": 1e300}, r"trigger\.h: the flow over a step of 1e\+300 s overflows float64"),
+    ):
         doc = write(tmp_path / "d.json", design_doc(**trig))
         refused(capsys, "simulate", doc, "--z0", "1,0,0,0,0,0", "--horizon", "1", "--allow-uncertified", match=match)
     refused(capsys, "simulate", "paper-21a", "--mode", "petc", "--h", "1e300", "--z0", "1,0,0,0,0,0", match="--h")
@@ -637,8 +765,15 @@ def _z0_files(tmp):
     np.save(tmp / "none.npy", np.ones((0, 6)))
     np.save(tmp / "ok.npy", np.ones((2, 6)))
     (tmp / "trunc.npy").write_bytes((tmp / "ok.npy").read_bytes()[:60])
-    files = {"empty.csv": "", "blank.csv": "\n\n", "header.csv": "a,b,c,d,e,f\n1,2,3,4,5,6\n", "nan.csv": "1,2,3,4,5,nan\n",
-             "ragged.csv": "1,2,3,4,5,6\n1,2\n", "cols.csv": "1,2,3\n", "bool.csv": "true,false,1,1,1,1\n"}
+    files = {
+        "empty.csv": "",
+        "blank.csv": "\n\n",
+        "header.csv": "a,b,c,d,e,f\n1,2,3,4,5,6\n",
+        "nan.csv": "1,2,3,4,5,nan\n",
+        "ragged.csv": "1,2,3,4,5,6\n1,2\n",
+        "cols.csv": "1,2,3\n",
+        "bool.csv": "true,false,1,1,1,1\n",
+    }
     for k, v in files.items():
         (tmp / k).write_text(v)
     return list(files) + ["obj.npy", "3d.npy", "none.npy", "trunc.npy", "missing.csv", "."]
@@ -646,8 +781,17 @@ def _z0_files(tmp):
 
 def test_z0_file_errors_name_the_argument(tmp_path, capsys):
     for name in _z0_files(tmp_path):
-        refused(capsys, "evaluate", "paper-21a", "--z0-file", tmp_path / name, "--horizon", "0.5", "--quiet",
-                match="^jaxetc: error: --z0-file: ")
+        refused(
+            capsys,
+            "evaluate",
+            "paper-21a",
+            "--z0-file",
+            tmp_path / name,
+            "--horizon",
+            "0.5",
+            "--quiet",
+            match="^jaxetc: error: --z0-file: ",
+        )
 
 
 @pytest.mark.parametrize("content", ["{bad", "[1, 2]", "", None])
@@ -658,12 +802,31 @@ def test_malformed_sweep_json_in_the_output_folder(tmp_path, capsys, content):
         (d / "sweep.json").mkdir()
     else:
         (d / "sweep.json").write_text(content)
-    refused(capsys, "sweep", "donkers2012", "--weights", "1,1,1,1", "--out", d, "--quiet",
-            match=r"--out: .*sweep\.json is not a sweep's description")
+    refused(
+        capsys,
+        "sweep",
+        "donkers2012",
+        "--weights",
+        "1,1,1,1",
+        "--out",
+        d,
+        "--quiet",
+        match=r"--out: .*sweep\.json is not a sweep's description",
+    )
 
 
-@pytest.mark.parametrize("exc", [KeyError("x"), RuntimeError("two\nlines"), PanicException("rust"), RecursionError(),
-                                 MemoryError(), ZeroDivisionError("float division by zero"), OverflowError("big")])
+@pytest.mark.parametrize(
+    "exc",
+    [
+        KeyError("x"),
+        RuntimeError("two\nlines"),
+        PanicException("rust"),
+        RecursionError(),
+        MemoryError(),
+        ZeroDivisionError("float division by zero"),
+        OverflowError("big"),
+    ],
+)
 def test_main_catches_what_escapes_in_one_line(monkeypatch, capsys, exc):
     from jaxetc.cli import design as D
 
@@ -690,8 +853,12 @@ def test_warnings_are_not_leaked_and_filters_are_restored(monkeypatch, capsys):
 
 
 def test_closed_pipe_is_silent(tmp_path):
-    p = subprocess.Popen([sys.executable, "-m", "jaxetc", "simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--json"],
-                         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "jaxetc", "simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--json"],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     p.stdout.read(10)
     p.stdout.close()  # `| head -c 10`
     err = p.stderr.read().decode()
@@ -711,6 +878,7 @@ def test_negative_numbers_are_values_not_options(capsys):
 
 # ------------------------------------------------------------------------------------------------
 # 4. outputs
+
 
 def _tree(root):
     """Every path under `root` with its kind, mode, size and content hash (links as their target)."""
@@ -748,9 +916,16 @@ FILE_OPTIONS = [
 def test_only_regular_files_are_replaced(tmp_path, monkeypatch, capsys, argv):
     monkeypatch.chdir(_targets(tmp_path))
     before = _tree(tmp_path)
-    for target, match in (("/dev/null", "where jaxetc creates or replaces nothing"), ("fifo", "not a regular file"),
-                          ("dir", "is a directory"), ("dir/", "a directory path"), ("", "empty string"),
-                          ("nodir/x", "does not exist"), ("to_null", "/dev"), ("file.txt", "exists already")):
+    for target, match in (
+        ("/dev/null", "where jaxetc creates or replaces nothing"),
+        ("fifo", "not a regular file"),
+        ("dir", "is a directory"),
+        ("dir/", "a directory path"),
+        ("", "empty string"),
+        ("nodir/x", "does not exist"),
+        ("to_null", "/dev"),
+        ("file.txt", "exists already"),
+    ):
         for force in ([], ["--force"]):
             if target == "file.txt" and force:
                 continue
@@ -758,17 +933,26 @@ def test_only_regular_files_are_replaced(tmp_path, monkeypatch, capsys, argv):
     assert _tree(tmp_path) == before
 
 
-@pytest.mark.parametrize("argv", [
-    ["evaluate", "paper-21a", "--samples", "4", "--horizon", "0.1", "--quiet", "--out"],
-    ["sweep", "donkers2012", "--weights", "1,1,1,1", "--samples", "4", "--horizon", "0.1", "--quiet", "--out"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["evaluate", "paper-21a", "--samples", "4", "--horizon", "0.1", "--quiet", "--out"],
+        ["sweep", "donkers2012", "--weights", "1,1,1,1", "--samples", "4", "--horizon", "0.1", "--quiet", "--out"],
+    ],
+)
 def test_output_folders_refuse_what_is_not_theirs(tmp_path, monkeypatch, capsys, argv):
     monkeypatch.chdir(_targets(tmp_path))
     (tmp_path / "foreign").mkdir()
     (tmp_path / "foreign" / "notes.txt").write_text("mine")
     before = _tree(tmp_path)
-    for target, match in (("/dev/null", r"/dev"), ("fifo", "not a directory"), ("file.txt", "not a directory"),
-                          ("", "empty string"), ("nodir/x", "does not exist"), ("foreign", "did not write")):
+    for target, match in (
+        ("/dev/null", r"/dev"),
+        ("fifo", "not a directory"),
+        ("file.txt", "not a directory"),
+        ("", "empty string"),
+        ("nodir/x", "does not exist"),
+        ("foreign", "did not write"),
+    ):
         refused(capsys, *argv, target, "--force", match=match)
     assert _tree(tmp_path) == before
 
@@ -781,8 +965,19 @@ def test_an_output_folder_of_another_command_is_not_replaced_without_force(tmp_p
     (d / ".jaxetc.json").write_text('{"jaxetc": "output folder", "command": "sweep"}\n')
     (d / "sweep.csv").write_text("point\n")
     before = _tree(tmp_path)
-    refused(capsys, "evaluate", "paper-21a", "--samples", "4", "--horizon", "0.1", "--quiet", "--out", d,
-            match=r"already holds sweep\.csv; pass --force")
+    refused(
+        capsys,
+        "evaluate",
+        "paper-21a",
+        "--samples",
+        "4",
+        "--horizon",
+        "0.1",
+        "--quiet",
+        "--out",
+        d,
+        match=r"already holds sweep\.csv; pass --force",
+    )
     assert _tree(tmp_path) == before
 
 
@@ -792,8 +987,19 @@ def test_the_current_folder_is_not_an_output_folder(tmp_path, monkeypatch, capsy
     (tmp_path / "here").mkdir()
     monkeypatch.chdir(tmp_path / "here")
     for target in (".", "./", "..", tmp_path / "here"):
-        refused(capsys, "evaluate", "paper-21a", "--samples", "4", "--horizon", "0.1", "--quiet", "--out", target,
-                match="is the current folder or one above it")
+        refused(
+            capsys,
+            "evaluate",
+            "paper-21a",
+            "--samples",
+            "4",
+            "--horizon",
+            "0.1",
+            "--quiet",
+            "--out",
+            target,
+            match="is the current folder or one above it",
+        )
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["here"]
 
 
@@ -803,18 +1009,49 @@ def test_a_link_is_written_through_not_replaced(tmp_path, capsys):
     target = tmp_path / "real.csv"
     target.write_text("old")
     os.symlink(target, tmp_path / "link.csv")
-    refused(capsys, "simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", "0.1", "--csv", tmp_path / "link.csv",
-            match="real.csv exists already")
-    rc, out, err = cli(capsys, "simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", "0.1", "--csv",
-                       tmp_path / "link.csv", "--force")
+    refused(
+        capsys,
+        "simulate",
+        "paper-21a",
+        "--z0",
+        "1,0,0,0,0,0",
+        "--horizon",
+        "0.1",
+        "--csv",
+        tmp_path / "link.csv",
+        match="real.csv exists already",
+    )
+    rc, out, err = cli(
+        capsys,
+        "simulate",
+        "paper-21a",
+        "--z0",
+        "1,0,0,0,0,0",
+        "--horizon",
+        "0.1",
+        "--csv",
+        tmp_path / "link.csv",
+        "--force",
+    )
     assert rc == 0, err
     assert os.path.islink(tmp_path / "link.csv") and target.read_text().startswith("t,transmission")
     # a linked output folder: the link stays, the set lands in its target
     (tmp_path / "realdir").mkdir()
     os.symlink(tmp_path / "realdir", tmp_path / "linkdir")
     for force in ([], ["--force"]):
-        rc, out, err = cli(capsys, "evaluate", "paper-21a", "--samples", "4", "--horizon", "0.1", "--quiet", "--out",
-                           tmp_path / "linkdir", *force)
+        rc, out, err = cli(
+            capsys,
+            "evaluate",
+            "paper-21a",
+            "--samples",
+            "4",
+            "--horizon",
+            "0.1",
+            "--quiet",
+            "--out",
+            tmp_path / "linkdir",
+            *force,
+        )
         assert rc == 0, err
         assert os.path.islink(tmp_path / "linkdir") and (tmp_path / "realdir" / "summary.json").is_file()
     assert not list(tmp_path.glob(".*jaxetc*"))
@@ -822,10 +1059,22 @@ def test_a_link_is_written_through_not_replaced(tmp_path, capsys):
 
 def test_force_checks_the_path_actually_written(tmp_path, capsys):
     (tmp_path / "t_tune.png").write_text("old plot")
-    refused(capsys, "tune", "paper-21a", "--samples", "4", "--eps1-grid", "rel:1:1:1", "--out", tmp_path / "t.json",
-            match=r"--plot: .*t_tune\.png exists already")
+    refused(
+        capsys,
+        "tune",
+        "paper-21a",
+        "--samples",
+        "4",
+        "--eps1-grid",
+        "rel:1:1:1",
+        "--out",
+        tmp_path / "t.json",
+        match=r"--plot: .*t_tune\.png exists already",
+    )
     assert not (tmp_path / "t.json").exists()
-    rc, out, err = cli(capsys, "simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", "0.1", "--plot", tmp_path / "fig")
+    rc, out, err = cli(
+        capsys, "simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", "0.1", "--plot", tmp_path / "fig"
+    )
     assert rc == 0, err
     assert (tmp_path / "fig").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # exactly the path given, a PNG
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fig", "t_tune.png"]
@@ -834,10 +1083,37 @@ def test_force_checks_the_path_actually_written(tmp_path, capsys):
 def test_outputs_keep_the_umask_mode(tmp_path, capsys):
     old = os.umask(0o027)
     try:
-        assert cli(capsys, "simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", "0.1", "--csv", tmp_path / "c.csv",
-                   "--plot", tmp_path / "p.png")[0] == 0
-        assert cli(capsys, "evaluate", "paper-21a", "--samples", "4", "--horizon", "0.1", "--quiet", "--out",
-                   tmp_path / "ev")[0] == 0
+        assert (
+            cli(
+                capsys,
+                "simulate",
+                "paper-21a",
+                "--z0",
+                "1,0,0,0,0,0",
+                "--horizon",
+                "0.1",
+                "--csv",
+                tmp_path / "c.csv",
+                "--plot",
+                tmp_path / "p.png",
+            )[0]
+            == 0
+        )
+        assert (
+            cli(
+                capsys,
+                "evaluate",
+                "paper-21a",
+                "--samples",
+                "4",
+                "--horizon",
+                "0.1",
+                "--quiet",
+                "--out",
+                tmp_path / "ev",
+            )[0]
+            == 0
+        )
     finally:
         os.umask(old)
     for p in [tmp_path / "c.csv", tmp_path / "p.png", *(tmp_path / "ev").iterdir()]:
@@ -868,8 +1144,9 @@ def test_a_killed_evaluate_keeps_the_old_set_and_resumes(tmp_path, monkeypatch, 
         assert cli(capsys, *args[:-3], "--samples", "8", "--out", "ev", "--quiet")[0] == 0
         old = _tree(tmp_path / "ev")
         big = args + ["--samples", "3000", "--chunk-size", "500", "--force"]
-        p = subprocess.Popen([sys.executable, "-m", "jaxetc", *big], cwd=tmp_path, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)
+        p = subprocess.Popen(
+            [sys.executable, "-m", "jaxetc", *big], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
         chunks = tmp_path / ".ev.jaxetc-partial" / "chunks"
         t0 = time.time()
         while time.time() - t0 < 120 and not list(chunks.glob("chunk_*.npz")) and p.poll() is None:

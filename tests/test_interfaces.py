@@ -6,14 +6,34 @@ from .helpers import refused
 
 
 def test_emulation_weights_and_eps1_are_exclusive(capsys):
-    refused(capsys, "emulate", "donkers2012", "--controller", "paper-21b", "--emulation-weights", "1,1", "--eps1", "1",
-            match=r"--emulation-weights: not with --eps1")
+    refused(
+        capsys,
+        "emulate",
+        "donkers2012",
+        "--controller",
+        "paper-21b",
+        "--emulation-weights",
+        "1,1",
+        "--eps1",
+        "1",
+        match=r"--emulation-weights: not with --eps1",
+    )
 
 
 def test_weights_message_names_three_or_four(capsys):
-    refused(capsys, "design", "donkers2012", "--weights", "1,2", match=r"expected 3 or 4 numbers \(l1,l2,l3\[,l4\]\), got 2")
-    refused(capsys, "emulate", "donkers2012", "--controller", "paper-21b", "--emulation-weights", "1,2,3",
-            match=r"expected 2 numbers")
+    refused(
+        capsys, "design", "donkers2012", "--weights", "1,2", match=r"expected 3 or 4 numbers \(l1,l2,l3\[,l4\]\), got 2"
+    )
+    refused(
+        capsys,
+        "emulate",
+        "donkers2012",
+        "--controller",
+        "paper-21b",
+        "--emulation-weights",
+        "1,2,3",
+        match=r"expected 2 numbers",
+    )
 
 
 def test_quantiles_have_float_keys():
@@ -66,31 +86,42 @@ def test_lanes_is_the_option_and_chunk_its_former_name(capsys):
 import pytest  # noqa: E402
 
 
-@pytest.mark.parametrize("argv", [
-    ["simulate", "paper-21b", "--z0", "1,2"],
-    ["simulate", "paper-21b", "--z0", "1,2,3,4,5,6", "--dt", "1e-9"],
-    ["simulate", "paper-21b", "--z0", "1,a"],
-    ["evaluate", "paper-21b", "--z0-file", "no-such-file.csv"],
-    ["sweep", "donkers2012"],
-    ["evaluate", "paper-21b", "--mode", "nonesuch"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate", "paper-21b", "--z0", "1,2"],
+        ["simulate", "paper-21b", "--z0", "1,2,3,4,5,6", "--dt", "1e-9"],
+        ["simulate", "paper-21b", "--z0", "1,a"],
+        ["evaluate", "paper-21b", "--z0-file", "no-such-file.csv"],
+        ["sweep", "donkers2012"],
+        ["evaluate", "paper-21b", "--mode", "nonesuch"],
+    ],
+)
 def test_bad_inputs_are_refused_before_the_heavy_imports(tmp_path, argv):
     """Refused without importing JAX or cvxpy (which took 2-8 s): checked in a fresh process."""
     import subprocess
     import sys
 
-    code = ("import sys; from jaxetc.cli import main; rc = main(sys.argv[1:]); "
-            "print(rc, 'jax' in sys.modules, 'cvxpy' in sys.modules)")
+    code = (
+        "import sys; from jaxetc.cli import main; rc = main(sys.argv[1:]); "
+        "print(rc, 'jax' in sys.modules, 'cvxpy' in sys.modules)"
+    )
     p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert p.stdout.split() == ["2", "False", "False"], (p.stdout, p.stderr[-500:])
     assert len(p.stderr.strip().splitlines()) == 1 and p.stderr.startswith("jaxetc: error: ")
 
 
-@pytest.mark.parametrize("flags, match", [
-    ("--xla_no_such_flag=1", r"XLA_FLAGS: XLA does not start with '--xla_no_such_flag=1'"),
-    ("--xla_force_host_platform_device_count=abc", r"XLA_FLAGS: --xla_force_host_platform_device_count expects a positive"),
-    ("--xla_force_host_platform_device_count=0", r"expects a positive integer, got '0'"),
-])
+@pytest.mark.parametrize(
+    "flags, match",
+    [
+        ("--xla_no_such_flag=1", r"XLA_FLAGS: XLA does not start with '--xla_no_such_flag=1'"),
+        (
+            "--xla_force_host_platform_device_count=abc",
+            r"XLA_FLAGS: --xla_force_host_platform_device_count expects a positive",
+        ),
+        ("--xla_force_host_platform_device_count=0", r"expects a positive integer, got '0'"),
+    ],
+)
 def test_xla_flags_xla_would_abort_on_are_one_line(tmp_path, flags, match):
     import os
     import re
@@ -99,8 +130,14 @@ def test_xla_flags_xla_would_abort_on_are_one_line(tmp_path, flags, match):
 
     env = {**os.environ, "XLA_FLAGS": flags}
     env.pop("JAXETC_XLA_FLAGS_CHECKED", None)
-    p = subprocess.run([sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2",
-                        "--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    p = subprocess.run(
+        [sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2", "--quiet"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=300,
+    )
     lines = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(lines) == 1 and re.search(match, lines[0]), p.stderr[-1500:]
 
@@ -115,7 +152,9 @@ def test_an_interrupted_import_leaves_nothing_half_imported(tmp_path, monkeypatc
     pkg = tmp_path / "halfpkg"
     pkg.mkdir()
     (pkg / "a.py").write_text("X = 1\n")
-    (pkg / "__init__.py").write_text("import os\nfrom . import a\nif os.environ.get('HALF'):\n    raise KeyboardInterrupt\n")
+    (pkg / "__init__.py").write_text(
+        "import os\nfrom . import a\nif os.environ.get('HALF'):\n    raise KeyboardInterrupt\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("HALF", "1")
     with pytest.raises(KeyboardInterrupt):

@@ -42,8 +42,12 @@ def _counted(study):
 def _signature(t):
     """What a finished trial is: its parameters, state, values and figures (not its number or times)."""
     figs = t.user_attrs.get("figures") or {}
-    return (tuple(sorted(t.params.items())), t.state.name, tuple(t.values or ()),
-            tuple(sorted((k, v) for k, v in figs.items() if k in O.FIGURES)))
+    return (
+        tuple(sorted(t.params.items())),
+        t.state.name,
+        tuple(t.values or ()),
+        tuple(sorted((k, v) for k, v in figs.items() if k in O.FIGURES)),
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -60,8 +64,13 @@ def test_parse_constraint_and_violation():
     c = O.parse_constraint("cost<3700")
     assert not c.holds(3700.0) and c.violation(3700.0) > 0  # strict: equality is a violation
     assert str(O.parse_constraint("cost_ratio<=1.5")) == "cost_ratio<=1.5"
-    for bad, match in [("T=0.07", "expected NAME<=VALUE"), ("speed<=3", "unknown figure 'speed'"),
-                       ("T>=abc", "finite number"), ("T>=nan", "finite number"), ("<=3", "expected NAME")]:
+    for bad, match in [
+        ("T=0.07", "expected NAME<=VALUE"),
+        ("speed<=3", "unknown figure 'speed'"),
+        ("T>=abc", "finite number"),
+        ("T>=nan", "finite number"),
+        ("<=3", "expected NAME"),
+    ]:
         with pytest.raises(jaxetc.InputError, match=match):
             O.parse_constraint(bad)
     assert O.parse_pareto("tau_avg,cost") == ("tau_avg", "cost")
@@ -70,17 +79,20 @@ def test_parse_constraint_and_violation():
             O.parse_pareto(bad)
 
 
-@pytest.mark.parametrize("args,match", [
-    (["--constraint", "T=0.07"], "--constraint: expected NAME<=VALUE"),
-    (["--constraint", "speed<=3"], "--constraint: unknown figure 'speed'"),
-    (["--pareto", "tau_avg"], "--pareto: expected two figures"),
-    (["--pareto", "tau_avg,speed"], "--pareto: unknown figure"),
-    (["--maximize", "cost"], "--maximize: expected one of"),
-    (["--pareto", "tau_avg,cost", "--maximize", "tau_avg"], "--pareto: give either"),
-    (["--trials", "0"], "--trials"),
-    (["--storage", "nonsense"], "--storage: expected a database URL"),
-    (["--storage", "sqlite:////no/such/dir/x.db"], "--storage: the directory"),
-])
+@pytest.mark.parametrize(
+    "args,match",
+    [
+        (["--constraint", "T=0.07"], "--constraint: expected NAME<=VALUE"),
+        (["--constraint", "speed<=3"], "--constraint: unknown figure 'speed'"),
+        (["--pareto", "tau_avg"], "--pareto: expected two figures"),
+        (["--pareto", "tau_avg,speed"], "--pareto: unknown figure"),
+        (["--maximize", "cost"], "--maximize: expected one of"),
+        (["--pareto", "tau_avg,cost", "--maximize", "tau_avg"], "--pareto: give either"),
+        (["--trials", "0"], "--trials"),
+        (["--storage", "nonsense"], "--storage: expected a database URL"),
+        (["--storage", "sqlite:////no/such/dir/x.db"], "--storage: the directory"),
+    ],
+)
 def test_cli_errors_are_one_line(tmp_path, capsys, args, match):
     rc = main(["optimize", "donkers2012", "--out", str(tmp_path / "d.json"), "--quiet"] + args)
     err = capsys.readouterr().err
@@ -90,8 +102,13 @@ def test_cli_errors_are_one_line(tmp_path, capsys, args, match):
 
 
 def test_cli_error_in_a_real_process_has_no_traceback(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--constraint", "cost<>3"],
-                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--constraint", "cost<>3"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == [r.stderr.strip()] and "Traceback" not in r.stderr
     assert r.stderr.startswith("jaxetc: error: --constraint:")
@@ -100,7 +117,9 @@ def test_cli_error_in_a_real_process_has_no_traceback(tmp_path):
 
 def test_missing_optuna_is_one_line(monkeypatch, tmp_path, capsys):
     monkeypatch.setitem(sys.modules, "optuna", None)  # import optuna -> ImportError
-    with pytest.raises(jaxetc.InputError, match=r"needs the optional extra jaxetc\[search\] \(pip install 'jaxetc\[search\]'\)"):
+    with pytest.raises(
+        jaxetc.InputError, match=r"needs the optional extra jaxetc\[search\] \(pip install 'jaxetc\[search\]'\)"
+    ):
         O.optimize("donkers2012", trials=1, storage=_url(tmp_path / "s.db"))
     assert main(["optimize", "donkers2012", "--out", str(tmp_path / "d.json")]) == 2
     err = capsys.readouterr().err
@@ -115,8 +134,9 @@ def test_missing_optuna_is_one_line(monkeypatch, tmp_path, capsys):
 def small_study(tmp_path_factory):
     """A small study on the paper's plant under a constraint the paper's best printed design meets."""
     d = tmp_path_factory.mktemp("opt")
-    res = O.optimize("donkers2012", constraints=["decay_rate<=-0.15"], trials=24, seed=1,
-                     storage=_url(d / "s.db"), **SMALL)
+    res = O.optimize(
+        "donkers2012", constraints=["decay_rate<=-0.15"], trials=24, seed=1, storage=_url(d / "s.db"), **SMALL
+    )
     return res, d
 
 
@@ -182,7 +202,7 @@ def test_resumed_after_a_kill_equals_an_uninterrupted_run(tmp_path):
             return real(*a, **k)
         O.candidate = candidate
         O.optimize("donkers2012", constraints=["decay_rate<=-0.15"], trials={budget}, seed=5,
-                   storage={_url(killed)!r}, samples={SMALL['samples']}, horizon={SMALL['horizon']})
+                   storage={_url(killed)!r}, samples={SMALL["samples"]}, horizon={SMALL["horizon"]})
     """)
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
@@ -201,11 +221,13 @@ def test_resumed_after_a_kill_equals_an_uninterrupted_run(tmp_path):
     assert [t.state.name for t in st.get_trials()].count("RUNNING") == 1
     kept = [(t.number, _signature(t)) for t in first]
 
-    res = O.optimize("donkers2012", constraints=["decay_rate<=-0.15"], trials=budget, seed=5, storage=_url(killed), **SMALL)
+    res = O.optimize(
+        "donkers2012", constraints=["decay_rate<=-0.15"], trials=budget, seed=5, storage=_url(killed), **SMALL
+    )
     st = _study(_url(killed))
     done = _counted(st)
     assert len(done) == budget and res.trials["finished"] == budget
-    assert [(t.number, _signature(t)) for t in done[:stop_at - 1]] == kept  # nothing finished lost or redone
+    assert [(t.number, _signature(t)) for t in done[: stop_at - 1]] == kept  # nothing finished lost or redone
     states = [t.state.name for t in st.get_trials()]
     assert states.count("RUNNING") == 0 and states.count("FAIL") == 1  # the killed trial, not counted
     failed = next(t for t in st.get_trials() if t.state.name == "FAIL")
@@ -213,8 +235,14 @@ def test_resumed_after_a_kill_equals_an_uninterrupted_run(tmp_path):
     assert len(retry) == 1 and retry[0].params == failed.params
     assert len({_signature(t)[0] for t in done}) == budget  # no trial repeated
 
-    plain = O.optimize("donkers2012", constraints=["decay_rate<=-0.15"], trials=budget, seed=5,
-                       storage=_url(tmp_path / "plain.db"), **SMALL)
+    plain = O.optimize(
+        "donkers2012",
+        constraints=["decay_rate<=-0.15"],
+        trials=budget,
+        seed=5,
+        storage=_url(tmp_path / "plain.db"),
+        **SMALL,
+    )
     assert [_signature(t) for t in _counted(_study(plain.storage))] == [_signature(t) for t in done]
     assert res.best.info["optimize"]["params"] == plain.best.info["optimize"]["params"]
     assert res.fresh["tau_avg"] == pytest.approx(plain.fresh["tau_avg"], rel=1e-12)
@@ -257,16 +285,26 @@ def test_a_study_with_other_arguments_is_refused_unless_forced(tmp_path):
 
 
 def test_pareto_returns_only_non_dominated_feasible_points(tmp_path):
-    res = O.optimize("donkers2012", pareto=("tau_avg", "cost"), constraints=["decay_rate<=-0.1"], trials=24, seed=4,
-                     storage=_url(tmp_path / "p.db"), **SMALL)
+    res = O.optimize(
+        "donkers2012",
+        pareto=("tau_avg", "cost"),
+        constraints=["decay_rate<=-0.1"],
+        trials=24,
+        seed=4,
+        storage=_url(tmp_path / "p.db"),
+        **SMALL,
+    )
     rows = res.pareto
     assert rows and res.best is None
     c = O.parse_constraint("decay_rate<=-0.1")
     for r in rows:
         assert r["certified"] and c.holds(r["decay_rate"])
         for q in rows:  # no point of the front dominates another
-            assert not (q["tau_avg"] >= r["tau_avg"] and q["cost"] <= r["cost"]
-                        and (q["tau_avg"] > r["tau_avg"] or q["cost"] < r["cost"]))
+            assert not (
+                q["tau_avg"] >= r["tau_avg"]
+                and q["cost"] <= r["cost"]
+                and (q["tau_avg"] > r["tau_avg"] or q["cost"] < r["cost"])
+            )
     # and every feasible simulated trial is dominated by (or is) a point of the front
     for t in _study(res.storage).get_trials():
         if t.state.name == "COMPLETE" and c.holds(t.user_attrs["figures"]["decay_rate"]):
@@ -284,10 +322,32 @@ def test_pareto_returns_only_non_dominated_feasible_points(tmp_path):
 
 def test_cli_writes_design_storage_and_figures(tmp_path):
     out = tmp_path / "best.json"
-    r = subprocess.run([sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--trials", "12", "--samples",
-                        str(SMALL["samples"]), "--horizon", str(SMALL["horizon"]), "--seed", "1", "--constraint",
-                        "decay_rate<=-0.15", "--out", str(out), "--json", "--quiet"],
-                       capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "jaxetc",
+            "optimize",
+            "donkers2012",
+            "--trials",
+            "12",
+            "--samples",
+            str(SMALL["samples"]),
+            "--horizon",
+            str(SMALL["horizon"]),
+            "--seed",
+            "1",
+            "--constraint",
+            "decay_rate<=-0.15",
+            "--out",
+            str(out),
+            "--json",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     d = json.loads(r.stdout)
     assert d["guarantee"]["holds"] and d["trials"]["finished"] == 12
@@ -295,8 +355,12 @@ def test_cli_writes_design_storage_and_figures(tmp_path):
     assert (tmp_path / "best.optuna.db").exists() and (tmp_path / "best_history.png").exists()
     assert (tmp_path / "best_importances.png").exists() or any("importances" in n for n in d["notes"])
     # an existing --out is refused before any work
-    r = subprocess.run([sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--out", str(out), "--quiet"],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--out", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "exists already" in r.stderr
 
 
@@ -323,8 +387,10 @@ def test_plant_sped_up_100x_gets_the_same_design_in_its_own_time(time_scale):
 
 def test_search_candidates_are_equivariant_under_a_100x_speed_up():
     p = jaxetc.donkers2012()
-    for params in [{"l2": 0.26, "l3": 0.13, "l4": 0.0, "time_scale": 0.02, "eps1_rel": 2e-4},
-                   {"l2": 1e-3, "l3": 3.4, "l4": 120.0, "time_scale": 0.054, "eps1_rel": 0.5}]:
+    for params in [
+        {"l2": 0.26, "l3": 0.13, "l4": 0.0, "time_scale": 0.02, "eps1_rel": 2e-4},
+        {"l2": 1e-3, "l3": 3.4, "l4": 120.0, "time_scale": 0.054, "eps1_rel": 0.5},
+    ]:
         a = O.candidate(p, params)
         b = O.candidate(_fast(p), params)
         assert a.certified and b.certified
@@ -370,9 +436,27 @@ def test_target_study_of_the_issue(tmp_path):
     the 0.2 s of the issue is not reached, see the README and experiments/optimize_target.py), or an error
     that names the limit: the largest certified T found."""
     t0 = time.time()
-    r = subprocess.run([sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--constraint", "T>=0.07",
-                        "--constraint", "cost<=3700", "--constraint", "decay_rate<=-0.2", "--out",
-                        str(tmp_path / "target.json"), "--quiet"], capture_output=True, text=True, timeout=900)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "jaxetc",
+            "optimize",
+            "donkers2012",
+            "--constraint",
+            "T>=0.07",
+            "--constraint",
+            "cost<=3700",
+            "--constraint",
+            "decay_rate<=-0.2",
+            "--out",
+            str(tmp_path / "target.json"),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     wall = time.time() - t0
     assert wall < 600
     if r.returncode == 0:

@@ -85,8 +85,16 @@ def test_an_empty_folder_made_meanwhile_is_replaced(tmp_path, monkeypatch, capsy
 def test_a_file_created_at_design_out_meanwhile_is_not_overwritten(tmp_path, monkeypatch, capsys):
     out = tmp_path / "d.json"
     _before(monkeypatch, Design, "save", lambda d, path, *a: out.write_text("theirs"))
-    line = refused(capsys, "design", "donkers2012", "--weights", "1,0,0,1e4", "--out", out,
-                   match="created by another program while this run was under way")
+    line = refused(
+        capsys,
+        "design",
+        "donkers2012",
+        "--weights",
+        "1,0,0,1e4",
+        "--out",
+        out,
+        match="created by another program while this run was under way",
+    )
     assert out.read_text() == "theirs"
     kept = Path(line.rsplit("kept in ", 1)[1])
     assert kept.parent == tmp_path and '"controller"' in kept.read_text()  # the result, not lost
@@ -111,8 +119,9 @@ def held(tmp_path):
     procs = []
 
     def hold(path):
-        p = subprocess.Popen([sys.executable, "-c", HOLDER, str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                             text=True)
+        p = subprocess.Popen(
+            [sys.executable, "-c", HOLDER, str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
         procs.append(p)
         assert p.stdout.readline().strip() == "locked"
         return p
@@ -127,7 +136,16 @@ def test_a_second_process_is_refused_force_or_not(tmp_path, capsys, held):
     out = tmp_path / "same"
     p = held(out)
     for extra in ([], ["--force"]):
-        refused(capsys, "evaluate", "paper-21b", *EVAL, "--out", out, *extra, match=rf"another jaxetc process \(pid {p.pid}\)")
+        refused(
+            capsys,
+            "evaluate",
+            "paper-21b",
+            *EVAL,
+            "--out",
+            out,
+            *extra,
+            match=rf"another jaxetc process \(pid {p.pid}\)",
+        )
     f = tmp_path / "d.json"
     held(f)
     refused(capsys, "design", "donkers2012", "--out", f, "--force", match="another jaxetc process")
@@ -156,7 +174,9 @@ def test_long_names(tmp_path, capsys):
     assert rc == 0, err
     assert (tmp_path / folder / "summary.json").is_file()
     t0 = time.perf_counter()
-    refused(capsys, "design", "donkers2012", "--out", tmp_path / ("x" * (limit + 45)), match=rf"bytes long.*at most {limit}")
+    refused(
+        capsys, "design", "donkers2012", "--out", tmp_path / ("x" * (limit + 45)), match=rf"bytes long.*at most {limit}"
+    )
     assert time.perf_counter() - t0 < 5  # refused before the solve (the solve is what takes time)
     refused(capsys, "evaluate", "paper-21b", *EVAL, "--out", tmp_path / ("y" * (limit + 1)), match="bytes long")
 
@@ -182,8 +202,19 @@ def test_an_interrupted_evaluate_says_how_to_resume_and_the_rerun_says_what_it_k
         return real(spec, i, on_progress)
 
     monkeypatch.setattr(driver, "run_chunk", interrupted)
-    argv = ["evaluate", "paper-21b", "--samples", "48", "--chunk-size", "16", "--horizon", "0.5", "--quiet", "--out",
-            tmp_path / "ev"]
+    argv = [
+        "evaluate",
+        "paper-21b",
+        "--samples",
+        "48",
+        "--chunk-size",
+        "16",
+        "--horizon",
+        "0.5",
+        "--quiet",
+        "--out",
+        tmp_path / "ev",
+    ]
     rc, _, err = cli(capsys, *argv)
     assert rc == 130 and "interrupted; the finished chunks are kept in" in err and "rerun the same command" in err
     monkeypatch.setattr(driver, "run_chunk", real)

@@ -25,11 +25,16 @@ def assert_readable(fig):
             off = axis.get_offset_text().get_text()
             assert off == "", f"axes {k} {name}: offset/multiplier text {off!r}"
             lo, hi = sorted(ax.get_xlim() if name == "x" else ax.get_ylim())
-            labels = [t for t, v in zip(axis.get_majorticklabels(), axis.get_majorticklocs())
-                      if t.get_visible() and t.get_text() and lo - 1e-12 * abs(hi) <= v <= hi + 1e-12 * abs(hi)]
+            labels = [
+                t
+                for t, v in zip(axis.get_majorticklabels(), axis.get_majorticklocs())
+                if t.get_visible() and t.get_text() and lo - 1e-12 * abs(hi) <= v <= hi + 1e-12 * abs(hi)
+            ]
             labels += [t for t in axis.get_minorticklabels() if t.get_visible() and t.get_text()]
             bad = _overlaps([t.get_window_extent(r) for t in labels])
-            assert not bad, f"axes {k} {name}: tick labels overlap: {[(labels[i].get_text(), labels[j].get_text()) for i, j in bad]}"
+            assert not bad, (
+                f"axes {k} {name}: tick labels overlap: {[(labels[i].get_text(), labels[j].get_text()) for i, j in bad]}"
+            )
         texts = [t for t in ax.texts if t.get_visible() and t.get_text()]
         bad = _overlaps([t.get_window_extent(r) for t in texts])
         assert not bad, f"axes {k}: labels overlap: {[(texts[i].get_text(), texts[j].get_text()) for i, j in bad]}"
@@ -50,10 +55,20 @@ def test_histograms(design, mode):
     assert_readable(plots.montecarlo_histograms(r))
 
 
-CLUSTER = [("ours_19", 0.0114, 8.1e4), ("ours_19_polish", 0.0436, 6.2e4), ("ours_19_tuned", 0.0433, 6.3e4),
-           ("ours_21a", 0.0115, 8.0e4), ("ours_21a_polish", 0.0431, 6.3e4), ("ours_21a_tuned", 0.0439, 6.2e4),
-           ("ours_21b", 0.0266, 8.2e4), ("time_triggered", 0.0113, 6.6e4), ("petc_1e-4", 0.0079, 8.3e4),
-           ("donkers_heemels", 0.0121, 4.3e4), ("ours_21b_auto", 0.108, 5.2e3), ("emulation_lqg", 0.057, 250.0)]
+CLUSTER = [
+    ("ours_19", 0.0114, 8.1e4),
+    ("ours_19_polish", 0.0436, 6.2e4),
+    ("ours_19_tuned", 0.0433, 6.3e4),
+    ("ours_21a", 0.0115, 8.0e4),
+    ("ours_21a_polish", 0.0431, 6.3e4),
+    ("ours_21a_tuned", 0.0439, 6.2e4),
+    ("ours_21b", 0.0266, 8.2e4),
+    ("time_triggered", 0.0113, 6.6e4),
+    ("petc_1e-4", 0.0079, 8.3e4),
+    ("donkers_heemels", 0.0121, 4.3e4),
+    ("ours_21b_auto", 0.108, 5.2e3),
+    ("emulation_lqg", 0.057, 250.0),
+]
 
 
 def test_tradeoff_labels_do_not_overlap():
@@ -65,8 +80,17 @@ def test_tradeoff_labels_do_not_overlap():
 
 
 def test_sweep_with_one_time_scale_has_no_colorbar():
-    rows = [{"certified": "True", "tau_avg": 0.02 + 0.001 * i, "T": 0.01 + 0.0005 * i, "cost": 1e4 / (i + 1),
-             "time_scale": 1.0, "eps_mu": 10.0 ** i} for i in range(6)]
+    rows = [
+        {
+            "certified": "True",
+            "tau_avg": 0.02 + 0.001 * i,
+            "T": 0.01 + 0.0005 * i,
+            "cost": 1e4 / (i + 1),
+            "time_scale": 1.0,
+            "eps_mu": 10.0**i,
+        }
+        for i in range(6)
+    ]
     fig = plots.sweep_front(rows, None)
     assert len(fig.axes) == 3  # no colour bar of a single value
     assert_readable(fig)
@@ -75,8 +99,18 @@ def test_sweep_with_one_time_scale_has_no_colorbar():
 
 
 def test_tune_band_never_below_the_guaranteed_T():
-    rows = [{"certified": True, "eps1": e, "T": 0.01, "tau_avg": 0.0102, "tau_avg_ci": [0.0095, 0.0109],
-             "cost_ratio": 1.1, "decay_rate": -0.3} for e in (0.1, 1.0, 10.0)]
+    rows = [
+        {
+            "certified": True,
+            "eps1": e,
+            "T": 0.01,
+            "tau_avg": 0.0102,
+            "tau_avg_ci": [0.0095, 0.0109],
+            "cost_ratio": 1.1,
+            "decay_rate": -0.3,
+        }
+        for e in (0.1, 1.0, 10.0)
+    ]
     res = types.SimpleNamespace(rows=rows, best=types.SimpleNamespace(eps1=1.0), samples=10, horizon=1.0)
     fig = plots.tune_family(res)
     assert_readable(fig)

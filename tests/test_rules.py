@@ -48,7 +48,7 @@ class RelativeOutput(Rule):
     def forms(self, design, cl, nz):
         nx = cl.A1.shape[0]
         Q = np.zeros((nz, nz))
-        Q[:nx, :nx] = -self.sigma**2 * cl.Cbar.T @ cl.Cbar
+        Q[:nx, :nx] = -(self.sigma**2) * cl.Cbar.T @ cl.Cbar
         Q[nx:, nx:] = np.eye(nz - nx)
         return [Q], [0.0]
 
@@ -86,13 +86,31 @@ def test_a_rule_defined_in_a_test_file_runs_everywhere(user_rule, tmp_path, caps
     with pytest.raises(SystemExit):
         main(["evaluate", "--help"])
     assert "relative_output" in capsys.readouterr().out
-    rc, out, _ = cli(capsys, "evaluate", f, "--samples", "32", "--horizon", H, "--seed", "2", "--quiet", "--json",
-                     "--allow-uncertified")
+    rc, out, _ = cli(
+        capsys,
+        "evaluate",
+        f,
+        "--samples",
+        "32",
+        "--horizon",
+        H,
+        "--seed",
+        "2",
+        "--quiet",
+        "--json",
+        "--allow-uncertified",
+    )
     js = strict_json(out)
     assert rc == 0 and js["mode"] == "relative_output" and js["guarantee"]["status"] == "uncertified"
     assert js["tau_avg"] == ref.tau_avg
-    refused(capsys, "evaluate", write(tmp_path / "bad.json", {**doc, "trigger": {**doc["trigger"], "sigma": -1}}),
-            "--samples", "8", match=r"trigger\.sigma: expected a positive number")
+    refused(
+        capsys,
+        "evaluate",
+        write(tmp_path / "bad.json", {**doc, "trigger": {**doc["trigger"], "sigma": -1}}),
+        "--samples",
+        "8",
+        match=r"trigger\.sigma: expected a positive number",
+    )
 
 
 def test_quadratic_rule_from_the_document(tmp_path, capsys):
@@ -117,27 +135,37 @@ def test_quadratic_rule_from_the_document(tmp_path, capsys):
     _same_rows(rs, petc)
 
 
-@pytest.mark.parametrize("trigger, match", [
-    ({"kind": "nonesuch"}, r"trigger\.kind: expected one of rule14, periodic, petc, decentralized, quadratic"),
-    ({"kind": "quadratic"}, r"trigger\.Q: missing"),
-    ({"kind": "quadratic", "Q": [[1, 2], [3, 4]]}, r"trigger\.Q: expected a symmetric matrix"),
-    ({"kind": "quadratic", "Q": np.eye(3).tolist()}, r"trigger\.Q: expected a 6 x 6 matrix over z = \(x, e\)"),
-    ({"kind": "quadratic", "Q": np.eye(6).tolist(), "reset": [1, 0, 1]}, r"trigger\.reset: expected 2 values"),
-    ({"kind": "quadratic", "Q": np.eye(6).tolist(), "reset": [1, 2]}, r"trigger\.reset: expected 0 or 1"),
-    ({"kind": "quadratic", "Q": np.eye(6).tolist(), "offset": "a"}, r"trigger\.offset"),
-    ({"kind": "quadratic", "Q": np.eye(6).tolist(), "T": 0.01, "h": 0.01}, r"not both"),
-    ({"kind": "quadratic", "Q": [[float("nan")] * 6] * 6}, r"trigger\.Q"),
-])
+@pytest.mark.parametrize(
+    "trigger, match",
+    [
+        ({"kind": "nonesuch"}, r"trigger\.kind: expected one of rule14, periodic, petc, decentralized, quadratic"),
+        ({"kind": "quadratic"}, r"trigger\.Q: missing"),
+        ({"kind": "quadratic", "Q": [[1, 2], [3, 4]]}, r"trigger\.Q: expected a symmetric matrix"),
+        ({"kind": "quadratic", "Q": np.eye(3).tolist()}, r"trigger\.Q: expected a 6 x 6 matrix over z = \(x, e\)"),
+        ({"kind": "quadratic", "Q": np.eye(6).tolist(), "reset": [1, 0, 1]}, r"trigger\.reset: expected 2 values"),
+        ({"kind": "quadratic", "Q": np.eye(6).tolist(), "reset": [1, 2]}, r"trigger\.reset: expected 0 or 1"),
+        ({"kind": "quadratic", "Q": np.eye(6).tolist(), "offset": "a"}, r"trigger\.offset"),
+        ({"kind": "quadratic", "Q": np.eye(6).tolist(), "T": 0.01, "h": 0.01}, r"not both"),
+        ({"kind": "quadratic", "Q": [[float("nan")] * 6] * 6}, r"trigger\.Q"),
+    ],
+)
 def test_bad_rules_are_one_line_errors(tmp_path, capsys, trigger, match):
     doc = jaxetc.load_design("paper-21b").to_dict()
     doc["trigger"] = trigger
-    refused(capsys, "evaluate", write(tmp_path / "d.json", json.loads(json.dumps(doc).replace("NaN", "1e999"))),
-            "--samples", "8", match=match)
+    refused(
+        capsys,
+        "evaluate",
+        write(tmp_path / "d.json", json.loads(json.dumps(doc).replace("NaN", "1e999"))),
+        "--samples",
+        "8",
+        match=match,
+    )
 
 
 def test_rule14_keeps_its_former_name(capsys):
-    rc, out, _ = cli(capsys, "evaluate", "paper-21b", "--mode", "continuous", "--samples", "8", "--horizon", "1",
-                     "--quiet", "--json")
+    rc, out, _ = cli(
+        capsys, "evaluate", "paper-21b", "--mode", "continuous", "--samples", "8", "--horizon", "1", "--quiet", "--json"
+    )
     assert rc == 0 and strict_json(out)["mode"] == "rule14"
     refused(capsys, "evaluate", "paper-21b", "--mode", "nonesuch", "--samples", "8", match=None)
     assert rules.canonical("continuous") == "rule14" and "continuous" not in rules.kinds()

@@ -27,6 +27,8 @@ def event_time_bound(times, loc_tol=LOC_TOL):
     rounding of the k additions that form t_k (k u t_k per run)."""
     k = np.arange(1, len(times) + 1)
     return 2 * k * (loc_tol + np.finfo(float).eps / 2 * np.abs(times))
+
+
 Z0S = [[10, -10, 0, 0, 0, 0], [3, 1, -2, 5, 0.5, -1], [-7, 2, 4, -1, 0, 3]]
 
 
@@ -69,9 +71,11 @@ def test_table_one_from_published_controllers(name):
 def test_closed_form_integrator_loop():
     # xp' = u, y = xp; xc' = 0, u = xc: between transmissions e_y = -xc tau, e_u = 0, so the crossing
     # gamma |xc| tau = sqrt(eps1) |xp + xc tau| gives tau_k = 2^k for gamma = 2, eps1 = 1: t_k = 2^k - 1
-    doc = {"plant": {"A": [[0.0]], "B": [[1.0]], "C": [[1.0]]},
-           "controller": {"A": [[0.0]], "B": [[0.0]], "C": [[1.0]]},
-           "trigger": {"gamma": 2.0, "eps1": 1.0, "T": 0.01}}
+    doc = {
+        "plant": {"A": [[0.0]], "B": [[1.0]], "C": [[1.0]]},
+        "controller": {"A": [[0.0]], "B": [[0.0]], "C": [[1.0]]},
+        "trigger": {"gamma": 2.0, "eps1": 1.0, "T": 0.01},
+    }
     r = simulate(doc, [1.0, 1.0, 0.0, 0.0], horizon=40)
     np.testing.assert_allclose(r.event_times, [1, 3, 7, 15, 31], rtol=0, atol=1e-10)
     # with a dwell time longer than the first interval, the first transmission is at T exactly
@@ -242,15 +246,30 @@ def run_cli(args, cwd):
 
 
 def test_cli_simulate_and_evaluate(tmp_path):
-    r = run_cli(["simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--json", "--plot", str(tmp_path / "f.png")], tmp_path)
+    r = run_cli(
+        ["simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--json", "--plot", str(tmp_path / "f.png")], tmp_path
+    )
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert d["status"] == "ok" and len(d["event_times"]) == len(d["inter_event_times"]) + 1
     assert (tmp_path / "f.png").stat().st_size > 10_000
-    r = run_cli(["evaluate", "paper-21b", "--samples", "50", "--horizon", "2", "--json", "--out", str(tmp_path / "ev")], tmp_path)
+    r = run_cli(
+        ["evaluate", "paper-21b", "--samples", "50", "--horizon", "2", "--json", "--out", str(tmp_path / "ev")],
+        tmp_path,
+    )
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout)
-    for k in ("samples", "horizon", "tau_min", "tau_avg", "tau_avg_ci", "events_per_ic", "wall_s", "status_counts", "quantiles"):
+    for k in (
+        "samples",
+        "horizon",
+        "tau_min",
+        "tau_avg",
+        "tau_avg_ci",
+        "events_per_ic",
+        "wall_s",
+        "status_counts",
+        "quantiles",
+    ):
         assert k in s
     assert s["samples"] == 50
     lines = (tmp_path / "ev" / "per_ic.csv").read_text().splitlines()
@@ -293,8 +312,10 @@ def test_cli_design_without_trigger_and_not_a_design(tmp_path):
 
 
 def test_simulator_does_not_import_cvxpy():
-    code = ("import jaxetc, jaxetc.sim.loop, jaxetc.stats.driver, sys; jaxetc.simulate; jaxetc.monte_carlo('paper-21b', "
-            "samples=4, horizon=0.1); print('cvxpy' in sys.modules)")
+    code = (
+        "import jaxetc, jaxetc.sim.loop, jaxetc.stats.driver, sys; jaxetc.simulate; jaxetc.monte_carlo('paper-21b', "
+        "samples=4, horizon=0.1); print('cvxpy' in sys.modules)"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.stdout.strip() == "False", r.stderr
 
@@ -305,9 +326,11 @@ def _hump_design(w, dc, gamma=2.0, a=3.0, T=0.01):
     # 2 sqrt(2 dc) / w, far less than a step for dc = 1e-8; the first crossing is at
     # s = (pi - 2 asin(sqrt(dc / 2))) / w
     eps1 = (gamma * (2 - dc) / (a - 1 + dc)) ** 2
-    doc = {"plant": {"A": [[0, w, 0], [-w, 0, 0], [0, 0, 0]], "B": [[0.0], [0.0], [1.0]], "C": [[1.0, 0.0, 1.0]]},
-           "controller": {"A": [[0.0] * 3] * 3, "B": [[0.0]] * 3, "C": [[0.0] * 3]},
-           "trigger": {"gamma": gamma, "eps1": eps1, "T": T}}
+    doc = {
+        "plant": {"A": [[0, w, 0], [-w, 0, 0], [0, 0, 0]], "B": [[0.0], [0.0], [1.0]], "C": [[1.0, 0.0, 1.0]]},
+        "controller": {"A": [[0.0] * 3] * 3, "B": [[0.0]] * 3, "C": [[0.0] * 3]},
+        "trigger": {"gamma": gamma, "eps1": eps1, "T": T},
+    }
     z0 = [1.0, 0.0, a, 0.0, 0.0, 0.0, 0.0, 0.0]
     return doc, z0, (np.pi - 2 * np.arcsin(np.sqrt(dc / 2))) / w
 
@@ -358,8 +381,9 @@ def test_bernstein_and_shift_matrices():
         p = rng.normal(size=n + 1)
         b = B @ p
         # independent: sum_j b_j C(n, j) s^j (1 - s)^(n - j) expanded with numpy gives back p
-        back = sum(b[j] * math.comb(n, j) * Pn.polymul(Pn.polypow([0, 1], j), Pn.polypow([1, -1], n - j))
-                   for j in range(n + 1))
+        back = sum(
+            b[j] * math.comb(n, j) * Pn.polymul(Pn.polypow([0, 1], j), Pn.polypow([1, -1], n - j)) for j in range(n + 1)
+        )
         np.testing.assert_allclose(back, p, rtol=0, atol=1e-9 * np.abs(p).max())
         s = np.linspace(0, 1, 2001)
         v = Pn.polyval(s, p)
@@ -378,13 +402,20 @@ def test_exported_kernel_is_kept_and_reused_with_the_same_results(tmp_path):
     import subprocess
     import sys
 
-    code = ("import sys, numpy as np, jaxetc; r = jaxetc.monte_carlo('paper-21b', samples=64, horizon=1.0, seed=2, "
-            "first_events=5); np.savez(sys.argv[1], n=r.n_events, fe=r.first_events, cost=r.cost, dec=r.decay_rate)")
+    code = (
+        "import sys, numpy as np, jaxetc; r = jaxetc.monte_carlo('paper-21b', samples=64, horizon=1.0, seed=2, "
+        "first_events=5); np.savez(sys.argv[1], n=r.n_events, fe=r.first_events, cost=r.cost, dec=r.decay_rate)"
+    )
     env = {**os.environ, "JAXETC_CACHE_DIR": str(tmp_path / "cache")}
 
     def run(name, **extra):
-        r = subprocess.run([sys.executable, "-c", code, str(tmp_path / name)], capture_output=True, text=True,
-                           env={**env, **extra}, timeout=600)
+        r = subprocess.run(
+            [sys.executable, "-c", code, str(tmp_path / name)],
+            capture_output=True,
+            text=True,
+            env={**env, **extra},
+            timeout=600,
+        )
         assert r.returncode == 0, r.stderr[-2000:]
         return np.load(tmp_path / f"{name}.npz")
 

@@ -20,8 +20,12 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def quick_report(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce")
-    r = subprocess.run([sys.executable, "-m", "jaxetc", "reproduce", "--quick", "--out", str(out), "--force", "--quiet"],
-                       capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxetc", "reproduce", "--quick", "--out", str(out), "--force", "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     return out, r.stdout
 
@@ -83,14 +87,35 @@ def test_tune_on_paper_third_controller():
 
 def test_tune_cli_writes_a_design_that_evaluate_reads(tmp_path):
     out = tmp_path / "t.json"
-    r = subprocess.run([sys.executable, "-m", "jaxetc", "tune", "paper-21b", "--eps1-grid", "0.1,0.2,2.467", "--samples", "20",
-                        "--horizon", "5", "--out", str(out), "--quiet"], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "jaxetc",
+            "tune",
+            "paper-21b",
+            "--eps1-grid",
+            "0.1,0.2,2.467",
+            "--samples",
+            "20",
+            "--horizon",
+            "5",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     doc = json.loads(out.read_text())
     assert doc["certificate"]["certified"] and doc["method"] == "tuned"
     assert (tmp_path / "t_tune.png").stat().st_size > 15_000
-    r = subprocess.run([sys.executable, "-m", "jaxetc", "evaluate", str(out), "--samples", "10", "--horizon", "2", "--json"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxetc", "evaluate", str(out), "--samples", "10", "--horizon", "2", "--json"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
 
 
@@ -170,15 +195,33 @@ def test_bench_check_fails_below_the_floor(monkeypatch, capsys):
     from jaxetc.cli import studies as _cli
     from jaxetc.studies import bench as _bench
 
-    fake = {"quick": True, "workload": "w", "horizon": 5.0, "device": "cpu", "jaxetc": [{"samples": 1, "wall_s": 1, "compile_s": 1,
-            "ic_s_per_s": 10.0}], "peers": {"numpy": {"samples": 1, "wall_s": 1, "ic_s_per_s": 10.0}}, "skipped": {},
-            "design_sweep": {"points": 1, "certified": 1, "wall_s": 1, "solves_per_s": 1}, "ratio_vs_numpy": 1.0,
-            "target_ic_s_per_s": 1e5}
+    fake = {
+        "quick": True,
+        "workload": "w",
+        "horizon": 5.0,
+        "device": "cpu",
+        "jaxetc": [{"samples": 1, "wall_s": 1, "compile_s": 1, "ic_s_per_s": 10.0}],
+        "peers": {"numpy": {"samples": 1, "wall_s": 1, "ic_s_per_s": 10.0}},
+        "skipped": {},
+        "design_sweep": {"points": 1, "certified": 1, "wall_s": 1, "solves_per_s": 1},
+        "ratio_vs_numpy": 1.0,
+        "target_ic_s_per_s": 1e5,
+    }
     monkeypatch.setattr(_bench, "bench", lambda **kw: fake)
     monkeypatch.setattr(_bench, "table", lambda res: "table")
 
     class A:
-        quick, peers, quiet, out, json, check, no_startup, cluster, force = True, "numpy", True, None, False, True, True, None, False
+        quick, peers, quiet, out, json, check, no_startup, cluster, force = (
+            True,
+            "numpy",
+            True,
+            None,
+            False,
+            True,
+            True,
+            None,
+            False,
+        )
 
     assert _cli.cmd_bench(A()) == 1
     assert "performance regression" in capsys.readouterr().err
@@ -186,10 +229,17 @@ def test_bench_check_fails_below_the_floor(monkeypatch, capsys):
     assert _cli.cmd_bench(A()) == 0
 
 
-@pytest.mark.parametrize("script", ["table1.py", "figure2.py", "lambda_sweep.py", "bench_design.py", "bench_sim.py", "profile_sim.py"])
+@pytest.mark.parametrize(
+    "script", ["table1.py", "figure2.py", "lambda_sweep.py", "bench_design.py", "bench_sim.py", "profile_sim.py"]
+)
 def test_experiments_run_in_reduced_size(script, tmp_path):
-    r = subprocess.run([sys.executable, str(ROOT / "experiments" / script), "--smoke"], capture_output=True, text=True,
-                       cwd=tmp_path, timeout=600)
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / script), "--smoke"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip()
 
@@ -200,20 +250,28 @@ def test_bench_sees_one_device_per_core():
     import os
 
     code = "from jaxetc.studies.bench import _device_kind; print(_device_kind())"
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""})
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""}
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().startswith(f"{len(os.sched_getaffinity(0))} x"), r.stdout
     # cvxpy imports JAX: the commands that design before they simulate (bench, reproduce, tune, sweep, optimize)
     # import it first, and had run every simulation on one device
-    code = ("import cvxpy, jaxetc; r = jaxetc.monte_carlo('paper-21b', samples=8, horizon=0.2, cost=False); "
-            "print(r.devices)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""})
+    code = (
+        "import cvxpy, jaxetc; r = jaxetc.monte_carlo('paper-21b', samples=8, horizon=0.2, cost=False); "
+        "print(r.devices)"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""}
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == str(len(os.sched_getaffinity(0))), r.stdout
     # a process restricted to one core (taskset, a container's cpuset) gets one device, not one per core of
     # the machine
     one = min(os.sched_getaffinity(0))
     pinned = f"import os, sys; os.sched_setaffinity(0, {{{one}}}); os.execv(sys.executable, [sys.executable, '-c', {code!r}])"
-    r = subprocess.run([sys.executable, "-c", pinned], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""})
+    r = subprocess.run(
+        [sys.executable, "-c", pinned], capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": ""}
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "1", r.stdout

@@ -15,8 +15,11 @@ from jaxetc.sim.accumulators import Transmissions
 
 U = np.finfo(float).eps / 2
 
-values = st.lists(st.one_of(st.floats(-1e6, 1e6, allow_nan=False), st.sampled_from([math.nan, math.inf, -math.inf, 0.0])),
-                  min_size=0, max_size=60)
+values = st.lists(
+    st.one_of(st.floats(-1e6, 1e6, allow_nan=False), st.sampled_from([math.nan, math.inf, -math.inf, 0.0])),
+    min_size=0,
+    max_size=60,
+)
 
 
 @st.composite
@@ -37,7 +40,7 @@ def merged(parts, merge, picks):
     k = 0
     while len(parts) > 1:
         i = picks[k % len(picks)] % (len(parts) - 1)
-        parts[i:i + 2] = [merge(parts[i], parts[i + 1])]
+        parts[i : i + 2] = [merge(parts[i], parts[i + 1])]
         k += 1
     return parts[0]
 
@@ -97,8 +100,11 @@ def test_comoments_and_the_pooled_ratio_merge(case):
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, 40), st.floats(0.0, 5.0), st.floats(0.001, 0.5)), min_size=1, max_size=40),
-       st.lists(st.integers(0, 40), max_size=5), st.randoms(use_true_random=False))
+@given(
+    st.lists(st.tuples(st.integers(0, 40), st.floats(0.0, 5.0), st.floats(0.001, 0.5)), min_size=1, max_size=40),
+    st.lists(st.integers(0, 40), max_size=5),
+    st.randoms(use_true_random=False),
+)
 def test_the_transmission_summary_merges_in_any_order(conds, cuts, rnd):
     """The accumulator's own partial results (counts, pooled ratio, per-figure summaries) over chunks of
     per-condition rows, merged in a shuffled order, give the one-pass figures: integers exactly."""
@@ -106,9 +112,14 @@ def test_the_transmission_summary_merges_in_any_order(conds, cuts, rnd):
     t_first = np.where(n >= 1, [c[1] for c in conds], np.nan)
     t_last = np.where(n >= 1, t_first + np.maximum(n - 1, 0) * [c[2] for c in conds], np.nan)
     two = n >= 2
-    rows = {"n_events": n, "t_first": t_first, "t_last": t_last, "iet_min": np.where(two, [c[2] for c in conds], np.nan),
-            "iet_max": np.where(two, [c[2] for c in conds], np.nan),
-            "iet_mean": np.where(two, (t_last - t_first) / np.maximum(n - 1, 1), np.nan)}
+    rows = {
+        "n_events": n,
+        "t_first": t_first,
+        "t_last": t_last,
+        "iet_min": np.where(two, [c[2] for c in conds], np.nan),
+        "iet_max": np.where(two, [c[2] for c in conds], np.nan),
+        "iet_mean": np.where(two, (t_last - t_first) / np.maximum(n - 1, 1), np.nan),
+    }
     acc = Transmissions()
     one = acc.finalize(acc.summarize(rows, {}))
     bounds = sorted({0, len(conds), *[min(c, len(conds)) for c in cuts]})

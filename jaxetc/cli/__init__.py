@@ -46,8 +46,11 @@ def _version() -> str:
 def build_parser():
     from . import design, sim, studies
 
-    parser = _Parser(prog="jaxetc", description="Certified co-design and fast statistical evaluation of output-feedback "
-                     "event-triggered controllers (Abdelrahim, Postoyan, Daafouz, Nesic, CDC 2014).")
+    parser = _Parser(
+        prog="jaxetc",
+        description="Certified co-design and fast statistical evaluation of output-feedback "
+        "event-triggered controllers (Abdelrahim, Postoyan, Daafouz, Nesic, CDC 2014).",
+    )
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     design.add_parsers(sub)
@@ -120,7 +123,13 @@ def _redeliver(unraisable) -> None:
     with a traceback); the signal is sent again from a helper thread, so that it is raised in the main
     thread once it is out of there. Other unraisable exceptions are not for the user's terminal."""
     exc = unraisable.exc_value
-    sig = signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM if isinstance(exc, _Terminated) else None
+    sig = (
+        signal.SIGINT
+        if isinstance(exc, KeyboardInterrupt)
+        else signal.SIGTERM
+        if isinstance(exc, _Terminated)
+        else None
+    )
     if sig is not None:
         t = threading.Timer(0.02, os.kill, (os.getpid(), sig))
         t.daemon = True

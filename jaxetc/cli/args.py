@@ -30,13 +30,13 @@ class _Typed:
             raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[-1]) from None
 
 
-
 def mode(value: str) -> str:
     """A registered rule's kind (an alias resolved), read when the command line is parsed."""
     try:
         return rules.canonical(value, "--mode")
     except InputError as exc:
         raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[1]) from None
+
 
 def typed(fn, name, **kw):
     return _Typed(fn, name, **kw)
@@ -77,43 +77,85 @@ class deprecated(argparse.Action):
 
 def add_sim_options(p, samples: bool = False):
     """The simulator's options (simulate, evaluate)."""
-    p.add_argument("design", metavar="DESIGN",
-                   help="design document (JSON) or a shipped design: paper-19, paper-21a, paper-21b (the paper's printed rows)")
+    p.add_argument(
+        "design",
+        metavar="DESIGN",
+        help="design document (JSON) or a shipped design: paper-19, paper-21a, paper-21b (the paper's printed rows)",
+    )
     p.add_argument("--horizon", type=positive_number, default=20.0, help="simulated time in seconds (default 20)")
-    p.add_argument("--mode", type=mode, default=None, metavar="RULE",
-                   help=f"triggering rule: {', '.join(rules.kinds())} (default: the design's trigger.kind, else rule14, "
-                        "the paper's rule (14); 'continuous' is accepted as its former name)")
-    p.add_argument("--h", type=positive_number, default=None,
-                   help="seconds: the step (rule14, decentralized) or the sampling period (periodic, petc); default from the design")
-    p.add_argument("--dh-sigma", type=pair, default=None,
-                   help="decentralized (Donkers & Heemels): sigma_y[,sigma_u], relative thresholds (default 1e-3)")
-    p.add_argument("--dh-eps", type=pair, default=None,
-                   help="decentralized: eps_y[,eps_u], absolute thresholds (default 1e-3)")
+    p.add_argument(
+        "--mode",
+        type=mode,
+        default=None,
+        metavar="RULE",
+        help=f"triggering rule: {', '.join(rules.kinds())} (default: the design's trigger.kind, else rule14, "
+        "the paper's rule (14); 'continuous' is accepted as its former name)",
+    )
+    p.add_argument(
+        "--h",
+        type=positive_number,
+        default=None,
+        help="seconds: the step (rule14, decentralized) or the sampling period (periodic, petc); default from the design",
+    )
+    p.add_argument(
+        "--dh-sigma",
+        type=pair,
+        default=None,
+        help="decentralized (Donkers & Heemels): sigma_y[,sigma_u], relative thresholds (default 1e-3)",
+    )
+    p.add_argument(
+        "--dh-eps", type=pair, default=None, help="decentralized: eps_y[,eps_u], absolute thresholds (default 1e-3)"
+    )
     p.add_argument("--sigma", dest="dh_sigma", type=pair, action=deprecated, new="--dh-sigma", help=argparse.SUPPRESS)
     p.add_argument("--eps", dest="dh_eps", type=pair, action=deprecated, new="--dh-eps", help=argparse.SUPPRESS)
-    p.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="arithmetic of the kernel (default float64)")
-    p.add_argument("--max-steps", type=_bounded(checks.MAX_STEPS), default=None,
-                   help="iterations per condition before it is stopped with a status (default from the horizon)")
-    p.add_argument("--allow-uncertified", action="store_true",
-                   help="simulate a design whose guarantee does not hold (A1 not Hurwitz, T >= MASP, a failing certificate)")
+    p.add_argument(
+        "--dtype", choices=("float64", "float32"), default="float64", help="arithmetic of the kernel (default float64)"
+    )
+    p.add_argument(
+        "--max-steps",
+        type=_bounded(checks.MAX_STEPS),
+        default=None,
+        help="iterations per condition before it is stopped with a status (default from the horizon)",
+    )
+    p.add_argument(
+        "--allow-uncertified",
+        action="store_true",
+        help="simulate a design whose guarantee does not hold (A1 not Hurwitz, T >= MASP, a failing certificate)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
 
 
 def add_cost_options(p):
-    p.add_argument("--cost-q", type=nonneg_number, default=None,
-                   help="weight q of the cost int xp' (q I) xp + uhat' (r I) uhat dt (default 1, or the design's cost.Q)")
-    p.add_argument("--cost-r", type=nonneg_number, default=None, help="weight r of the held input in the cost (default 0, or the design's cost.R)")
+    p.add_argument(
+        "--cost-q",
+        type=nonneg_number,
+        default=None,
+        help="weight q of the cost int xp' (q I) xp + uhat' (r I) uhat dt (default 1, or the design's cost.Q)",
+    )
+    p.add_argument(
+        "--cost-r",
+        type=nonneg_number,
+        default=None,
+        help="weight r of the held input in the cost (default 0, or the design's cost.R)",
+    )
 
 
 def add_cluster_option(p):
-    p.add_argument("--cluster", default=None, metavar="ADDRESS", type=cluster_address,
-                   help="run on a Dask cluster: tcp://host:8786 (a running scheduler) or local:N (N worker processes "
-                        "started here); needs jaxetc[cluster]")
+    p.add_argument(
+        "--cluster",
+        default=None,
+        metavar="ADDRESS",
+        type=cluster_address,
+        help="run on a Dask cluster: tcp://host:8786 (a running scheduler) or local:N (N worker processes "
+        "started here); needs jaxetc[cluster]",
+    )
 
 
 def add_output_file(p, what="the result", name="--out"):
-    p.add_argument(name, default=None, metavar="FILE", help=f"write {what} to FILE (refused if it exists, unless --force)")
+    p.add_argument(
+        name, default=None, metavar="FILE", help=f"write {what} to FILE (refused if it exists, unless --force)"
+    )
 
 
 max_events = _bounded(checks.MAX_FIRST_EVENTS)

@@ -28,8 +28,13 @@ def _paths(a):
         files["plot"] = out.with_name(stem + "_pareto.png")
     files["history"] = out.with_name(stem + "_history.png")
     files["importances"] = out.with_name(stem + "_importances.png")
-    what = {"design": "--out", "csv": "--out (its _pareto.csv)", "plot": "--out (its _pareto.png)",
-            "history": "--out (its _history.png)", "importances": "--out (its _importances.png)"}
+    what = {
+        "design": "--out",
+        "csv": "--out (its _pareto.csv)",
+        "plot": "--out (its _pareto.png)",
+        "history": "--out (its _history.png)",
+        "importances": "--out (its _importances.png)",
+    }
     return out, {k: check_output_file(p, a.force, what[k]) for k, p in files.items()}
 
 
@@ -38,8 +43,10 @@ def _g(v, fmt=".4g"):
 
 
 def _row(name, f):
-    return (f"  {name:<16} {_g(f['T']):>9} {_g(f['tau_avg']):>9} {_g(f['tau_min']):>9} {_g(f['cost']):>10} "
-            f"{_g(f['cost_ratio']):>8} {_g(f['decay_rate'], '.3g'):>8}")
+    return (
+        f"  {name:<16} {_g(f['T']):>9} {_g(f['tau_avg']):>9} {_g(f['tau_min']):>9} {_g(f['cost']):>10} "
+        f"{_g(f['cost_ratio']):>8} {_g(f['decay_rate'], '.3g'):>8}"
+    )
 
 
 def cmd_optimize(a):
@@ -59,17 +66,34 @@ def cmd_optimize(a):
     if a.cluster and O._is_sqlite(storage) and not a.cluster.startswith("local:"):
         host = a.cluster.split("://", 1)[-1].split(":", 1)[0]
         if host not in ("localhost", "127.0.0.1", "::1"):
-            raise InputError("--storage: a SQLite file is not shared between machines; a remote --cluster needs a "
-                             "database server, e.g. --storage postgresql://user@host/db")
+            raise InputError(
+                "--storage: a SQLite file is not shared between machines; a remote --cluster needs a "
+                "database server, e.g. --storage postgresql://user@host/db"
+            )
     from ..studies.cluster import cluster_client
 
     with cluster_client(a.cluster) as executor:
         # with no feasible design, the error says what limits the search; nothing is written but the study
-        res = O.optimize(a.plant, maximize=maximize, constraints=constraints,
-                         trials=a.trials if a.trials is not None else O.DEFAULT_TRIALS, samples=a.samples,
-                         horizon=a.horizon, radius=a.radius, seed=a.seed, storage=storage, study=a.study,
-                         pareto=pareto, workers=a.workers, client=executor.client if executor is not None else None, cost_q=a.cost_q, cost_r=a.cost_r,
-                         force=a.force, progress=not a.quiet, out=out)
+        res = O.optimize(
+            a.plant,
+            maximize=maximize,
+            constraints=constraints,
+            trials=a.trials if a.trials is not None else O.DEFAULT_TRIALS,
+            samples=a.samples,
+            horizon=a.horizon,
+            radius=a.radius,
+            seed=a.seed,
+            storage=storage,
+            study=a.study,
+            pareto=pareto,
+            workers=a.workers,
+            client=executor.client if executor is not None else None,
+            cost_q=a.cost_q,
+            cost_r=a.cost_r,
+            force=a.force,
+            progress=not a.quiet,
+            out=out,
+        )
     written, notes = [], []
     if pareto is None:
         res.best.save(files["design"])
@@ -90,21 +114,30 @@ def cmd_optimize(a):
         return 0
     c = res.trials
     goal = f"pareto {','.join(res.objective)}" if pareto is not None else f"maximize {res.objective[0]}"
-    print(f"jaxetc optimize: {goal}" + (f" subject to {', '.join(map(str, res.constraints))}" if res.constraints else "")
-          + f" ({res.config['samples']} initial conditions, seed {res.config['seed']}, {res.config['horizon']:g} s)")
-    print(f"  trials: {c['finished']} finished of {c['budget']} ({c['run_here']} run now): {c['complete']} simulated, "
-          f"{c['feasible']} feasible, {c['not_certified']} without a certified design, {c['not_simulated']} with T "
-          f"below a bound, {c['failed']} failed; {c['retried']} retried; {res.wall_s:.0f} s")
+    print(
+        f"jaxetc optimize: {goal}"
+        + (f" subject to {', '.join(map(str, res.constraints))}" if res.constraints else "")
+        + f" ({res.config['samples']} initial conditions, seed {res.config['seed']}, {res.config['horizon']:g} s)"
+    )
+    print(
+        f"  trials: {c['finished']} finished of {c['budget']} ({c['run_here']} run now): {c['complete']} simulated, "
+        f"{c['feasible']} feasible, {c['not_certified']} without a certified design, {c['not_simulated']} with T "
+        f"below a bound, {c['failed']} failed; {c['retried']} retried; {res.wall_s:.0f} s"
+    )
     print(f"  study {res.study!r} in {O._public_url(res.storage)}")
     hdr = f"  {'':<16} {'T':>9} {'tau_avg':>9} {'tau_min':>9} {'cost':>10} {'cost/cont':>8} {'decay':>8}"
     if pareto is None:
         b, o = res.best, res.best.info["optimize"]
         p = o["params"]
-        print(f"  winner: trial #{o['trial']}, weights {', '.join(f'{w:.4g}' for w in p['weights'])}, time scale "
-              f"{p['time_scale']:.4g}, eps1 = {b.eps1:.6g} ({p['eps1_rel']:.3g} mu0), mu = {b.mu:.6g}, T = {b.T:.6g} s "
-              f"(MASP {b.masp:.6g}), L = {b.L:.4g}, {'CERTIFIED' if b.certified else 'NOT CERTIFIED'}")
+        print(
+            f"  winner: trial #{o['trial']}, weights {', '.join(f'{w:.4g}' for w in p['weights'])}, time scale "
+            f"{p['time_scale']:.4g}, eps1 = {b.eps1:.6g} ({p['eps1_rel']:.3g} mu0), mu = {b.mu:.6g}, T = {b.T:.6g} s "
+            f"(MASP {b.masp:.6g}), L = {b.L:.4g}, {'CERTIFIED' if b.certified else 'NOT CERTIFIED'}"
+        )
         fr = o["fresh"]
-        print(f"  measured on fresh initial conditions ({fr['samples']}, seed {fr['seed']}), the paper's designs on the same:")
+        print(
+            f"  measured on fresh initial conditions ({fr['samples']}, seed {fr['seed']}), the paper's designs on the same:"
+        )
         print(hdr)
         print(_row("winner (fresh)", res.fresh))
         print(_row("winner (search)", res.search))
@@ -112,10 +145,14 @@ def cmd_optimize(a):
             print(_row(k, v["fresh"]) + ("" if v["fresh_feasible"] else "  (constraints not met)"))
         unmet = [k for k, ok in fr["constraints_met"].items() if not ok]
         if unmet:
-            print(f"  warning: on the fresh conditions the winner does not meet {', '.join(unmet)} "
-                  "(it met them on the search's); more --samples make the search's figures closer")
-        print(f"  tau_avg on fresh conditions: {res.fresh['tau_avg']:.4g} s, 95% CI [{res.fresh['tau_avg_ci'][0]:.4g}, "
-              f"{res.fresh['tau_avg_ci'][1]:.4g}]")
+            print(
+                f"  warning: on the fresh conditions the winner does not meet {', '.join(unmet)} "
+                "(it met them on the search's); more --samples make the search's figures closer"
+            )
+        print(
+            f"  tau_avg on fresh conditions: {res.fresh['tau_avg']:.4g} s, 95% CI [{res.fresh['tau_avg_ci'][0]:.4g}, "
+            f"{res.fresh['tau_avg_ci'][1]:.4g}]"
+        )
     else:
         print(f"  {len(res.pareto)} non-dominated certified designs meeting the constraints (search conditions):")
         print(hdr)
@@ -134,31 +171,69 @@ def add_parser(sub):
 
     p = sub.add_parser("optimize", help="search weights, time scale and trigger for a measured objective (Optuna)")
     p.add_argument("plant", metavar="PLANT", help="plant JSON {A, B, C}, a design document, or donkers2012")
-    p.add_argument("--maximize", default=None, metavar="FIGURE",
-                   help="the figure to maximise: tau_avg (default), tau_min or T")
-    p.add_argument("--constraint", action="append", default=None, metavar="NAME<=V",
-                   help="a bound on a Monte Carlo mean, repeatable: T>=0.07, cost<=3700, decay_rate<=-0.2, "
-                        "cost_ratio<=1.5, tau_min>=..., tau_avg>=... (operators <=, >=, <, >)")
-    p.add_argument("--pareto", default=None, metavar="A,B",
-                   help="two figures, e.g. tau_avg,cost: the non-dominated designs (NSGA-II), as FILE_pareto.csv and .png")
-    p.add_argument("--trials", type=A.trials, default=None,
-                   help=f"finished trials in the study (a resumed study runs the missing ones; default {DEFAULT_TRIALS})")
-    p.add_argument("--samples", type=A.samples, default=100,
-                   help="initial conditions per trial, the same for all (default 100); the winner is re-evaluated "
-                        "on 10x as many fresh ones")
+    p.add_argument(
+        "--maximize", default=None, metavar="FIGURE", help="the figure to maximise: tau_avg (default), tau_min or T"
+    )
+    p.add_argument(
+        "--constraint",
+        action="append",
+        default=None,
+        metavar="NAME<=V",
+        help="a bound on a Monte Carlo mean, repeatable: T>=0.07, cost<=3700, decay_rate<=-0.2, "
+        "cost_ratio<=1.5, tau_min>=..., tau_avg>=... (operators <=, >=, <, >)",
+    )
+    p.add_argument(
+        "--pareto",
+        default=None,
+        metavar="A,B",
+        help="two figures, e.g. tau_avg,cost: the non-dominated designs (NSGA-II), as FILE_pareto.csv and .png",
+    )
+    p.add_argument(
+        "--trials",
+        type=A.trials,
+        default=None,
+        help=f"finished trials in the study (a resumed study runs the missing ones; default {DEFAULT_TRIALS})",
+    )
+    p.add_argument(
+        "--samples",
+        type=A.samples,
+        default=100,
+        help="initial conditions per trial, the same for all (default 100); the winner is re-evaluated "
+        "on 10x as many fresh ones",
+    )
     p.add_argument("--horizon", type=A.positive_number, default=20.0, help="simulated time in seconds (default 20)")
-    p.add_argument("--radius", type=A.positive_number, default=25.0, help="radius of the ball of initial conditions (default 25)")
-    p.add_argument("--seed", type=A.seed, default=0, help="seed of the sampler and of the initial conditions (default 0; fresh ones: seed + 1)")
-    p.add_argument("--storage", default=None, metavar="URL",
-                   help="Optuna RDB storage (default sqlite:///STEM.optuna.db beside --out); postgresql://... or "
-                        "mysql://... to share a study between machines")
-    p.add_argument("--study", default="optimize", metavar="NAME", help="the study's name in the storage (default optimize)")
+    p.add_argument(
+        "--radius", type=A.positive_number, default=25.0, help="radius of the ball of initial conditions (default 25)"
+    )
+    p.add_argument(
+        "--seed",
+        type=A.seed,
+        default=0,
+        help="seed of the sampler and of the initial conditions (default 0; fresh ones: seed + 1)",
+    )
+    p.add_argument(
+        "--storage",
+        default=None,
+        metavar="URL",
+        help="Optuna RDB storage (default sqlite:///STEM.optuna.db beside --out); postgresql://... or "
+        "mysql://... to share a study between machines",
+    )
+    p.add_argument(
+        "--study", default="optimize", metavar="NAME", help="the study's name in the storage (default optimize)"
+    )
     p.add_argument("--workers", type=A.workers, default=1, help="local worker processes sharing the study (default 1)")
     A.add_cost_options(p)
-    p.add_argument("--out", default=None, metavar="FILE",
-                   help="the design document (default optimize.json); the storage and the figures go beside it")
-    p.add_argument("--force", action="store_true",
-                   help="overwrite the output files, and discard a study of that name run with other arguments")
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="FILE",
+        help="the design document (default optimize.json); the storage and the figures go beside it",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite the output files, and discard a study of that name run with other arguments",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     A.add_cluster_option(p)

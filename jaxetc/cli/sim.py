@@ -28,14 +28,18 @@ def load_z0_file(path) -> np.ndarray:
     if size == 0:
         raise InputError(f"--z0-file: {path} is empty")
     if p.suffix != ".npy" and size > MAX_TEXT_BYTES:
-        raise InputError(f"--z0-file: {path} is {size / 2**20:.0f} MiB of text, more than {MAX_TEXT_BYTES >> 20} MiB; "
-                         "give the initial conditions as .npy")
+        raise InputError(
+            f"--z0-file: {path} is {size / 2**20:.0f} MiB of text, more than {MAX_TEXT_BYTES >> 20} MiB; "
+            "give the initial conditions as .npy"
+        )
     try:
         if p.suffix == ".npy":
             a = np.load(p, allow_pickle=False, mmap_mode="r")
             if a.size * 8 > checks.MAX_BUFFER_BYTES:
-                raise InputError(f"--z0-file: {path} holds {a.size:,} numbers, more than "
-                                 f"{checks.MAX_BUFFER_BYTES // 8:,} (8 bytes each) fit")
+                raise InputError(
+                    f"--z0-file: {path} holds {a.size:,} numbers, more than "
+                    f"{checks.MAX_BUFFER_BYTES // 8:,} (8 bytes each) fit"
+                )
             a = np.array(a)
         else:
             import warnings
@@ -78,21 +82,28 @@ def design_and_system(a):
     design = load_design(a.design)
     g = guarantee(design, a.mode, a.h)
     if g["status"] in ("fails", "uncertified") and not a.allow_uncertified:
-        raise InputError(f"DESIGN {a.design}: the guarantee does not hold ({'; '.join(g['reasons'])}); "
-                         "pass --allow-uncertified to simulate it anyway")
+        raise InputError(
+            f"DESIGN {a.design}: the guarantee does not hold ({'; '.join(g['reasons'])}); "
+            "pass --allow-uncertified to simulate it anyway"
+        )
     shielded_import(*SIM_LIBS)
     from ..sim.system import HybridSystem
 
     cq = getattr(a, "cost_q", None)
     cr = getattr(a, "cost_r", None)
     try:
-        system = HybridSystem.from_design(design, mode=a.mode, h=a.h, sigma=a.dh_sigma, eps=a.dh_eps, cost_q=cq, cost_r=cr)
+        system = HybridSystem.from_design(
+            design, mode=a.mode, h=a.h, sigma=a.dh_sigma, eps=a.dh_eps, cost_q=cq, cost_r=cr
+        )
     except (OverflowError, ZeroDivisionError) as exc:  # a table of the simulator beyond float64
         kind = a.mode or design.trigger_extra.get("kind", "rule14")
         h = a.h if a.h is not None else design.trigger_extra.get("h")
-        raise InputError(f"DESIGN {a.design}: the simulator's tables are beyond float64 ({type(exc).__name__}) for "
-                         f"mode {kind}, gamma = {design.gamma:.3g}, T = {design.T:.3g}"
-                         + (f", --h {h:.3g}" if h is not None else "") + "; a smaller --h or T") from None
+        raise InputError(
+            f"DESIGN {a.design}: the simulator's tables are beyond float64 ({type(exc).__name__}) for "
+            f"mode {kind}, gamma = {design.gamma:.3g}, T = {design.T:.3g}"
+            + (f", --h {h:.3g}" if h is not None else "")
+            + "; a smaller --h or T"
+        ) from None
     return design, g, system
 
 
@@ -105,10 +116,14 @@ def cmd_simulate(a):
     z0 = checks.numbers_list(a.z0, "--z0")
     nx, nz = _sizes(a.design)
     if len(z0) != nz:
-        raise InputError(f"--z0: expected {nz} values (x = (xp, xc): {nx}, then e = (e_y, e_u): {nz - nx}), got {len(z0)}")
+        raise InputError(
+            f"--z0: expected {nz} values (x = (xp, xc): {nx}, then e = (e_y, e_u): {nz - nx}), got {len(z0)}"
+        )
     if a.dt is not None and a.horizon / a.dt > MAX_SAMPLED_POINTS:
-        raise InputError(f"--dt: {a.horizon / a.dt:.3g} points on the grid over {a.horizon:g} s; at most "
-                         f"{MAX_SAMPLED_POINTS:,} (a larger --dt or a shorter --horizon)")
+        raise InputError(
+            f"--dt: {a.horizon / a.dt:.3g} points on the grid over {a.horizon:g} s; at most "
+            f"{MAX_SAMPLED_POINTS:,} (a larger --dt or a shorter --horizon)"
+        )
     design, g, system = design_and_system(a)
     from ..stats.simulate import simulate
 
@@ -118,8 +133,10 @@ def cmd_simulate(a):
         dt = a.horizon / 2000.0
     if dt is not None and a.horizon / dt > MAX_SAMPLED_POINTS:
         # the states are reconstructed on the host point by point (a matrix exponential each, about a millisecond)
-        raise InputError(f"--dt: {a.horizon / dt:.3g} points on the grid over {a.horizon:g} s; at most "
-                         f"{MAX_SAMPLED_POINTS:,} (a larger --dt or a shorter --horizon)")
+        raise InputError(
+            f"--dt: {a.horizon / dt:.3g} points on the grid over {a.horizon:g} s; at most "
+            f"{MAX_SAMPLED_POINTS:,} (a larger --dt or a shorter --horizon)"
+        )
     res = simulate(system, z0, horizon=a.horizon, dtype=a.dtype, max_events=a.max_events, max_steps=a.max_steps, dt=dt)
     res = res.__class__(**{**res.__dict__, "guarantee": g})
     if csvp is not None:
@@ -139,8 +156,10 @@ def cmd_simulate(a):
             print(f"  first transmission at {res.event_times[0]:.6g} s")
         if iet.size:
             print(f"  inter-transmission times: min {iet.min():.6g}, mean {iet.mean():.6g}, max {iet.max():.6g} s")
-        print(f"  cost {res.cost:.6g} (continuous feedback {res.cost_continuous:.6g}, ratio {res.cost_ratio:.4g}), "
-              f"decay rate {res.decay_rate:.4g} /s")
+        print(
+            f"  cost {res.cost:.6g} (continuous feedback {res.cost_continuous:.6g}, ratio {res.cost_ratio:.4g}), "
+            f"decay rate {res.decay_rate:.4g} /s"
+        )
         for what, p in (("plot", plot), ("trajectory", csvp)):
             if p is not None:
                 print(f"  {what} written to {p}")
@@ -153,8 +172,9 @@ def cmd_evaluate(a):
         OutputDir.check(a.out, EVALUATE_FILES, a.force)  # before any work
     z0 = load_z0_file(a.z0_file) if a.z0_file is not None else None  # before the heavy imports
     if z0 is not None and z0.shape[1] != _sizes(a.design)[1]:
-        raise InputError(f"--z0-file: expected {_sizes(a.design)[1]} columns (x = (xp, xc), then e = (e_y, e_u)), "
-                         f"got {z0.shape[1]}")
+        raise InputError(
+            f"--z0-file: expected {_sizes(a.design)[1]} columns (x = (xp, xc), then e = (e_y, e_u)), got {z0.shape[1]}"
+        )
     design, g, system = design_and_system(a)
     from ..stats.driver import monte_carlo
     from ..stats.export import CsvWriter
@@ -163,28 +183,57 @@ def cmd_evaluate(a):
         checks.initial_size(float(np.max(np.abs(z0))), system.homogeneous, system.kind, "--z0-file", a.dtype)
     else:
         checks.initial_size(a.radius, system.homogeneous, system.kind, "--radius", a.dtype)
-    spec_key = {"design": design.to_dict(), "mode": system.kind, "h": system.h, "samples": a.samples, "radius": a.radius,
-                "horizon": a.horizon, "seed": a.seed, "z0_file": str(a.z0_file), "dtype": a.dtype, "cost": not a.no_cost,
-                "cost_q": a.cost_q, "cost_r": a.cost_r, "first_events": a.first_events}
+    spec_key = {
+        "design": design.to_dict(),
+        "mode": system.kind,
+        "h": system.h,
+        "samples": a.samples,
+        "radius": a.radius,
+        "horizon": a.horizon,
+        "seed": a.seed,
+        "z0_file": str(a.z0_file),
+        "dtype": a.dtype,
+        "cost": not a.no_cost,
+        "cost_q": a.cost_q,
+        "cost_r": a.cost_r,
+        "first_events": a.first_events,
+    }
     # not the chunk size: a resumed run without --chunk-size keeps its chunk store's, and the store refuses another
     if a.out is not None:
         od = OutputDir(a.out, EVALUATE_FILES, a.force, key=spec_key)
         from . import INTERRUPT_HINT
 
-        INTERRUPT_HINT[0] = (f"the finished chunks are kept in {od.staging}: rerun the same command to resume "
-                             "(--force starts anew)")
+        INTERRUPT_HINT[0] = (
+            f"the finished chunks are kept in {od.staging}: rerun the same command to resume (--force starts anew)"
+        )
     from ..studies.cluster import cluster_client
 
     csvw = None
     try:
         with cluster_client(a.cluster) as executor:
             csvw = CsvWriter(od.path("per_ic.csv"), atomic=False) if od is not None else None
-            res = monte_carlo(system, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed, z0=z0,
-                              chunk=a.chunk, chunk_size=a.chunk_size, devices=a.devices, dtype=a.dtype,
-                              progress=not a.quiet, first_events=a.first_events, histogram=od is not None,
-                              max_steps=a.max_steps, cost=not a.no_cost, keep_rows=od is None,
-                              store=od.path("chunks") if od is not None else None, force_store=a.force, executor=executor,
-                              rows_sink=(lambda r: csvw.write(r["rows"], r["start"])) if csvw is not None else None)
+            res = monte_carlo(
+                system,
+                samples=a.samples,
+                radius=a.radius,
+                horizon=a.horizon,
+                seed=a.seed,
+                z0=z0,
+                chunk=a.chunk,
+                chunk_size=a.chunk_size,
+                devices=a.devices,
+                dtype=a.dtype,
+                progress=not a.quiet,
+                first_events=a.first_events,
+                histogram=od is not None,
+                max_steps=a.max_steps,
+                cost=not a.no_cost,
+                keep_rows=od is None,
+                store=od.path("chunks") if od is not None else None,
+                force_store=a.force,
+                executor=executor,
+                rows_sink=(lambda r: csvw.write(r["rows"], r["start"])) if csvw is not None else None,
+            )
         if csvw is not None:
             csvw.close()
             csvw = None
@@ -203,7 +252,9 @@ def cmd_evaluate(a):
     summary["guarantee"] = g
     if od is not None:
         write_text(od.path("summary.json"), dumps(summary, indent=2) + "\n")
-        res.plot_histogram(od.path("histogram.png"), title=f"{a.design}: {res.mode}, {res.samples} initial conditions, {a.horizon:g} s")
+        res.plot_histogram(
+            od.path("histogram.png"), title=f"{a.design}: {res.mode}, {res.samples} initial conditions, {a.horizon:g} s"
+        )
         od.commit()
     if a.json:
         print(dumps(summary))
@@ -212,16 +263,24 @@ def cmd_evaluate(a):
         print(f"jaxetc evaluate ({res.mode}): {res.samples} initial conditions, radius {a.radius:g}, {a.horizon:g} s")
         print(f"  guarantee: {describe(g)}")
         print(f"  tau_min = {res.tau_min:.6g} s   tau_avg = {res.tau_avg:.6g} s  (95% CI {lo:.6g} .. {hi:.6g})")
-        print(f"  mean of per-condition averages = {res.tau_avg_per_ic:.6g} s; {res.events_per_ic:.1f} transmissions per condition")
+        print(
+            f"  mean of per-condition averages = {res.tau_avg_per_ic:.6g} s; {res.events_per_ic:.1f} transmissions per condition"
+        )
         if not a.no_cost:
             c, r, d = res.summary("cost"), res.summary("cost_ratio"), res.summary("decay_rate")
-            print(f"  cost = {c['mean']:.6g} (95% CI {c['ci'][0]:.6g} .. {c['ci'][1]:.6g}), cost / continuous feedback = "
-                  f"{r['mean']:.4g}, decay rate = {d['mean']:.4g} /s")
-        print(f"  status: {res.status_counts}; wall {res.wall_s:.2f} s + compilation {res.compile_s:.2f} s, "
-              f"{res.ic_seconds_per_s:.0f} IC-s/s on {res.devices} device(s)")
+            print(
+                f"  cost = {c['mean']:.6g} (95% CI {c['ci'][0]:.6g} .. {c['ci'][1]:.6g}), cost / continuous feedback = "
+                f"{r['mean']:.4g}, decay rate = {d['mean']:.4g} /s"
+            )
+        print(
+            f"  status: {res.status_counts}; wall {res.wall_s:.2f} s + compilation {res.compile_s:.2f} s, "
+            f"{res.ic_seconds_per_s:.0f} IC-s/s on {res.devices} device(s)"
+        )
         if res.meta.get("resumed_chunks"):
-            print(f"  resumed: {res.meta['resumed_chunks']} of {res.meta['chunks']} chunks kept from the interrupted run; "
-                  "the throughput counts the others")
+            print(
+                f"  resumed: {res.meta['resumed_chunks']} of {res.meta['chunks']} chunks kept from the interrupted run; "
+                "the throughput counts the others"
+            )
         if od is not None:
             print(f"  written: {od.target}/summary.json, per_ic.csv, histogram.png")
     return 0
@@ -233,8 +292,12 @@ def add_parsers(sub):
     A.add_cost_options(p)
     p.add_argument("--z0", required=True, help="x(0) then e(0), comma-separated (tau(0) = 0)")
     p.add_argument("--max-events", type=A.max_events, default=200_000, help="transmissions kept (default 200000)")
-    p.add_argument("--dt", type=A.positive_number, default=None,
-                   help="seconds: sample x_p, x_c, y, uhat, e, |z| on this grid (and at each transmission), in the JSON")
+    p.add_argument(
+        "--dt",
+        type=A.positive_number,
+        default=None,
+        help="seconds: sample x_p, x_c, y, uhat, e, |z| on this grid (and at each transmission), in the JSON",
+    )
     A.add_output_file(p, "the sampled trajectory as CSV (default grid: horizon / 2000)", "--csv")
     A.add_output_file(p, "a plot: plant state, held input, transmissions, inter-transmission times (PNG)", "--plot")
     p.set_defaults(func=cmd_simulate)
@@ -243,19 +306,43 @@ def add_parsers(sub):
     A.add_sim_options(p)
     A.add_cost_options(p)
     p.add_argument("--samples", type=A.samples, default=10_000, help="initial conditions (default 10000)")
-    p.add_argument("--radius", type=A.positive_number, default=25.0, help="radius of the ball of initial conditions in (x, e) (default 25)")
+    p.add_argument(
+        "--radius",
+        type=A.positive_number,
+        default=25.0,
+        help="radius of the ball of initial conditions in (x, e) (default 25)",
+    )
     p.add_argument("--seed", type=A.seed, default=0, help="seed of the initial conditions (default 0)")
-    p.add_argument("--z0-file", default=None, help="initial conditions from a .npy or CSV file (one per row), instead of the ball")
-    p.add_argument("--lanes", dest="chunk", type=A.lanes, default=None,
-                   help="lanes per device: conditions simulated side by side (default 1024, fewer for small batches)")
+    p.add_argument(
+        "--z0-file", default=None, help="initial conditions from a .npy or CSV file (one per row), instead of the ball"
+    )
+    p.add_argument(
+        "--lanes",
+        dest="chunk",
+        type=A.lanes,
+        default=None,
+        help="lanes per device: conditions simulated side by side (default 1024, fewer for small batches)",
+    )
     p.add_argument("--chunk", dest="chunk", type=A.lanes, action=A.deprecated, new="--lanes", help=argparse.SUPPRESS)
-    p.add_argument("--chunk-size", type=A.chunk_size, default=None,
-                   help="conditions per chunk (the unit of resuming and of work on a cluster; default: one launch of all devices)")
+    p.add_argument(
+        "--chunk-size",
+        type=A.chunk_size,
+        default=None,
+        help="conditions per chunk (the unit of resuming and of work on a cluster; default: one launch of all devices)",
+    )
     p.add_argument("--devices", type=A.positive_int, default=None, help="XLA devices to shard over (default all)")
-    p.add_argument("--first-events", type=A.first_events, default=0, help="keep the first K transmission times per condition")
-    p.add_argument("--no-cost", action="store_true", help="skip the control figures (cost, continuous baseline, decay rate)")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="folder for summary.json, per_ic.csv and histogram.png, written whole; a killed run resumes from its finished chunks")
+    p.add_argument(
+        "--first-events", type=A.first_events, default=0, help="keep the first K transmission times per condition"
+    )
+    p.add_argument(
+        "--no-cost", action="store_true", help="skip the control figures (cost, continuous baseline, decay rate)"
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="folder for summary.json, per_ic.csv and histogram.png, written whole; a killed run resumes from its finished chunks",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     A.add_cluster_option(p)
     p.set_defaults(func=cmd_evaluate)

@@ -31,13 +31,26 @@ def cmd_tune(a):
     design = load_design(a.design)
     g = guarantee(design, "rule14")
     if not g["holds"] and not a.allow_uncertified:
-        raise InputError(f"DESIGN {a.design}: its guarantee does not hold ({'; '.join(g['reasons'])}); tune re-certifies "
-                         "every trigger of (8) for its controller, pass --allow-uncertified to start from it anyway")
+        raise InputError(
+            f"DESIGN {a.design}: its guarantee does not hold ({'; '.join(g['reasons'])}); tune re-certifies "
+            "every trigger of (8) for its controller, pass --allow-uncertified to start from it anyway"
+        )
     with _cluster(a) as executor:
-        res = tune(design, eps1_grid=a.eps1_grid, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed,
-                   criterion=a.criterion, progress=not a.quiet, max_cost_ratio=a.max_cost_ratio,
-                   max_decay_rate=a.max_decay_rate, cost_q=a.cost_q, cost_r=a.cost_r,
-                   executor=executor)
+        res = tune(
+            design,
+            eps1_grid=a.eps1_grid,
+            samples=a.samples,
+            radius=a.radius,
+            horizon=a.horizon,
+            seed=a.seed,
+            criterion=a.criterion,
+            progress=not a.quiet,
+            max_cost_ratio=a.max_cost_ratio,
+            max_decay_rate=a.max_decay_rate,
+            cost_q=a.cost_q,
+            cost_r=a.cost_r,
+            executor=executor,
+        )
     if out is not None:
         res.best.save(out)
     if plot is not None:
@@ -47,18 +60,24 @@ def cmd_tune(a):
         d["guarantee"] = guarantee(res.best)
         print(dumps(d))
     else:
-        print(f"jaxetc tune: {len(res.rows)} values of eps1, {sum(r['certified'] for r in res.rows)} certified, "
-              f"criterion {res.criterion} ({res.samples} initial conditions, {res.horizon:g} s)")
+        print(
+            f"jaxetc tune: {len(res.rows)} values of eps1, {sum(r['certified'] for r in res.rows)} certified, "
+            f"criterion {res.criterion} ({res.samples} initial conditions, {res.horizon:g} s)"
+        )
         print(f"  {'eps1':>10} {'mu':>10} {'T':>9} {'tau_avg':>9} {'tau_min':>9} {'cost/cont':>9} {'decay':>8}")
         for r in res.rows:
             if r["certified"]:
                 mark = " <" if r["eps1"] == res.best.eps1 else ("" if r["feasible"] else "  (constraint not met)")
-                print(f"  {r['eps1']:10.4g} {r['mu']:10.4g} {r['T']:9.4g} {r['tau_avg']:9.4g} {r['tau_min']:9.4g} "
-                      f"{r['cost_ratio']:9.4g} {r['decay_rate']:8.3g}{mark}")
+                print(
+                    f"  {r['eps1']:10.4g} {r['mu']:10.4g} {r['T']:9.4g} {r['tau_avg']:9.4g} {r['tau_min']:9.4g} "
+                    f"{r['cost_ratio']:9.4g} {r['decay_rate']:8.3g}{mark}"
+                )
             else:
                 print(f"  {r['eps1']:10.4g}  not certified: {r['reason']}")
         b = res.best
-        print(f"  chosen: eps1 = {b.eps1:.6g}, mu = {b.mu:.6g}, T = {b.T:.6g}, tau_avg = {b.info['tune']['tau_avg']:.6g}")
+        print(
+            f"  chosen: eps1 = {b.eps1:.6g}, mu = {b.mu:.6g}, T = {b.T:.6g}, tau_avg = {b.info['tune']['tau_avg']:.6g}"
+        )
         for what, p in (("design", out), ("plot", plot)):
             if p is not None:
                 print(f"  {what} written to {p}")
@@ -72,20 +91,38 @@ def cmd_sweep(a):
     ts = checks.numbers_list(a.time_scales, "--time-scales")
     out = a.out if a.out is not None else "sweep_out"
     with _cluster(a) as executor:
-        rows = sweep(a.plant, w, ts, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed, out=out,
-                     workers=a.workers, polish=a.polish, progress=not a.quiet, force=a.force, cost_q=a.cost_q,
-                     cost_r=a.cost_r, executor=executor)
+        rows = sweep(
+            a.plant,
+            w,
+            ts,
+            samples=a.samples,
+            radius=a.radius,
+            horizon=a.horizon,
+            seed=a.seed,
+            out=out,
+            workers=a.workers,
+            polish=a.polish,
+            progress=not a.quiet,
+            force=a.force,
+            cost_q=a.cost_q,
+            cost_r=a.cost_r,
+            executor=executor,
+        )
     if a.json:
         print(dumps(rows))
     else:
-        print(f"jaxetc sweep: {len(rows)} points, {sum(r['certified'] == 'True' for r in rows)} certified -> {out}/sweep.csv, {out}/sweep.png")
+        print(
+            f"jaxetc sweep: {len(rows)} points, {sum(r['certified'] == 'True' for r in rows)} certified -> {out}/sweep.csv, {out}/sweep.png"
+        )
         print(f"  {'weights':>28} {'s':>6} {'T':>9} {'eps*mu':>10} {'L':>7} {'tau_avg':>9} {'cost':>9} {'decay':>8}")
         f = lambda r, k: float(r[k]) if r[k] not in ("", None) else float("nan")  # noqa: E731
         for r in rows:
             wt = ",".join(f"{float(r[k]):g}" for k in ("l1", "l2", "l3", "l4"))
             if r["certified"] == "True":
-                print(f"  {wt:>28} {float(r['time_scale']):6g} {f(r, 'T'):9.4g} {f(r, 'eps_mu'):10.4g} {f(r, 'L'):7.4g} "
-                      f"{f(r, 'tau_avg'):9.4g} {f(r, 'cost'):9.4g} {f(r, 'decay_rate'):8.3g}")
+                print(
+                    f"  {wt:>28} {float(r['time_scale']):6g} {f(r, 'T'):9.4g} {f(r, 'eps_mu'):10.4g} {f(r, 'L'):7.4g} "
+                    f"{f(r, 'tau_avg'):9.4g} {f(r, 'cost'):9.4g} {f(r, 'decay_rate'):8.3g}"
+                )
             else:
                 print(f"  {wt:>28} {float(r['time_scale']):6g}  failed: {r['reason']}")
     return 0
@@ -95,9 +132,16 @@ def cmd_reproduce(a):
     from ..studies.reproduce import reproduce
 
     with _cluster(a) as executor:
-        values, report = reproduce(out=a.out, samples=a.samples, quick=a.quick, quiet=a.quiet, force=a.force,
-                                   cost_q=a.cost_q, cost_r=a.cost_r,
-                                   executor=executor)
+        values, report = reproduce(
+            out=a.out,
+            samples=a.samples,
+            quick=a.quick,
+            quiet=a.quiet,
+            force=a.force,
+            cost_q=a.cost_q,
+            cost_r=a.cost_r,
+            executor=executor,
+        )
     if a.json:
         print(dumps(values))
     else:
@@ -120,14 +164,26 @@ def cmd_compare(a):
         parse_rule(s)
     od = OutputDir(a.out, COMPARE_FILES, a.force) if a.out is not None else None
     with _cluster(a) as executor:
-        res = compare(a.design, specs, samples=a.samples, radius=a.radius, horizon=a.horizon, seed=a.seed,
-                      cost_q=a.cost_q, cost_r=a.cost_r, executor=executor, progress=not a.quiet)
+        res = compare(
+            a.design,
+            specs,
+            samples=a.samples,
+            radius=a.radius,
+            horizon=a.horizon,
+            seed=a.seed,
+            cost_q=a.cost_q,
+            cost_r=a.cost_r,
+            executor=executor,
+            progress=not a.quiet,
+        )
     if od is not None:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(COLUMNS)
         for r in res.rows:
-            w.writerow(["" if r[c] is None else (repr(float(r[c])) if isinstance(r[c], float) else r[c]) for c in COLUMNS])
+            w.writerow(
+                ["" if r[c] is None else (repr(float(r[c])) if isinstance(r[c], float) else r[c]) for c in COLUMNS]
+            )
         write_text(od.path("compare.csv"), buf.getvalue())
         write_text(od.path("compare.json"), dumps(res.to_dict(), indent=2) + "\n")
         res.plot(od.path("compare.png"))
@@ -135,15 +191,21 @@ def cmd_compare(a):
     if a.json:
         print(dumps(res.to_dict()))
         return 0
-    print(f"jaxetc compare: {len(res.rows)} rules on the same {res.samples} initial conditions (seed {res.seed}, radius "
-          f"{res.radius:g}), {res.horizon:g} s")
-    print(f"  {'rule':<34} {'guarantee':>12} {'T':>9} {'tau_min':>9} {'tau_avg [95% CI]':>28} {'cost':>9} {'cost/cont':>9} "
-          f"{'decay':>7}")
+    print(
+        f"jaxetc compare: {len(res.rows)} rules on the same {res.samples} initial conditions (seed {res.seed}, radius "
+        f"{res.radius:g}), {res.horizon:g} s"
+    )
+    print(
+        f"  {'rule':<34} {'guarantee':>12} {'T':>9} {'tau_min':>9} {'tau_avg [95% CI]':>28} {'cost':>9} {'cost/cont':>9} "
+        f"{'decay':>7}"
+    )
     g = lambda v, f=".4g": "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, f)  # noqa: E731
     for r in res.rows:
         ci = f"{g(r['tau_avg'])} [{g(r['tau_avg_lo'])}, {g(r['tau_avg_hi'])}]"
-        print(f"  {r['rule']:<34} {r['guarantee']:>12} {g(r['T']):>9} {g(r['tau_min']):>9} {ci:>28} {g(r['cost']):>9} "
-              f"{g(r['cost_ratio']):>9} {g(r['decay_rate'], '.3g'):>7}")
+        print(
+            f"  {r['rule']:<34} {r['guarantee']:>12} {g(r['T']):>9} {g(r['tau_min']):>9} {ci:>28} {g(r['cost']):>9} "
+            f"{g(r['cost_ratio']):>9} {g(r['decay_rate'], '.3g'):>7}"
+        )
     if od is not None:
         print(f"  written: {od.target}/compare.csv, compare.json, compare.png")
     return 0
@@ -173,8 +235,11 @@ def cmd_bench(a):
         floor = json.loads(FLOOR_FILE.read_text())["ratio_vs_numpy_quick"]
         ratio = res.get("ratio_vs_numpy")
         if ratio < floor:
-            print(f"jaxetc: error: performance regression: jaxetc / NumPy = {ratio:.2f}x, below the floor {floor}x "
-                  f"({FLOOR_FILE.name})", file=sys.stderr)
+            print(
+                f"jaxetc: error: performance regression: jaxetc / NumPy = {ratio:.2f}x, below the floor {floor}x "
+                f"({FLOOR_FILE.name})",
+                file=sys.stderr,
+            )
             return 1
         print(f"performance check passed: jaxetc / NumPy = {ratio:.1f}x >= floor {floor}x")
     return 0
@@ -182,8 +247,12 @@ def cmd_bench(a):
 
 def _add_common_sample(p):
     """The initial conditions of a study's evaluations: the same for every point (common random numbers)."""
-    p.add_argument("--samples", type=A.samples, default=100, help="initial conditions per point, the same for all (default 100)")
-    p.add_argument("--radius", type=A.positive_number, default=25.0, help="radius of the ball of initial conditions (default 25)")
+    p.add_argument(
+        "--samples", type=A.samples, default=100, help="initial conditions per point, the same for all (default 100)"
+    )
+    p.add_argument(
+        "--radius", type=A.positive_number, default=25.0, help="radius of the ball of initial conditions (default 25)"
+    )
     p.add_argument("--horizon", type=A.positive_number, default=20.0, help="simulated time in seconds (default 20)")
     p.add_argument("--seed", type=A.seed, default=0, help="seed of the initial conditions (default 0)")
 
@@ -198,19 +267,39 @@ def _add_run_flags(p, force: str, json: str, quiet: str) -> None:
 
 def add_parsers(sub):
     p = sub.add_parser("tune", help="choose the certified trigger of (8) with the largest measured tau_avg")
-    p.add_argument("design", metavar="DESIGN", help="design document (JSON) or a shipped design: its controller is kept")
-    p.add_argument("--eps1-grid", default=None,
-                   help="a,b,c | log:LO:HI:N | rel:LO:HI:N, relative to the design's eps1 (default rel:1e-3:1e2:26)")
+    p.add_argument(
+        "design", metavar="DESIGN", help="design document (JSON) or a shipped design: its controller is kept"
+    )
+    p.add_argument(
+        "--eps1-grid",
+        default=None,
+        help="a,b,c | log:LO:HI:N | rel:LO:HI:N, relative to the design's eps1 (default rel:1e-3:1e2:26)",
+    )
     _add_common_sample(p)
-    p.add_argument("--criterion", choices=("tau_avg", "T"), default="tau_avg", help="what the chosen trigger maximises (default tau_avg)")
-    p.add_argument("--max-cost-ratio", type=A.positive_number, default=None,
-                   help="only triggers whose mean cost / continuous-feedback cost is at most R")
-    p.add_argument("--max-decay-rate", type=A.finite_number, default=None,
-                   help="only triggers whose mean decay rate (1/s) is at most D (negative: converging at least that fast)")
+    p.add_argument(
+        "--criterion",
+        choices=("tau_avg", "T"),
+        default="tau_avg",
+        help="what the chosen trigger maximises (default tau_avg)",
+    )
+    p.add_argument(
+        "--max-cost-ratio",
+        type=A.positive_number,
+        default=None,
+        help="only triggers whose mean cost / continuous-feedback cost is at most R",
+    )
+    p.add_argument(
+        "--max-decay-rate",
+        type=A.finite_number,
+        default=None,
+        help="only triggers whose mean decay rate (1/s) is at most D (negative: converging at least that fast)",
+    )
     A.add_cost_options(p)
     A.add_output_file(p, "the chosen design document")
     A.add_output_file(p, "the plot of T and tau_avg against eps1 (default: beside --out, NAME_tune.png)", "--plot")
-    p.add_argument("--allow-uncertified", action="store_true", help="start from a design whose own guarantee does not hold")
+    p.add_argument(
+        "--allow-uncertified", action="store_true", help="start from a design whose own guarantee does not hold"
+    )
     _add_run_flags(p, "overwrite --out and --plot if they exist", "print the result as JSON", "no progress bar")
     p.set_defaults(func=cmd_tune)
 
@@ -219,7 +308,11 @@ def add_parsers(sub):
     which = p.add_mutually_exclusive_group(required=True)  # refused by argparse, before any heavy import
     which.add_argument("--weights", default=None, help='LMI weights "l1,l2,l3,l4;l1,l2,l3,l4;..."')
     which.add_argument("--grid", default=None, help='a template with one log range, e.g. "1,0,0,{1e-2..1e4:7}"')
-    p.add_argument("--time-scales", default="1", help="comma-separated time scales (relative to the plant's) crossed with the weights (default 1)")
+    p.add_argument(
+        "--time-scales",
+        default="1",
+        help="comma-separated time scales (relative to the plant's) crossed with the weights (default 1)",
+    )
     _add_common_sample(p)
     p.add_argument("--polish", action="store_true", help="polish each co-designed trigger through (8)")
     A.add_cost_options(p)
@@ -233,28 +326,46 @@ def add_parsers(sub):
     optimize.add_parser(sub)
 
     p = sub.add_parser("reproduce", help="the paper's example end to end: Table I, Figure 2, and beyond (the main job)")
-    p.add_argument("--out", default="reproduce_out", metavar="DIR", help="output folder (default reproduce_out), written whole at the end")
+    p.add_argument(
+        "--out",
+        default="reproduce_out",
+        metavar="DIR",
+        help="output folder (default reproduce_out), written whole at the end",
+    )
     p.add_argument("--samples", type=A.samples, default=10_000, help="size of the large sample (default 10000)")
-    p.add_argument("--quick", action="store_true", help="a reduced run for CI (100 conditions only, coarse tuning grid)")
+    p.add_argument(
+        "--quick", action="store_true", help="a reduced run for CI (100 conditions only, coarse tuning grid)"
+    )
     A.add_cost_options(p)
     _add_run_flags(p, "overwrite a previous report in --out", "print the table as JSON", "no progress messages")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("compare", help="one design under several triggering rules, on common random numbers")
     p.add_argument("design", metavar="DESIGN", help="design document (JSON) or a shipped design")
-    p.add_argument("--rules", default="rule14,periodic,decentralized",
-                   help="comma-separated rules kind[:key=value...], e.g. rule14,petc:h=0.01,periodic,decentralized:sigma=1e-3 "
-                        "(default rule14,periodic,decentralized)")
+    p.add_argument(
+        "--rules",
+        default="rule14,periodic,decentralized",
+        help="comma-separated rules kind[:key=value...], e.g. rule14,petc:h=0.01,periodic,decentralized:sigma=1e-3 "
+        "(default rule14,periodic,decentralized)",
+    )
     _add_common_sample(p)
     A.add_cost_options(p)
-    p.add_argument("--out", default=None, metavar="DIR", help="folder for compare.csv, compare.json, compare.png, written whole")
+    p.add_argument(
+        "--out", default=None, metavar="DIR", help="folder for compare.csv, compare.json, compare.png, written whole"
+    )
     _add_run_flags(p, "overwrite a previous comparison in --out", "print the table as JSON", "no progress bar")
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("bench", help="throughput against SciPy, diffrax and a NumPy reference, side by side")
     p.add_argument("--quick", action="store_true", help="a short run for CI (a minute)")
-    p.add_argument("--peers", default="scipy,diffrax,numpy", help="peers to run (default scipy,diffrax,numpy; diffrax needs jaxetc[bench])")
-    p.add_argument("--check", action="store_true", help="fail when the ratio to NumPy falls below the floor in bench_floor.json")
+    p.add_argument(
+        "--peers",
+        default="scipy,diffrax,numpy",
+        help="peers to run (default scipy,diffrax,numpy; diffrax needs jaxetc[bench])",
+    )
+    p.add_argument(
+        "--check", action="store_true", help="fail when the ratio to NumPy falls below the floor in bench_floor.json"
+    )
     p.add_argument("--no-startup", action="store_true", help="skip the measurement of a repeated run's fixed overhead")
     p.add_argument("--out", default=None, metavar="DIR", help="folder for bench.json and bench.png")
     p.add_argument("--force", action="store_true", help="overwrite a previous bench in --out")
@@ -262,5 +373,3 @@ def add_parsers(sub):
     p.add_argument("--quiet", action="store_true", help="no progress messages")
     A.add_cluster_option(p)
     p.set_defaults(func=cmd_bench)
-
-

@@ -10,7 +10,9 @@ from ..model import Controller, Plant
 __all__ = ["observer_based_controller"]
 
 
-def observer_based_controller(plant: Plant, q: float = 1.0, r: float = 1.0, qo: float = 1.0, ro: float = 1.0) -> Controller:
+def observer_based_controller(
+    plant: Plant, q: float = 1.0, r: float = 1.0, qo: float = 1.0, ro: float = 1.0
+) -> Controller:
     """LQG-style observer-based controller: state feedback `u = -K xhat` from the LQR with
     `Q = q I, R = r I`, Luenberger gain `Lo` from the dual Riccati equation with `qo I, ro I`.
 

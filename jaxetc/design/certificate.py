@@ -46,9 +46,7 @@ def emulation_lhs(cl: ClosedLoop, P: np.ndarray, mu: float, eps1: float) -> np.n
 def formation_scale(cl: ClosedLoop, P: np.ndarray, mu: float, eps1: float) -> float:
     """Sum of the norms of the terms of (8): bounds its float64 rounding error (times dim * u)."""
     nrm = lambda A: float(np.linalg.norm(A, 2))  # noqa: E731
-    return (
-        2 * nrm(cl.A1.T @ P) + nrm(cl.A2.T @ cl.A2) + eps1 * nrm(cl.Cbar.T @ cl.Cbar) + 2 * nrm(P @ cl.B1) + abs(mu)
-    )
+    return 2 * nrm(cl.A1.T @ P) + nrm(cl.A2.T @ cl.A2) + eps1 * nrm(cl.Cbar.T @ cl.Cbar) + 2 * nrm(P @ cl.B1) + abs(mu)
 
 
 @dataclasses.dataclass(frozen=True)

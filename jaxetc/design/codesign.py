@@ -55,18 +55,36 @@ def _codesign_at(plant: Plant, w, s_rel: float, s0: float, t_safety: float, poli
     ctrl = Controller(ctrl_w.A / s, ctrl_w.B / s, ctrl_w.C)
     cl = closed_loop(plant, ctrl)
     cl_w = closed_loop(pw, ctrl_w)
-    cert, mu, eps1, T, b = certify_trigger(cl, cl_w, sol.mu, 1.0 / sol.eps, s, d,
-                                           [("recovered from X, Y, U, V", P_rec)], t_safety)
+    cert, mu, eps1, T, b = certify_trigger(
+        cl, cl_w, sol.mu, 1.0 / sol.eps, s, d, [("recovered from X, Y, U, V", P_rec)], t_safety
+    )
     lmi = {
         # Theorem 1: gamma = sqrt(mu), eps1 = 1 / eps; mapped back from the working frame
-        "mu": sol.mu / s**2, "eps": sol.eps * s**2, "alpha": sol.alpha / s, "beta": sol.beta / s,
-        "eps_mu": sol.mu * sol.eps, "weights": list(w), "time_scale": s_rel, "plant_time_scale": s0,
-        "time_scale_abs": s, "status": sol.status, "solve_time": sol.solve_time, "mu_backoff": b,
-        "state_scaling": d.tolist(), "solved": {"mu": sol.mu, "eps": sol.eps, "alpha": sol.alpha, "beta": sol.beta},
+        "mu": sol.mu / s**2,
+        "eps": sol.eps * s**2,
+        "alpha": sol.alpha / s,
+        "beta": sol.beta / s,
+        "eps_mu": sol.mu * sol.eps,
+        "weights": list(w),
+        "time_scale": s_rel,
+        "plant_time_scale": s0,
+        "time_scale_abs": s,
+        "status": sol.status,
+        "solve_time": sol.solve_time,
+        "mu_backoff": b,
+        "state_scaling": d.tolist(),
+        "solved": {"mu": sol.mu, "eps": sol.eps, "alpha": sol.alpha, "beta": sol.beta},
     }
     design = Design(
-        plant=plant, controller=ctrl, gamma=math.sqrt(mu), eps1=eps1, T=T, lmi=lmi, certificate=cert,
-        method="codesign", info={"t_safety": t_safety},
+        plant=plant,
+        controller=ctrl,
+        gamma=math.sqrt(mu),
+        eps1=eps1,
+        T=T,
+        lmi=lmi,
+        certificate=cert,
+        method="codesign",
+        info={"t_safety": t_safety},
     )
     if polish_:
         design = polish(design, t_safety=t_safety, _work=(cl_w, s, d))
@@ -131,4 +149,3 @@ class Designer:
         opts = dict(self.kw)
         opts.update(kw)
         return codesign(self.plant, weights, time_scale=time_scale, check_plant=False, **opts)
-

@@ -60,18 +60,37 @@ def emulate(
         try:
             P_w, mu_w, status = prob.solve_fixed_eps1(cl_w, eps1 * s**2)
         except InfeasibleError:  # its message has the working frame's eps1
-            raise InfeasibleError(f"condition (8) is infeasible at eps1 = {eps1:.6g} for this controller"
-                                  + (f" (solved at time scale {S:g})" if S != 1 else "")) from None
+            raise InfeasibleError(
+                f"condition (8) is infeasible at eps1 = {eps1:.6g} for this controller"
+                + (f" (solved at time scale {S:g})" if S != 1 else "")
+            ) from None
         eps1_w = eps1 * s**2
     else:
         P_w, mu_w, eps1_w, status = prob.solve_free(cl_w, w)
     cert, mu, e1, T, b = certify_trigger(cl, cl_w, mu_w, eps1_w, s, d, [("emulation LMI (8)", P_w)], t_safety)
     design = Design(
-        plant=plant, controller=controller, gamma=math.sqrt(mu), eps1=e1, T=T, certificate=cert, method="emulation",
-        lmi={"mu": mu, "eps": 1.0 / e1, "alpha": None, "beta": None, "eps_mu": mu / e1,
-             "weights": list(w) if eps1 is None else None, "eps1_fixed": eps1, "time_scale": S,
-             "plant_time_scale": s0, "time_scale_abs": s, "status": status, "mu_backoff": b,
-             "state_scaling": d.tolist()},
+        plant=plant,
+        controller=controller,
+        gamma=math.sqrt(mu),
+        eps1=e1,
+        T=T,
+        certificate=cert,
+        method="emulation",
+        lmi={
+            "mu": mu,
+            "eps": 1.0 / e1,
+            "alpha": None,
+            "beta": None,
+            "eps_mu": mu / e1,
+            "weights": list(w) if eps1 is None else None,
+            "eps1_fixed": eps1,
+            "time_scale": S,
+            "plant_time_scale": s0,
+            "time_scale_abs": s,
+            "status": status,
+            "mu_backoff": b,
+            "state_scaling": d.tolist(),
+        },
         info={"t_safety": t_safety},
     )
     return raise_uncertified(design, allow_uncertified, "emulation design")

@@ -46,15 +46,19 @@ def _lmi8(design: Design, T: float) -> tuple[str, list[str], Certificate | None]
     """Condition (8) for the design's trigger: ("verified" | "found" | "failed", reasons, certificate)."""
     cl = design.closed_loop
     if not (design.mu > 0 and design.eps1 > 0 and math.isfinite(design.mu) and math.isfinite(design.eps1)):
-        return "failed", [f"condition (8) needs gamma > 0 and eps1 > 0, got gamma = {design.gamma:.6g}, "
-                          f"eps1 = {design.eps1:.6g}"], None
+        return (
+            "failed",
+            [f"condition (8) needs gamma > 0 and eps1 > 0, got gamma = {design.gamma:.6g}, eps1 = {design.eps1:.6g}"],
+            None,
+        )
     c = design.certificate
     cd = c if isinstance(c, dict) else (c.to_dict() if c is not None else None)
     notes = []
     if cd and cd.get("P") is not None:
         try:
-            cert = check_certificate(cl, np.asarray(cd["P"], float), design.mu, design.eps1, T,
-                                     state_scaling=cd.get("state_scaling"))
+            cert = check_certificate(
+                cl, np.asarray(cd["P"], float), design.mu, design.eps1, T, state_scaling=cd.get("state_scaling")
+            )
         except Exception as exc:  # a malformed P: searched for below
             notes.append(f"the document's P could not be checked ({type(exc).__name__})")
         else:
@@ -76,18 +80,29 @@ def _lmi8(design: Design, T: float) -> tuple[str, list[str], Certificate | None]
     if cert.P is None:
         why = "no P > 0 satisfies it (the Lyapunov search is infeasible)"
     else:
-        why = (f"the best P found has margins (8) {cert.lmi8_margin:.3g}, P {cert.P_margin:.3g}, "
-               f"below the certification threshold {cert.tol:.2g}")
-    return "failed", notes + [f"condition (8) does not hold for gamma = {design.gamma:.6g}, eps1 = {design.eps1:.6g}: "
-                              f"{why}"], cert
+        why = (
+            f"the best P found has margins (8) {cert.lmi8_margin:.3g}, P {cert.P_margin:.3g}, "
+            f"below the certification threshold {cert.tol:.2g}"
+        )
+    return (
+        "failed",
+        notes + [f"condition (8) does not hold for gamma = {design.gamma:.6g}, eps1 = {design.eps1:.6g}: {why}"],
+        cert,
+    )
 
 
 def _cache_path(design: Design):
     d = cache_dir()
     if d is None:
         return None
-    blob = dumps({"plant": design.plant.to_dict(), "controller": design.controller.to_dict(), "mu": design.mu,
-                  "eps1": design.eps1})
+    blob = dumps(
+        {
+            "plant": design.plant.to_dict(),
+            "controller": design.controller.to_dict(),
+            "mu": design.mu,
+            "eps1": design.eps1,
+        }
+    )
     return d / "guarantee" / f"{hashlib.sha256(blob.encode()).hexdigest()[:32]}.json"
 
 
@@ -159,8 +174,9 @@ def guarantee(design: Design, mode: str | None = None, h: float | None = None) -
         if rule.uses_dwell:
             checked.append("T < MASP (15)")
             if not (0 < T < m):
-                reasons.append(f"T = {T:.6g} is not in (0, MASP = {m:.6g}) of (15) for gamma = {design.gamma:.6g}, "
-                               f"L = {cl.L:.6g}")
+                reasons.append(
+                    f"T = {T:.6g} is not in (0, MASP = {m:.6g}) of (15) for gamma = {design.gamma:.6g}, L = {cl.L:.6g}"
+                )
         else:
             checked.append("h < MASP (15)")
             if not (0 < T < m):
@@ -182,8 +198,15 @@ def guarantee(design: Design, mode: str | None = None, h: float | None = None) -
         reasons.append(f"the {kind} rule is a user's rule: nothing certifies it")
     else:
         status = "not covered"
-    return {"status": status, "holds": status == "holds", "covered": is_covered, "checked": checked, "reasons": reasons,
-            "certificate": cert_state, "margins": margins}
+    return {
+        "status": status,
+        "holds": status == "holds",
+        "covered": is_covered,
+        "checked": checked,
+        "reasons": reasons,
+        "certificate": cert_state,
+        "margins": margins,
+    }
 
 
 def describe(g: dict) -> str:

@@ -99,10 +99,12 @@ def _infeasible_or_numerical(prob: cp.Problem, param, w: np.ndarray, what: str) 
     if status not in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
         pos = w[w > 0]
         ratio = float(np.max(pos) / np.min(pos))
-        raise SolverError(f"{what}: the solver reported them infeasible at the weights {', '.join(f'{x:g}' for x in w)} "
-                          f"(largest / smallest positive = {ratio:.3g}), but solved them with equal weights, so they are "
-                          "feasible: a numerical failure at these weights (try weights closer together, or another "
-                          "--time-scale)")
+        raise SolverError(
+            f"{what}: the solver reported them infeasible at the weights {', '.join(f'{x:g}' for x in w)} "
+            f"(largest / smallest positive = {ratio:.3g}), but solved them with equal weights, so they are "
+            "feasible: a numerical failure at these weights (try weights closer together, or another "
+            "--time-scale)"
+        )
 
 
 def _scalar(v) -> float:
@@ -227,9 +229,17 @@ class CodesignLMI:
             )
         val = lambda v: np.array(v.value, dtype=float)  # noqa: E731
         return LMISolution(
-            X=_nsym(val(self.X)), Y=_nsym(val(self.Y)), M=val(self.M), Z=val(self.Z).reshape(n, ny),
-            N=val(self.N).reshape(nu, n), eps=_scalar(self.eps), mu=_scalar(self.mu),
-            alpha=_scalar(self.alpha), beta=_scalar(self.beta), status=str(status), solve_time=dt,
+            X=_nsym(val(self.X)),
+            Y=_nsym(val(self.Y)),
+            M=val(self.M),
+            Z=val(self.Z).reshape(n, ny),
+            N=val(self.N).reshape(nu, n),
+            eps=_scalar(self.eps),
+            mu=_scalar(self.mu),
+            alpha=_scalar(self.alpha),
+            beta=_scalar(self.beta),
+            status=str(status),
+            solve_time=dt,
         )
 
 
@@ -256,7 +266,9 @@ def balanced_factor(R: np.ndarray):
     """`U, V` with `U V^T = R`, balanced through the SVD: `U = W S^1/2`, `V = Q S^1/2`."""
     W, s, Qt = np.linalg.svd(R)
     if s[-1] <= 1e-14 * max(s[0], 1e-300):
-        raise InfeasibleError("I - X Y is singular at the solver's point: the controller cannot be reconstructed by (11)")
+        raise InfeasibleError(
+            "I - X Y is singular at the solver's point: the controller cannot be reconstructed by (11)"
+        )
     r = np.sqrt(s)
     return W * r, Qt.T * r
 
@@ -353,9 +365,7 @@ class _LyapunovSearch:
         TL = self.A1.T @ Pt + Pt @ self.A1 + self.Q
         PB = Pt @ self.B1
         M = cp.bmat([[TL, PB], [PB.T, -np.eye(ne)]])
-        self.problem = cp.Problem(
-            cp.Maximize(t), [_sym(M) << -t * np.eye(nx + ne), Pt >> t * np.eye(nx), t <= 1.0]
-        )
+        self.problem = cp.Problem(cp.Maximize(t), [_sym(M) << -t * np.eye(nx + ne), Pt >> t * np.eye(nx), t <= 1.0])
 
 
 _lyap_cache: dict = {}

@@ -79,15 +79,21 @@ def auto_time_scale(solve_at, criterion: str = "T"):
     lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
     if hi > lo:
         # a finite stand-in for -inf keeps the bounded search well defined where a point fails
-        minimize_scalar(lambda g: -max(at(g), -1e300), bounds=(lo, hi), method="bounded",
-                        options={"maxiter": AUTO_REFINE, "xatol": 1e-3})
+        minimize_scalar(
+            lambda g: -max(at(g), -1e300),
+            bounds=(lo, hi),
+            method="bounded",
+            options={"maxiter": AUTO_REFINE, "xatol": 1e-3},
+        )
     best_key = max(tried, key=lambda k: value(tried[k]))
     design = tried[best_key]
     info = dict(design.info)
     info["time_scale_search"] = {
         "criterion": criterion,
-        "tried": [{"time_scale": 10.0**k, "value": (None if not math.isfinite(value(v)) else value(v))}
-                  for k, v in sorted(tried.items())],
+        "tried": [
+            {"time_scale": 10.0**k, "value": (None if not math.isfinite(value(v)) else value(v))}
+            for k, v in sorted(tried.items())
+        ],
         "best_time_scale": 10.0**best_key,
     }
     return dataclasses.replace(design, info=info)

@@ -51,8 +51,10 @@ def working_plant(plant: Plant, d: np.ndarray, s: float) -> Plant:
         C = plant.C * d[None, :]
     if not all(np.all(np.isfinite(M)) for M in (A, B, C)):
         big = max(float(np.max(np.abs(M))) for M in (plant.A, plant.B, plant.C))
-        raise InputError(f"plant: its matrices (entries up to {big:.3g}) overflow float64 once balanced and on the "
-                         "time scale of the LMIs; express the plant in other units of its states, inputs or outputs")
+        raise InputError(
+            f"plant: its matrices (entries up to {big:.3g}) overflow float64 once balanced and on the "
+            "time scale of the LMIs; express the plant in other units of its states, inputs or outputs"
+        )
     return Plant(A, B, C)
 
 
@@ -141,7 +143,9 @@ def polish(design: Design, t_safety: float | None = None, _work=None) -> Design:
     try:
         P_w, mu_w, status = emulation_lmi(nx, ne, ny).solve_fixed_eps1(cl_w, eps1_w)
     except (InfeasibleError, SolverError) as exc:
-        return dataclasses.replace(design, polish={"improved": False, "status": f"polishing LMI failed: {exc}", "certified": False})
+        return dataclasses.replace(
+            design, polish={"improved": False, "status": f"polishing LMI failed: {exc}", "certified": False}
+        )
     cert, mu, eps1, T, b = certify_trigger(cl, cl_w, mu_w, eps1_w, s, d, [("polishing LMI (8)", P_w)], t_safety)
     if not cert.certified and mu_w < design.mu * s**2:
         # the solver's optimum sits on (or beyond) the boundary: bisect in log mu between it and
@@ -165,8 +169,20 @@ def polish(design: Design, t_safety: float | None = None, _work=None) -> Design:
         )
     before = {"gamma": design.gamma, "eps1": design.eps1, "T": design.T, "mu": design.mu, "masp": design.masp}
     return dataclasses.replace(
-        design, gamma=math.sqrt(mu), eps1=eps1, T=T, certificate=cert, trigger_codesign=before,
-        polish={"improved": True, "mu": mu, "T": T, "masp": masp(math.sqrt(mu), cl.L), "status": status, "mu_backoff": b},
+        design,
+        gamma=math.sqrt(mu),
+        eps1=eps1,
+        T=T,
+        certificate=cert,
+        trigger_codesign=before,
+        polish={
+            "improved": True,
+            "mu": mu,
+            "T": T,
+            "masp": masp(math.sqrt(mu), cl.L),
+            "status": status,
+            "mu_backoff": b,
+        },
     )
 
 

@@ -78,7 +78,9 @@ def rule_class(kind, what: str = "mode") -> type[Rule]:
 def rule_for(kind, trigger: dict | None = None, where: str = "trigger", **options) -> Rule:
     """The rule of `kind` with its parameters from a document's `trigger` section, and `options` given on the
     command line or in Python (they take precedence; None means not given)."""
-    return rule_class(kind).from_trigger(dict(trigger or {}), where, {k: v for k, v in options.items() if v is not None})
+    return rule_class(kind).from_trigger(
+        dict(trigger or {}), where, {k: v for k, v in options.items() if v is not None}
+    )
 
 
 from .decentralized import Decentralized  # noqa: E402

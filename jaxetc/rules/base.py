@@ -87,5 +87,3 @@ class Rule:
     def dwell(self, design) -> float:
         """The dwell time the kernel applies after each transmission (0 where the rule has none)."""
         return float(design.T) if self.uses_dwell else 0.0
-
-

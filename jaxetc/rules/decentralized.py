@@ -51,19 +51,18 @@ class Decentralized(Rule):
         Cb = cl.Cbar
         Cu = np.hstack([np.zeros((nu, nx // 2)), design.controller.C])
         Qy = np.zeros((nz, nz))
-        Qy[nx:nx + ny, nx:nx + ny] = np.eye(ny)
+        Qy[nx : nx + ny, nx : nx + ny] = np.eye(ny)
         Qy[:nx, :nx] = -self.sigma[0] * Cb.T @ Cb
         Qu = np.zeros((nz, nz))
-        Qu[nx + ny:, nx + ny:] = np.eye(nu)
+        Qu[nx + ny :, nx + ny :] = np.eye(nu)
         Qu[:nx, :nx] = -self.sigma[1] * Cu.T @ Cu
         return [Qy, Qu], [self.eps[0], self.eps[1]]
 
     def reset_mask(self, nx, ny, nu):
         m = np.zeros((2, nx + ny + nu))
-        m[0, nx:nx + ny] = 1
-        m[1, nx + ny:] = 1
+        m[0, nx : nx + ny] = 1
+        m[1, nx + ny :] = 1
         return m
 
     def default_step(self, design, T, lam):
         return 0.05 / lam
-

@@ -38,4 +38,3 @@ class Periodic(Rule):
     def guarantee_time(self, design, h):
         hh = h if h is not None else design.trigger_extra.get("h", design.T)
         return None if hh is None else float(hh)
-

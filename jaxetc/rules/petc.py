@@ -28,4 +28,3 @@ class PETC(Rule):
 
     def default_step(self, design, T, lam):
         raise InputError("--h: mode petc needs a sampling period h (none in the design's trigger)")
-

@@ -61,16 +61,22 @@ class Quadratic(Rule):
         return cls(Q=Q, offset=offset, has_dwell=has_dwell, period=period, reset=reset or ())
 
     def __eq__(self, other):
-        return (type(other) is type(self) and np.array_equal(self.Q, other.Q) and self.offset == other.offset
-                and (self.has_dwell, self.period, self.reset) == (other.has_dwell, other.period, other.reset))
+        return (
+            type(other) is type(self)
+            and np.array_equal(self.Q, other.Q)
+            and self.offset == other.offset
+            and (self.has_dwell, self.period, self.reset) == (other.has_dwell, other.period, other.reset)
+        )
 
     __hash__ = None  # type: ignore[assignment]
 
     def validate(self, nx: int, ne: int, where: str) -> None:
         nz = nx + ne
         if self.Q.shape != (nz, nz):
-            raise InputError(f"{where}.Q: expected a {nz} x {nz} matrix over z = (x, e) ({nx} states x, {ne} errors e), "
-                             f"got {self.Q.shape[0]} x {self.Q.shape[1]}")
+            raise InputError(
+                f"{where}.Q: expected a {nz} x {nz} matrix over z = (x, e) ({nx} states x, {ne} errors e), "
+                f"got {self.Q.shape[0]} x {self.Q.shape[1]}"
+            )
         if self.reset and len(self.reset) != ne:
             raise InputError(f"{where}.reset: expected {ne} values (one per component of e), got {len(self.reset)}")
 
@@ -108,4 +114,3 @@ class Quadratic(Rule):
         if self.has_dwell:
             return min(2.5 * T, 0.15 / lam)
         return 0.05 / lam
-

@@ -47,4 +47,3 @@ class Rule14(Rule):
 
     def guarantee_time(self, design, h):
         return float(design.T)
-

@@ -37,10 +37,23 @@ from ..status import STATUS
 from ..summaries import HIST_BINS, HIST_LO, HIST_PER_DECADE, hist_edges
 from .parts import packed_products, rows_sum, small_matmul
 
-__all__ = ["FlowStep", "SampledStep", "Transmission", "Accumulator", "Transmissions", "Diagnostics",
-           "PooledHistogram", "FirstEvents", "Probes", "Cost", "Decay", "accumulators_for", "HIST_BINS", "hist_edges",
-           "STATUS"]
-
+__all__ = [
+    "FlowStep",
+    "SampledStep",
+    "Transmission",
+    "Accumulator",
+    "Transmissions",
+    "Diagnostics",
+    "PooledHistogram",
+    "FirstEvents",
+    "Probes",
+    "Cost",
+    "Decay",
+    "accumulators_for",
+    "HIST_BINS",
+    "hist_edges",
+    "STATUS",
+]
 
 
 class FlowStep(NamedTuple):
@@ -139,9 +152,13 @@ class Transmissions(Accumulator):
     name = "transmissions"
 
     def init(self, N, dt, cfg):
-        return dict(n_ev=jnp.zeros((N,), jnp.int64), t_first=jnp.full((N,), jnp.inf, dt),
-                    t_last=jnp.full((N,), jnp.nan, dt), iet_min=jnp.full((N,), jnp.inf, dt),
-                    iet_max=jnp.zeros((N,), dt))
+        return dict(
+            n_ev=jnp.zeros((N,), jnp.int64),
+            t_first=jnp.full((N,), jnp.inf, dt),
+            t_last=jnp.full((N,), jnp.nan, dt),
+            iet_min=jnp.full((N,), jnp.inf, dt),
+            iet_max=jnp.zeros((N,), dt),
+        )
 
     def on_transmission(self, st, pooled, c):
         ev, t_ev = c.ev, c.t_ev
@@ -161,38 +178,59 @@ class Transmissions(Accumulator):
         two = n >= 2
         with np.errstate(invalid="ignore", divide="ignore"):
             mean = np.where(two, (t_last - t_first) / np.maximum(n - 1, 1), np.nan)
-        return {"n_events": n, "t_first": np.where(n >= 1, t_first, np.nan), "t_last": np.where(n >= 1, t_last, np.nan),
-                "iet_min": np.where(two, np.asarray(out["iet_min"], float), np.nan),
-                "iet_max": np.where(two, np.asarray(out["iet_max"], float), np.nan), "iet_mean": mean}
+        return {
+            "n_events": n,
+            "t_first": np.where(n >= 1, t_first, np.nan),
+            "t_last": np.where(n >= 1, t_last, np.nan),
+            "iet_min": np.where(two, np.asarray(out["iet_min"], float), np.nan),
+            "iet_max": np.where(two, np.asarray(out["iet_max"], float), np.nan),
+            "iet_mean": mean,
+        }
 
     def summarize(self, rows, pooled):
         n = rows["n_events"]
         two = n >= 2
         S_ = np.where(two, rows["t_last"] - rows["t_first"], 0.0)
         M_ = np.where(two, n - 1, 0).astype(float)
-        return {"samples": int(n.size), "transmissions": int(n.sum()), "pairs": S.comoments(S_, M_),
-                "iet_min": S.figure_partial(rows["iet_min"]), "iet_max": S.moments(rows["iet_max"]),
-                "iet_mean": S.figure_partial(rows["iet_mean"]), "events": S.figure_partial(n.astype(float)),
-                "t_first": S.figure_partial(rows["t_first"])}
+        return {
+            "samples": int(n.size),
+            "transmissions": int(n.sum()),
+            "pairs": S.comoments(S_, M_),
+            "iet_min": S.figure_partial(rows["iet_min"]),
+            "iet_max": S.moments(rows["iet_max"]),
+            "iet_mean": S.figure_partial(rows["iet_mean"]),
+            "events": S.figure_partial(n.astype(float)),
+            "t_first": S.figure_partial(rows["t_first"]),
+        }
 
     def merge(self, a, b):
-        return {"samples": a["samples"] + b["samples"], "transmissions": a["transmissions"] + b["transmissions"],
-                "pairs": S.merge_comoments(a["pairs"], b["pairs"]),
-                "iet_min": S.figure_merge(a["iet_min"], b["iet_min"]),
-                "iet_max": S.merge_moments(a["iet_max"], b["iet_max"]),
-                "iet_mean": S.figure_merge(a["iet_mean"], b["iet_mean"]),
-                "events": S.figure_merge(a["events"], b["events"]), "t_first": S.figure_merge(a["t_first"], b["t_first"])}
+        return {
+            "samples": a["samples"] + b["samples"],
+            "transmissions": a["transmissions"] + b["transmissions"],
+            "pairs": S.merge_comoments(a["pairs"], b["pairs"]),
+            "iet_min": S.figure_merge(a["iet_min"], b["iet_min"]),
+            "iet_max": S.merge_moments(a["iet_max"], b["iet_max"]),
+            "iet_mean": S.figure_merge(a["iet_mean"], b["iet_mean"]),
+            "events": S.figure_merge(a["events"], b["events"]),
+            "t_first": S.figure_merge(a["t_first"], b["t_first"]),
+        }
 
     def finalize(self, p):
         tau_avg, ci = S.ratio_interval(p["pairs"])
         mean = p["iet_mean"]["m"]
         q = {k: S.figure_final(p[k], ci=False)["quantiles"] for k in ("iet_mean", "iet_min", "events", "t_first")}
-        return {"samples": p["samples"], "tau_min": p["iet_min"]["m"]["min"] if p["iet_min"]["m"]["n"] else math.nan,
-                "tau_max": p["iet_max"]["max"] if p["iet_max"]["n"] else math.nan,
-                "tau_avg": tau_avg, "tau_avg_ci": list(ci),
-                "tau_avg_per_ic": mean["mean"] if mean["n"] else math.nan, "tau_avg_per_ic_ci": list(S.t_interval(mean)),
-                "events_per_ic": p["transmissions"] / p["samples"] if p["samples"] else math.nan,
-                "transmissions": p["transmissions"], "quantiles": q}
+        return {
+            "samples": p["samples"],
+            "tau_min": p["iet_min"]["m"]["min"] if p["iet_min"]["m"]["n"] else math.nan,
+            "tau_max": p["iet_max"]["max"] if p["iet_max"]["n"] else math.nan,
+            "tau_avg": tau_avg,
+            "tau_avg_ci": list(ci),
+            "tau_avg_per_ic": mean["mean"] if mean["n"] else math.nan,
+            "tau_avg_per_ic_ci": list(S.t_interval(mean)),
+            "events_per_ic": p["transmissions"] / p["samples"] if p["samples"] else math.nan,
+            "transmissions": p["transmissions"],
+            "quantiles": q,
+        }
 
 
 class Diagnostics(Accumulator):
@@ -207,25 +245,39 @@ class Diagnostics(Accumulator):
     def on_step(self, st, pooled, c):
         if not isinstance(c, FlowStep):
             return st, pooled
-        return dict(unresolved=st["unresolved"] + c.unresolved,
-                    loc_err=jnp.maximum(st["loc_err"], jnp.where(c.found, c.loc_err, 0.0))), pooled
+        return dict(
+            unresolved=st["unresolved"] + c.unresolved,
+            loc_err=jnp.maximum(st["loc_err"], jnp.where(c.found, c.loc_err, 0.0)),
+        ), pooled
 
     def rows(self, out, info):
-        return {"unresolved_scans": np.asarray(out["unresolved"], np.int64),
-                "loc_err": np.asarray(out["loc_err"], float), "status": np.asarray(out["status"], np.int64)}
+        return {
+            "unresolved_scans": np.asarray(out["unresolved"], np.int64),
+            "loc_err": np.asarray(out["loc_err"], float),
+            "status": np.asarray(out["status"], np.int64),
+        }
 
     def summarize(self, rows, pooled):
         st = rows["status"]
-        return {"unresolved_scans": int(rows["unresolved_scans"].sum()), "loc_err_max": float(np.max(rows["loc_err"], initial=0.0)),
-                "status": np.bincount(st, minlength=len(STATUS)).astype(np.int64)}
+        return {
+            "unresolved_scans": int(rows["unresolved_scans"].sum()),
+            "loc_err_max": float(np.max(rows["loc_err"], initial=0.0)),
+            "status": np.bincount(st, minlength=len(STATUS)).astype(np.int64),
+        }
 
     def merge(self, a, b):
-        return {"unresolved_scans": a["unresolved_scans"] + b["unresolved_scans"],
-                "loc_err_max": max(a["loc_err_max"], b["loc_err_max"]), "status": a["status"] + b["status"]}
+        return {
+            "unresolved_scans": a["unresolved_scans"] + b["unresolved_scans"],
+            "loc_err_max": max(a["loc_err_max"], b["loc_err_max"]),
+            "status": a["status"] + b["status"],
+        }
 
     def finalize(self, p):
-        return {"unresolved_scans": p["unresolved_scans"], "loc_err_max": p["loc_err_max"],
-                "status_counts": {STATUS[i]: int(c) for i, c in enumerate(p["status"]) if c}}
+        return {
+            "unresolved_scans": p["unresolved_scans"],
+            "loc_err_max": p["loc_err_max"],
+            "status_counts": {STATUS[i]: int(c) for i, c in enumerate(p["status"]) if c},
+        }
 
 
 class PooledHistogram(Accumulator):

@@ -80,8 +80,13 @@ def check_xla_flags() -> None:
     if others:
         env = {**os.environ, "JAX_PLATFORMS": "cpu"}
         try:
-            p = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env, capture_output=True,
-                               text=True, timeout=120)
+            p = subprocess.run(
+                [sys.executable, "-c", "import jax; jax.devices()"],
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
         except (OSError, subprocess.SubprocessError):
             return  # nothing learnt: XLA decides
         if p.returncode != 0:
@@ -120,7 +125,7 @@ def worker_cores(index: int, workers: int) -> set[int] | None:
     if cores is None or os.environ.get("JAXETC_NO_PIN") or workers < 1 or workers > len(cores):
         return None
     k = len(cores) // workers
-    return set(cores[index % workers * k:][:k])
+    return set(cores[index % workers * k :][:k])
 
 
 def pin_process(cores: set[int] | None) -> None:

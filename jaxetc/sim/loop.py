@@ -52,7 +52,9 @@ from . import parts
 from .accumulators import FlowStep, SampledStep, Transmission, accumulators_for
 
 # the status codes the kernel writes, as Python ints (constants of the compiled step)
-OK, NON_FINITE, MAX_STEPS, EVENTS_FULL = (int(s) for s in (Status.OK, Status.NON_FINITE, Status.MAX_STEPS, Status.EVENTS_FULL))
+OK, NON_FINITE, MAX_STEPS, EVENTS_FULL = (
+    int(s) for s in (Status.OK, Status.NON_FINITE, Status.MAX_STEPS, Status.EVENTS_FULL)
+)
 
 __all__ = ["Cfg", "Lanes", "Carry", "make_kernel", "TRACE_COUNT"]
 
@@ -140,15 +142,27 @@ def make_kernel(cfg: Cfg):
         Nq, N, refill = sizes(z0)
         zeros = jnp.zeros((N,), dt)
         lanes = Lanes(
-            z=z0[:N].astype(dt).T, t=zeros, k=jnp.zeros((N,), jnp.int64),
-            dwell=jnp.full((N,), cfg.dwell), done=~valid[:N], status=jnp.zeros((N,), jnp.int32),
+            z=z0[:N].astype(dt).T,
+            t=zeros,
+            k=jnp.zeros((N,), jnp.int64),
+            dwell=jnp.full((N,), cfg.dwell),
+            done=~valid[:N],
+            status=jnp.zeros((N,), jnp.int32),
             scale=jnp.stack([zeros + 1.0, zeros]) if cfg.control else None,
-            steps=jnp.zeros((N,), jnp.int64) if refill else None, ic=jnp.arange(N) if refill else None,
+            steps=jnp.zeros((N,), jnp.int64) if refill else None,
+            ic=jnp.arange(N) if refill else None,
         )
         acc = tuple(a.init(N, dt, cfg) for a in accs)
         pooled = tuple(a.pooled_init(dt) for a in accs)
-        c = Carry(lanes=lanes, acc=acc, pooled=pooled, results=None, next=jnp.asarray(N, jnp.int64) if refill else None,
-                  finished=jnp.asarray(0, jnp.int64), it=jnp.asarray(0, jnp.int64))
+        c = Carry(
+            lanes=lanes,
+            acc=acc,
+            pooled=pooled,
+            results=None,
+            next=jnp.asarray(N, jnp.int64) if refill else None,
+            finished=jnp.asarray(0, jnp.int64),
+            it=jnp.asarray(0, jnp.int64),
+        )
         if refill:
             _, rows = layout(gathered(c, jnp.arange(N)))
             c = c._replace(results={g: jnp.zeros((r, Nq), jnp.dtype(g)) for g, r in rows.items()})
@@ -172,8 +186,12 @@ def make_kernel(cfg: Cfg):
         lanes' count of transmissions and their final state (a lane's last iteration leaves its state at
         the start of the piece that reaches the horizon)."""
         L = c.lanes
-        lane = {"n_ev": c.acc[0]["n_ev"][lanes_idx], "z": L.z[:, lanes_idx], "t": L.t[lanes_idx],
-                "scale": None if L.scale is None else L.scale[:, lanes_idx]}
+        lane = {
+            "n_ev": c.acc[0]["n_ev"][lanes_idx],
+            "z": L.z[:, lanes_idx],
+            "t": L.t[lanes_idx],
+            "scale": None if L.scale is None else L.scale[:, lanes_idx],
+        }
         return [a.write_out({k: v[..., lanes_idx] for k, v in s.items()}, lane) for a, s in zip(accs, c.acc)]
 
     def flush(c: Carry, lanes_idx, ics) -> Carry:
@@ -208,12 +226,17 @@ def make_kernel(cfg: Cfg):
         nic = jnp.where(has_new, new_ic, Nq)
         src = jnp.minimum(nic, Nq - 1)
         mask = jnp.zeros((N,), bool).at[ridx].set(True, mode="drop")
-        upd = {f: jnp.where(mask, getattr(fresh_lanes, f), getattr(L, f))
-               for f in ("t", "k", "dwell", "status", "steps", "scale") if getattr(L, f) is not None}
+        upd = {
+            f: jnp.where(mask, getattr(fresh_lanes, f), getattr(L, f))
+            for f in ("t", "k", "dwell", "status", "steps", "scale")
+            if getattr(L, f) is not None
+        }
         lanes = L._replace(
             ic=L.ic.at[ridx].set(nic, mode="drop"),
             z=L.z.at[:, ridx].set(z0[src].astype(dt).T, mode="drop"),
-            done=L.done.at[ridx].set(~(has_new & valid[src]), mode="drop"), **upd)
+            done=L.done.at[ridx].set(~(has_new & valid[src]), mode="drop"),
+            **upd,
+        )
         acc = tuple(a.refill(s, mask, f) for a, s, f in zip(accs, c.acc, fresh_acc))
         return c._replace(lanes=lanes, acc=acc, next=c.next + jnp.sum(rv), finished=c.finished + jnp.sum(rv))
 
@@ -255,15 +278,18 @@ def make_kernel(cfg: Cfg):
             fire = inside & jnp.any(nodes, axis=0)
         zn = jnp.where(fire[None], parts.jump(z1, nodes, keep), z1)
         final = active & (k1 >= k_last + 1)  # this period holds the horizon (k_last h <= H < k1 h)
-        ctx = SampledStep(covered=active, t0=L.t, z0=z, t_end=t1, final=final, scale=L.scale, horizon=horizon,
-                          params=p)
+        ctx = SampledStep(covered=active, t0=L.t, z0=z, t_end=t1, final=final, scale=L.scale, horizon=horizon, params=p)
         acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=t1, nodes=nodes, n_before=None, t_last=None))
         done = L.done | (active & (k1 >= k_last))
         if cfg.control:
             done = L.done | final  # the last period to the horizon is covered for the cost and decay rate
         move = active & ~final if cfg.control else active  # a lane's last period leaves its state at its start
-        lanes = L._replace(k=jnp.where(move, k1, L.k), t=jnp.where(move, t1, L.t), done=done,
-                           **renormalised(L, jnp.where(move[None], zn, z), move))
+        lanes = L._replace(
+            k=jnp.where(move, k1, L.k),
+            t=jnp.where(move, t1, L.t),
+            done=done,
+            **renormalised(L, jnp.where(move[None], zn, z), move),
+        )
         return c._replace(lanes=lanes, acc=acc, pooled=pooled), active, active
 
     def flow_body(p, c: Carry, horizon):
@@ -298,8 +324,9 @@ def make_kernel(cfg: Cfg):
         # a crossing step with one sign change of the Bernstein coefficients, none of them within delta of
         # 0: exactly one root in the step, found by Newton from the false position
         sgn = Bc >= 0
-        simple = (parts.rows_sum((sgn[:, 1:] != sgn[:, :-1]).astype(jnp.int32), 1) == 1) & \
-            ~parts.rows_any(jnp.abs(Bc[:, 1:deg]) <= delta[:, None], 1)
+        simple = (parts.rows_sum((sgn[:, 1:] != sgn[:, :-1]).astype(jnp.int32), 1) == 1) & ~parts.rows_any(
+            jnp.abs(Bc[:, 1:deg]) <= delta[:, None], 1
+        )
         sg, err_m = parts.fast_roots(P, pa, pb, h)
         s_m = jnp.where(cross, sg, jnp.inf)
         # slow path, on compacted lanes: a step where a crossing cannot be excluded, or whose crossing is
@@ -308,11 +335,16 @@ def make_kernel(cfg: Cfg):
         idx = jnp.nonzero(slow, size=cap, fill_value=N)[0]
 
         def fast_path(_):
-            return (jnp.full((nn, N), jnp.inf, dt), jnp.zeros((nn, N), dt), jnp.zeros((N,), bool),
-                    jnp.zeros((N,), jnp.int64))
+            return (
+                jnp.full((nn, N), jnp.inf, dt),
+                jnp.zeros((nn, N), dt),
+                jnp.zeros((N,), bool),
+                jnp.zeros((N,), jnp.int64),
+            )
 
         s_sl, e_sl, proc, nofound = jax.lax.cond(
-            jnp.any(slow), lambda _: parts.slow_roots(P, delta, p["SB"], idx, N, h, tol), fast_path, None)
+            jnp.any(slow), lambda _: parts.slow_roots(P, delta, p["SB"], idx, N, h, tol), fast_path, None
+        )
         deferred = slow & ~proc
         use_sl = proc[None]
         s_node = jnp.where(use_sl, s_sl, s_m)  # in units of h
@@ -334,9 +366,23 @@ def make_kernel(cfg: Cfg):
         le = parts.rows_min(jnp.where(first_node, e_node, jnp.inf), 0)
         sig_hi = jnp.where(fire, jnp.where(at_a, 0.0, s_ev), 1.0)
         t_end = jnp.where(fire, fire_t, ta + h)
-        ctx = FlowStep(covered=covered, t0=t, z0=z, dwell=dwell & covered, ta=ta, za=za,
-                       sig_hi=jnp.where(covered, sig_hi, 0.0), t_end=t_end, final=final, scale=L.scale,
-                       horizon=horizon, unresolved=nofound, loc_err=le, found=found & in_h, params=p)
+        ctx = FlowStep(
+            covered=covered,
+            t0=t,
+            z0=z,
+            dwell=dwell & covered,
+            ta=ta,
+            za=za,
+            sig_hi=jnp.where(covered, sig_hi, 0.0),
+            t_end=t_end,
+            final=final,
+            scale=L.scale,
+            horizon=horizon,
+            unresolved=nofound,
+            loc_err=le,
+            found=found & in_h,
+            params=p,
+        )
         ev = fire & in_h
         acc, pooled = apply(c, ctx, Transmission(ev=ev, t_ev=fire_t, nodes=nodes, n_before=None, t_last=None))
         move = active & ~final if cfg.control else active  # a lane's last piece leaves its state at its start
@@ -344,7 +390,8 @@ def make_kernel(cfg: Cfg):
             t=jnp.where(move, t_next, t),
             dwell=jnp.where(active, (fire & cfg.dwell) | (dwell & deferred), L.dwell),
             done=L.done | (active & ((fire & ~in_h) | (t_next >= horizon))),
-            **renormalised(L, jnp.where(move[None], z_next, z), move))
+            **renormalised(L, jnp.where(move[None], z_next, z), move),
+        )
         # a lane that waited for the slow path's buffer made no progress: it does not count against its steps
         return c._replace(lanes=lanes, acc=acc, pooled=pooled), active, covered
 
@@ -405,7 +452,7 @@ def make_kernel(cfg: Cfg):
             c = flush(c, jnp.arange(N), c.lanes.ic)  # anything left (only after the step limit)
             lay, rows = layout(gathered(c, jnp.arange(N)))
             for _i, k, g, off, r, shp in lay:
-                per[k] = c.results[g][off:off + r].reshape(shp + (Nq,))
+                per[k] = c.results[g][off : off + r].reshape(shp + (Nq,))
             status = c.results["int32"][rows["int32"] - 1]
         else:
             for v in gathered(c, jnp.arange(N)):

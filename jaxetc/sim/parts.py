@@ -24,9 +24,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["small_matmul", "rows_sum", "rows_max", "rows_min", "rows_all", "rows_any", "packed_products", "trigger_poly",
-           "horner", "newton_step", "false_position", "materialise", "bernstein_clear", "state_at", "phi_at",
-           "fast_roots", "slow_roots", "jump", "rescale", "NEWTON", "REFINE_MAX", "N_SUB"]
+__all__ = [
+    "small_matmul",
+    "rows_sum",
+    "rows_max",
+    "rows_min",
+    "rows_all",
+    "rows_any",
+    "packed_products",
+    "trigger_poly",
+    "horner",
+    "newton_step",
+    "false_position",
+    "materialise",
+    "bernstein_clear",
+    "state_at",
+    "phi_at",
+    "fast_roots",
+    "slow_roots",
+    "jump",
+    "rescale",
+    "NEWTON",
+    "REFINE_MAX",
+    "N_SUB",
+]
 
 from .tables import N_SUB
 
@@ -184,8 +205,13 @@ def slow_roots(P, delta, SB, idx, N, h, tol):
     hi = jnp.where(hump, c_u, lo + 1.0 / N_SUB)
     plo = jnp.where(hump, Bu[:, 0], jnp.take_along_axis(Bs[:, :, 0], jst[None], axis=0)[0])
     phi_ = jnp.where(hump, p_c, jnp.take_along_axis(right, jst[None], axis=0)[0])
-    init = (false_position(lo, hi, jnp.minimum(plo, 0.0), phi_), lo, hi,
-            jnp.where(fnd, hi - lo, 0.0), jnp.asarray(0, jnp.int32))
+    init = (
+        false_position(lo, hi, jnp.minimum(plo, 0.0), phi_),
+        lo,
+        hi,
+        jnp.where(fnd, hi - lo, 0.0),
+        jnp.asarray(0, jnp.int32),
+    )
 
     def rcond(st):
         return (st[4] < REFINE_MAX) & jnp.any(st[3] * h > tol)

@@ -26,13 +26,33 @@ SLICE_S = 0.5  # target wall time of one slice of iterations
 _COMPILED: dict = {}
 
 
-def make_cfg(system: HybridSystem, capacity: int, max_events: int, dtype: str, histogram: bool = False,
-             lanes: int = 0, control: bool = True) -> Cfg:
-    return Cfg(kind=system.kind, nz=system.nz, nx=system.nx, n_nodes=system.n_nodes, taylor=system.taylor,
-               degree=system.degree, homogeneous=system.homogeneous, sampled=system.sampled,
-               dwell=system.rule.uses_dwell, always=system.rule.always,
-               capacity=int(capacity), max_events=int(max_events), histogram=bool(histogram), control=bool(control),
-               dtype=dtype, lanes=int(lanes))
+def make_cfg(
+    system: HybridSystem,
+    capacity: int,
+    max_events: int,
+    dtype: str,
+    histogram: bool = False,
+    lanes: int = 0,
+    control: bool = True,
+) -> Cfg:
+    return Cfg(
+        kind=system.kind,
+        nz=system.nz,
+        nx=system.nx,
+        n_nodes=system.n_nodes,
+        taylor=system.taylor,
+        degree=system.degree,
+        homogeneous=system.homogeneous,
+        sampled=system.sampled,
+        dwell=system.rule.uses_dwell,
+        always=system.rule.always,
+        capacity=int(capacity),
+        max_events=int(max_events),
+        histogram=bool(histogram),
+        control=bool(control),
+        dtype=dtype,
+        lanes=int(lanes),
+    )
 
 
 def kernel_params(system: HybridSystem, cfg: Cfg, horizon: float) -> dict:
@@ -72,7 +92,8 @@ def default_max_steps(system: HybridSystem, horizon: float) -> int:
         raise InputError(
             f"horizon: {horizon:g} s is about {est:.3g} steps of the simulator per condition (step {system.h:.3g} s"
             + (f", dwell time {system.T:.3g} s" if system.rule.uses_dwell else "")
-            + f"); at most {checks.MAX_STEPS:.0e} are allowed (a shorter horizon, or a larger --h)")
+            + f"); at most {checks.MAX_STEPS:.0e} are allowed (a shorter horizon, or a larger --h)"
+        )
     return int(4 * est + 1000)
 
 
@@ -126,8 +147,18 @@ def exported(name: str, cfg: Cfg, fn, args):
     except ImportError:
         return fn
     avals = jax.tree_util.tree_map(lambda a: (tuple(a.shape), str(a.dtype)), args)
-    key = repr((_EXPORT_VERSION, name, cfg, jax.tree_util.tree_structure(args), avals, jax.__version__,
-                jax.default_backend(), _source_digest()))
+    key = repr(
+        (
+            _EXPORT_VERSION,
+            name,
+            cfg,
+            jax.tree_util.tree_structure(args),
+            avals,
+            jax.__version__,
+            jax.default_backend(),
+            _source_digest(),
+        )
+    )
     path = d / "export" / f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:32]}.bin"
     _register_pytrees(export)
     ex = None
@@ -184,7 +215,11 @@ def compiled(cfg: Cfg, ndev: int, p: dict, z0, valid):
     ms = jnp.asarray(1, jnp.int64)
     # the step and the finish, traced once and kept as exported modules (`exported`): a later process skips
     # their tracing and lowering (0.7 s of a repeated run's fixed overhead)
-    one = (lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype)) if ndev > 1 else (lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype))
+    one = (
+        (lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype))
+        if ndev > 1
+        else (lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype))
+    )
     z1, v1 = one(z0), one(valid)
     carry1 = jax.eval_shape(init, p, z1, v1)
     f_step = exported("step", cfg, f_step, (p, carry1, z1, v1, hz, ms, ms, ms))
@@ -205,8 +240,17 @@ def compiled(cfg: Cfg, ndev: int, p: dict, z0, valid):
     return exe, time.perf_counter() - t0
 
 
-def run_batch(system: HybridSystem, cfg: Cfg, z0: np.ndarray, valid: np.ndarray, horizon: float, max_steps: int,
-              ndev: int, on_progress=None, p=None):
+def run_batch(
+    system: HybridSystem,
+    cfg: Cfg,
+    z0: np.ndarray,
+    valid: np.ndarray,
+    horizon: float,
+    max_steps: int,
+    ndev: int,
+    on_progress=None,
+    p=None,
+):
     """Run one launch: `z0` (ndev, per, nz) or (per, nz), already renormalised. Returns the kernel's
     outputs as NumPy arrays (per-condition arrays flattened over devices) and the compile time."""
     if p is None:
@@ -232,6 +276,6 @@ def run_batch(system: HybridSystem, cfg: Cfg, z0: np.ndarray, valid: np.ndarray,
             break
         n_slice = int(min(max(n_slice * SLICE_S / max(el, 1e-3), 16), 1 << 22))
     out = jax.device_get(c_fin(p, carry, zj, hz))
-    per = {k: np.asarray(v).reshape((-1,) + np.asarray(v).shape[2 if ndev > 1 else 1:]) for k, v in out["per"].items()}
+    per = {k: np.asarray(v).reshape((-1,) + np.asarray(v).shape[2 if ndev > 1 else 1 :]) for k, v in out["per"].items()}
     pooled = {k: np.asarray(v) for k, v in out["pooled"].items()}
     return {"per": per, "pooled": pooled, "iterations": int(np.max(out["iterations"]))}, compile_s

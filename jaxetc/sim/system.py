@@ -35,8 +35,8 @@ def cost_form(design: Design, nz: int, Q=None, R=None) -> tuple[np.ndarray, np.n
     Sx = np.zeros((n, nz))
     Sx[:, :n] = np.eye(n)
     Su = np.zeros((nu, nz))
-    Su[:, n:2 * n] = ctrl.C
-    Su[:, 2 * n + ny:] = np.eye(nu)
+    Su[:, n : 2 * n] = ctrl.C
+    Su[:, 2 * n + ny :] = np.eye(nu)
     Qc = Sx.T @ Q @ Sx + Su.T @ R @ Su
     return 0.5 * (Qc + Qc.T), Q, R
 
@@ -110,8 +110,17 @@ class HybridSystem:
         return np.einsum("ni,ij,nj->n", x0, W, x0)
 
     @classmethod
-    def from_design(cls, design, mode: str | None = None, h: float | None = None, sigma=None, eps=None,
-                    T: float | None = None, cost_q=None, cost_r=None) -> HybridSystem:
+    def from_design(
+        cls,
+        design,
+        mode: str | None = None,
+        h: float | None = None,
+        sigma=None,
+        eps=None,
+        T: float | None = None,
+        cost_q=None,
+        cost_r=None,
+    ) -> HybridSystem:
         """Build the simulator's matrices for a design.
 
         - `mode`: a registered rule's kind (`jaxetc.rules`: `rule14`, `periodic`, `petc`, `decentralized`,
@@ -163,7 +172,9 @@ class HybridSystem:
         Mn = float(np.linalg.norm(M, 2))
         if not scheme.sampled and Mn * h > 1.0:
             if user_h:
-                raise InputError(f"--h: a step of {h:g} s is too long for the flow's time scale (at most {1.0 / Mn:.4g} s)")
+                raise InputError(
+                    f"--h: a step of {h:g} s is too long for the flow's time scale (at most {1.0 / Mn:.4g} s)"
+                )
             h = 1.0 / Mn
         AB = np.hstack([cl.A1, cl.B1])
         R = np.vstack([np.eye(nx), G])  # z(s) = z(0) + R d(s)
@@ -178,8 +189,10 @@ class HybridSystem:
                     degree = ok[0]
                     break
                 if user_h:
-                    raise InputError(f"--h: a step of {h:g} s is too long for the flow's time scale "
-                                     f"(the trigger's series needs more than {tables.DEGREE_CHOICES[-1]} terms)")
+                    raise InputError(
+                        f"--h: a step of {h:g} s is too long for the flow's time scale "
+                        f"(the trigger's series needs more than {tables.DEGREE_CHOICES[-1]} terms)"
+                    )
                 h *= 0.8
                 if h < 1e-300:
                     raise InputError("design: the flow's time scale is too short to simulate")
@@ -216,9 +229,10 @@ class HybridSystem:
         Cw = np.zeros((n_p + n_u, nz))
         Cw[:n_p, :n_p] = np.eye(n_p)
         Cw[n_p:, n_p:nx] = design.controller.C
-        Cw[n_p:, nx + ny:] = np.eye(n_u)
-        c_rows, cost_tail, cost_degree_needed = tables.cost_rows(Fw, Qw, h if not scheme.sampled else min(h, 1.0 / max(Mn, 1e-300)),
-                                                          degree)
+        Cw[n_p:, nx + ny :] = np.eye(n_u)
+        c_rows, cost_tail, cost_degree_needed = tables.cost_rows(
+            Fw, Qw, h if not scheme.sampled else min(h, 1.0 / max(Mn, 1e-300)), degree
+        )
         if scheme.uses_dwell:
             Einv = tables.expm(-Fw * Tdw)
             dwell_row = tables.pack_upper(Einv.T @ tables.van_loan(Fw, Qw, Tdw)[1] @ Einv)
@@ -227,9 +241,14 @@ class HybridSystem:
         with np.errstate(all="ignore"):
             finite = all(np.all(np.isfinite(M_)) for M_ in (Phi_h, K_h, Phi_T, K_T, dwell_row, c_rows))
         if not finite:  # the flow over one step (a sampling period) or over the dwell time beyond float64
-            what = (f"{h_src if user_h else '--h'}: the flow over a step of {h:.3g} s" if not scheme.uses_dwell or user_h
-                    else f"trigger.T: the flow over the dwell time T = {Tdw:.3g} s")
-            raise InputError(f"{what} overflows float64 (the closed loop's fastest mode is {lam:.3g} /s); a shorter one")
+            what = (
+                f"{h_src if user_h else '--h'}: the flow over a step of {h:.3g} s"
+                if not scheme.uses_dwell or user_h
+                else f"trigger.T: the flow over the dwell time T = {Tdw:.3g} s"
+            )
+            raise InputError(
+                f"{what} overflows float64 (the closed loop's fastest mode is {lam:.3g} /s); a shorter one"
+            )
         params = {
             "Phi_h": Phi_h,
             "Phi_T": Phi_T,
@@ -258,5 +277,18 @@ class HybridSystem:
         for k, v in params.items():
             if not np.all(np.isfinite(v)):
                 raise InputError(f"design: the simulator's table {k} is not finite (matrices too large for float64)")
-        return cls(kind=kind, rule=scheme, nx=nx, ny=ny, nu=nu, T=T_design, h=h, params=params, taylor=taylor,
-                   degree=degree, design=design, cost_Q=cost_Q, cost_R=cost_R)
+        return cls(
+            kind=kind,
+            rule=scheme,
+            nx=nx,
+            ny=ny,
+            nu=nu,
+            T=T_design,
+            h=h,
+            params=params,
+            taylor=taylor,
+            degree=degree,
+            design=design,
+            cost_Q=cost_Q,
+            cost_R=cost_R,
+        )

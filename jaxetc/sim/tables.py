@@ -22,9 +22,23 @@ import math
 import numpy as np
 import scipy.linalg
 
-__all__ = ["N_SUB", "TAYLOR_CHOICES", "DEGREE_CHOICES", "expm", "flow_series", "trigger_polynomials", "bernstein_matrix",
-           "shift_matrix", "series_terms", "state_series", "pack_upper", "input_held_flow", "cost_rows", "van_loan",
-           "finite_horizon_gramian"]
+__all__ = [
+    "N_SUB",
+    "TAYLOR_CHOICES",
+    "DEGREE_CHOICES",
+    "expm",
+    "flow_series",
+    "trigger_polynomials",
+    "bernstein_matrix",
+    "shift_matrix",
+    "series_terms",
+    "state_series",
+    "pack_upper",
+    "input_held_flow",
+    "cost_rows",
+    "van_loan",
+    "finite_horizon_gramian",
+]
 
 N_SUB = 16  # sub-intervals of the slow path's scan of a step (the shift matrices below, the kernel's slow path)
 # terms of the series of the flow inside a step: the smallest of these whose truncation bound
@@ -72,7 +86,7 @@ def trigger_polynomials(Qs, M, AB, R, h, extra=EXTRA_TERMS):
         Wm = _forms(Q, E)
         norms = np.array([np.linalg.norm(w, 2) for w in Wm])
         W.append(np.stack(Wm[: DEGREE_CHOICES[-1] + 1]))
-        tail.append(2.0 * np.array([norms[m + 1:].sum() for m in range(DEGREE_CHOICES[-1] + 1)]))
+        tail.append(2.0 * np.array([norms[m + 1 :].sum() for m in range(DEGREE_CHOICES[-1] + 1)]))
     return np.stack(W), np.stack(tail)
 
 
@@ -147,7 +161,7 @@ def cost_rows(Fw, Qw, h, degree):
         E.append(E[-1] @ Fw * (h / k))
     W = _forms(Qw, E)
     norms = np.array([np.linalg.norm(w, 2) for w in W])
-    tail = np.array([2.0 * norms[m + 1:].sum() for m in range(n + 1)])
+    tail = np.array([2.0 * norms[m + 1 :].sum() for m in range(n + 1)])
     size = max(norms[0], 1e-300)
     d = next((m for m in range(2, degree + 1) if tail[m] <= COST_RTOL * size), degree)
     m = np.arange(degree + 1)

@@ -92,8 +92,19 @@ def _system_of(spec):
         if len(_SYSTEMS) > 8:
             _SYSTEMS.clear()
         s = spec.get("system")
-        _SYSTEMS[key] = s if s is not None else HybridSystem.from_design(
-            spec["design"], spec["mode"], spec["h"], spec["sigma"], spec["eps"], cost_q=spec["cost_q"], cost_r=spec["cost_r"])
+        _SYSTEMS[key] = (
+            s
+            if s is not None
+            else HybridSystem.from_design(
+                spec["design"],
+                spec["mode"],
+                spec["h"],
+                spec["sigma"],
+                spec["eps"],
+                cost_q=spec["cost_q"],
+                cost_r=spec["cost_r"],
+            )
+        )
     return _SYSTEMS[key]
 
 
@@ -120,7 +131,7 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     start = index * pl.chunk
     cnt = min(pl.chunk, spec["n"] - start)
     if spec.get("z0") is not None:
-        zc = np.asarray(spec["z0"][start:start + cnt], float)
+        zc = np.asarray(spec["z0"][start : start + cnt], float)
     else:
         zc = sample_ball(cnt, system.nz, spec["radius"], spec["seed"], start=start)
     zn0, norm2 = normalise(zc) if system.homogeneous else (zc, np.ones(cnt))
@@ -133,8 +144,15 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
         zn = zn.reshape(ndev, pl.per, system.nz)
         valid = valid.reshape(ndev, pl.per)
     cap = max(min(lanes, 16), min(lanes, int(math.ceil(lanes * spec["capacity_fraction"]))))
-    cfg = make_cfg(system, capacity=cap, max_events=spec["first_events"], dtype=spec["dtype"],
-                   histogram=spec["histogram"], lanes=lanes if lanes < pl.per else 0, control=spec["control"])
+    cfg = make_cfg(
+        system,
+        capacity=cap,
+        max_events=spec["first_events"],
+        dtype=spec["dtype"],
+        histogram=spec["histogram"],
+        lanes=lanes if lanes < pl.per else 0,
+        control=spec["control"],
+    )
     pad = launch - cnt
 
     def prog(k):
@@ -142,8 +160,17 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
             on_progress(start + max(0, min(cnt, k - (pad if cfg.lanes == 0 else 0))))
 
     t0 = time.perf_counter()
-    out, compile_s = run_batch(system, cfg, zn, valid, spec["horizon"], spec["max_steps"], ndev, prog,
-                               p=kernel_params(system, cfg, spec["horizon"]))
+    out, compile_s = run_batch(
+        system,
+        cfg,
+        zn,
+        valid,
+        spec["horizon"],
+        spec["max_steps"],
+        ndev,
+        prog,
+        p=kernel_params(system, cfg, spec["horizon"]),
+    )
     wall = time.perf_counter() - t0 - compile_s
     per = {k: v[:cnt] for k, v in out["per"].items()}
     info = {"horizon": spec["horizon"], "z0_norm2": norm2}
@@ -160,9 +187,20 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
         rows["status"] = np.where(big, int(Status.NON_FINITE), rows["status"])
     if spec.get("keep_z0"):
         rows["z0"] = zc
-    return {"index": index, "start": start, "count": cnt, "rows": rows, "pooled": out["pooled"], "wall_s": wall,
-            "compile_s": compile_s, "iterations": out["iterations"], "devices": ndev,
-            "lanes": lanes, "queue": pl.per, "capacity": cap}
+    return {
+        "index": index,
+        "start": start,
+        "count": cnt,
+        "rows": rows,
+        "pooled": out["pooled"],
+        "wall_s": wall,
+        "compile_s": compile_s,
+        "iterations": out["iterations"],
+        "devices": ndev,
+        "lanes": lanes,
+        "queue": pl.per,
+        "capacity": cap,
+    }
 
 
 def complete_chunk(spec: dict, res: dict) -> dict:
@@ -219,8 +257,10 @@ class ChunkStore:
         kf = self.folder / "key.json"
         if kf.exists() and self.recorded(self.folder).get("key") != key:
             if not force:
-                raise InputError(f"--out: the chunk store {self.folder} belongs to a run with other arguments; "
-                                 "rerun with those, or pass --force to start anew")
+                raise InputError(
+                    f"--out: the chunk store {self.folder} belongs to a run with other arguments; "
+                    "rerun with those, or pass --force to start anew"
+                )
             for p in self.folder.glob("chunk_*.npz"):  # another run's chunks: discarded
                 p.unlink()
             kf.unlink()
@@ -256,8 +296,21 @@ class ChunkStore:
         buf = io.BytesIO()
         arrays = {f"rows.{k}": v for k, v in res["rows"].items()}
         arrays.update({f"pooled.{k}": v for k, v in res["pooled"].items()})
-        meta = {k: res[k] for k in ("index", "start", "count", "wall_s", "compile_s", "iterations", "devices", "lanes",
-                                    "queue", "capacity")}
+        meta = {
+            k: res[k]
+            for k in (
+                "index",
+                "start",
+                "count",
+                "wall_s",
+                "compile_s",
+                "iterations",
+                "devices",
+                "lanes",
+                "queue",
+                "capacity",
+            )
+        }
         meta["key"] = self.key
         meta["sha256"] = self._digest(arrays)
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
@@ -278,8 +331,11 @@ class ChunkStore:
             want["start"] = start
         if count is not None:
             want["count"] = count
-        if not isinstance(meta, dict) or any(meta.get(k) != v for k, v in want.items()) \
-                or meta.get("sha256") != self._digest(arrays):
+        if (
+            not isinstance(meta, dict)
+            or any(meta.get(k) != v for k, v in want.items())
+            or meta.get("sha256") != self._digest(arrays)
+        ):
             return None
         rows = {k[5:]: v for k, v in arrays.items() if k.startswith("rows.")}
         pooled = {k[7:]: v for k, v in arrays.items() if k.startswith("pooled.")}
@@ -292,9 +348,29 @@ class ChunkStore:
 
 def run_key(spec: dict) -> str:
     """A hash of everything that determines a run's results (not how it is executed)."""
-    blob = {k: spec[k] for k in ("design", "mode", "h", "sigma", "eps", "cost_q", "cost_r", "horizon", "seed", "radius",
-                                 "dtype", "first_events", "histogram", "control", "n", "chunk_size_eff", "capacity_fraction",
-                                 "max_steps")}
+    blob = {
+        k: spec[k]
+        for k in (
+            "design",
+            "mode",
+            "h",
+            "sigma",
+            "eps",
+            "cost_q",
+            "cost_r",
+            "horizon",
+            "seed",
+            "radius",
+            "dtype",
+            "first_events",
+            "histogram",
+            "control",
+            "n",
+            "chunk_size_eff",
+            "capacity_fraction",
+            "max_steps",
+        )
+    }
     if spec.get("z0") is not None:
         blob["z0"] = hashlib.sha256(np.ascontiguousarray(spec["z0"], float).tobytes()).hexdigest()
     from ..outputs import dumps
@@ -302,13 +378,36 @@ def run_key(spec: dict) -> str:
     return hashlib.sha256(dumps(blob).encode()).hexdigest()[:20]
 
 
-def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: float = 20.0, seed: int = 0,
-                mode: str | None = None, h: float | None = None, sigma=None, eps=None, z0=None,
-                chunk: int | None = None, devices: int | None = None, dtype: str = "float64",
-                first_events: int = 0, progress: bool = False, max_steps: int | None = None,
-                capacity_fraction: float = 1 / 32, histogram: bool = False, cost: bool = True,
-                cost_q=None, cost_r=None, keep_rows: bool = True, chunk_size: int | None = None,
-                store=None, executor=None, client=None, rows_sink=None, force_store: bool = False):
+def monte_carlo(
+    design,
+    samples: int = 10_000,
+    radius: float = 25.0,
+    horizon: float = 20.0,
+    seed: int = 0,
+    mode: str | None = None,
+    h: float | None = None,
+    sigma=None,
+    eps=None,
+    z0=None,
+    chunk: int | None = None,
+    devices: int | None = None,
+    dtype: str = "float64",
+    first_events: int = 0,
+    progress: bool = False,
+    max_steps: int | None = None,
+    capacity_fraction: float = 1 / 32,
+    histogram: bool = False,
+    cost: bool = True,
+    cost_q=None,
+    cost_r=None,
+    keep_rows: bool = True,
+    chunk_size: int | None = None,
+    store=None,
+    executor=None,
+    client=None,
+    rows_sink=None,
+    force_store: bool = False,
+):
     """Monte Carlo evaluation: `samples` initial conditions uniform in the ball of `radius` in `(x, e)`
     space with `tau(0) = 0` (Table I's protocol), or the given `z0` (array (N, nz)).
 
@@ -386,13 +485,29 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         spec = {
             # the rule's parameters as its document's trigger (options given in Python or on the command line
             # included), so that a worker rebuilds the same rule from the document alone
-            "design": system.design.with_trigger(kind=system.kind, **system.rule.fields()).to_dict(), "mode": system.kind,
-            "h": system.h, "sigma": None, "eps": None,
-            "cost_q": system.cost_Q.tolist(), "cost_r": system.cost_R.tolist(), "horizon": horizon,
-            "seed": seed if Z is None else None, "radius": radius if Z is None else None, "dtype": dtype,
-            "first_events": first_events, "histogram": bool(histogram), "control": bool(cost), "n": n,
-            "lanes": chunk, "chunk_size": chunk_size, "chunk_size_eff": pl.chunk, "capacity_fraction": capacity_fraction,
-            "max_steps": ms, "z0": Z, "devices": devices, "keep_z0": bool(keep_rows),
+            "design": system.design.with_trigger(kind=system.kind, **system.rule.fields()).to_dict(),
+            "mode": system.kind,
+            "h": system.h,
+            "sigma": None,
+            "eps": None,
+            "cost_q": system.cost_Q.tolist(),
+            "cost_r": system.cost_R.tolist(),
+            "horizon": horizon,
+            "seed": seed if Z is None else None,
+            "radius": radius if Z is None else None,
+            "dtype": dtype,
+            "first_events": first_events,
+            "histogram": bool(histogram),
+            "control": bool(cost),
+            "n": n,
+            "lanes": chunk,
+            "chunk_size": chunk_size,
+            "chunk_size_eff": pl.chunk,
+            "capacity_fraction": capacity_fraction,
+            "max_steps": ms,
+            "z0": Z,
+            "devices": devices,
+            "keep_z0": bool(keep_rows),
         }
         spec["key"] = run_key(spec)
         return spec
@@ -402,7 +517,11 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         # a resumed run keeps the chunks of its store: the default chunk size depends on the devices and the
         # workers, which may not be those of the interrupted run
         rec = ChunkStore.recorded(store)
-        if rec.get("key") not in (None, spec["key"]) and isinstance(rec.get("chunk_size"), int) and rec["chunk_size"] > 0:
+        if (
+            rec.get("key") not in (None, spec["key"])
+            and isinstance(rec.get("chunk_size"), int)
+            and rec["chunk_size"] > 0
+        ):
             alt = plan(n, ndev, chunk, rec["chunk_size"])
             alt = dataclasses.replace(alt, chunk=rec["chunk_size"])  # not rounded up to the devices: padded lanes
             alt_spec = make_spec(alt, rec["chunk_size"])
@@ -414,10 +533,13 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
         raise InputError(
             f"samples: {n:,} conditions need about {n * row_bytes / 2**30:.1f} GiB for their per-condition rows "
             f"(at most {checks.MAX_BUFFER_BYTES // row_bytes:,} fit); stream them to disk (evaluate --out DIR) or pass "
-            "keep_rows=False")
+            "keep_rows=False"
+        )
     if first_events and (pl.chunk + pl.lanes * ndev) * first_events * 8 > checks.MAX_BUFFER_BYTES:
-        raise InputError(f"first_events: {first_events:,} times for each of {pl.chunk:,} conditions of a chunk exceed "
-                         f"{checks.MAX_BUFFER_BYTES / 2**30:.0f} GiB; keep fewer, or use a smaller chunk_size")
+        raise InputError(
+            f"first_events: {first_events:,} times for each of {pl.chunk:,} conditions of a chunk exceed "
+            f"{checks.MAX_BUFFER_BYTES / 2**30:.0f} GiB; keep fewer, or use a smaller chunk_size"
+        )
     _SYSTEMS[spec["key"]] = system  # this process builds nothing again
     if isinstance(store, (str, Path)):
         store = ChunkStore(store, spec["key"], spec["chunk_size_eff"], force=force_store)
@@ -454,7 +576,11 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     try:
         todo, bad = [], []
         for i in range(pl.chunks):
-            kept = store.load(i, i * pl.chunk, min(pl.chunk, n - i * pl.chunk)) if store is not None and store.has(i) else None
+            kept = (
+                store.load(i, i * pl.chunk, min(pl.chunk, n - i * pl.chunk))
+                if store is not None and store.has(i)
+                else None
+            )
             if kept is not None:
                 arrive(kept)
                 bar.update_to(min(n, (i + 1) * pl.chunk))
@@ -464,8 +590,10 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
                 todo.append(i)
         if bad:
             shown = ", ".join(map(str, bad[:5])) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
-            note(f"the chunk store {store.folder} held {len(bad)} chunk file(s) that are not this run's "
-                 f"(corrupted, or another chunk's): chunk {shown} recomputed")
+            note(
+                f"the chunk store {store.folder} held {len(bad)} chunk file(s) that are not this run's "
+                f"(corrupted, or another chunk's): chunk {shown} recomputed"
+            )
         if len(todo) < pl.chunks:
             bar.status(f"resuming: {pl.chunks - len(todo)} of {pl.chunks} chunks kept")
         if ex is None:
@@ -496,14 +624,34 @@ def monte_carlo(design, samples: int = 10_000, radius: float = 25.0, horizon: fl
     pooled_hist = partial.get("pooled_histogram", {}).get("hist") if histogram else None
     m0 = meta_runs[0] if meta_runs else {}
     return MonteCarloResult(
-        rows=rows, partial=partial, figures=figs, horizon=horizon, mode=system.kind,
-        T=system.T if system.rule.uses_dwell else 0.0, h=system.h, wall_s=wall, compile_s=compile_s,
-        devices=m0.get("devices", ndev), hist=pooled_hist,
-        meta={"seed": spec["seed"], "radius": spec["radius"], "chunk": m0.get("lanes"), "queue": m0.get("queue"),
-              "capacity": m0.get("capacity"), "dtype": dtype, "pooled_histogram": bool(histogram), "chunks": pl.chunks,
-              "chunk_size": pl.chunk, "control_figures": bool(cost), "cost_Q": system.cost_Q.tolist(), "cost_R": system.cost_R.tolist(),
-              "resumed_chunks": pl.chunks - len(todo) if store is not None else 0, "run_key": spec["key"],
-              "computed_samples": int(sum(min(pl.chunk, n - i * pl.chunk) for i in todo)),
-              "chunks_wall_s": float(sum(m["wall_s"] for m in meta_runs))},  # the chunks' own simulation times
+        rows=rows,
+        partial=partial,
+        figures=figs,
+        horizon=horizon,
+        mode=system.kind,
+        T=system.T if system.rule.uses_dwell else 0.0,
+        h=system.h,
+        wall_s=wall,
+        compile_s=compile_s,
+        devices=m0.get("devices", ndev),
+        hist=pooled_hist,
+        meta={
+            "seed": spec["seed"],
+            "radius": spec["radius"],
+            "chunk": m0.get("lanes"),
+            "queue": m0.get("queue"),
+            "capacity": m0.get("capacity"),
+            "dtype": dtype,
+            "pooled_histogram": bool(histogram),
+            "chunks": pl.chunks,
+            "chunk_size": pl.chunk,
+            "control_figures": bool(cost),
+            "cost_Q": system.cost_Q.tolist(),
+            "cost_R": system.cost_R.tolist(),
+            "resumed_chunks": pl.chunks - len(todo) if store is not None else 0,
+            "run_key": spec["key"],
+            "computed_samples": int(sum(min(pl.chunk, n - i * pl.chunk) for i in todo)),
+            "chunks_wall_s": float(sum(m["wall_s"] for m in meta_runs)),
+        },  # the chunks' own simulation times
         system=system,
     )

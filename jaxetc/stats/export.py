@@ -15,7 +15,6 @@ from . import figures
 __all__ = ["CsvWriter", "write_rows_csv"]
 
 
-
 def _num(v):
     v = float(v)
     return repr(v) if math.isfinite(v) else ("" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
@@ -94,5 +93,3 @@ def write_rows_csv(path, chunks, start: int = 0) -> None:
     except BaseException:
         w.abort()
         raise
-
-

@@ -26,8 +26,19 @@ from .. import summaries as S
 from ..errors import InputError
 from ..status import Status
 
-__all__ = ["Figure", "register", "unregister", "registered", "csv_columns", "summarised", "row_bytes",
-           "complete_rows", "summarize", "merge", "finalize"]
+__all__ = [
+    "Figure",
+    "register",
+    "unregister",
+    "registered",
+    "csv_columns",
+    "summarised",
+    "row_bytes",
+    "complete_rows",
+    "summarize",
+    "merge",
+    "finalize",
+]
 
 FORMATS = ("float", "int", "status")
 
@@ -138,18 +149,26 @@ def finalize(p: dict) -> dict:
 
 
 # jaxetc's own figures, in the order of per_ic.csv's columns (sim.accumulators write them)
-BUILTIN = tuple(register(f).name for f in (
-    Figure("n_events", "transmissions within (0, horizon]", fmt="int"),
-    Figure("t_first", "time of the first transmission (s; NaN: none)"),
-    Figure("t_last", "time of the last transmission (s; NaN: none)", csv=False),
-    Figure("iet_min", "smallest inter-transmission time (s; NaN: fewer than two transmissions)"),
-    Figure("iet_mean", "average inter-transmission time, (t_last - t_first) / (n - 1) (s)"),
-    Figure("iet_max", "largest inter-transmission time (s)"),
-    Figure("status", "how the simulation ended (jaxetc.status.Status)", fmt="status"),
-    Figure("unresolved_scans", "slow-path sub-intervals the engine could not settle", fmt="int"),
-    Figure("cost", "int xp' Q xp + uhat' R uhat dt over the horizon", summary=True, horizon=True, control=True),
-    Figure("cost_continuous", "the same cost under continuous feedback (e = 0)", summary=True, control=True),
-    Figure("cost_ratio", "cost / cost_continuous, formed scale free", summary=True, horizon=True, control=True),
-    Figure("decay_rate", "(ln|x(H)| - ln|x(H/2)|) / (H/2), the second half's decay rate (1/s)", summary=True,
-           horizon=True, control=True),
-))
+BUILTIN = tuple(
+    register(f).name
+    for f in (
+        Figure("n_events", "transmissions within (0, horizon]", fmt="int"),
+        Figure("t_first", "time of the first transmission (s; NaN: none)"),
+        Figure("t_last", "time of the last transmission (s; NaN: none)", csv=False),
+        Figure("iet_min", "smallest inter-transmission time (s; NaN: fewer than two transmissions)"),
+        Figure("iet_mean", "average inter-transmission time, (t_last - t_first) / (n - 1) (s)"),
+        Figure("iet_max", "largest inter-transmission time (s)"),
+        Figure("status", "how the simulation ended (jaxetc.status.Status)", fmt="status"),
+        Figure("unresolved_scans", "slow-path sub-intervals the engine could not settle", fmt="int"),
+        Figure("cost", "int xp' Q xp + uhat' R uhat dt over the horizon", summary=True, horizon=True, control=True),
+        Figure("cost_continuous", "the same cost under continuous feedback (e = 0)", summary=True, control=True),
+        Figure("cost_ratio", "cost / cost_continuous, formed scale free", summary=True, horizon=True, control=True),
+        Figure(
+            "decay_rate",
+            "(ln|x(H)| - ln|x(H/2)|) / (H/2), the second half's decay rate (1/s)",
+            summary=True,
+            horizon=True,
+            control=True,
+        ),
+    )
+)

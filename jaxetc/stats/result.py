@@ -61,7 +61,9 @@ def _same(a, b) -> bool:
         return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
         a, b = np.asarray(a), np.asarray(b)
-        return a.shape == b.shape and bool(np.array_equal(a, b, equal_nan=a.dtype.kind in "fc" and b.dtype.kind in "fc"))
+        return a.shape == b.shape and bool(
+            np.array_equal(a, b, equal_nan=a.dtype.kind in "fc" and b.dtype.kind in "fc")
+        )
     if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
         return True
     return bool(a == b)
@@ -106,17 +108,22 @@ class MonteCarloResult:
     def __eq__(self, other):
         if not isinstance(other, MonteCarloResult):
             return NotImplemented
-        return ((self.mode, self.horizon, self.T, self.h) == (other.mode, other.horizon, other.T, other.h)
-                and _same(self.rows, other.rows) and _same(self.figures, other.figures)
-                and _same(self.hist, other.hist))
+        return (
+            (self.mode, self.horizon, self.T, self.h) == (other.mode, other.horizon, other.T, other.h)
+            and _same(self.rows, other.rows)
+            and _same(self.figures, other.figures)
+            and _same(self.hist, other.hist)
+        )
 
     __hash__ = None  # type: ignore[assignment]  # equal results need not have equal timings: not hashable
 
     # --- per condition
     def row(self, name: str) -> np.ndarray:
         if self.rows is None:
-            raise InputError(f"{name}: this result keeps no per-condition rows (they were streamed to disk); "
-                             "read per_ic.csv, or run with keep_rows=True")
+            raise InputError(
+                f"{name}: this result keeps no per-condition rows (they were streamed to disk); "
+                "read per_ic.csv, or run with keep_rows=True"
+            )
         if name not in self.rows:
             raise InputError(f"{name}: not computed in this run (available: {', '.join(sorted(self.rows))})")
         return self.rows[name]
@@ -181,20 +188,36 @@ class MonteCarloResult:
     def to_dict(self) -> dict:
         f = self.figures
         d = {
-            "samples": self.samples, "horizon": self.horizon, "mode": self.mode, "T": self.T, "h": self.h,
-            "tau_min": f["tau_min"], "tau_max": f["tau_max"], "tau_avg": f["tau_avg"], "tau_avg_ci": f["tau_avg_ci"],
-            "tau_avg_per_ic": f["tau_avg_per_ic"], "tau_avg_per_ic_ci": f["tau_avg_per_ic_ci"],
-            "events_per_ic": f["events_per_ic"], "transmissions": f["transmissions"], "quantiles": f["quantiles"],
-            "status_counts": f["status_counts"], "unresolved_scans": f["unresolved_scans"],
-            "loc_err_max": f["loc_err_max"], "wall_s": self.wall_s, "compile_s": self.compile_s, "devices": self.devices,
+            "samples": self.samples,
+            "horizon": self.horizon,
+            "mode": self.mode,
+            "T": self.T,
+            "h": self.h,
+            "tau_min": f["tau_min"],
+            "tau_max": f["tau_max"],
+            "tau_avg": f["tau_avg"],
+            "tau_avg_ci": f["tau_avg_ci"],
+            "tau_avg_per_ic": f["tau_avg_per_ic"],
+            "tau_avg_per_ic_ci": f["tau_avg_per_ic_ci"],
+            "events_per_ic": f["events_per_ic"],
+            "transmissions": f["transmissions"],
+            "quantiles": f["quantiles"],
+            "status_counts": f["status_counts"],
+            "unresolved_scans": f["unresolved_scans"],
+            "loc_err_max": f["loc_err_max"],
+            "wall_s": self.wall_s,
+            "compile_s": self.compile_s,
+            "devices": self.devices,
             "ic_seconds_per_s": self.ic_seconds_per_s,
         }
         for k in figures.summarised():
             if k in f:
                 d[k] = {x: f[k][x] for x in ("mean", "ci", "quantiles")}
         if self.hist is not None:
-            d["histogram"] = {"edges": f"10**linspace({HIST_LO:g}, {HIST_HI:g}, {HIST_BINS + 1})",
-                              "counts_nonzero": {str(i): int(c) for i, c in enumerate(self.hist) if c}}
+            d["histogram"] = {
+                "edges": f"10**linspace({HIST_LO:g}, {HIST_HI:g}, {HIST_BINS + 1})",
+                "counts_nonzero": {str(i): int(c) for i, c in enumerate(self.hist) if c},
+            }
         for k, v in self.meta.items():  # how the run was made: never in place of a figure
             d.setdefault(k, v)
         return _thaw(d)

@@ -31,7 +31,7 @@ def sample_ball(samples: int, dim: int, radius: float, seed: int = 0, start: int
         hi = min(BLOCK, end - b * BLOCK)
         gg = g[lo:hi]
         r = radius * u[lo:hi] ** (1.0 / dim)
-        out[i - start: i - start + (hi - lo)] = gg / np.linalg.norm(gg, axis=1, keepdims=True) * r[:, None]
+        out[i - start : i - start + (hi - lo)] = gg / np.linalg.norm(gg, axis=1, keepdims=True) * r[:, None]
         i += hi - lo
     return out
 

@@ -48,12 +48,21 @@ class SimulationResult:
     def inter_event_times(self) -> np.ndarray:
         return np.diff(self.event_times)
 
-
     def to_dict(self) -> dict:
-        d = {"event_times": self.event_times.tolist(), "inter_event_times": self.inter_event_times.tolist(),
-             "status": self.status, "horizon": self.horizon, "mode": self.mode, "T": self.T,
-             "n_events": self.n_events, "unresolved_scans": self.unresolved_scans, "cost": self.cost,
-             "cost_continuous": self.cost_continuous, "cost_ratio": self.cost_ratio, "decay_rate": self.decay_rate}
+        d = {
+            "event_times": self.event_times.tolist(),
+            "inter_event_times": self.inter_event_times.tolist(),
+            "status": self.status,
+            "horizon": self.horizon,
+            "mode": self.mode,
+            "T": self.T,
+            "n_events": self.n_events,
+            "unresolved_scans": self.unresolved_scans,
+            "cost": self.cost,
+            "cost_continuous": self.cost_continuous,
+            "cost_ratio": self.cost_ratio,
+            "decay_rate": self.decay_rate,
+        }
         if self.guarantee is not None:
             d["guarantee"] = self.guarantee
         if self.trajectory is not None:
@@ -137,17 +146,40 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt):
     e = Z[:, nx:]
     y = xp @ design.plant.C.T
     uhat = xc @ design.controller.C.T + e[:, ny:]
-    return {"t": times, "transmission": is_ev.astype(int), "xp": xp, "xc": xc, "y": y, "uhat": uhat, "e": e,
-            "norm_z": np.linalg.norm(Z, axis=1)}
+    return {
+        "t": times,
+        "transmission": is_ev.astype(int),
+        "xp": xp,
+        "xc": xc,
+        "y": y,
+        "uhat": uhat,
+        "e": e,
+        "norm_z": np.linalg.norm(Z, axis=1),
+    }
 
 
-def simulate(design, z0, horizon: float = 20.0, mode: str | None = None, h: float | None = None, sigma=None,
-             eps=None, max_events: int = 200_000, dtype: str = "float64", max_steps: int | None = None,
-             dt: float | None = None, cost_q=None, cost_r=None) -> SimulationResult:
+def simulate(
+    design,
+    z0,
+    horizon: float = 20.0,
+    mode: str | None = None,
+    h: float | None = None,
+    sigma=None,
+    eps=None,
+    max_events: int = 200_000,
+    dtype: str = "float64",
+    max_steps: int | None = None,
+    dt: float | None = None,
+    cost_q=None,
+    cost_r=None,
+) -> SimulationResult:
     """Simulate one trajectory from `z0 = (x(0), e(0))`, `tau(0) = 0`: its transmissions, its cost (`cost_q`,
     `cost_r` as in `monte_carlo`), decay rate and, with `dt`, its states on a grid of step `dt` seconds."""
-    system = design if isinstance(design, HybridSystem) else HybridSystem.from_design(design, mode, h, sigma, eps,
-                                                                                      cost_q=cost_q, cost_r=cost_r)
+    system = (
+        design
+        if isinstance(design, HybridSystem)
+        else HybridSystem.from_design(design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r)
+    )
     horizon = checks.positive_number(horizon, "horizon", unit=" (seconds)")
     z = checks.initial_conditions(z0, system.nz)
     if z.shape[0] != 1:
@@ -157,9 +189,12 @@ def simulate(design, z0, horizon: float = 20.0, mode: str | None = None, h: floa
     if dt is not None:
         dt = checks.positive_number(dt, "dt", unit=" (seconds)")
         if horizon / dt > MAX_GRID_POINTS:
-            raise InputError(f"dt: {horizon / dt:.3g} grid points over {horizon:g} s; at most {MAX_GRID_POINTS:,} (a larger dt)")
-    r = monte_carlo(system, z0=z, horizon=horizon, dtype=dtype, first_events=max_events, max_steps=max_steps,
-                    devices=1, cost=True)
+            raise InputError(
+                f"dt: {horizon / dt:.3g} grid points over {horizon:g} s; at most {MAX_GRID_POINTS:,} (a larger dt)"
+            )
+    r = monte_carlo(
+        system, z0=z, horizon=horizon, dtype=dtype, first_events=max_events, max_steps=max_steps, devices=1, cost=True
+    )
     rows = r.rows
     n = int(rows["n_events"][0])
     ev = np.asarray(rows["first_events"][0, : min(n, max_events)], dtype=np.float64)
@@ -170,8 +205,17 @@ def simulate(design, z0, horizon: float = 20.0, mode: str | None = None, h: floa
             raise InputError(f"dt: the trajectory has {n} transmissions, more than max_events = {max_events}; raise it")
         traj = _sample(system, z[0], ev, None if nodes is None else nodes[0, : ev.size], horizon, dt)
     T = system.T if system.rule.uses_dwell else (system.h if system.rule.always else 0.0)
-    return SimulationResult(event_times=ev, status=STATUS[int(rows["status"][0])], horizon=horizon, mode=system.kind,
-                            T=T, n_events=n, unresolved_scans=int(rows["unresolved_scans"][0]),
-                            cost=float(rows["cost"][0]), cost_continuous=float(rows["cost_continuous"][0]),
-                            cost_ratio=float(rows["cost_ratio"][0]),
-                            decay_rate=float(rows["decay_rate"][0]), trajectory=traj)
+    return SimulationResult(
+        event_times=ev,
+        status=STATUS[int(rows["status"][0])],
+        horizon=horizon,
+        mode=system.kind,
+        T=T,
+        n_events=n,
+        unresolved_scans=int(rows["unresolved_scans"][0]),
+        cost=float(rows["cost"][0]),
+        cost_continuous=float(rows["cost_continuous"][0]),
+        cost_ratio=float(rows["cost_ratio"][0]),
+        decay_rate=float(rows["decay_rate"][0]),
+        trajectory=traj,
+    )

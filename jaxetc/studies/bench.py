@@ -37,7 +37,9 @@ def _jaxetc(design, z, horizon, devices=None, keep=KEEP, repeat=2, cost=True):
 
     best = None
     for _ in range(repeat):
-        r = monte_carlo(design, z0=z, horizon=horizon, devices=devices, first_events=keep, cost=cost, keep_rows=keep > 0)
+        r = monte_carlo(
+            design, z0=z, horizon=horizon, devices=devices, first_events=keep, cost=cost, keep_rows=keep > 0
+        )
         if best is None or r.wall_s < best.wall_s:
             comp = best.compile_s if best is not None else r.compile_s
             best = dataclasses.replace(r, compile_s=max(comp, r.compile_s))
@@ -75,14 +77,22 @@ def _startup():
     out = {}
     for i in range(2):
         t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--json", "--quiet"],
-                           capture_output=True, text=True)
+        r = subprocess.run(
+            [sys.executable, "-m", "jaxetc", "evaluate", "paper-21b", "--json", "--quiet"],
+            capture_output=True,
+            text=True,
+        )
         wall = time.perf_counter() - t0
         if r.returncode != 0:
             return {"error": (r.stderr.strip().splitlines() or ["failed"])[-1]}
         d = json.loads(r.stdout)
-        out = {"process_wall_s": wall, "simulation_wall_s": d["wall_s"], "compile_s": d["compile_s"],
-               "fixed_overhead_s": wall - d["wall_s"], "run": i + 1}
+        out = {
+            "process_wall_s": wall,
+            "simulation_wall_s": d["wall_s"],
+            "compile_s": d["compile_s"],
+            "fixed_overhead_s": wall - d["wall_s"],
+            "run": i + 1,
+        }
     return out
 
 
@@ -111,8 +121,15 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True, start
 
     design = load_design("paper-21b")
     say = (lambda m: (sys.stderr.write(m + "\n"), sys.stderr.flush())) if progress else (lambda m: None)
-    res = {"workload": "paper-21b (printed controller), radius 25, float64", "device": _device_kind(),
-           "cpu_count": os.cpu_count(), "quick": quick, "jaxetc": [], "peers": {}, "skipped": {}}
+    res = {
+        "workload": "paper-21b (printed controller), radius 25, float64",
+        "device": _device_kind(),
+        "cpu_count": os.cpu_count(),
+        "quick": quick,
+        "jaxetc": [],
+        "peers": {},
+        "skipped": {},
+    }
     horizon = 5.0 if quick else 20.0
     res["horizon"] = horizon
     sizes = [2000] if quick else [100, 1000, 10_000, 100_000]
@@ -122,8 +139,16 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True, start
         z = sample_ball(n, 6, 25.0, seed=0)
         say(f"  jaxetc: {n} initial conditions, {horizon:g} s ...")
         r = _jaxetc(design, z, horizon, keep=0)
-        res["jaxetc"].append({"samples": n, "wall_s": r.wall_s, "compile_s": r.compile_s, "ic_s_per_s": r.ic_seconds_per_s,
-                              "events_per_ic": r.events_per_ic, "devices": r.devices})
+        res["jaxetc"].append(
+            {
+                "samples": n,
+                "wall_s": r.wall_s,
+                "compile_s": r.compile_s,
+                "ic_s_per_s": r.ic_seconds_per_s,
+                "events_per_ic": r.events_per_ic,
+                "devices": r.devices,
+            }
+        )
     # the control figures (cost, continuous baseline, decay rate): on (the default, above) against off,
     # side by side, alternating
     nc = 2000 if quick else 10_000
@@ -133,24 +158,38 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True, start
     for _ in range(2 if quick else 4):
         on.append(_jaxetc(design, zc, horizon, keep=0, repeat=1, cost=True).wall_s)
         off.append(_jaxetc(design, zc, horizon, keep=0, repeat=1, cost=False).wall_s)
-    res["control_figures"] = {"samples": nc, "wall_on_s": min(on), "wall_off_s": min(off),
-                              "overhead": min(on) / min(off) - 1.0,
-                              "overhead_paired_median": float(np.median(np.array(on) / np.array(off)) - 1.0)}
+    res["control_figures"] = {
+        "samples": nc,
+        "wall_on_s": min(on),
+        "wall_off_s": min(off),
+        "overhead": min(on) / min(off) - 1.0,
+        "overhead_paired_median": float(np.median(np.array(on) / np.array(off)) - 1.0),
+    }
     # and with the first KEEP transmission times of every condition kept, as the peers keep them: the
     # run compared with the peers (times, ratios)
     z_ref = sample_ball(ref_n, 6, 25.0, seed=0)
     say(f"  jaxetc: {ref_n} initial conditions, {horizon:g} s, first {KEEP} transmission times kept ...")
     ours_ref = _jaxetc(design, z_ref, horizon, keep=KEEP)
-    res["jaxetc_kept"] = {"samples": ref_n, "kept": KEEP, "wall_s": ours_ref.wall_s, "compile_s": ours_ref.compile_s,
-                          "ic_s_per_s": ours_ref.ic_seconds_per_s}
+    res["jaxetc_kept"] = {
+        "samples": ref_n,
+        "kept": KEEP,
+        "wall_s": ours_ref.wall_s,
+        "compile_s": ours_ref.compile_s,
+        "ic_s_per_s": ours_ref.ic_seconds_per_s,
+    }
     if "numpy" in peers:
         say(f"  NumPy lockstep: {ref_n} initial conditions ...")
         t0 = time.perf_counter()
         n_np, first_np = _peers.numpy_lockstep(design, z_ref, horizon)
         dt = time.perf_counter() - t0
         diff = _maxdiff(first_np, ours_ref.first_events)
-        res["peers"]["numpy"] = {"samples": ref_n, "wall_s": dt, "ic_s_per_s": ref_n * horizon / dt,
-                                 "max_time_diff_s": diff, "same_counts": bool(np.array_equal(n_np, ours_ref.n_events))}
+        res["peers"]["numpy"] = {
+            "samples": ref_n,
+            "wall_s": dt,
+            "ic_s_per_s": ref_n * horizon / dt,
+            "max_time_diff_s": diff,
+            "same_counts": bool(np.array_equal(n_np, ours_ref.n_events)),
+        }
         if not quick:
             z4 = sample_ball(10_000, 6, 25.0, seed=0)
             say("  NumPy lockstep: 10000 initial conditions ...")
@@ -164,8 +203,12 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True, start
         t0 = time.perf_counter()
         n_sp, first_sp = _peers.scipy_events(design, z_ref[:ns], horizon)
         dt = time.perf_counter() - t0
-        res["peers"]["scipy"] = {"samples": ns, "wall_s": dt, "ic_s_per_s": ns * horizon / dt,
-                                 "max_time_diff_s": _maxdiff(first_sp, ours_ref.first_events[:ns])}
+        res["peers"]["scipy"] = {
+            "samples": ns,
+            "wall_s": dt,
+            "ic_s_per_s": ns * horizon / dt,
+            "max_time_diff_s": _maxdiff(first_sp, ours_ref.first_events[:ns]),
+        }
     if "diffrax" in peers:
         try:
             import diffrax  # noqa: F401
@@ -173,7 +216,7 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True, start
             # diffrax over at most 5 s of simulated time (IC-s/s does not depend on the horizon, and
             # its vmapped loops slow down badly on long horizons)
             hd = min(horizon, 5.0)
-            for nd in ([20] if quick else [100]):
+            for nd in [20] if quick else [100]:
                 say(f"  diffrax: {nd} initial conditions, {hd:g} s ...")
                 zd = sample_ball(nd, 6, 25.0, seed=0)
                 t0 = time.perf_counter()
@@ -183,9 +226,14 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True, start
                 n_dx, first_dx = _peers.diffrax_events(design, zd, hd)
                 dt = time.perf_counter() - t0
                 ours_d = _jaxetc(design, zd, hd)
-                res["peers"][f"diffrax_{nd}"] = {"samples": nd, "horizon": hd, "wall_s": dt, "compile_s": max(tc - dt, 0.0),
-                                                 "ic_s_per_s": nd * hd / dt,
-                                                 "max_time_diff_s": _maxdiff(first_dx, ours_d.first_events)}
+                res["peers"][f"diffrax_{nd}"] = {
+                    "samples": nd,
+                    "horizon": hd,
+                    "wall_s": dt,
+                    "compile_s": max(tc - dt, 0.0),
+                    "ic_s_per_s": nd * hd / dt,
+                    "max_time_diff_s": _maxdiff(first_dx, ours_d.first_events),
+                }
         except ImportError:
             res["skipped"]["diffrax"] = "not installed (pip install 'jaxetc[bench]')"
     # cores
@@ -196,11 +244,17 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True, start
         zc = sample_ball(ncore, 6, 25.0, seed=0)
         r1 = _jaxetc(design, zc, horizon, devices=1)
         r2 = _jaxetc(design, zc, horizon)
-        res["cores"] = {"samples": ncore, "one_device_ic_s_per_s": r1.ic_seconds_per_s,
-                        "all_devices_ic_s_per_s": r2.ic_seconds_per_s, "devices": r2.devices,
-                        "speedup": r2.ic_seconds_per_s / r1.ic_seconds_per_s}
+        res["cores"] = {
+            "samples": ncore,
+            "one_device_ic_s_per_s": r1.ic_seconds_per_s,
+            "all_devices_ic_s_per_s": r2.ic_seconds_per_s,
+            "devices": r2.devices,
+            "speedup": r2.ic_seconds_per_s / r1.ic_seconds_per_s,
+        }
     if not quick:
-        say(f"  one million initial conditions (horizon {horizon:g} s; a few minutes), in a child process for its peak memory ...")
+        say(
+            f"  one million initial conditions (horizon {horizon:g} s; a few minutes), in a child process for its peak memory ..."
+        )
         res["million"] = {"horizon": horizon, **_rss_million(horizon)}
     if startup:
         say("  the fixed overhead of a repeated `jaxetc evaluate paper-21b --json` ...")
@@ -236,63 +290,89 @@ def _maxdiff(a, b):
 
 
 def table(res) -> str:
-    L = [f"jaxetc bench ({'quick' if res['quick'] else 'full'}): {res['workload']}, horizon {res['horizon']:g} s, {res['device']}"]
+    L = [
+        f"jaxetc bench ({'quick' if res['quick'] else 'full'}): {res['workload']}, horizon {res['horizon']:g} s, {res['device']}"
+    ]
     L.append(f"  {'what':<34} {'ICs':>8} {'wall s':>8} {'compile s':>9} {'IC-s/s':>10} {'max |dt| s':>11}")
     for r in res["jaxetc"]:
         L.append(f"  {'jaxetc':<34} {r['samples']:>8} {r['wall_s']:8.2f} {r['compile_s']:9.2f} {r['ic_s_per_s']:10.0f}")
     if "jaxetc_kept" in res:
         r = res["jaxetc_kept"]
-        L.append(f"  {'jaxetc, first {} times kept'.format(r['kept']):<34} {r['samples']:>8} {r['wall_s']:8.2f} {r['compile_s']:9.2f} {r['ic_s_per_s']:10.0f}")
+        L.append(
+            f"  {'jaxetc, first {} times kept'.format(r['kept']):<34} {r['samples']:>8} {r['wall_s']:8.2f} {r['compile_s']:9.2f} {r['ic_s_per_s']:10.0f}"
+        )
     for k, r in res["peers"].items():
         md = r.get("max_time_diff_s")
-        L.append(f"  {k:<34} {r['samples']:>8} {r['wall_s']:8.2f} {r.get('compile_s', 0):9.2f} {r['ic_s_per_s']:10.0f} "
-                 f"{'' if md is None else f'{md:11.2e}'}")
+        L.append(
+            f"  {k:<34} {r['samples']:>8} {r['wall_s']:8.2f} {r.get('compile_s', 0):9.2f} {r['ic_s_per_s']:10.0f} "
+            f"{'' if md is None else f'{md:11.2e}'}"
+        )
     for k, v in res["skipped"].items():
         L.append(f"  {k:<34} skipped: {v}")
     if "ratio_vs_numpy" in res:
-        L.append(f"  ratio jaxetc / NumPy lockstep: {res['ratio_vs_numpy']:.1f}x"
-                 + (f" (at 10,000 conditions, statistics only: {res['ratio_vs_numpy_10000']:.1f}x)" if "ratio_vs_numpy_10000" in res else ""))
+        L.append(
+            f"  ratio jaxetc / NumPy lockstep: {res['ratio_vs_numpy']:.1f}x"
+            + (
+                f" (at 10,000 conditions, statistics only: {res['ratio_vs_numpy_10000']:.1f}x)"
+                if "ratio_vs_numpy_10000" in res
+                else ""
+            )
+        )
     if "ratio_vs_scipy" in res:
         L.append(f"  ratio jaxetc / SciPy solve_ivp: {res['ratio_vs_scipy']:.0f}x")
     if "cores" in res:
         c = res["cores"]
-        L.append(f"  cores: {c['devices']} devices {c['all_devices_ic_s_per_s']:.0f} IC-s/s vs 1 device "
-                 f"{c['one_device_ic_s_per_s']:.0f}: {c['speedup']:.2f}x")
+        L.append(
+            f"  cores: {c['devices']} devices {c['all_devices_ic_s_per_s']:.0f} IC-s/s vs 1 device "
+            f"{c['one_device_ic_s_per_s']:.0f}: {c['speedup']:.2f}x"
+        )
     if "million" in res:
         m = res["million"]
         if "error" in m:
             L.append(f"  1e6 initial conditions: failed ({m['error']})")
         else:
-            L.append(f"  1e6 initial conditions, {m['horizon']:g} s: {m['wall_s']:.1f} s, {m['ic_s_per_s']:.0f} IC-s/s, "
-                     f"peak RSS {m['rss_mib']:.0f} MiB")
+            L.append(
+                f"  1e6 initial conditions, {m['horizon']:g} s: {m['wall_s']:.1f} s, {m['ic_s_per_s']:.0f} IC-s/s, "
+                f"peak RSS {m['rss_mib']:.0f} MiB"
+            )
     if "control_figures" in res:
         c = res["control_figures"]
-        L.append(f"  control figures (cost, continuous baseline, decay rate), {c['samples']} conditions: "
-                 f"{100 * c['overhead']:+.0f}% wall time (best of each; paired median {100 * c['overhead_paired_median']:+.0f}%)")
+        L.append(
+            f"  control figures (cost, continuous baseline, decay rate), {c['samples']} conditions: "
+            f"{100 * c['overhead']:+.0f}% wall time (best of each; paired median {100 * c['overhead_paired_median']:+.0f}%)"
+        )
     if "startup" in res:
         st = res["startup"]
         if "error" in st:
             L.append(f"  fixed overhead of a repeated evaluate: failed ({st['error']})")
         else:
-            L.append(f"  fixed overhead of a repeated `jaxetc evaluate paper-21b --json`: {st['fixed_overhead_s']:.2f} s "
-                     f"(process {st['process_wall_s']:.2f} s, simulation {st['simulation_wall_s']:.2f} s, compile {st['compile_s']:.2f} s)")
+            L.append(
+                f"  fixed overhead of a repeated `jaxetc evaluate paper-21b --json`: {st['fixed_overhead_s']:.2f} s "
+                f"(process {st['process_wall_s']:.2f} s, simulation {st['simulation_wall_s']:.2f} s, compile {st['compile_s']:.2f} s)"
+            )
     if "cluster" in res:
         c = res["cluster"]
         if "error" in c:
             L.append(f"  cluster: failed ({c['error']})")
         else:
-            L.append(f"  cluster {c['address']}: {c['samples']} conditions in {c['wall_s']:.1f} s = {c['ic_s_per_s']:.0f} IC-s/s "
-                     f"against {c['local_ic_s_per_s']:.0f} in one process (best of {c['rounds']} alternating runs each: "
-                     f"{100 * (c['ratio_best'] - 1):+.0f}%; median of the pairs {100 * (c['ratio'] - 1):+.0f}%); "
-                     f"{c['chunks']} chunks, {1e3 * c['overhead_per_chunk_s']:.0f} ms overhead per chunk")
+            L.append(
+                f"  cluster {c['address']}: {c['samples']} conditions in {c['wall_s']:.1f} s = {c['ic_s_per_s']:.0f} IC-s/s "
+                f"against {c['local_ic_s_per_s']:.0f} in one process (best of {c['rounds']} alternating runs each: "
+                f"{100 * (c['ratio_best'] - 1):+.0f}%; median of the pairs {100 * (c['ratio'] - 1):+.0f}%); "
+                f"{c['chunks']} chunks, {1e3 * c['overhead_per_chunk_s']:.0f} ms overhead per chunk"
+            )
     ds = res["design_sweep"]
-    L.append(f"  design sweep: {ds['points']} co-designs (certified {ds['certified']}) in {ds['wall_s']:.1f} s = "
-             f"{ds['solves_per_s']:.1f} solves/s")
+    L.append(
+        f"  design sweep: {ds['points']} co-designs (certified {ds['certified']}) in {ds['wall_s']:.1f} s = "
+        f"{ds['solves_per_s']:.1f} solves/s"
+    )
     tgt = res["target_ic_s_per_s"]
     if res["quick"]:
         best = max(r["ic_s_per_s"] for r in res["jaxetc"])
-        L.append(f"  target 1e5 IC-s/s (for 1e4 to 1e6 conditions over 20 s; not this quick workload): "
-                 f"{best:.0f} IC-s/s here")
+        L.append(
+            f"  target 1e5 IC-s/s (for 1e4 to 1e6 conditions over 20 s; not this quick workload): "
+            f"{best:.0f} IC-s/s here"
+        )
     else:
         pts = [(r["samples"], r["ic_s_per_s"]) for r in res["jaxetc"] if r["samples"] >= 10_000]
         if "million" in res and "ic_s_per_s" in res["million"] and res["million"]["horizon"] == res["horizon"]:
@@ -338,8 +418,20 @@ def bench_cluster(address: str, design, quick: bool = False, say=print, rounds: 
             owned.close()
     chunks = rc.meta["chunks"]
     wc, wl = min(p[0] for p in pairs), min(p[1] for p in pairs)
-    return {"address": address, "samples": n, "horizon": horizon, "workers": workers, "chunks": chunks,
-            "rounds": rounds, "pairs_s": pairs, "wall_s": wc, "ic_s_per_s": n * horizon / wc, "local_wall_s": wl,
-            "local_ic_s_per_s": n * horizon / wl, "ratio": float(np.median([c / l for c, l in pairs])),
-            "ratio_best": wc / wl, "overhead_per_chunk_s": idle / max(chunks, 1),
-            "same_tau_avg": abs(rc.tau_avg - rl.tau_avg) <= 1e-12 * abs(rl.tau_avg)}
+    return {
+        "address": address,
+        "samples": n,
+        "horizon": horizon,
+        "workers": workers,
+        "chunks": chunks,
+        "rounds": rounds,
+        "pairs_s": pairs,
+        "wall_s": wc,
+        "ic_s_per_s": n * horizon / wc,
+        "local_wall_s": wl,
+        "local_ic_s_per_s": n * horizon / wl,
+        "ratio": float(np.median([c / l for c, l in pairs])),
+        "ratio_best": wc / wl,
+        "overhead_per_chunk_s": idle / max(chunks, 1),
+        "same_tau_avg": abs(rc.tau_avg - rl.tau_avg) <= 1e-12 * abs(rl.tau_avg),
+    }

@@ -78,8 +78,14 @@ class _Local:
         # delivered here when the block ends
         blocked = _block_sigint()
         try:
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                                        env=_worker_env(n), silence_logs=40)
+            self.cluster = LocalCluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                env=_worker_env(n),
+                silence_logs=40,
+            )
         finally:
             _unblock_sigint(blocked)
         try:

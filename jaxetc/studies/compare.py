@@ -23,8 +23,22 @@ from ..errors import InputError
 
 __all__ = ["compare", "parse_rule", "CompareResult", "COLUMNS"]
 
-COLUMNS = ["rule", "kind", "guarantee", "T_margin", "T", "tau_min", "tau_avg", "tau_avg_lo", "tau_avg_hi",
-           "events_per_ic", "cost", "cost_ratio", "decay_rate", "samples"]
+COLUMNS = [
+    "rule",
+    "kind",
+    "guarantee",
+    "T_margin",
+    "T",
+    "tau_min",
+    "tau_avg",
+    "tau_avg_lo",
+    "tau_avg_hi",
+    "events_per_ic",
+    "cost",
+    "cost_ratio",
+    "decay_rate",
+    "samples",
+]
 
 
 def parse_rule(spec: str, what: str = "--rules") -> tuple[str, dict]:
@@ -53,23 +67,43 @@ class CompareResult:
     radius: float
 
     def to_dict(self) -> dict:
-        return {"rows": self.rows, "samples": self.samples, "horizon": self.horizon, "seed": self.seed,
-                "radius": self.radius}
+        return {
+            "rows": self.rows,
+            "samples": self.samples,
+            "horizon": self.horizon,
+            "seed": self.seed,
+            "radius": self.radius,
+        }
 
     def plot(self, path=None):
         from ..plots import tradeoff
 
-        pts = [(f"{r['rule']} (T = {r['T']:.3g} s)" if r["T"] else r["rule"], r["tau_avg"], r["cost"]) for r in self.rows]
-        return tradeoff(pts, path, title=f"rules compared on common random numbers: {self.samples} initial conditions, "
-                                         f"{self.horizon:g} s")
+        pts = [
+            (f"{r['rule']} (T = {r['T']:.3g} s)" if r["T"] else r["rule"], r["tau_avg"], r["cost"]) for r in self.rows
+        ]
+        return tradeoff(
+            pts,
+            path,
+            title=f"rules compared on common random numbers: {self.samples} initial conditions, {self.horizon:g} s",
+        )
 
 
 def _design_for(design: Design, kind: str, params: dict) -> Design:
     return design.with_trigger(kind=kind, **params)
 
 
-def compare(design, rule_specs, samples: int = 1000, radius: float = 25.0, horizon: float = 20.0, seed: int = 0,
-            cost_q=None, cost_r=None, executor=None, progress: bool = False) -> CompareResult:
+def compare(
+    design,
+    rule_specs,
+    samples: int = 1000,
+    radius: float = 25.0,
+    horizon: float = 20.0,
+    seed: int = 0,
+    cost_q=None,
+    cost_r=None,
+    executor=None,
+    progress: bool = False,
+) -> CompareResult:
     """The design under each rule of `rule_specs` (strings `kind[:key=value...]`), on the same initial conditions.
 
     Arguments:
@@ -95,14 +129,37 @@ def compare(design, rule_specs, samples: int = 1000, radius: float = 25.0, horiz
     for spec, kind, params in parsed:
         d = _design_for(design, kind, params)
         g = guarantee(d, kind, params.get("h"))
-        r = monte_carlo(d, samples=samples, radius=radius, horizon=horizon, seed=seed, cost_q=cost_q, cost_r=cost_r,
-                        keep_rows=False, executor=executor, progress=progress)
+        r = monte_carlo(
+            d,
+            samples=samples,
+            radius=radius,
+            horizon=horizon,
+            seed=seed,
+            cost_q=cost_q,
+            cost_r=cost_r,
+            keep_rows=False,
+            executor=executor,
+            progress=progress,
+        )
         rule = r.system.rule  # the smallest time between transmissions by construction: the dwell time, the period
         T = r.T if rule.uses_dwell else (r.h if rule.sampled else 0.0)
         lo, hi = r.tau_avg_ci
-        rows.append({"rule": spec, "kind": kind, "guarantee": g["status"], "T_margin": g["margins"].get("T", math.nan),
-                     "T": float(T), "tau_min": r.tau_min, "tau_avg": r.tau_avg, "tau_avg_lo": lo, "tau_avg_hi": hi,
-                     "events_per_ic": r.events_per_ic, "cost": r.summary("cost")["mean"],
-                     "cost_ratio": r.summary("cost_ratio")["mean"], "decay_rate": r.summary("decay_rate")["mean"],
-                     "samples": r.samples})
+        rows.append(
+            {
+                "rule": spec,
+                "kind": kind,
+                "guarantee": g["status"],
+                "T_margin": g["margins"].get("T", math.nan),
+                "T": float(T),
+                "tau_min": r.tau_min,
+                "tau_avg": r.tau_avg,
+                "tau_avg_lo": lo,
+                "tau_avg_hi": hi,
+                "events_per_ic": r.events_per_ic,
+                "cost": r.summary("cost")["mean"],
+                "cost_ratio": r.summary("cost_ratio")["mean"],
+                "decay_rate": r.summary("decay_rate")["mean"],
+                "samples": r.samples,
+            }
+        )
     return CompareResult(rows=rows, samples=samples, horizon=float(horizon), seed=int(seed), radius=float(radius))

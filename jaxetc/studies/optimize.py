@@ -61,12 +61,27 @@ from .. import checks
 from ..document import Design
 from ..errors import InputError, JaxetcError
 
-__all__ = ["optimize", "OptimizeResult", "Constraint", "parse_constraint", "parse_pareto", "FIGURES", "candidate",
-           "DEFAULT_TRIALS", "default_storage"]
+__all__ = [
+    "optimize",
+    "OptimizeResult",
+    "Constraint",
+    "parse_constraint",
+    "parse_pareto",
+    "FIGURES",
+    "candidate",
+    "DEFAULT_TRIALS",
+    "default_storage",
+]
 
 # figure -> the direction in which it is better
-FIGURES = {"T": "maximize", "tau_avg": "maximize", "tau_min": "maximize", "cost": "minimize",
-           "cost_ratio": "minimize", "decay_rate": "minimize"}
+FIGURES = {
+    "T": "maximize",
+    "tau_avg": "maximize",
+    "tau_min": "maximize",
+    "cost": "minimize",
+    "cost_ratio": "minimize",
+    "decay_rate": "minimize",
+}
 MAXIMIZABLE = ("tau_avg", "tau_min", "T")
 
 # The search space (relative to l1 = 1 and to the plant's own time scale); SPACE names it in the study.
@@ -105,8 +120,9 @@ class Constraint:
     def holds(self, value) -> bool:
         if value is None or not math.isfinite(value):
             return False
-        return {"<=": value <= self.bound, ">=": value >= self.bound, "<": value < self.bound,
-                ">": value > self.bound}[self.op]
+        return {"<=": value <= self.bound, ">=": value >= self.bound, "<": value < self.bound, ">": value > self.bound}[
+            self.op
+        ]
 
     def violation(self, value) -> float:
         """How far `value` is from meeting the constraint, relative to the bound (<= 0: met), as Optuna's
@@ -132,8 +148,9 @@ def parse_constraint(text, what: str = "--constraint") -> Constraint:
         return text
     m = _CONSTRAINT.match(str(text))
     if not m:
-        raise InputError(f"{what}: expected NAME<=VALUE or NAME>=VALUE (NAME one of {', '.join(FIGURES)}), "
-                         f"got {text!r}")
+        raise InputError(
+            f"{what}: expected NAME<=VALUE or NAME>=VALUE (NAME one of {', '.join(FIGURES)}), got {text!r}"
+        )
     name, op, value = m.groups()
     if name not in FIGURES:
         raise InputError(f"{what}: unknown figure {name!r} in {text!r} (expected one of {', '.join(FIGURES)})")
@@ -177,11 +194,15 @@ def _public_url(url: str) -> str:
 
 def _check_storage(url) -> str:
     if not isinstance(url, str) or "://" not in url:
-        raise InputError(f"--storage: expected a database URL (sqlite:///FILE, postgresql://..., mysql://...), got {url!r}")
+        raise InputError(
+            f"--storage: expected a database URL (sqlite:///FILE, postgresql://..., mysql://...), got {url!r}"
+        )
     if _is_sqlite(url):
         path = url.split(":///", 1)[-1] if ":///" in url else ""
         if not path or path == ":memory:":
-            raise InputError(f"--storage: expected a SQLite file (sqlite:///FILE); an in-memory database cannot be resumed or shared, got {url!r}")
+            raise InputError(
+                f"--storage: expected a SQLite file (sqlite:///FILE); an in-memory database cannot be resumed or shared, got {url!r}"
+            )
         parent = Path(path).parent
         if not parent.is_dir():
             raise InputError(f"--storage: the directory {parent} does not exist")
@@ -220,28 +241,50 @@ def candidate(plant, params: dict, t_safety: float | None = None):
     if not d.certified:  # emulate raises instead; kept so that nothing uncertified can pass
         raise JaxetcError("the trigger of (8) is not certified")
     lmi = dict(cd.lmi or {})
-    lmi["trigger"] = {k: (d.lmi or {}).get(k) for k in ("mu", "eps", "eps1_fixed", "status", "mu_backoff", "time_scale_abs")}
+    lmi["trigger"] = {
+        k: (d.lmi or {}).get(k) for k in ("mu", "eps", "eps1_fixed", "status", "mu_backoff", "time_scale_abs")
+    }
     before = {"gamma": cd.gamma, "eps1": cd.eps1, "T": cd.T, "mu": cd.mu, "masp": cd.masp, "certified": cd.certified}
     info = {"t_safety": t_safety, "mu0": d0.mu, "T_max": d0.T}
     return dataclasses.replace(d, lmi=lmi, trigger_codesign=before, method="optimized", info=info)
 
 
 def _figures(design, res) -> dict:
-    return {"T": float(design.T), "tau_avg": float(res.tau_avg), "tau_min": float(res.tau_min),
-            "cost": float(res.summary("cost")["mean"]), "cost_ratio": float(res.summary("cost_ratio")["mean"]),
-            "decay_rate": float(res.summary("decay_rate")["mean"])}
+    return {
+        "T": float(design.T),
+        "tau_avg": float(res.tau_avg),
+        "tau_min": float(res.tau_min),
+        "cost": float(res.summary("cost")["mean"]),
+        "cost_ratio": float(res.summary("cost_ratio")["mean"]),
+        "decay_rate": float(res.summary("decay_rate")["mean"]),
+    }
 
 
 def _evaluate(design, cfg, seed, samples, devices=None, executor=None) -> dict:
     """The figures of one design on the ball's conditions `(seed, samples)`, with the extras kept."""
     from ..stats.driver import monte_carlo
 
-    res = monte_carlo(design, samples=samples, radius=cfg["radius"], horizon=cfg["horizon"], seed=seed,
-                      cost_q=cfg["cost_q"], cost_r=cfg["cost_r"], keep_rows=False, devices=devices, executor=executor)
+    res = monte_carlo(
+        design,
+        samples=samples,
+        radius=cfg["radius"],
+        horizon=cfg["horizon"],
+        seed=seed,
+        cost_q=cfg["cost_q"],
+        cost_r=cfg["cost_r"],
+        keep_rows=False,
+        devices=devices,
+        executor=executor,
+    )
     f = _figures(design, res)
     lo, hi = res.tau_avg_ci
-    extra = {"tau_avg_ci": [float(lo), float(hi)], "events_per_ic": float(res.events_per_ic),
-             "status": {k: int(v) for k, v in res.status_counts.items()}, "samples": int(res.samples), "seed": int(seed)}
+    extra = {
+        "tau_avg_ci": [float(lo), float(hi)],
+        "events_per_ic": float(res.events_per_ic),
+        "status": {k: int(v) for k, v in res.status_counts.items()},
+        "samples": int(res.samples),
+        "seed": int(seed),
+    }
     return {**f, **extra}
 
 
@@ -269,11 +312,15 @@ def _rdb(url: str):
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # heartbeat_interval is "experimental" in Optuna
-            return optuna.storages.RDBStorage(url, engine_kwargs=kw, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S)
+            return optuna.storages.RDBStorage(
+                url, engine_kwargs=kw, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S
+            )
     except ImportError as exc:  # a database driver that is not installed (psycopg2, pymysql)
         raise InputError(f"--storage: {url.split(':', 1)[0]} needs a driver that is not installed ({exc})") from None
     except Exception as exc:
-        raise InputError(f"--storage: cannot open {_public_url(url)} ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
+        raise InputError(
+            f"--storage: cannot open {_public_url(url)} ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})"
+        ) from None
 
 
 _COUNTED_FAIL = "reason"  # a FAIL trial with this user attribute is a finished candidate (counted)
@@ -282,7 +329,9 @@ _COUNTED_FAIL = "reason"  # a FAIL trial with this user attribute is a finished 
 def _counted(t) -> bool:
     from optuna.trial import TrialState
 
-    return t.state in (TrialState.COMPLETE, TrialState.PRUNED) or (t.state == TrialState.FAIL and _COUNTED_FAIL in t.user_attrs)
+    return t.state in (TrialState.COMPLETE, TrialState.PRUNED) or (
+        t.state == TrialState.FAIL and _COUNTED_FAIL in t.user_attrs
+    )
 
 
 def _n_counted(study) -> int:
@@ -351,8 +400,10 @@ def _sampler(cfg):
 
 
 def _suggest(trial) -> dict:
-    p = {"l2": trial.suggest_float("l2", *WEIGHT_RANGE, log=True),
-         "l3": trial.suggest_float("l3", *WEIGHT_RANGE, log=True)}
+    p = {
+        "l2": trial.suggest_float("l2", *WEIGHT_RANGE, log=True),
+        "l3": trial.suggest_float("l3", *WEIGHT_RANGE, log=True),
+    }
     problem = trial.suggest_categorical("problem", ["19", "21"])
     p["l4"] = trial.suggest_float("l4", *L4_RANGE, log=True) if problem == "21" else 0.0
     p["time_scale"] = trial.suggest_float("time_scale", *TIME_SCALE_RANGE, log=True)
@@ -396,7 +447,12 @@ class _Objective:
         """A finished trial with the very same parameters (NSGA-II's crossover of equal parents draws them):
         its outcome, copied (every step is deterministic), or None."""
         for t in trial.study.get_trials(deepcopy=False):
-            if t.number != trial.number and _counted(t) and t.params == trial.params and "duplicate_of" not in t.user_attrs:
+            if (
+                t.number != trial.number
+                and _counted(t)
+                and t.params == trial.params
+                and "duplicate_of" not in t.user_attrs
+            ):
                 return t
         return None
 
@@ -433,15 +489,26 @@ class _Objective:
             trial.set_user_attr("stage", "design")
             self._set_failed(trial)
             raise optuna.TrialPruned() from None
-        d = {"T": design.T, "mu": design.mu, "eps1": design.eps1, "masp": design.masp, "L": design.L,
-             "T_max": design.info["T_max"], "mu0": design.info["mu0"], "certified": bool(design.certified),
-             "design_s": time.perf_counter() - t0}
+        d = {
+            "T": design.T,
+            "mu": design.mu,
+            "eps1": design.eps1,
+            "masp": design.masp,
+            "L": design.L,
+            "T_max": design.info["T_max"],
+            "mu0": design.info["mu0"],
+            "certified": bool(design.certified),
+            "design_s": time.perf_counter() - t0,
+        }
         trial.set_user_attr("design", d)
         bad = [c for c in self.constraints if c.name == "T" and not c.holds(design.T)]
         if bad:
             self._set_constraints(trial, {"T": design.T})
-            trial.set_user_attr("reason", f"certified T = {design.T:.6g} s does not meet {bad[0]} (largest T of this "
-                                          f"controller's family: {design.info['T_max']:.6g} s); not simulated")
+            trial.set_user_attr(
+                "reason",
+                f"certified T = {design.T:.6g} s does not meet {bad[0]} (largest T of this "
+                f"controller's family: {design.info['T_max']:.6g} s); not simulated",
+            )
             trial.set_user_attr("stage", "constraint")
             raise optuna.TrialPruned()
         cfg = self.cfg
@@ -480,8 +547,11 @@ def _run_trials(url: str, name: str, budget: int, cfg: dict, devices=None, max_t
     def guarded(trial):
         # exact budget with several workers: a trial numbered past the budget (counting finished and running
         # trials before it) is given up, uncounted
-        before = [t for t in study.get_trials(deepcopy=False) if t.number < trial.number
-                  and (_counted(t) or t.state == optuna.trial.TrialState.RUNNING)]
+        before = [
+            t
+            for t in study.get_trials(deepcopy=False)
+            if t.number < trial.number and (_counted(t) or t.state == optuna.trial.TrialState.RUNNING)
+        ]
         if len(before) >= budget:
             trial.set_user_attr("abandoned", "the budget was reached by other workers")
             over["flag"] = True
@@ -493,7 +563,9 @@ def _run_trials(url: str, name: str, budget: int, cfg: dict, devices=None, max_t
         except _Repeated:
             return nan
         except Exception as exc:  # a failed candidate with its reason (counted); the study goes on
-            trial.set_user_attr("reason", f"unexpected {type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}")
+            trial.set_user_attr(
+                "reason", f"unexpected {type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}"
+            )
             trial.set_user_attr("stage", "error")
             return nan
 
@@ -537,9 +609,16 @@ def _recover(study) -> dict:
     retried = {t.user_attrs.get("retry_of") for t in trials if "retry_of" in t.user_attrs}
     n = 0
     for t in trials:
-        if (t.state == TS.FAIL and not _counted(t) and "abandoned" not in t.user_attrs and t.number not in retried
-                and int(t.user_attrs.get("retries", 0)) < MAX_RETRIES):
-            study.enqueue_trial(dict(t.params), user_attrs={"retry_of": t.number, "retries": int(t.user_attrs.get("retries", 0)) + 1})
+        if (
+            t.state == TS.FAIL
+            and not _counted(t)
+            and "abandoned" not in t.user_attrs
+            and t.number not in retried
+            and int(t.user_attrs.get("retries", 0)) < MAX_RETRIES
+        ):
+            study.enqueue_trial(
+                dict(t.params), user_attrs={"retry_of": t.number, "retries": int(t.user_attrs.get("retries", 0)) + 1}
+            )
             n += 1
     return {"retried": n, "still_running": sum(1 for t in study.get_trials(deepcopy=False) if t.state == TS.RUNNING)}
 
@@ -547,9 +626,22 @@ def _recover(study) -> dict:
 def _config(plant, objective, constraints, samples, radius, horizon, seed, cost_q, cost_r, t_safety, sampler) -> dict:
     from ..outputs import jsonable
 
-    return jsonable({"plant": plant.to_dict(), "objective": list(objective), "constraints": [str(c) for c in constraints],
-                     "samples": samples, "radius": radius, "horizon": horizon, "seed": seed, "cost_q": cost_q,
-                     "cost_r": cost_r, "t_safety": t_safety, "sampler": sampler, "space": SPACE})
+    return jsonable(
+        {
+            "plant": plant.to_dict(),
+            "objective": list(objective),
+            "constraints": [str(c) for c in constraints],
+            "samples": samples,
+            "radius": radius,
+            "horizon": horizon,
+            "seed": seed,
+            "cost_q": cost_q,
+            "cost_r": cost_r,
+            "t_safety": t_safety,
+            "sampler": sampler,
+            "space": SPACE,
+        }
+    )
 
 
 def _open_study(url, name, cfg, force):
@@ -566,13 +658,16 @@ def _open_study(url, name, cfg, force):
         old = optuna.load_study(study_name=name, storage=storage)
         if old.user_attrs.get("jaxetc") != cfg or [d.name.lower() for d in old.directions] != directions:
             if not force:
-                raise InputError(f"--study: {name!r} in {_public_url(url)} was run with other arguments; rerun with those, "
-                                 "choose another --study, or pass --force to discard it")
+                raise InputError(
+                    f"--study: {name!r} in {_public_url(url)} was run with other arguments; rerun with those, "
+                    "choose another --study, or pass --force to discard it"
+                )
             optuna.delete_study(study_name=name, storage=storage)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        study = optuna.create_study(storage=storage, study_name=name, directions=directions, load_if_exists=True,
-                                    sampler=_sampler(cfg))
+        study = optuna.create_study(
+            storage=storage, study_name=name, directions=directions, load_if_exists=True, sampler=_sampler(cfg)
+        )
     if "jaxetc" not in study.user_attrs:
         study.set_user_attr("jaxetc", cfg)
     return study
@@ -602,7 +697,9 @@ def _worker_main(url, name, budget, cfg, index=0, workers=1):
     except BaseException as exc:  # one line, as the command line's errors; the parent reports the exit code
         import sys
 
-        sys.stderr.write(f"jaxetc: optimize worker {os.getpid()}: {type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}\n")
+        sys.stderr.write(
+            f"jaxetc: optimize worker {os.getpid()}: {type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}\n"
+        )
         sys.exit(1)
 
 
@@ -622,8 +719,9 @@ def _run_local(url, name, budget, cfg, workers, bar, study):
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_worker_main, args=(url, name, budget, cfg, i, workers), daemon=True)
-             for i in range(workers)]
+    procs = [
+        ctx.Process(target=_worker_main, args=(url, name, budget, cfg, i, workers), daemon=True) for i in range(workers)
+    ]
     try:
         for p in procs:
             p.start()
@@ -642,8 +740,12 @@ def _run_cluster(url, name, budget, cfg, client, bar, study, workers):
     n = workers or max(1, len(client.scheduler_info().get("workers", {})))
     left = budget - _n_counted(study)
     batch = max(1, -(-left // (4 * n)))
-    futs = [client.submit(_task, url, name, budget, cfg, batch, pure=False, key=f"jaxetc-optimize-{name}-{i}-{time.time_ns()}")
-            for i in range(n)]
+    futs = [
+        client.submit(
+            _task, url, name, budget, cfg, batch, pure=False, key=f"jaxetc-optimize-{name}-{i}-{time.time_ns()}"
+        )
+        for i in range(n)
+    ]
     try:
         while True:
             pending = [f for f in futs if not f.done()]
@@ -656,9 +758,22 @@ def _run_cluster(url, name, budget, cfg, client, bar, study, workers):
                 failed = [f for f in futs if f.status == "error"]
                 if failed and len(failed) == len(futs):
                     exc = failed[0].exception()
-                    raise InputError(f"--cluster: every task failed ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})")
-                futs = [client.submit(_task, url, name, budget, cfg, batch, pure=False,
-                                      key=f"jaxetc-optimize-{name}-{i}-{time.time_ns()}") for i in range(n)]
+                    raise InputError(
+                        f"--cluster: every task failed ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})"
+                    )
+                futs = [
+                    client.submit(
+                        _task,
+                        url,
+                        name,
+                        budget,
+                        cfg,
+                        batch,
+                        pure=False,
+                        key=f"jaxetc-optimize-{name}-{i}-{time.time_ns()}",
+                    )
+                    for i in range(n)
+                ]
             time.sleep(0.5)
     finally:
         for f in futs:
@@ -690,13 +805,27 @@ class OptimizeResult:
     def to_dict(self) -> dict:
         from ..outputs import jsonable
 
-        d = {"objective": list(self.objective), "constraints": [str(c) for c in self.constraints],
-             "storage": _public_url(self.storage), "study": self.study, "trials": self.trials, "wall_s": self.wall_s,
-             "search_samples": self.config["samples"], "seed": self.config["seed"], "paper": self.paper}
+        d = {
+            "objective": list(self.objective),
+            "constraints": [str(c) for c in self.constraints],
+            "storage": _public_url(self.storage),
+            "study": self.study,
+            "trials": self.trials,
+            "wall_s": self.wall_s,
+            "search_samples": self.config["samples"],
+            "seed": self.config["seed"],
+            "paper": self.paper,
+        }
         if self.best is not None:
             d["best"] = self.best.info.get("optimize")
-            d["design"] = {"T": self.best.T, "mu": self.best.mu, "eps1": self.best.eps1, "masp": self.best.masp,
-                           "L": self.best.L, "certified": self.best.certified}
+            d["design"] = {
+                "T": self.best.T,
+                "mu": self.best.mu,
+                "eps1": self.best.eps1,
+                "masp": self.best.masp,
+                "L": self.best.L,
+                "certified": self.best.certified,
+            }
         if self.pareto:
             d["pareto"] = self.pareto
         return jsonable(d)
@@ -705,8 +834,18 @@ class OptimizeResult:
 def _summary(trials, constraints) -> dict:
     from optuna.trial import TrialState as TS
 
-    c = {"finished": 0, "complete": 0, "feasible": 0, "pruned": 0, "failed": 0, "interrupted": 0, "retried": 0,
-         "abandoned": 0, "not_certified": 0, "not_simulated": 0}
+    c = {
+        "finished": 0,
+        "complete": 0,
+        "feasible": 0,
+        "pruned": 0,
+        "failed": 0,
+        "interrupted": 0,
+        "retried": 0,
+        "abandoned": 0,
+        "not_certified": 0,
+        "not_simulated": 0,
+    }
     for t in trials:
         if _counted(t):
             c["finished"] += 1
@@ -737,8 +876,12 @@ def _feasible(t, constraints) -> bool:
 
 def _params_doc(t) -> dict:
     p = t.params
-    return {"weights": [1.0, p["l2"], p["l3"], p.get("l4", 0.0)], "problem": p["problem"], "time_scale": p["time_scale"],
-            "eps1_rel": p["eps1_rel"]}
+    return {
+        "weights": [1.0, p["l2"], p["l3"], p.get("l4", 0.0)],
+        "problem": p["problem"],
+        "time_scale": p["time_scale"],
+        "eps1_rel": p["eps1_rel"],
+    }
 
 
 def _closest(trials, constraints) -> dict | None:
@@ -757,9 +900,14 @@ def _closest(trials, constraints) -> dict | None:
     if best is None:
         return None
     v, t, figs = best
-    return {"trial": t.number, "violation": v, "figures": figs, "params": _params_doc(t),
-            "unmet": [str(c) for c in constraints if c.name in figs and not c.holds(figs[c.name])],
-            "simulated": "tau_avg" in figs}
+    return {
+        "trial": t.number,
+        "violation": v,
+        "figures": figs,
+        "params": _params_doc(t),
+        "unmet": [str(c) for c in constraints if c.name in figs and not c.holds(figs[c.name])],
+        "simulated": "tau_avg" in figs,
+    }
 
 
 def _largest_T(trials):
@@ -767,11 +915,28 @@ def _largest_T(trials):
     return max(vals) if vals else None
 
 
-def optimize(plant, maximize: str = "tau_avg", constraints=(), trials: int = DEFAULT_TRIALS,
-             samples: int = DEFAULT_SAMPLES, horizon: float = 20.0, radius: float = 25.0, seed: int = 0,
-             storage: str | None = None, study: str = STUDY, pareto=None, workers: int = 1, client=None,
-             cost_q=None, cost_r=None, t_safety: float | None = None, force: bool = False, progress: bool = False,
-             fresh_samples: int | None = None, out=None) -> OptimizeResult:
+def optimize(
+    plant,
+    maximize: str = "tau_avg",
+    constraints=(),
+    trials: int = DEFAULT_TRIALS,
+    samples: int = DEFAULT_SAMPLES,
+    horizon: float = 20.0,
+    radius: float = 25.0,
+    seed: int = 0,
+    storage: str | None = None,
+    study: str = STUDY,
+    pareto=None,
+    workers: int = 1,
+    client=None,
+    cost_q=None,
+    cost_r=None,
+    t_safety: float | None = None,
+    force: bool = False,
+    progress: bool = False,
+    fresh_samples: int | None = None,
+    out=None,
+) -> OptimizeResult:
     """Search the certified design space of `plant` (see the module's docstring) and return the best design.
 
     - `maximize`: the figure to maximise (`tau_avg`, `tau_min` or `T`), or `pareto=("tau_avg", "cost")`: the
@@ -801,8 +966,10 @@ def optimize(plant, maximize: str = "tau_avg", constraints=(), trials: int = DEF
         objective = parse_pareto(pareto)
     else:
         if maximize not in MAXIMIZABLE:
-            raise InputError(f"--maximize: expected one of {', '.join(MAXIMIZABLE)} (bound cost, cost_ratio and "
-                             f"decay_rate with --constraint), got {maximize!r}")
+            raise InputError(
+                f"--maximize: expected one of {', '.join(MAXIMIZABLE)} (bound cost, cost_ratio and "
+                f"decay_rate with --constraint), got {maximize!r}"
+            )
         objective = (maximize,)
     if isinstance(constraints, (str, Constraint)):
         constraints = [constraints]
@@ -813,20 +980,28 @@ def optimize(plant, maximize: str = "tau_avg", constraints=(), trials: int = DEF
     radius = checks.positive_number(radius, "--radius")
     seed = checks.seed(seed, "--seed")
     workers = checks.positive_int(workers, "--workers", maximum=1024)
-    fresh_samples = FRESH_FACTOR * samples if fresh_samples is None else checks.positive_int(fresh_samples, "fresh_samples")
+    fresh_samples = (
+        FRESH_FACTOR * samples if fresh_samples is None else checks.positive_int(fresh_samples, "fresh_samples")
+    )
     t_safety = DEFAULT_T_SAFETY if t_safety is None else checks.fraction(t_safety, "t_safety")
     cost_q = None if cost_q is None else checks.cost_weight(cost_q, "--cost-q")
     cost_r = None if cost_r is None else checks.cost_weight(cost_r, "--cost-r")
     if not isinstance(study, str) or not study.strip():
         raise InputError(f"--study: expected a name, got {study!r}")
-    url = _check_storage(storage if storage is not None else default_storage(out if out is not None else "optimize.json"))
+    url = _check_storage(
+        storage if storage is not None else default_storage(out if out is not None else "optimize.json")
+    )
     sampler = "nsga2" if len(objective) == 2 else "tpe"
     cfg = _config(plant, objective, constraints, samples, radius, horizon, seed, cost_q, cost_r, t_safety, sampler)
     st = _open_study(url, study, cfg, force)
     rec = _recover(st)
     before = _n_counted(st)
-    bar = Progress(trials, f"optimize: {'pareto ' + ','.join(objective) if pareto is not None else 'maximize ' + objective[0]}",
-                   enabled=progress, unit="trial")
+    bar = Progress(
+        trials,
+        f"optimize: {'pareto ' + ','.join(objective) if pareto is not None else 'maximize ' + objective[0]}",
+        enabled=progress,
+        unit="trial",
+    )
     bar.update_to(before)
 
     def on_trial(s):
@@ -864,22 +1039,38 @@ def optimize(plant, maximize: str = "tau_avg", constraints=(), trials: int = DEF
         pd = load_design(name)
         fs = _evaluate(pd, cfg, seed, samples)
         paper[name] = {"search": fs, "feasible": all(c.holds(fs[c.name]) for c in constraints)}
-    result = OptimizeResult(best=None, fresh=None, search=None, pareto=[], paper=paper, trials=counts,
-                            objective=objective, constraints=constraints, storage=url, study=study, wall_s=0.0,
-                            config=cfg)
+    result = OptimizeResult(
+        best=None,
+        fresh=None,
+        search=None,
+        pareto=[],
+        paper=paper,
+        trials=counts,
+        objective=objective,
+        constraints=constraints,
+        storage=url,
+        study=study,
+        wall_s=0.0,
+        config=cfg,
+    )
     if not feasible:
         cl = _closest(finished, constraints)
         result.closest = cl
         tmax = _largest_T(finished)
-        msg = (f"optimize: none of the {len(finished)} finished trials gave a certified design that meets "
-               f"{', '.join(map(str, constraints)) or 'the objective'} ({counts['not_certified']} not certified, "
-               f"{counts['not_simulated']} with a certified T below a bound on T")
+        msg = (
+            f"optimize: none of the {len(finished)} finished trials gave a certified design that meets "
+            f"{', '.join(map(str, constraints)) or 'the objective'} ({counts['not_certified']} not certified, "
+            f"{counts['not_simulated']} with a certified T below a bound on T"
+        )
         if tmax is not None:
             msg += f"; the largest certified T of any candidate's trigger family is {tmax:.4g} s"
         if cl is not None:
-            msg += (f"; closest: trial #{cl['trial']}, " + ", ".join(f"{k} = {v:.4g}" for k, v in cl["figures"].items()
-                                                                      if k in FIGURES) + f", unmet {', '.join(cl['unmet'])}"
-                    + ("" if cl["simulated"] else " (not simulated)"))
+            msg += (
+                f"; closest: trial #{cl['trial']}, "
+                + ", ".join(f"{k} = {v:.4g}" for k, v in cl["figures"].items() if k in FIGURES)
+                + f", unmet {', '.join(cl['unmet'])}"
+                + ("" if cl["simulated"] else " (not simulated)")
+            )
         msg += f"); the study is kept in {_public_url(url)} (study {study!r}): relax --constraint or raise --trials"
         err = InputError(msg)
         err.result = result  # type: ignore[attr-defined]  # the study so far, for the caller
@@ -896,17 +1087,37 @@ def optimize(plant, maximize: str = "tau_avg", constraints=(), trials: int = DEF
         # the rebuilt design is the trial's: the solvers are deterministic; say so if they were not
         same = math.isclose(best.T, t_best.user_attrs["design"]["T"], rel_tol=1e-9)
         info = dict(best.info)
-        info["optimize"] = jsonable({
-            "objective": list(objective), "constraints": [str(c) for c in constraints],
-            "params": _params_doc(t_best), "trial": t_best.number,
-            "search": {"samples": samples, "seed": seed, "horizon": horizon, "radius": radius, "figures": search_figs},
-            "fresh": {"samples": fresh_samples, "seed": seed + 1, "horizon": horizon, "radius": radius, "figures": fresh,
-                      "constraints_met": {str(c): c.holds(fresh[c.name]) for c in constraints}},
-            "paper_fresh": {k: {f: v["fresh"][f] for f in FIGURES} for k, v in paper.items()},
-            "trials": counts, "sampler": "TPE (optuna, seeded per trial)", "space": SPACE,
-            "storage": _public_url(url), "study": study, "rebuilt_identical": same,
-            "cost": {"q": cost_q, "r": cost_r},
-        })
+        info["optimize"] = jsonable(
+            {
+                "objective": list(objective),
+                "constraints": [str(c) for c in constraints],
+                "params": _params_doc(t_best),
+                "trial": t_best.number,
+                "search": {
+                    "samples": samples,
+                    "seed": seed,
+                    "horizon": horizon,
+                    "radius": radius,
+                    "figures": search_figs,
+                },
+                "fresh": {
+                    "samples": fresh_samples,
+                    "seed": seed + 1,
+                    "horizon": horizon,
+                    "radius": radius,
+                    "figures": fresh,
+                    "constraints_met": {str(c): c.holds(fresh[c.name]) for c in constraints},
+                },
+                "paper_fresh": {k: {f: v["fresh"][f] for f in FIGURES} for k, v in paper.items()},
+                "trials": counts,
+                "sampler": "TPE (optuna, seeded per trial)",
+                "space": SPACE,
+                "storage": _public_url(url),
+                "study": study,
+                "rebuilt_identical": same,
+                "cost": {"q": cost_q, "r": cost_r},
+            }
+        )
         best = dataclasses.replace(best, info=info)
         result.best, result.fresh, result.search = best, fresh, search_figs
     else:
@@ -926,11 +1137,25 @@ def optimize(plant, maximize: str = "tau_avg", constraints=(), trials: int = DEF
             fr = _evaluate(d, cfg, seed + 1, fresh_samples)
             f = t.user_attrs["figures"]
             p = _params_doc(t)
-            rows.append({"trial": t.number, "l1": 1.0, "l2": p["weights"][1], "l3": p["weights"][2], "l4": p["weights"][3],
-                         "time_scale": p["time_scale"], "eps1_rel": p["eps1_rel"], "eps1": d.eps1, "mu": d.mu, "T": d.T,
-                         "masp": d.masp, "L": d.L, "certified": bool(d.certified),
-                         **{k: f[k] for k in FIGURES if k != "T"},
-                         **{f"fresh_{k}": fr[k] for k in FIGURES if k != "T"}})
+            rows.append(
+                {
+                    "trial": t.number,
+                    "l1": 1.0,
+                    "l2": p["weights"][1],
+                    "l3": p["weights"][2],
+                    "l4": p["weights"][3],
+                    "time_scale": p["time_scale"],
+                    "eps1_rel": p["eps1_rel"],
+                    "eps1": d.eps1,
+                    "mu": d.mu,
+                    "T": d.T,
+                    "masp": d.masp,
+                    "L": d.L,
+                    "certified": bool(d.certified),
+                    **{k: f[k] for k in FIGURES if k != "T"},
+                    **{f"fresh_{k}": fr[k] for k in FIGURES if k != "T"},
+                }
+            )
         rows.sort(key=lambda r: r[a])
         result.pareto = rows
     result.wall_s = time.perf_counter() - t_start
@@ -960,14 +1185,21 @@ def pareto_plot(result, path) -> None:
     a, b = result.objective
     front = {f"#{r['trial']}" for r in result.pareto}
     # every feasible design, the front's labelled (tradeoff marks the non-dominated ones itself)
-    pts = [(lab if lab in front else "", x, y) for lab, x, y in result.points] or \
-        [(f"#{r['trial']}", r[a], r[b]) for r in result.pareto]
+    pts = [(lab if lab in front else "", x, y) for lab, x, y in result.points] or [
+        (f"#{r['trial']}", r[a], r[b]) for r in result.pareto
+    ]
     ref = [(k, v["search"][a], v["search"][b]) for k, v in result.paper.items()]
     unit = {"T": " (s)", "tau_avg": " (s)", "tau_min": " (s)", "decay_rate": " (1/s)"}
-    tradeoff(pts, path, title=f"certified designs meeting {', '.join(map(str, result.constraints)) or 'no constraint'} "
-             f"({result.config['samples']} initial conditions, {result.config['horizon']:g} s)",
-             reference=ref, xlabel=f"measured {a}{unit.get(a, '')}", ylabel=f"mean {b}{unit.get(b, '')}",
-             maximize=(FIGURES[a] == "maximize", FIGURES[b] == "maximize"))
+    tradeoff(
+        pts,
+        path,
+        title=f"certified designs meeting {', '.join(map(str, result.constraints)) or 'no constraint'} "
+        f"({result.config['samples']} initial conditions, {result.config['horizon']:g} s)",
+        reference=ref,
+        xlabel=f"measured {a}{unit.get(a, '')}",
+        ylabel=f"mean {b}{unit.get(b, '')}",
+        maximize=(FIGURES[a] == "maximize", FIGURES[b] == "maximize"),
+    )
 
 
 MIN_IMPORTANCE_TRIALS = 10
@@ -1006,5 +1238,7 @@ def study_plots(result, history_path=None, importance_path=None) -> list:
                 except Exception as exc:  # e.g. a parameter that never varied
                     notes.append(f"importances not drawn ({type(exc).__name__}: {str(exc)[:100]})")
             else:
-                notes.append(f"importances not drawn: {len(complete)} complete trials, at least {MIN_IMPORTANCE_TRIALS} needed")
+                notes.append(
+                    f"importances not drawn: {len(complete)} complete trials, at least {MIN_IMPORTANCE_TRIALS} needed"
+                )
     return notes

@@ -116,7 +116,9 @@ def scipy_events(design, z0, horizon=20.0, keep=50, rtol=1e-9, atol=1e-12):
             z = s.y[:, -1]
             tau = T
             if z @ Q @ z < 0:
-                s = scipy.integrate.solve_ivp(rhs, (T, horizon - t + T), z, method="RK45", rtol=rtol, atol=atol, events=ev)
+                s = scipy.integrate.solve_ivp(
+                    rhs, (T, horizon - t + T), z, method="RK45", rtol=rtol, atol=atol, events=ev
+                )
                 if not s.t_events[0].size:
                     break
                 tau = float(s.t_events[0][0])
@@ -155,10 +157,23 @@ def diffrax_events(design, z0, horizon=20.0, keep=50, rtol=1e-9, atol=1e-12, max
     def one(z0):
         def body(c):
             z, t, n, buf = c
-            s1 = diffrax.diffeqsolve(term, solver, 0.0, T, None, z, stepsize_controller=ctrl, max_steps=100_000, throw=False)
+            s1 = diffrax.diffeqsolve(
+                term, solver, 0.0, T, None, z, stepsize_controller=ctrl, max_steps=100_000, throw=False
+            )
             zT = s1.ys[-1]
-            s2 = diffrax.diffeqsolve(term, solver, T, T + horizon, None, zT, stepsize_controller=ctrl, event=event,
-                                     max_steps=100_000, saveat=diffrax.SaveAt(t1=True), throw=False)
+            s2 = diffrax.diffeqsolve(
+                term,
+                solver,
+                T,
+                T + horizon,
+                None,
+                zT,
+                stepsize_controller=ctrl,
+                event=event,
+                max_steps=100_000,
+                saveat=diffrax.SaveAt(t1=True),
+                throw=False,
+            )
             fire_T = zT @ Qj @ zT >= 0
             tau = jnp.where(fire_T, T, s2.ts[-1])
             zev = jnp.where(fire_T, zT, s2.ys[-1])

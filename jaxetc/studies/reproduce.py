@@ -29,11 +29,44 @@ __all__ = ["reproduce", "build_rows", "CSV_COLUMNS"]
 
 WEIGHTS = {"19": (1.0, 1.0, 1.0, 0.0), "21a": (1.0, 1.0, 1.0, 1.0), "21b": (1.0, 0.0, 0.0, 1e4)}
 LABEL = {"19": "(19), l = 1,1,1", "21a": "(21), l = 1,1,1,1", "21b": "(21), l = 1,0,0,1e4"}
-CSV_COLUMNS = ["row", "description", "mode", "certified", "T", "mu", "eps", "L", "alpha", "beta", "eps_mu",
-               "tau_min_100", "tau_avg_100", "tau_avg_100_lo", "tau_avg_100_hi", "samples_large", "tau_min_large",
-               "tau_avg_large", "tau_avg_large_lo", "tau_avg_large_hi", "events_per_ic_large", "cost", "cost_lo", "cost_hi",
-               "cost_ratio", "decay_rate", "guarantee", "periodic_in_effect", "slowest_mode_s", "slowest_period_s", "paper_T", "paper_mu", "paper_eps", "paper_L", "paper_tau_min",
-               "paper_tau_avg"]
+CSV_COLUMNS = [
+    "row",
+    "description",
+    "mode",
+    "certified",
+    "T",
+    "mu",
+    "eps",
+    "L",
+    "alpha",
+    "beta",
+    "eps_mu",
+    "tau_min_100",
+    "tau_avg_100",
+    "tau_avg_100_lo",
+    "tau_avg_100_hi",
+    "samples_large",
+    "tau_min_large",
+    "tau_avg_large",
+    "tau_avg_large_lo",
+    "tau_avg_large_hi",
+    "events_per_ic_large",
+    "cost",
+    "cost_lo",
+    "cost_hi",
+    "cost_ratio",
+    "decay_rate",
+    "guarantee",
+    "periodic_in_effect",
+    "slowest_mode_s",
+    "slowest_period_s",
+    "paper_T",
+    "paper_mu",
+    "paper_eps",
+    "paper_L",
+    "paper_tau_min",
+    "paper_tau_avg",
+]
 
 
 @dataclasses.dataclass
@@ -68,9 +101,23 @@ def build_rows(quick: bool, quiet: bool, tune_samples: int, cost_q=None, cost_r=
     grid = "rel:1e-3:1e1:5" if quick else "rel:1e-3:1e2:26"
     for k, w in WEIGHTS.items():
         pr = PAPER_ROWS[f"paper-{k}"]
-        paper = {"T": pr["T"], "mu": pr["mu"], "eps": pr["eps"], "L": pr["L"], "tau_min": pr["tau_min"], "tau_avg": pr["tau_avg"]}
+        paper = {
+            "T": pr["T"],
+            "mu": pr["mu"],
+            "eps": pr["eps"],
+            "L": pr["L"],
+            "tau_min": pr["tau_min"],
+            "tau_avg": pr["tau_avg"],
+        }
         _say(f"  designing {LABEL[k]} ...", quiet)
-        rows.append(Row(f"paper_{k}", f"paper {LABEL[k]}: printed controller and trigger", load_design(paper_design(f"paper-{k}")), paper=paper))
+        rows.append(
+            Row(
+                f"paper_{k}",
+                f"paper {LABEL[k]}: printed controller and trigger",
+                load_design(paper_design(f"paper-{k}")),
+                paper=paper,
+            )
+        )
         ours = codesign(plant, w)
         rows.append(Row(f"ours_{k}", f"ours {LABEL[k]}, time scale 1", ours, paper=paper))
         rows.append(Row(f"ours_{k}_polish", f"ours {LABEL[k]} + polished trigger (8)", polish(ours)))
@@ -78,20 +125,55 @@ def build_rows(quick: bool, quiet: bool, tune_samples: int, cost_q=None, cost_r=
         tuned = tune(ours, eps1_grid=grid, samples=tune_samples, cost_q=cost_q, cost_r=cost_r).best
         rows.append(Row(f"ours_{k}_tuned", f"ours {LABEL[k]} + trigger tuned by measured tau_avg", tuned))
         auto = codesign(plant, w, time_scale="auto", polish=True)
-        rows.append(Row(f"ours_{k}_auto", f"ours {LABEL[k]} at time scale {(auto.lmi or {})['time_scale']:.3g} (auto) + polish", auto))
+        rows.append(
+            Row(
+                f"ours_{k}_auto",
+                f"ours {LABEL[k]} at time scale {(auto.lmi or {})['time_scale']:.3g} (auto) + polish",
+                auto,
+            )
+        )
     _say("  alternatives ...", quiet)
     obs = observer_based_controller(plant)
-    rows.append(Row("emulation_lqg", "emulation: LQG observer-based controller (Q = I, R = 1) + trigger of (8), weights 1,1",
-                    emulate(plant, obs)))
+    rows.append(
+        Row(
+            "emulation_lqg",
+            "emulation: LQG observer-based controller (Q = I, R = 1) + trigger of (8), weights 1,1",
+            emulate(plant, obs),
+        )
+    )
     ours19 = next(r.design for r in rows if r.slug == "ours_19")
-    rows.append(Row("time_triggered", f"time-triggered at the MASP: ours (19) controller, period T = {ours19.T:.4g}",
-                    ours19, mode="periodic", h=ours19.T))
+    rows.append(
+        Row(
+            "time_triggered",
+            f"time-triggered at the MASP: ours (19) controller, period T = {ours19.T:.4g}",
+            ours19,
+            mode="periodic",
+            h=ours19.T,
+        )
+    )
     ours21b = next(r.design for r in rows if r.slug == "ours_21b")
-    rows.append(Row("petc_1e-4", "PETC, h = 1e-4 (as Meng et al.): ours (21), l = 1,0,0,1e4, its rule checked every h",
-                    ours21b, mode="petc", h=1e-4, paper={"T": 1e-4, "tau_min": 1e-4}, large_cap=1000))
+    rows.append(
+        Row(
+            "petc_1e-4",
+            "PETC, h = 1e-4 (as Meng et al.): ours (21), l = 1,0,0,1e4, its rule checked every h",
+            ours21b,
+            mode="petc",
+            h=1e-4,
+            paper={"T": 1e-4, "tau_min": 1e-4},
+            large_cap=1000,
+        )
+    )
     p19 = next(r.design for r in rows if r.slug == "paper_19")
-    rows.append(Row("donkers_heemels", "Donkers & Heemels 2012, decentralised, sigma = eps = 1e-3, on the paper's (19) printed controller",
-                    p19, mode="decentralized", paper={"T": 6.5e-9, "tau_min": 4.8055e-6, "tau_avg": 2.2905e-4}, large_cap=1000))
+    rows.append(
+        Row(
+            "donkers_heemels",
+            "Donkers & Heemels 2012, decentralised, sigma = eps = 1e-3, on the paper's (19) printed controller",
+            p19,
+            mode="decentralized",
+            paper={"T": 6.5e-9, "tau_min": 4.8055e-6, "tau_avg": 2.2905e-4},
+            large_cap=1000,
+        )
+    )
     return rows
 
 
@@ -102,10 +184,22 @@ def _evaluate(row: Row, samples_large: int, quiet: bool, cost_q=None, cost_r=Non
     system = HybridSystem.from_design(row.design, mode=row.mode, h=row.h, cost_q=cost_q, cost_r=cost_r)
     r100 = monte_carlo(system, samples=100, radius=25.0, horizon=20.0, seed=0, histogram=True, keep_rows=False)
     n = samples_large if row.large_cap is None else min(samples_large, row.large_cap)
-    rl = r100 if n == 100 else monte_carlo(system, samples=n, radius=25.0, horizon=20.0, seed=0, progress=not quiet,
-                                           histogram=True, keep_rows=False, executor=executor)
-    row.results = {"r100": r100, "rl": rl, "system": system,
-                   "guarantee": guarantee(row.design, row.mode, row.h)}
+    rl = (
+        r100
+        if n == 100
+        else monte_carlo(
+            system,
+            samples=n,
+            radius=25.0,
+            horizon=20.0,
+            seed=0,
+            progress=not quiet,
+            histogram=True,
+            keep_rows=False,
+            executor=executor,
+        )
+    )
+    row.results = {"r100": r100, "rl": rl, "system": system, "guarantee": guarantee(row.design, row.mode, row.h)}
     return row
 
 
@@ -131,22 +225,41 @@ def _row_values(row: Row) -> dict:
     cont = row.mode == "rule14"
     T = d.T if cont else (row.h if row.mode in ("periodic", "petc") else None)
     vals = {
-        "row": row.slug, "description": row.description, "mode": row.mode,
+        "row": row.slug,
+        "description": row.description,
+        "mode": row.mode,
         "certified": bool(d.certified) if cont or row.mode == "periodic" else "",
-        "T": T, "mu": d.mu if cont else None, "eps": (1.0 / d.eps1) if cont else None, "L": d.L,
-        "alpha": lmi.get("alpha") if row.slug.startswith("ours") and "tuned" not in row.slug and "polish" not in row.slug else None,
-        "beta": lmi.get("beta") if row.slug.startswith("ours") and "tuned" not in row.slug and "polish" not in row.slug else None,
+        "T": T,
+        "mu": d.mu if cont else None,
+        "eps": (1.0 / d.eps1) if cont else None,
+        "L": d.L,
+        "alpha": lmi.get("alpha")
+        if row.slug.startswith("ours") and "tuned" not in row.slug and "polish" not in row.slug
+        else None,
+        "beta": lmi.get("beta")
+        if row.slug.startswith("ours") and "tuned" not in row.slug and "polish" not in row.slug
+        else None,
         "eps_mu": d.mu / d.eps1 if cont else None,
-        "tau_min_100": r100.tau_min, "tau_avg_100": r100.tau_avg, "tau_avg_100_lo": r100.tau_avg_ci[0],
-        "tau_avg_100_hi": r100.tau_avg_ci[1], "samples_large": rl.samples, "tau_min_large": rl.tau_min,
-        "tau_avg_large": rl.tau_avg, "tau_avg_large_lo": rl.tau_avg_ci[0], "tau_avg_large_hi": rl.tau_avg_ci[1],
+        "tau_min_100": r100.tau_min,
+        "tau_avg_100": r100.tau_avg,
+        "tau_avg_100_lo": r100.tau_avg_ci[0],
+        "tau_avg_100_hi": r100.tau_avg_ci[1],
+        "samples_large": rl.samples,
+        "tau_min_large": rl.tau_min,
+        "tau_avg_large": rl.tau_avg,
+        "tau_avg_large_lo": rl.tau_avg_ci[0],
+        "tau_avg_large_hi": rl.tau_avg_ci[1],
         "events_per_ic_large": rl.events_per_ic,
-        "cost": rl.summary("cost")["mean"], "cost_lo": rl.summary("cost")["ci"][0], "cost_hi": rl.summary("cost")["ci"][1],
-        "cost_ratio": rl.summary("cost_ratio")["mean"], "decay_rate": rl.summary("decay_rate")["mean"],
+        "cost": rl.summary("cost")["mean"],
+        "cost_lo": rl.summary("cost")["ci"][0],
+        "cost_hi": rl.summary("cost")["ci"][1],
+        "cost_ratio": rl.summary("cost_ratio")["mean"],
+        "decay_rate": rl.summary("decay_rate")["mean"],
         "guarantee": row.results["guarantee"]["status"],
         # every interval equal to the dwell time: the trigger never waits past T (a periodic scheme in effect)
-        "periodic_in_effect": bool(T and math.isfinite(rl.tau_avg) and abs(rl.tau_min - T) <= 1e-9 * T
-                                   and abs(rl.tau_avg - T) <= 1e-9 * T),
+        "periodic_in_effect": bool(
+            T and math.isfinite(rl.tau_avg) and abs(rl.tau_min - T) <= 1e-9 * T and abs(rl.tau_avg - T) <= 1e-9 * T
+        ),
         **_slowest_mode(d),
     }
     p = row.paper or {}
@@ -169,76 +282,123 @@ def _report(values, rows, args_d, wall, out: Path) -> str:
 
     L = []
     L.append("# jaxetc reproduce: Abdelrahim, Postoyan, Daafouz, Nešić (CDC 2014), example (20)\n")
-    L.append(f"Generated by `jaxetc reproduce` (jaxetc {__version__}) on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
-             f"{platform.machine()}, Python {platform.python_version()}; wall time {wall:.0f} s. Arguments: `{json.dumps(args_d)}`.\n")
-    L.append("Protocol of Table I: initial conditions uniform in the ball of radius 25 in (x, e), tau(0) = 0, 20 s of "
-             "simulated time, seed 0. `tau_avg` pools all inter-transmission intervals (sum of (t_n - t_1) over sum of "
-             "(n - 1)); the interval is a 95% CI of that ratio estimator. `T` is the guaranteed dwell time (for PETC and "
-             "time-triggered rows: the period). Every co-designed, polished, tuned and emulation trigger below is "
-             "certified in float64 (condition (8) with a Lyapunov matrix, A1 Hurwitz, T < MASP); the paper's printed "
-             "rows are evaluated as printed (4 digits; the T of (19) is slightly above the MASP (15) of its printed "
-             "gamma and L, so its guarantee fails; the other two are certified by a Lyapunov matrix found for them).\n")
-    L.append("Control performance beside the transmissions (large sample): `J` the mean cost int_0^20 |x_p|^2 dt "
-             f"(Q = {args_d.get('cost_q', 1)} I, R = {args_d.get('cost_r', 0)} I), `J / J_cont` the mean ratio to the same controller "
-             "with continuous feedback from the same x(0), and the decay rate (ln|x(20)| - ln|x(10)|) / 10 (negative: "
-             "converging). Fewer transmissions from a controller that barely moves the state is no progress.\n")
+    L.append(
+        f"Generated by `jaxetc reproduce` (jaxetc {__version__}) on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+        f"{platform.machine()}, Python {platform.python_version()}; wall time {wall:.0f} s. Arguments: `{json.dumps(args_d)}`.\n"
+    )
+    L.append(
+        "Protocol of Table I: initial conditions uniform in the ball of radius 25 in (x, e), tau(0) = 0, 20 s of "
+        "simulated time, seed 0. `tau_avg` pools all inter-transmission intervals (sum of (t_n - t_1) over sum of "
+        "(n - 1)); the interval is a 95% CI of that ratio estimator. `T` is the guaranteed dwell time (for PETC and "
+        "time-triggered rows: the period). Every co-designed, polished, tuned and emulation trigger below is "
+        "certified in float64 (condition (8) with a Lyapunov matrix, A1 Hurwitz, T < MASP); the paper's printed "
+        "rows are evaluated as printed (4 digits; the T of (19) is slightly above the MASP (15) of its printed "
+        "gamma and L, so its guarantee fails; the other two are certified by a Lyapunov matrix found for them).\n"
+    )
+    L.append(
+        "Control performance beside the transmissions (large sample): `J` the mean cost int_0^20 |x_p|^2 dt "
+        f"(Q = {args_d.get('cost_q', 1)} I, R = {args_d.get('cost_r', 0)} I), `J / J_cont` the mean ratio to the same controller "
+        "with continuous feedback from the same x(0), and the decay rate (ln|x(20)| - ln|x(10)|) / 10 (negative: "
+        "converging). Fewer transmissions from a controller that barely moves the state is no progress.\n"
+    )
     L.append("## Table I, ours beside the paper's\n")
-    L.append("| row | guarantee | T | mu | eps | L | eps·mu | tau_min (100) | tau_avg (100) [95% CI] | tau_avg (large) [95% CI] | J | J / J_cont | decay rate | paper: T / mu / eps / L | paper: tau_min / tau_avg |")
+    L.append(
+        "| row | guarantee | T | mu | eps | L | eps·mu | tau_min (100) | tau_avg (100) [95% CI] | tau_avg (large) [95% CI] | J | J / J_cont | decay rate | paper: T / mu / eps / L | paper: tau_min / tau_avg |"
+    )
     L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     window = 10.0
     for v in values:
         periodic = " (periodic in effect)" if v["periodic_in_effect"] else ""
         slow = " †" if v["slowest_mode_s"] > window or v["slowest_period_s"] > window else ""
-        paper_a = " / ".join(_num(v[f"paper_{k}"]) for k in ("T", "mu", "eps", "L")) if any(v[f"paper_{k}"] is not None for k in ("T", "mu", "eps", "L")) else ""
-        paper_b = " / ".join(_num(v[f"paper_{k}"]) for k in ("tau_min", "tau_avg")) if any(v[f"paper_{k}"] is not None for k in ("tau_min", "tau_avg")) else ""
-        L.append(f"| {v['description']} | {v['guarantee']} | {_num(v['T'])} | {_num(v['mu'])} | {_num(v['eps'])} | {_num(v['L'])} | {_num(v['eps_mu'])} | "
-                 f"{_num(v['tau_min_100'])} | {_num(v['tau_avg_100'])} [{_num(v['tau_avg_100_lo'])}, {_num(v['tau_avg_100_hi'])}] | "
-                 f"{_num(v['tau_avg_large'])} [{_num(v['tau_avg_large_lo'])}, {_num(v['tau_avg_large_hi'])}] (n = {v['samples_large']}){periodic} | "
-                 f"{_num(v['cost'])} | {_num(v['cost_ratio'], '{:.3g}')} | {_num(v['decay_rate'], '{:.3g}')}{slow} | {paper_a} | {paper_b} |")
+        paper_a = (
+            " / ".join(_num(v[f"paper_{k}"]) for k in ("T", "mu", "eps", "L"))
+            if any(v[f"paper_{k}"] is not None for k in ("T", "mu", "eps", "L"))
+            else ""
+        )
+        paper_b = (
+            " / ".join(_num(v[f"paper_{k}"]) for k in ("tau_min", "tau_avg"))
+            if any(v[f"paper_{k}"] is not None for k in ("tau_min", "tau_avg"))
+            else ""
+        )
+        L.append(
+            f"| {v['description']} | {v['guarantee']} | {_num(v['T'])} | {_num(v['mu'])} | {_num(v['eps'])} | {_num(v['L'])} | {_num(v['eps_mu'])} | "
+            f"{_num(v['tau_min_100'])} | {_num(v['tau_avg_100'])} [{_num(v['tau_avg_100_lo'])}, {_num(v['tau_avg_100_hi'])}] | "
+            f"{_num(v['tau_avg_large'])} [{_num(v['tau_avg_large_lo'])}, {_num(v['tau_avg_large_hi'])}] (n = {v['samples_large']}){periodic} | "
+            f"{_num(v['cost'])} | {_num(v['cost_ratio'], '{:.3g}')} | {_num(v['decay_rate'], '{:.3g}')}{slow} | {paper_a} | {paper_b} |"
+        )
     L.append("")
-    L.append("`guarantee`: Theorem 1's, re-checked now in float64 for the row's scheme (A1 Hurwitz, T < MASP (15), "
-             "condition (8) with a P: the design's own, or one found by the Lyapunov search for a printed row); PETC and "
-             "the decentralised rule are not covered by it. \"periodic in effect\": every interval of the large sample "
-             "equals T, so the trigger never waits past the dwell time. † the decay rate's window (the second half, 10 s) "
-             "is shorter than the slowest closed-loop mode's time constant or period (`slowest_mode_s`, "
-             "`slowest_period_s` in table1.csv): that rate is of a transient, not of the asymptotic decay.\n")
+    L.append(
+        "`guarantee`: Theorem 1's, re-checked now in float64 for the row's scheme (A1 Hurwitz, T < MASP (15), "
+        "condition (8) with a P: the design's own, or one found by the Lyapunov search for a printed row); PETC and "
+        'the decentralised rule are not covered by it. "periodic in effect": every interval of the large sample '
+        "equals T, so the trigger never waits past the dwell time. † the decay rate's window (the second half, 10 s) "
+        "is shorter than the slowest closed-loop mode's time constant or period (`slowest_mode_s`, "
+        "`slowest_period_s` in table1.csv): that rate is of a transient, not of the asymptotic decay.\n"
+    )
     cert = [v for v in values if v["mode"] == "rule14" and v["certified"]]
     best = max(cert, key=lambda v: v["tau_avg_large"])
     p21b = next(v for v in values if v["row"] == "paper_21b")
-    L.append(f"Fewest transmissions with the same guarantee (global asymptotic stability and a certified dwell time): "
-             f"**{best['description']}**, tau_avg = {best['tau_avg_large']:.4g} s, {best['tau_avg_large'] / p21b['tau_avg_large']:.1f} times the "
-             f"paper's best row evaluated by the same engine ({p21b['tau_avg_large']:.4g} s), with T = {best['T']:.4g} s; its cost "
-             f"J = {best['cost']:.4g} ({best['cost_ratio']:.3g} x continuous feedback, the paper's row: J = {p21b['cost']:.4g}, "
-             f"{p21b['cost_ratio']:.3g} x), decay rate {best['decay_rate']:.3g} /s (paper's row {p21b['decay_rate']:.3g} /s).\n")
-    better = [v for v in cert if v["tau_avg_large"] > p21b["tau_avg_large"] and v["cost"] <= p21b["cost"]
-              and v["decay_rate"] <= p21b["decay_rate"]]
+    L.append(
+        f"Fewest transmissions with the same guarantee (global asymptotic stability and a certified dwell time): "
+        f"**{best['description']}**, tau_avg = {best['tau_avg_large']:.4g} s, {best['tau_avg_large'] / p21b['tau_avg_large']:.1f} times the "
+        f"paper's best row evaluated by the same engine ({p21b['tau_avg_large']:.4g} s), with T = {best['T']:.4g} s; its cost "
+        f"J = {best['cost']:.4g} ({best['cost_ratio']:.3g} x continuous feedback, the paper's row: J = {p21b['cost']:.4g}, "
+        f"{p21b['cost_ratio']:.3g} x), decay rate {best['decay_rate']:.3g} /s (paper's row {p21b['decay_rate']:.3g} /s).\n"
+    )
+    better = [
+        v
+        for v in cert
+        if v["tau_avg_large"] > p21b["tau_avg_large"]
+        and v["cost"] <= p21b["cost"]
+        and v["decay_rate"] <= p21b["decay_rate"]
+    ]
     if better:
         b2 = max(better, key=lambda v: v["tau_avg_large"])
-        L.append(f"Better than the paper's best row on all three (more time between transmissions, lower cost, faster decay): "
-                 f"**{b2['description']}**, tau_avg = {b2['tau_avg_large']:.4g} s, J = {b2['cost']:.4g}, decay rate "
-                 f"{b2['decay_rate']:.3g} /s. `tradeoff.png` shows every row.\n")
+        L.append(
+            f"Better than the paper's best row on all three (more time between transmissions, lower cost, faster decay): "
+            f"**{b2['description']}**, tau_avg = {b2['tau_avg_large']:.4g} s, J = {b2['cost']:.4g}, decay rate "
+            f"{b2['decay_rate']:.3g} /s. `tradeoff.png` shows every row.\n"
+        )
     else:
-        L.append("No certified row beats the paper's best on transmissions, cost and decay rate at once; `tradeoff.png` "
-                 "shows the trade-off.\n")
+        L.append(
+            "No certified row beats the paper's best on transmissions, cost and decay rate at once; `tradeoff.png` "
+            "shows the trade-off.\n"
+        )
     L.append("## Notes\n")
-    L.append("- Our LMI values differ from the paper's by a few percent (SeDuMi versus Clarabel near the boundary of a strict "
-             "LMI set); (19) leaves eps out of its objective, so its value is arbitrary. alpha and beta are shown in table1.csv.")
-    L.append("- The Donkers & Heemels row uses the paper's printed (19) controller (their Example 2 controller is not printed "
-             "in the paper); its paper figures are for their own controller. It has no dwell time (its guaranteed bound is "
-             "theirs, 6.5e-9 s) and gives practical stability only.")
-    L.append("- The PETC and Donkers & Heemels rows are evaluated on at most 1000 conditions in the large sample (their "
-             "inter-transmission times are short, so each condition costs many steps).")
-    L.append("- Figures: `fig2_<row>.png` (the plant state, the held input and the inter-transmission times for "
-             "(x(0), e(0)) = (10, -10, 0, 0, 0, 0), Figure 2), `hist_<row>.png` (histograms of the large sample) for "
-             "every row, `tradeoff.png` (tau_avg against J, every row); `table1.csv` has every column.")
+    L.append(
+        "- Our LMI values differ from the paper's by a few percent (SeDuMi versus Clarabel near the boundary of a strict "
+        "LMI set); (19) leaves eps out of its objective, so its value is arbitrary. alpha and beta are shown in table1.csv."
+    )
+    L.append(
+        "- The Donkers & Heemels row uses the paper's printed (19) controller (their Example 2 controller is not printed "
+        "in the paper); its paper figures are for their own controller. It has no dwell time (its guaranteed bound is "
+        "theirs, 6.5e-9 s) and gives practical stability only."
+    )
+    L.append(
+        "- The PETC and Donkers & Heemels rows are evaluated on at most 1000 conditions in the large sample (their "
+        "inter-transmission times are short, so each condition costs many steps)."
+    )
+    L.append(
+        "- Figures: `fig2_<row>.png` (the plant state, the held input and the inter-transmission times for "
+        "(x(0), e(0)) = (10, -10, 0, 0, 0, 0), Figure 2), `hist_<row>.png` (histograms of the large sample) for "
+        "every row, `tradeoff.png` (tau_avg against J, every row); `table1.csv` has every column."
+    )
     return "\n".join(L) + "\n"
 
 
 NAMES = ["report.md", "table1.csv", "tradeoff.png"]
 
 
-def reproduce(out="reproduce_out", samples: int = 10_000, quick: bool = False, quiet: bool = False, force: bool = False,
-              cost_q=None, cost_r=None, executor=None):
+def reproduce(
+    out="reproduce_out",
+    samples: int = 10_000,
+    quick: bool = False,
+    quiet: bool = False,
+    force: bool = False,
+    cost_q=None,
+    cost_r=None,
+    executor=None,
+):
     """The paper's example end to end into the folder `out` (written whole at the end: a killed run leaves
     the previous report as it was)."""
     from ..plots import tradeoff
@@ -264,10 +424,19 @@ def reproduce(out="reproduce_out", samples: int = 10_000, quick: bool = False, q
     _write_csv(out_p / "table1.csv", values)
     pts = [(v["row"], v["tau_avg_large"], v["cost"]) for v in values if not v["row"].startswith("paper_")]
     ref = [(v["row"], v["tau_avg_large"], v["cost"]) for v in values if v["row"].startswith("paper_")]
-    tradeoff(pts, out_p / "tradeoff.png", reference=ref,
-             title="Table I's rows: transmissions against control cost (non-dominated rows marked)")
+    tradeoff(
+        pts,
+        out_p / "tradeoff.png",
+        reference=ref,
+        title="Table I's rows: transmissions against control cost (non-dominated rows marked)",
+    )
     wall = time.perf_counter() - t0
-    args_d = {"samples": samples, "quick": quick, "cost_q": 1 if cost_q is None else cost_q, "cost_r": 0 if cost_r is None else cost_r}
+    args_d = {
+        "samples": samples,
+        "quick": quick,
+        "cost_q": 1 if cost_q is None else cost_q,
+        "cost_r": 0 if cost_r is None else cost_r,
+    }
     report = _report(values, rows, args_d, wall, out_p)
     write_text(out_p / "report.md", report)
     od.commit()

@@ -32,9 +32,33 @@ from ..outputs import MARK, dumps, write_text
 
 __all__ = ["sweep", "parse_weights", "COLUMNS", "read_rows"]
 
-COLUMNS = ["point", "l1", "l2", "l3", "l4", "time_scale", "certified", "mu", "eps", "alpha", "beta", "L", "T",
-           "eps_mu", "tau_min", "tau_avg", "tau_avg_lo", "tau_avg_hi", "events_per_ic", "cost", "cost_ratio",
-           "decay_rate", "reason", "wall_s", "key"]
+COLUMNS = [
+    "point",
+    "l1",
+    "l2",
+    "l3",
+    "l4",
+    "time_scale",
+    "certified",
+    "mu",
+    "eps",
+    "alpha",
+    "beta",
+    "L",
+    "T",
+    "eps_mu",
+    "tau_min",
+    "tau_avg",
+    "tau_avg_lo",
+    "tau_avg_hi",
+    "events_per_ic",
+    "cost",
+    "cost_ratio",
+    "decay_rate",
+    "reason",
+    "wall_s",
+    "key",
+]
 
 
 def parse_weights(weights=None, grid=None) -> list[tuple]:
@@ -57,7 +81,9 @@ def parse_weights(weights=None, grid=None) -> list[tuple]:
             rng, n_text = spec.split(":")
             lo_text, hi_text = rng.split("..")
         except ValueError:
-            raise InputError(f"--grid: expected '{{LO..HI:N}}' with positive LO, HI and an integer N, got {{{spec}}}") from None
+            raise InputError(
+                f"--grid: expected '{{LO..HI:N}}' with positive LO, HI and an integer N, got {{{spec}}}"
+            ) from None
         lo = checks.positive_number(lo_text, "--grid LO")
         hi = checks.positive_number(hi_text, "--grid HI")
         n = checks.positive_int(n_text, "--grid N", maximum=checks.MAX_GRID)
@@ -93,14 +119,38 @@ def _point(args):
         plant = plant_from_dict(plant_d)
         d = codesign(plant, w, time_scale=s, polish=opts["polish"])
         l = d.lmi
-        row.update(certified=True, mu=d.mu, eps=1.0 / d.eps1, alpha=l["alpha"], beta=l["beta"], L=d.L, T=d.T,
-                   eps_mu=d.mu / d.eps1)
-        r = monte_carlo(d, samples=opts["samples"], radius=opts["radius"], horizon=opts["horizon"], seed=opts["seed"],
-                        devices=opts.get("devices"), cost_q=opts.get("cost_q"), cost_r=opts.get("cost_r"), keep_rows=False)
+        row.update(
+            certified=True,
+            mu=d.mu,
+            eps=1.0 / d.eps1,
+            alpha=l["alpha"],
+            beta=l["beta"],
+            L=d.L,
+            T=d.T,
+            eps_mu=d.mu / d.eps1,
+        )
+        r = monte_carlo(
+            d,
+            samples=opts["samples"],
+            radius=opts["radius"],
+            horizon=opts["horizon"],
+            seed=opts["seed"],
+            devices=opts.get("devices"),
+            cost_q=opts.get("cost_q"),
+            cost_r=opts.get("cost_r"),
+            keep_rows=False,
+        )
         lo, hi = r.tau_avg_ci
-        row.update(tau_min=r.tau_min, tau_avg=r.tau_avg, tau_avg_lo=lo, tau_avg_hi=hi, events_per_ic=r.events_per_ic,
-                   cost=r.summary("cost")["mean"], cost_ratio=r.summary("cost_ratio")["mean"],
-                   decay_rate=r.summary("decay_rate")["mean"])
+        row.update(
+            tau_min=r.tau_min,
+            tau_avg=r.tau_avg,
+            tau_avg_lo=lo,
+            tau_avg_hi=hi,
+            events_per_ic=r.events_per_ic,
+            cost=r.summary("cost")["mean"],
+            cost_ratio=r.summary("cost_ratio")["mean"],
+            decay_rate=r.summary("decay_rate")["mean"],
+        )
         if r.status_counts.get("ok", 0) != r.samples:
             row["reason"] = f"simulation status {r.status_counts}"
         elif not math.isfinite(r.tau_avg):
@@ -189,8 +239,23 @@ def _stop(executor):
             pass
 
 
-def sweep(plant, weights_list, time_scales=(1.0,), samples=100, radius=25.0, horizon=20.0, seed=0, out=None,
-          workers=1, polish=False, progress=False, force=False, executor=None, cost_q=None, cost_r=None):
+def sweep(
+    plant,
+    weights_list,
+    time_scales=(1.0,),
+    samples=100,
+    radius=25.0,
+    horizon=20.0,
+    seed=0,
+    out=None,
+    workers=1,
+    polish=False,
+    progress=False,
+    force=False,
+    executor=None,
+    cost_q=None,
+    cost_r=None,
+):
     """Run (or resume) a sweep; returns the rows sorted by point. With `out`, writes DIR/sweep.csv,
     DIR/sweep.json and DIR/sweep.png. Points run in this process (`workers=1`), in a pool of `workers`
     processes, or on `executor` (a `jaxetc.executors.Executor`, a `concurrent.futures.Executor`, a Dask client)."""
@@ -203,15 +268,26 @@ def sweep(plant, weights_list, time_scales=(1.0,), samples=100, radius=25.0, hor
     seed = checks.seed(seed, "--seed")
     time_scales = [checks.time_scale(v, "--time-scales", allow_auto=False) for v in time_scales]
     if isinstance(weights_list, (str, bytes)) or not hasattr(weights_list, "__len__"):
-        raise InputError(f"weights_list: expected a list of weight vectors (see parse_weights), got {weights_list!r}"[:200])
+        raise InputError(
+            f"weights_list: expected a list of weight vectors (see parse_weights), got {weights_list!r}"[:200]
+        )
     if len(weights_list) * len(time_scales) > checks.MAX_GRID:
-        raise InputError(f"sweep: {len(weights_list):,} weight vectors x {len(time_scales):,} time scales; at most "
-                         f"{checks.MAX_GRID:,} points")
+        raise InputError(
+            f"sweep: {len(weights_list):,} weight vectors x {len(time_scales):,} time scales; at most "
+            f"{checks.MAX_GRID:,} points"
+        )
     weights_list = [checks.weights(w, what=f"weights_list[{i}]") for i, w in enumerate(weights_list)]
     if not weights_list or not time_scales:
         raise InputError("sweep: expected at least one weight vector and one time scale")
-    opts = {"samples": samples, "radius": radius, "horizon": horizon, "seed": seed, "polish": bool(polish),
-            "cost_q": cost_q, "cost_r": cost_r}
+    opts = {
+        "samples": samples,
+        "radius": radius,
+        "horizon": horizon,
+        "seed": seed,
+        "polish": bool(polish),
+        "cost_q": cost_q,
+        "cost_r": cost_r,
+    }
     pts = [(w, s) for s in time_scales for w in weights_list]
     keys = [_key(plant, w, s, opts) for w, s in pts]
     meta = {"plant": plant.to_dict(), "points": [{"weights": list(w), "time_scale": s} for w, s in pts], **opts}
@@ -237,7 +313,9 @@ def sweep(plant, weights_list, time_scales=(1.0,), samples=100, radius=25.0, hor
                 if not isinstance(old, dict):
                     raise ValueError
             except (ValueError, OSError):
-                raise InputError(f"--out: {meta_path} is not a sweep's description (malformed JSON); pass --force to start anew") from None
+                raise InputError(
+                    f"--out: {meta_path} is not a sweep's description (malformed JSON); pass --force to start anew"
+                ) from None
             if {k: old.get(k) for k in keyset} != json.loads(dumps({k: meta[k] for k in keyset})):
                 raise InputError(f"--out: {out} holds a sweep with other arguments; pass --force to start anew")
         if force and csv_path.exists():
@@ -273,8 +351,9 @@ def sweep(plant, weights_list, time_scales=(1.0,), samples=100, radius=25.0, hor
             pool = local_executor(workers) if ex is None else None
             runner = ex if ex is not None else Futures(pool, workers)
             try:
-                for row in runner.map_unordered(_run_point, None, [(a[0], a[1], a[2], {**a[3], "devices": 1}, a[4], a[5])
-                                                                    for a in todo]):
+                for row in runner.map_unordered(
+                    _run_point, None, [(a[0], a[1], a[2], {**a[3], "devices": 1}, a[4], a[5]) for a in todo]
+                ):
                     emit(row)
             except BaseException:
                 if pool is not None:

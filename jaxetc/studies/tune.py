@@ -53,7 +53,9 @@ def parse_grid(spec, center: float | None = None) -> np.ndarray:
             try:
                 vals = [checks.positive_number(v, what) for v in spec.split(",") if v.strip()]
             except InputError:
-                raise InputError(f"{what}: expected 'a,b,c', 'log:LO:HI:N' or 'rel:LO:HI:N' of positive numbers, got {spec!r}") from None
+                raise InputError(
+                    f"{what}: expected 'a,b,c', 'log:LO:HI:N' or 'rel:LO:HI:N' of positive numbers, got {spec!r}"
+                ) from None
     if not vals:
         raise InputError(f"{what}: expected at least one value, got {spec!r}")
     if len(vals) > checks.MAX_GRID:
@@ -75,10 +77,21 @@ class TuneResult:
 
     def to_dict(self) -> dict:
         b = self.best.info.get("tune", {})
-        return {"criterion": self.criterion, "samples": self.samples, "horizon": self.horizon,
-                "constraints": self.constraints, "rows": self.rows,
-                "best": {"eps1": self.best.eps1, "mu": self.best.mu, "T": self.best.T, "tau_avg": b.get("tau_avg"),
-                         "cost_ratio": b.get("cost_ratio"), "decay_rate": b.get("decay_rate")}}
+        return {
+            "criterion": self.criterion,
+            "samples": self.samples,
+            "horizon": self.horizon,
+            "constraints": self.constraints,
+            "rows": self.rows,
+            "best": {
+                "eps1": self.best.eps1,
+                "mu": self.best.mu,
+                "T": self.best.T,
+                "tau_avg": b.get("tau_avg"),
+                "cost_ratio": b.get("cost_ratio"),
+                "decay_rate": b.get("decay_rate"),
+            },
+        }
 
     def plot(self, path=None):
         from ..plots import tune_family
@@ -95,10 +108,22 @@ def _cause(rows) -> str:
     return f"{text} ({n} of {len(rows)} points)"
 
 
-def tune(design, eps1_grid=None, samples: int = 100, radius: float = 25.0, horizon: float = 20.0, seed: int = 0,
-         criterion: str = "tau_avg", t_safety: float | None = None, progress: bool = False,
-         max_cost_ratio: float | None = None, max_decay_rate: float | None = None, cost_q=None, cost_r=None,
-         executor=None) -> TuneResult:
+def tune(
+    design,
+    eps1_grid=None,
+    samples: int = 100,
+    radius: float = 25.0,
+    horizon: float = 20.0,
+    seed: int = 0,
+    criterion: str = "tau_avg",
+    t_safety: float | None = None,
+    progress: bool = False,
+    max_cost_ratio: float | None = None,
+    max_decay_rate: float | None = None,
+    cost_q=None,
+    cost_r=None,
+    executor=None,
+) -> TuneResult:
     """Trace the certified family `eps1 -> (mu_min(eps1), T)` of (8) for the design's controller, evaluate
     each point on the same initial conditions, and return the best certified trigger that meets the
     constraints (`max_cost_ratio`: mean cost / continuous-feedback cost; `max_decay_rate`: mean decay rate)
@@ -129,9 +154,22 @@ def tune(design, eps1_grid=None, samples: int = 100, radius: float = 25.0, horiz
     bar = Progress(grid.size, "tune: eps1 grid", enabled=progress, unit="pt")
     try:
         for e1 in grid:
-            row: dict[str, Any] = {"eps1": float(e1), "mu": None, "T": None, "masp": None, "certified": False, "feasible": False,
-                   "tau_avg": None, "tau_avg_ci": [None, None], "tau_min": None, "events_per_ic": None, "cost": None,
-                   "cost_ratio": None, "decay_rate": None, "reason": ""}
+            row: dict[str, Any] = {
+                "eps1": float(e1),
+                "mu": None,
+                "T": None,
+                "masp": None,
+                "certified": False,
+                "feasible": False,
+                "tau_avg": None,
+                "tau_avg_ci": [None, None],
+                "tau_min": None,
+                "events_per_ic": None,
+                "cost": None,
+                "cost_ratio": None,
+                "decay_rate": None,
+                "reason": "",
+            }
             try:
                 d = emulate(design.plant, design.controller, eps1=float(e1), t_safety=t_safety)
             except JaxetcError as exc:
@@ -140,16 +178,42 @@ def tune(design, eps1_grid=None, samples: int = 100, radius: float = 25.0, horiz
                 designs.append(None)
                 bar.update_to(len(rows))
                 continue
-            r = monte_carlo(d, samples=samples, radius=radius, horizon=horizon, seed=seed, cost_q=cost_q,
-                            cost_r=cost_r, keep_rows=False, executor=executor)
+            r = monte_carlo(
+                d,
+                samples=samples,
+                radius=radius,
+                horizon=horizon,
+                seed=seed,
+                cost_q=cost_q,
+                cost_r=cost_r,
+                keep_rows=False,
+                executor=executor,
+            )
             cr, dr = r.summary("cost_ratio")["mean"], r.summary("decay_rate")["mean"]
-            feasible = (max_cost_ratio is None or cr <= max_cost_ratio) and (max_decay_rate is None or dr <= max_decay_rate)
-            row.update(mu=d.mu, T=d.T, masp=d.masp, certified=d.certified, feasible=bool(feasible), tau_avg=r.tau_avg,
-                       tau_avg_ci=list(r.tau_avg_ci), tau_min=r.tau_min, events_per_ic=r.events_per_ic,
-                       cost=r.summary("cost")["mean"], cost_ratio=cr, decay_rate=dr)
+            feasible = (max_cost_ratio is None or cr <= max_cost_ratio) and (
+                max_decay_rate is None or dr <= max_decay_rate
+            )
+            row.update(
+                mu=d.mu,
+                T=d.T,
+                masp=d.masp,
+                certified=d.certified,
+                feasible=bool(feasible),
+                tau_avg=r.tau_avg,
+                tau_avg_ci=list(r.tau_avg_ci),
+                tau_min=r.tau_min,
+                events_per_ic=r.events_per_ic,
+                cost=r.summary("cost")["mean"],
+                cost_ratio=cr,
+                decay_rate=dr,
+            )
             if not feasible:
-                row["reason"] = (f"constraint not met: cost ratio {cr:.4g}" + (f" > {max_cost_ratio:g}" if max_cost_ratio is not None and cr > max_cost_ratio else "")
-                                 + f", decay rate {dr:.4g}" + (f" > {max_decay_rate:g}" if max_decay_rate is not None and dr > max_decay_rate else ""))
+                row["reason"] = (
+                    f"constraint not met: cost ratio {cr:.4g}"
+                    + (f" > {max_cost_ratio:g}" if max_cost_ratio is not None and cr > max_cost_ratio else "")
+                    + f", decay rate {dr:.4g}"
+                    + (f" > {max_decay_rate:g}" if max_decay_rate is not None and dr > max_decay_rate else "")
+                )
             rows.append(row)
             designs.append(d)
             bar.update_to(len(rows))
@@ -158,19 +222,22 @@ def tune(design, eps1_grid=None, samples: int = 100, radius: float = 25.0, horiz
         bar.close()
     cert = [i for i, r in enumerate(rows) if r["certified"]]
     if not cert:
-        raise InputError(f"tune: no point of the eps1 grid gave a certified trigger: {_cause(rows)}; "
-                         "widen --eps1-grid")
+        raise InputError(f"tune: no point of the eps1 grid gave a certified trigger: {_cause(rows)}; widen --eps1-grid")
     ok = [i for i in cert if rows[i]["feasible"]]
     if not ok:
-        raise InputError(f"tune: none of the {len(cert)} certified triggers meets the constraints "
-                         f"({_cause([rows[i] for i in cert])}); relax --max-cost-ratio / --max-decay-rate")
+        raise InputError(
+            f"tune: none of the {len(cert)} certified triggers meets the constraints "
+            f"({_cause([rows[i] for i in cert])}); relax --max-cost-ratio / --max-decay-rate"
+        )
     if criterion == "tau_avg":
         # a point without an average (fewer than two transmissions per condition within the horizon) cannot be
         # ranked by it (max() over NaN keys depends on the order of the grid)
         ranked = [i for i in ok if rows[i]["tau_avg"] is not None and math.isfinite(rows[i]["tau_avg"])]
         if not ranked:
-            raise InputError(f"tune: none of the {len(ok)} certified triggers has two transmissions within the horizon "
-                             f"of {horizon:g} s, so tau_avg is undefined for all; a longer --horizon, or --criterion T")
+            raise InputError(
+                f"tune: none of the {len(ok)} certified triggers has two transmissions within the horizon "
+                f"of {horizon:g} s, so tau_avg is undefined for all; a longer --horizon, or --criterion T"
+            )
         ok = ranked
     key = (lambda i: rows[i]["tau_avg"]) if criterion == "tau_avg" else (lambda i: rows[i]["T"])
     b = max(ok, key=key)
@@ -178,10 +245,25 @@ def tune(design, eps1_grid=None, samples: int = 100, radius: float = 25.0, horiz
     assert chosen is not None  # b is a certified row
     best = chosen
     info = dict(best.info)
-    info["tune"] = {"criterion": criterion, "samples": samples, "horizon": horizon, "radius": radius, "seed": seed,
-                    "tau_avg": rows[b]["tau_avg"], "tau_avg_ci": rows[b]["tau_avg_ci"], "cost_ratio": rows[b]["cost_ratio"],
-                    "decay_rate": rows[b]["decay_rate"], "from": design.method,
-                    "constraints": {"max_cost_ratio": max_cost_ratio, "max_decay_rate": max_decay_rate}}
+    info["tune"] = {
+        "criterion": criterion,
+        "samples": samples,
+        "horizon": horizon,
+        "radius": radius,
+        "seed": seed,
+        "tau_avg": rows[b]["tau_avg"],
+        "tau_avg_ci": rows[b]["tau_avg_ci"],
+        "cost_ratio": rows[b]["cost_ratio"],
+        "decay_rate": rows[b]["decay_rate"],
+        "from": design.method,
+        "constraints": {"max_cost_ratio": max_cost_ratio, "max_decay_rate": max_decay_rate},
+    }
     best = dataclasses.replace(best, method="tuned", info=info, lmi=dict(best.lmi or {}), cost=design.cost)
-    return TuneResult(rows=rows, best=best, criterion=criterion, samples=samples, horizon=horizon,
-                      constraints={"max_cost_ratio": max_cost_ratio, "max_decay_rate": max_decay_rate})
+    return TuneResult(
+        rows=rows,
+        best=best,
+        criterion=criterion,
+        samples=samples,
+        horizon=horizon,
+        constraints={"max_cost_ratio": max_cost_ratio, "max_decay_rate": max_decay_rate},
+    )
