@@ -69,7 +69,31 @@ _LAZY = {
     "reproduce": ".studies.reproduce",
     "bench": ".studies.bench",
     "compare": ".studies.compare",
+    # the base classes a user extends, and their registries
+    "Rule": ".rules",
+    "register_rule": ".rules",
+    "Figure": ".stats.figures",
+    "register_figure": ".stats.figures",
+    "Executor": ".executors",
+    "Status": ".status",
 }
+
+__all__ = [
+    "__version__",
+    "CertificationError",
+    "InfeasibleError",
+    "InputError",
+    "JaxetcError",
+    "NotStabilizableError",
+    "SolverError",
+    "ClosedLoop",
+    "Controller",
+    "Plant",
+    "closed_loop",
+    "dwell_time",
+    "masp",
+    *_LAZY,
+]
 
 
 def __getattr__(name):

@@ -164,3 +164,13 @@ def test_an_interrupted_import_leaves_nothing_half_imported(tmp_path, monkeypatc
     assert import_whole("halfpkg").a.X == 1
     for k in ("halfpkg", "halfpkg.a"):
         sys.modules.pop(k, None)
+
+
+def test_all_names_resolve_and_include_the_base_classes():
+    import jaxetc
+
+    for name in jaxetc.__all__:
+        assert getattr(jaxetc, name) is not None, name
+    assert {"Rule", "Figure", "Executor", "register_rule", "register_figure", "guarantee", "compare"} <= set(
+        jaxetc.__all__
+    )

@@ -21,7 +21,7 @@ from __future__ import annotations
 from ..errors import InputError
 from .base import Rule
 
-__all__ = ["Rule", "register", "unregister", "kinds", "canonical", "rule_class", "rule_for", "DEFAULT"]
+__all__ = ["Rule", "register", "register_rule", "unregister", "kinds", "canonical", "rule_class", "rule_for", "DEFAULT"]
 
 _RULES: dict[str, type[Rule]] = {}
 _ALIASES: dict[str, str] = {}
@@ -42,6 +42,9 @@ def register(cls: type[Rule]) -> type[Rule]:
     for name in (cls.kind, *cls.aliases):
         _ALIASES[name] = cls.kind
     return cls
+
+
+register_rule = register  # as jaxetc exports it
 
 
 def unregister(kind: str) -> None:

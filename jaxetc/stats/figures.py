@@ -29,6 +29,7 @@ from ..status import Status
 __all__ = [
     "Figure",
     "register",
+    "register_figure",
     "unregister",
     "registered",
     "csv_columns",
@@ -89,6 +90,9 @@ def register(fig: Figure) -> Figure:
         raise InputError(f"register: a figure named {fig.name!r} is registered already")
     _REGISTRY[fig.name] = fig
     return fig
+
+
+register_figure = register  # as jaxetc exports it
 
 
 def unregister(name: str) -> None:
