@@ -20,7 +20,7 @@ def import_whole(name: str, package: str | None = None) -> ModuleType:
     """`importlib.import_module(name, package)`, or, where it is interrupted or fails, none of what it began."""
     before = set(sys.modules)
     try:
-        return importlib.import_module(name, package)
+        return importlib.import_module(name) if package is None else importlib.import_module(name, package)
     except BaseException:
         for k in set(sys.modules) - before:
             sys.modules.pop(k, None)
