@@ -43,7 +43,7 @@ def figure(*args, **kw):
 def _plain_axes(fig) -> None:
     """No offset notation on linear axes ("1e-15+1.14e-2" over ticks 0.999 .. 0.500 when the values are all T):
     plain numbers, and a flat series given a padded range around its value."""
-    from matplotlib.ticker import ScalarFormatter
+    from matplotlib.ticker import FuncFormatter, ScalarFormatter
 
     for ax in fig.axes:
         if not ax.has_data():
@@ -54,10 +54,8 @@ def _plain_axes(fig) -> None:
         ):
             if scale != "linear" or not isinstance(axis.get_major_formatter(), ScalarFormatter):
                 continue
-            fmt = ScalarFormatter(useOffset=False)
-            fmt.set_scientific(True)
-            fmt.set_powerlimits((-4, 6))
-            axis.set_major_formatter(fmt)
+            # each tick its own number (6 significant digits: 0.0114, 3.5e+06), no offset or multiplier above the axis
+            axis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:.6g}" if v else "0"))
             lo, hi = (float(v) for v in lim)
             if math.isfinite(lo) and math.isfinite(hi) and hi - lo <= 1e-6 * max(abs(lo), abs(hi)) and hi != 0:
                 pad = 0.1 * abs(hi)

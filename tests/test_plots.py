@@ -117,3 +117,12 @@ def test_tune_band_never_below_the_guaranteed_T():
     band = [c for c in fig.axes[0].collections if c.get_label().startswith("95% CI")][0]
     ys = np.concatenate([p.vertices[:, 1] for p in band.get_paths()])
     assert ys.min() >= 0.01
+
+
+def test_large_counts_need_no_multiplier():
+    # the pooled histogram of many conditions counts millions of intervals: plain tick labels, no "1e6" above
+    fig, ax = plots.figure()
+    ax.bar([1, 2, 3], [3.5e6, 1e5, 2e6])
+    ax.plot([0, 1], [1e-5, 2e-5])
+    plots._finish(fig, None)
+    assert_readable(fig)
