@@ -136,3 +136,16 @@ def test_the_search_is_cached_but_its_P_is_certified_again(tmp_path, monkeypatch
     third = guarantee(d)
     assert third["status"] == "holds" and calls == [1, 1]
     assert G._cached_P(d) is not None  # stored again
+
+
+def test_an_edited_trigger_holds_the_same_with_the_cache(tmp_path, monkeypatch, paper_designs):
+    """The document's P no longer certifies an edited trigger, a searched P does: the verdict is the same whether
+    that P comes from the search or from its cache."""
+    monkeypatch.setenv("JAXETC_CACHE_DIR", str(tmp_path))
+    design = paper_designs[(1.0, 0.0, 0.0, 1e4)]
+    doc = design.to_dict()
+    doc["trigger"].update(gamma=design.gamma * 1.5, mu=(design.gamma * 1.5) ** 2, T=design.T / 2)  # looser: (8) holds
+    first = guarantee(load_design(doc))
+    again = guarantee(load_design(doc))
+    assert first["status"] == again["status"] and first["reasons"] == again["reasons"]
+    assert first["certificate"] in ("verified", "found")

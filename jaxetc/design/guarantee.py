@@ -70,7 +70,7 @@ def _lmi8(design: Design, T: float) -> tuple[str, list[str], Certificate | None]
         P, d = cached
         cert = check_certificate(cl, P, design.mu, design.eps1, T, P_source="lyapunov search (cached)", state_scaling=d)
         if _lmi_ok(cert):
-            return "found", notes, cert
+            return "found", [], cert  # holds: the document's own P, if it failed, is not what it rests on
     from .trigger import certify  # deferred on purpose: the Lyapunov search imports cvxpy
 
     cert = certify(design.with_trigger(T=T))

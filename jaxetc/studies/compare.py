@@ -18,7 +18,7 @@ import math
 
 from .. import checks, rules
 from ..design.guarantee import guarantee
-from ..document import Design, load_design
+from ..document import load_design
 from ..errors import InputError
 
 __all__ = ["compare", "parse_rule", "CompareResult", "COLUMNS"]
@@ -88,10 +88,6 @@ class CompareResult:
         )
 
 
-def _design_for(design: Design, kind: str, params: dict) -> Design:
-    return design.with_trigger(kind=kind, **params)
-
-
 def compare(
     design,
     rule_specs,
@@ -127,7 +123,7 @@ def compare(
     samples = checks.positive_int(samples, "--samples")
     rows = []
     for spec, kind, params in parsed:
-        d = _design_for(design, kind, params)
+        d = design.with_trigger(kind=kind, **params)  # the rule reads its parameters from the trigger
         g = guarantee(d, kind, params.get("h"))
         r = monte_carlo(
             d,
