@@ -326,7 +326,26 @@ def load_design(src, require_trigger: bool = True) -> Design:
 
     if isinstance(src, str) and src in examples.DESIGNS:
         return design_from_dict(examples.DESIGNS[src](), where=src, require_trigger=require_trigger)
+    if isinstance(src, str) and "#" in src and not Path(src).exists():
+        return _from_front(src, require_trigger)
     return design_from_dict(read_json(src, "DESIGN"), where=str(src), require_trigger=require_trigger)
+
+
+def _from_front(src: str, require_trigger: bool) -> Design:
+    """`FILE#TRIAL`: the design of one trial in a Pareto front written by `optimize --pareto --out FILE`."""
+    path, _, trial = src.rpartition("#")
+    d = read_json(path, "DESIGN")
+    designs = d.get("designs")
+    if d.get("jaxetc") != "pareto front" or not isinstance(designs, list):
+        raise InputError(f"DESIGN {src}: {path} is not a Pareto front (written by optimize --pareto --out)")
+    trials = [(x.get("info") or {}).get("optimize", {}).get("trial") if isinstance(x, dict) else None for x in designs]
+    try:
+        k = trials.index(int(trial))
+    except ValueError:
+        raise InputError(
+            f"DESIGN {src}: no trial {trial!r} in the front (its trials: {', '.join(str(t) for t in trials)})"
+        ) from None
+    return design_from_dict(designs[k], where=f"{path}#{trial}", require_trigger=require_trigger)
 
 
 def load_plant(src) -> Plant:

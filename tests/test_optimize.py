@@ -318,6 +318,18 @@ def test_pareto_returns_only_non_dominated_feasible_points(tmp_path):
     O.pareto_plot(res, tmp_path / "front.png")
     assert (tmp_path / "front.png").stat().st_size > 10_000
     assert set(res.paper) == {"paper-19", "paper-21a", "paper-21b"}
+    # the front as one file of certified design documents, each readable as FILE#TRIAL
+    front = tmp_path / "front.json"
+    front.write_text(json.dumps(O.front_document(res)))
+    for r in rows:
+        d = jaxetc.load_design(f"{front}#{r['trial']}")
+        assert d.certified and d.T == r["T"] and d.mu == r["mu"] and d.info["optimize"]["trial"] == r["trial"]
+        assert guarantee(d)["status"] == "holds"
+    with pytest.raises(jaxetc.InputError, match=r"no trial '99999' in the front"):
+        jaxetc.load_design(f"{front}#99999")
+    (tmp_path / "other.json").write_text("{}")
+    with pytest.raises(jaxetc.InputError, match=r"not a Pareto front"):
+        jaxetc.load_design(f"{tmp_path / 'other.json'}#1")
 
 
 def test_cli_writes_design_storage_and_figures(tmp_path):

@@ -2,8 +2,9 @@
 
 Files, all beside `--out FILE` (default `optimize.json`): the design document FILE (single objective), the
 study's SQLite storage `STEM.optuna.db` (unless `--storage URL`), Optuna's history and parameter
-importances `STEM_history.png`, `STEM_importances.png`; with `--pareto`, `STEM_pareto.csv` and
-`STEM_pareto.png` instead of the design document.
+importances `STEM_history.png`, `STEM_importances.png`; with `--pareto`, FILE holds the front (every
+non-dominated design as a certified design document; `FILE#TRIAL` names one for `evaluate`, `simulate`, `tune`,
+`compare`), with `STEM_pareto.csv` and `STEM_pareto.png`.
 """
 
 from __future__ import annotations
@@ -24,12 +25,14 @@ def _paths(a):
     if a.pareto is None:
         files["design"] = out
     else:
+        files["front"] = out  # every non-dominated design, each a certified design document (FILE#TRIAL reads one)
         files["csv"] = out.with_name(stem + "_pareto.csv")
         files["plot"] = out.with_name(stem + "_pareto.png")
     files["history"] = out.with_name(stem + "_history.png")
     files["importances"] = out.with_name(stem + "_importances.png")
     what = {
         "design": "--out",
+        "front": "--out",
         "csv": "--out (its _pareto.csv)",
         "plot": "--out (its _pareto.png)",
         "history": "--out (its _history.png)",
@@ -99,9 +102,12 @@ def cmd_optimize(a):
         res.best.save(files["design"])
         written.append(files["design"])
     else:
+        from ..outputs import dumps, write_text
+
+        write_text(files["front"], dumps(O.front_document(res), indent=2) + "\n")
         O.pareto_csv(res.pareto, files["csv"])
         O.pareto_plot(res, files["plot"])
-        written += [files["csv"], files["plot"]]
+        written += [files["front"], files["csv"], files["plot"]]
     notes = O.study_plots(res, files["history"], files["importances"])
     written += [p for k, p in files.items() if k in ("history", "importances") and p.exists()]
     if a.json:
@@ -186,7 +192,8 @@ def add_parser(sub):
         "--pareto",
         default=None,
         metavar="A,B",
-        help="two figures, e.g. tau_avg,cost: the non-dominated designs (NSGA-II), as FILE_pareto.csv and .png",
+        help="two figures, e.g. tau_avg,cost: the non-dominated designs (NSGA-II): --out FILE holds every one of them as a "
+        "certified design document (jaxetc evaluate FILE#TRIAL reads one), with FILE_pareto.csv and .png",
     )
     p.add_argument(
         "--trials",

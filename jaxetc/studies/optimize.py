@@ -801,6 +801,7 @@ class OptimizeResult:
     config: dict
     closest: dict | None = None
     points: list = dataclasses.field(default_factory=list)  # pareto: (label, a, b) of every feasible trial
+    front: list = dataclasses.field(default_factory=list)  # pareto: the certified Design of each row of `pareto`
 
     def to_dict(self) -> dict:
         from ..outputs import jsonable
@@ -1129,7 +1130,7 @@ def optimize(
         x = np.array([t.values[0] for t in feasible])
         y = np.array([t.values[1] for t in feasible])
         mask = pareto_mask(x, y, maximize=(FIGURES[a] == "maximize", FIGURES[b] == "maximize"))
-        rows = []
+        rows, front = [], []
         for t, m in zip(feasible, mask):
             if not m:
                 continue
@@ -1137,6 +1138,20 @@ def optimize(
             fr = _evaluate(d, cfg, seed + 1, fresh_samples)
             f = t.user_attrs["figures"]
             p = _params_doc(t)
+            info = dict(d.info)
+            info["optimize"] = jsonable(
+                {
+                    "objective": list(objective),
+                    "constraints": [str(c) for c in constraints],
+                    "trial": t.number,
+                    "params": p,
+                    "search": f,
+                    "fresh": fr,
+                    "fresh_samples": fresh_samples,
+                    "study": study,
+                }
+            )
+            front.append((t.number, dataclasses.replace(d, info=info)))
             rows.append(
                 {
                     "trial": t.number,
@@ -1158,8 +1173,23 @@ def optimize(
             )
         rows.sort(key=lambda r: r[a])
         result.pareto = rows
+        by_trial = dict(front)
+        result.front = [by_trial[r["trial"]] for r in rows]
     result.wall_s = time.perf_counter() - t_start
     return result
+
+
+def front_document(result) -> dict:
+    """The Pareto front as one JSON document: every non-dominated design as a certified design document (its
+    `info.optimize` has the trial, its figures on the search's and on fresh conditions). `jaxetc evaluate
+    FILE#N` (and `load_design("FILE#N")`) reads the design of trial N from it."""
+    return {
+        "jaxetc": "pareto front",
+        "objective": list(result.objective),
+        "constraints": [str(c) for c in result.constraints],
+        "study": result.study,
+        "designs": [d.to_dict() for d in result.front],
+    }
 
 
 def pareto_csv(rows, path) -> None:
