@@ -282,7 +282,8 @@ def test_ctrl_c_on_a_local_cluster_run(tmp_path):
     _, err = p.communicate(timeout=60)
     took = time.time() - t1
     assert p.returncode == 130 and took < 5.0, (p.returncode, took, err[-2000:])
-    lines = err.decode().strip().splitlines()
+    # one line besides the note that so small a run is faster in one process
+    lines = [ln for ln in err.decode().strip().splitlines() if not ln.startswith("jaxetc: note: ")]
     assert len(lines) == 1 and lines[0].startswith("jaxetc: interrupted; the finished chunks are kept in"), (
         err.decode()[-3000:]
     )
@@ -398,7 +399,9 @@ def test_cluster_chunk_default():
     from jaxetc.stats.driver import CLUSTER_CHUNK, CLUSTER_CHUNK_MAX, cluster_chunk
 
     assert cluster_chunk(100_000, 2) == 25_000  # two chunks a worker
-    assert cluster_chunk(1000, 2) == CLUSTER_CHUNK  # never below
+    assert cluster_chunk(20_000, 2) == CLUSTER_CHUNK  # not below, where every worker still gets a chunk
+    assert cluster_chunk(10_000, 2) == 5000 and cluster_chunk(1000, 2) == 500  # else split across the workers
+    assert cluster_chunk(1, 4) == 1
     assert cluster_chunk(10**8, 20) == CLUSTER_CHUNK_MAX  # nor above
 
 
@@ -422,3 +425,13 @@ def test_bench_keeps_its_figures_when_the_cluster_part_fails(monkeypatch):
     assert res["cluster"] == {"error": "RuntimeError: scheduler went away"}
     assert res["jaxetc"] and res["design_sweep"]["points"] > 0
     assert "cluster: failed (RuntimeError: scheduler went away)" in _bench.table(res)
+
+
+def test_a_small_run_uses_every_worker_and_says_a_cluster_is_slow_for_it(capsys):
+    from jaxetc.cli import main
+
+    rc = main(["evaluate", "paper-21b", "--samples", "400", "--horizon", "0.5", "--quiet", "--cluster", "local:2"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "2 of 2 worker(s)" in out  # 400 conditions: one chunk a worker, not one chunk for both
+    assert "jaxetc: note: 400 conditions on a cluster" in err

@@ -14,6 +14,7 @@ from ..outputs import OutputDir, check_output_file, dumps, write_text
 from . import args as A
 
 EVALUATE_FILES = ["summary.json", "per_ic.csv", "histogram.png"]
+SMALL_FOR_A_CLUSTER = 50_000  # below this, a cluster's compilation on every worker outweighs its cores
 MAX_SAMPLED_POINTS = 100_000  # points of simulate's sampled trajectory (--dt, --csv, --plot)
 MAX_TEXT_BYTES = 1 << 30  # a CSV of initial conditions larger than this is parsed slowly and into much more memory
 
@@ -211,6 +212,13 @@ def cmd_evaluate(a):
     csvw = None
     try:
         with cluster_client(a.cluster) as executor:
+            if executor is not None and a.samples < SMALL_FOR_A_CLUSTER and a.z0_file is None:
+                from ..progress import note
+
+                note(
+                    f"{a.samples:,} conditions on a cluster: each worker compiles the kernel first (at 10,000 "
+                    "conditions on local:2 that was 51 s of 87 s), so one process is likely faster at this size"
+                )
             csvw = CsvWriter(od.path("per_ic.csv"), atomic=False) if od is not None else None
             res = monte_carlo(
                 system,
@@ -274,8 +282,18 @@ def cmd_evaluate(a):
             )
         print(
             f"  status: {res.status_counts}; wall {res.wall_s:.2f} s + compilation {res.compile_s:.2f} s, "
-            f"{res.ic_seconds_per_s:.0f} IC-s/s on {res.devices} device(s)"
+            f"{res.ic_seconds_per_s:.0f} IC-s/s on "
+            + (
+                f"{res.devices} device(s)"
+                if executor is None
+                else f"{res.meta['workers_used']} of {res.meta['workers']} worker(s), {res.devices} device(s) each"
+            )
         )
+        if executor is not None and 0 < res.meta["workers_used"] < res.meta["workers"]:
+            print(
+                f"  note: {res.meta['chunks']} chunk(s) for {res.meta['workers']} workers: a smaller --chunk-size "
+                "spreads the run"
+            )
         if res.meta.get("resumed_chunks"):
             print(
                 f"  resumed: {res.meta['resumed_chunks']} of {res.meta['chunks']} chunks kept from the interrupted run; "

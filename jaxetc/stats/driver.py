@@ -17,6 +17,8 @@ import hashlib
 import io
 import json
 import math
+import os
+import socket
 import time
 from pathlib import Path
 
@@ -44,8 +46,13 @@ CHUNKS_PER_WORKER = 2
 
 
 def cluster_chunk(n: int, workers: int) -> int:
-    """The default chunk size of a run of `n` conditions on `workers` workers."""
-    return int(min(CLUSTER_CHUNK_MAX, max(CLUSTER_CHUNK, -(-n // (CHUNKS_PER_WORKER * max(workers, 1))))))
+    """The default chunk size of a run of `n` conditions on `workers` workers: two chunks a worker, at least
+    CLUSTER_CHUNK conditions a chunk (a long queue for each lane) but never so many that a worker is left
+    without one (10,000 conditions on two workers had been one chunk of 8192 and one of 1808), at most
+    CLUSTER_CHUNK_MAX."""
+    w = max(workers, 1)
+    floor = min(CLUSTER_CHUNK, -(-n // w))  # every worker gets a chunk
+    return int(min(CLUSTER_CHUNK_MAX, max(floor, -(-n // (CHUNKS_PER_WORKER * w)), 1)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,6 +195,7 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     if spec.get("keep_z0"):
         rows["z0"] = zc
     return {
+        "host": f"{socket.gethostname()}:{os.getpid()}",  # the process that ran it (workers used, in meta)
         "index": index,
         "start": start,
         "count": cnt,
@@ -559,7 +567,9 @@ def monte_carlo(
         compile_s = max(compile_s, res["compile_s"])
         res = complete_chunk(spec, res)
         partial = merge_partials(spec, partial, summarize_chunk(spec, res))
-        meta_runs.append({k: res[k] for k in ("lanes", "queue", "capacity", "devices", "iterations", "wall_s")})
+        meta_runs.append(
+            {k: res.get(k) for k in ("lanes", "queue", "capacity", "devices", "iterations", "wall_s", "host")}
+        )
         if rows_sink is not None:
             rows_sink(res)
         if keep_rows:
@@ -651,7 +661,9 @@ def monte_carlo(
             "resumed_chunks": pl.chunks - len(todo) if store is not None else 0,
             "run_key": spec["key"],
             "computed_samples": int(sum(min(pl.chunk, n - i * pl.chunk) for i in todo)),
-            "chunks_wall_s": float(sum(m["wall_s"] for m in meta_runs)),
-        },  # the chunks' own simulation times
+            "chunks_wall_s": float(sum(m["wall_s"] for m in meta_runs)),  # the chunks' own simulation times
+            "workers": ex.workers if ex is not None else 1,
+            "workers_used": len({m["host"] for m in meta_runs if m.get("host")}) if ex is not None else 1,
+        },
         system=system,
     )
