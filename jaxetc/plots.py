@@ -22,6 +22,16 @@ __all__ = [
 
 
 def _plt():
+    import os
+    import sys
+
+    if not os.environ.get("MPLCONFIGDIR") and "matplotlib" not in sys.modules:
+        # a read-only home: matplotlib would warn on every run that it made a temporary folder; give it one quietly
+        home = os.path.join(os.path.expanduser("~"), ".config")
+        if not os.access(home if os.path.isdir(home) else os.path.expanduser("~"), os.W_OK):
+            import tempfile
+
+            os.environ["MPLCONFIGDIR"] = tempfile.mkdtemp(prefix="jaxetc-mpl-")
     import matplotlib
 
     if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg", "ps", "cairo"):

@@ -174,3 +174,88 @@ def test_all_names_resolve_and_include_the_base_classes():
     assert {"Rule", "Figure", "Executor", "register_rule", "register_figure", "guarantee", "compare"} <= set(
         jaxetc.__all__
     )
+
+
+def _fresh(argv, tmp_path, env=None, cwd=None):
+    import os
+    import subprocess
+    import sys
+
+    return subprocess.run(
+        [sys.executable, "-m", "jaxetc", *argv],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, **(env or {})},
+        cwd=cwd or tmp_path,
+    )
+
+
+def test_a_backend_that_is_not_here_is_one_line(tmp_path):
+    p = _fresh(
+        ["evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2", "--quiet"],
+        tmp_path,
+        env={"JAX_PLATFORMS": "cuda"},
+    )
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "JAX_PLATFORMS='cuda': JAX cannot start" in lines[0], p.stderr[
+        -800:
+    ]
+
+
+def test_a_removed_current_folder_is_one_line(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    code = (
+        f"import os, sys; os.chdir({str(gone)!r}); os.rmdir({str(gone)!r}); from jaxetc.cli import main; "
+        "sys.exit(main(['evaluate', 'paper-21b', '--samples', '8']))"
+    )
+    p = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
+    )
+    assert p.returncode == 2 and "the current folder no longer exists" in p.stderr, p.stderr[-800:]
+
+
+def test_a_read_only_home_gets_no_matplotlib_warning(tmp_path):
+    # a home that cannot be written, even by root (CI's user): under /proc nothing can be created
+    home = "/proc/jaxetc-no-such-home"
+    p = _fresh(
+        ["simulate", "paper-21b", "--z0", "1,0,0,0,0,0", "--horizon", "0.5", "--plot", str(tmp_path / "p.png")],
+        tmp_path,
+        env={"HOME": home, "JAXETC_CACHE_DIR": str(tmp_path / "cache"), "XDG_CACHE_HOME": "", "MPLCONFIGDIR": ""},
+    )
+    assert p.returncode == 0, p.stderr[-800:]
+    assert "matplotlib" not in p.stderr.lower() and (tmp_path / "p.png").is_file(), p.stderr[-800:]
+
+
+def test_sweep_does_not_write_into_another_commands_folder(tmp_path, capsys):
+    from .helpers import cli
+
+    out = tmp_path / "ev"
+    rc, _, _ = cli(capsys, "evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2", "--quiet", "--out", out)
+    assert rc == 0
+    import os
+
+    before = sorted(os.listdir(out))
+    refused(
+        capsys,
+        "sweep",
+        "donkers2012",
+        "--weights",
+        "1,0,0,1e4",
+        "--samples",
+        "8",
+        "--out",
+        out,
+        match=r"holds another command's results .*--force",
+    )
+    assert sorted(os.listdir(out)) == before

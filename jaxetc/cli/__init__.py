@@ -217,6 +217,12 @@ def _main(argv) -> int:
         pass
     old_hook, sys.unraisablehook = sys.unraisablehook, _redeliver
     try:
+        try:
+            os.getcwd()
+        except FileNotFoundError:
+            raise InputError(
+                "the current folder no longer exists (it was removed while in use); cd to another"
+            ) from None
         parser = build_parser()
         args = parser.parse_args(argv)
         if not getattr(args, "command", None):

@@ -18,7 +18,7 @@ import sys
 
 from ..outputs import cache_dir  # where every cache of jaxetc lives
 
-__all__ = ["configure", "cache_dir", "cores", "xla_flags", "worker_cores", "pin_process", "DEVICE_FLAG"]
+__all__ = ["configure", "devices", "cache_dir", "cores", "xla_flags", "worker_cores", "pin_process", "DEVICE_FLAG"]
 
 _DONE = {"configured": False}
 
@@ -146,3 +146,21 @@ def pin_process(cores: set[int] | None) -> None:
         os.sched_setaffinity(0, cores)
     except OSError:
         pass
+
+
+def devices() -> list:
+    """`jax.devices()`, or a one-line error where the backend JAX was told to use is not here
+    (`JAX_PLATFORMS=cuda` without a GPU had ended in "unexpected AssertionError")."""
+    import jax
+
+    from ..errors import InputError
+
+    try:
+        return jax.devices()
+    except (RuntimeError, AssertionError, ValueError) as exc:
+        plat = os.environ.get("JAX_PLATFORMS")
+        what = f"JAX_PLATFORMS={plat!r}" if plat else "JAX"
+        first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise InputError(
+            f"{what}: JAX cannot start that backend here ({first}); unset it or name one this machine has"
+        ) from None

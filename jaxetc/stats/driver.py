@@ -116,9 +116,9 @@ def _system_of(spec):
 
 
 def _devices(spec) -> int:
-    import jax
+    from ..sim import jaxconf
 
-    n = len(jax.devices())
+    n = len(jaxconf.devices())
     d = spec.get("devices")
     return n if d is None else min(int(d), n)
 
@@ -476,9 +476,7 @@ def monte_carlo(
     from ..sim import jaxconf
 
     jaxconf.configure()
-    import jax
-
-    all_dev = len(jax.devices()) if ex is None else 1
+    all_dev = len(jaxconf.devices()) if ex is None else 1
     ndev = all_dev if devices is None else checks.positive_int(devices, "devices")
     if ex is None and not 1 <= ndev <= all_dev:
         raise InputError(f"devices: expected 1..{all_dev}, got {devices!r}")

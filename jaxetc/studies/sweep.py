@@ -301,6 +301,16 @@ def sweep(
             raise InputError(f"--out: {out} exists and is not a directory")
         if d.is_dir() and os.listdir(d) and not (d / MARK).exists() and not (d / "sweep.json").exists():
             raise InputError(f"--out: {out} holds files jaxetc did not write; choose a new or empty folder")
+        others = (
+            sorted(e for e in os.listdir(d) if e not in (MARK, "sweep.json", "sweep.csv", "sweep.png"))
+            if d.is_dir()
+            else []
+        )
+        if others and not (d / "sweep.json").exists() and not force:  # another command's results (evaluate's)
+            shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+            raise InputError(
+                f"--out: {out} holds another command's results ({shown}); pass --force to write a sweep there"
+            )
         if not d.parent.is_dir():
             raise InputError(f"--out: the directory {d.parent} does not exist")
         d.mkdir(exist_ok=True)
