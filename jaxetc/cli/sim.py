@@ -172,10 +172,9 @@ def cmd_evaluate(a):
     if a.out is not None:
         OutputDir.check(a.out, EVALUATE_FILES, a.force)  # before any work
     z0 = load_z0_file(a.z0_file) if a.z0_file is not None else None  # before the heavy imports
-    if z0 is not None and z0.shape[1] != _sizes(a.design)[1]:
-        raise InputError(
-            f"--z0-file: expected {_sizes(a.design)[1]} columns (x = (xp, xc), then e = (e_y, e_u)), got {z0.shape[1]}"
-        )
+    nz = _sizes(a.design)[1] if z0 is not None else None
+    if z0 is not None and z0.shape[1] != nz:
+        raise InputError(f"--z0-file: expected {nz} columns (x = (xp, xc), then e = (e_y, e_u)), got {z0.shape[1]}")
     design, g, system = design_and_system(a)
     from ..stats.driver import monte_carlo
     from ..stats.export import CsvWriter

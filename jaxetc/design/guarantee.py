@@ -34,12 +34,7 @@ from ..model import masp
 from ..outputs import cache_dir, dumps, write_text
 from .certificate import Certificate, check_certificate
 
-__all__ = ["guarantee", "describe", "covered"]
-
-
-def covered() -> tuple[str, ...]:
-    """The registered rules whose guarantee is Theorem 1's."""
-    return tuple(k for k in rules.kinds() if rules.rule_class(k).guarantee == "theorem1")
+__all__ = ["guarantee", "describe"]
 
 
 def _lmi8(design: Design, T: float) -> tuple[str, list[str], Certificate | None]:

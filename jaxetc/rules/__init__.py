@@ -62,11 +62,6 @@ def kinds() -> tuple[str, ...]:
     return tuple(_RULES)
 
 
-def names() -> tuple[str, ...]:
-    """Every name a kind is accepted under (aliases too)."""
-    return tuple(_ALIASES)
-
-
 def canonical(kind, what: str = "mode") -> str:
     """The canonical kind of `kind` (an alias resolved); an unknown kind is refused in one line."""
     if not isinstance(kind, str) or kind not in _ALIASES:

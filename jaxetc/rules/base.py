@@ -83,7 +83,3 @@ class Rule:
 
     def validate(self, nx: int, ne: int, where: str) -> None:
         """Checks that need the loop's sizes (`nx` states, `ne` errors): a form of the wrong size is refused here."""
-
-    def dwell(self, design) -> float:
-        """The dwell time the kernel applies after each transmission (0 where the rule has none)."""
-        return float(design.T) if self.uses_dwell else 0.0

@@ -77,11 +77,6 @@ class HybridSystem:
         return self.rule.sampled
 
     @property
-    def scheme(self) -> Rule:
-        """The rule (its former name)."""
-        return self.rule
-
-    @property
     def n_nodes(self) -> int:
         return int(self.params["Q"].shape[0])
 
