@@ -6,6 +6,9 @@ crossing. Rule (14) with jump priority: at tau = T a transmission if phi >= 0, e
 crossing after T.
 """
 
+import math
+import warnings
+
 import numpy as np
 import scipy.linalg
 import scipy.optimize
@@ -100,4 +103,86 @@ def reference_decentralized(design, z0, n_events=10, sigma=(1e-3, 1e-3), eps=(1e
             z[nx : nx + ny] = 0.0
         if hit[1]:
             z[nx + ny :] = 0.0
+    return np.array(events)
+
+
+def _slack_form(design, cl):
+    """`s(x, e) = eps1 |y|^2 - gamma^2 |e|^2` as a form over z (the negative of rule (14)'s phi)."""
+    nx = cl.A1.shape[0]
+    ne = cl.B1.shape[1]
+    S = np.zeros((nx + ne, nx + ne))
+    S[:nx, :nx] = design.eps1 * cl.Cbar.T @ cl.Cbar
+    S[nx:, nx:] = -(design.gamma**2) * np.eye(ne)
+    return S
+
+
+def eta_along(F, S, lam, z, eta, a, b):
+    """eta(b) from eta(a) along the flow from z = z(a): e^{-lam (b - a)} eta(a) + int_a^b e^{-lam (b - r)}
+    s(z(r)) dr, the integral by adaptive quadrature (scipy.integrate.quad) of the exact flow."""
+    import scipy.integrate
+
+    if b <= a:
+        return eta
+
+    def f(r):
+        zr = scipy.linalg.expm(F * (r - a)) @ z
+        return math.exp(-lam * (b - r)) * float(zr @ S @ zr)
+
+    with warnings.catch_warnings():  # "roundoff error is detected" near the requested 1e-13: still within 1e-12
+        warnings.simplefilter("ignore", scipy.integrate.IntegrationWarning)
+        val, _ = scipy.integrate.quad(f, a, b, epsabs=0.0, epsrel=1e-13, limit=200)
+    return math.exp(-lam * (b - a)) * eta + val
+
+
+def reference_dynamic(design, z0, lam, theta, eta0=0.0, n_events=30, horizon=20.0, scan=None, xtol=1e-14):
+    """The dynamic rule (jaxetc/rules/dynamic.py) afresh: no transmission while tau < T (eta decays,
+    eta' = -lam eta); at tau = T one if psi = -(eta + theta s) >= 0; else at the first crossing of psi after T
+    (a scan of step `scan`, then brentq), eta integrated by quadrature. Returns the transmission times."""
+    cl = closed_loop(design.plant, design.controller)
+    F = cl.flow_matrix
+    nx = cl.A1.shape[0]
+    S = _slack_form(design, cl)
+    T = design.T
+    scan = scan or T / 64
+
+    def flow(z, s):
+        return scipy.linalg.expm(F * s) @ z
+
+    def psi(zs, eta_s):
+        return -(eta_s + theta * float(zs @ S @ zs))
+
+    z = np.asarray(z0, float)
+    eta = float(eta0)
+    t = 0.0
+    events = []
+    while len(events) < n_events and t < horizon:
+        zT = flow(z, T)
+        etaT = math.exp(-lam * T) * eta
+        if psi(zT, etaT) >= 0:
+            tau, eta_ev = T, etaT
+        else:
+            a, za, eta_a = T, zT, etaT
+            while True:
+                b = a + scan
+                zb = flow(z, b)
+                eta_b = eta_along(F, S, lam, za, eta_a, a, b)
+                if psi(zb, eta_b) >= 0:
+                    break
+                a, za, eta_a = b, zb, eta_b
+                if t + a > horizon:
+                    return np.array(events)
+
+            def g(s, z=z, a=a, za=za, eta_a=eta_a):
+                return psi(flow(z, s), eta_along(F, S, lam, za, eta_a, a, s))
+
+            tau = scipy.optimize.brentq(g, a, b, xtol=xtol, rtol=4 * np.finfo(float).eps)
+            eta_ev = eta_along(F, S, lam, za, eta_a, a, tau)
+        t += tau
+        if t > horizon:
+            break
+        events.append(t)
+        z = flow(z, tau)
+        z[nx:] = 0.0
+        nrm2 = float(z @ z)
+        z, eta = z / math.sqrt(nrm2), eta_ev / nrm2  # eta is of degree 2, like |z|^2
     return np.array(events)

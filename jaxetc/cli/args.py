@@ -31,11 +31,23 @@ class _Typed:
 
 
 def mode(value: str) -> str:
-    """A registered rule's kind (an alias resolved), read when the command line is parsed."""
+    """A registered rule's kind (an alias resolved), with its parameters where it has them
+    (`dynamic:lam=0.1:theta=1`), checked when the command line is parsed."""
     try:
-        return rules.canonical(value, "--mode")
-    except InputError as exc:
-        raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[1]) from None
+        kind, params = rules.parse_spec(value, "--mode")
+        if rules.rule_class(kind).spec_keys is not None:  # its parameters are its own: checked now
+            try:
+                rules.rule_class(kind).from_trigger(params, f"{kind}:", {})
+            except InputError as exc:  # "dynamic:lam: expected ...", kept whole after argparse's "--mode: "
+                raise argparse.ArgumentTypeError(str(exc)) from None
+        return kind + "".join(f":{k}={v!r}" for k, v in params.items())
+    except InputError as exc:  # argparse says "argument --mode: " before it
+        msg = str(exc)
+        for head in ("--mode: ", "--mode "):
+            if msg.startswith(head):
+                msg = msg[len(head) :]
+                break
+        raise argparse.ArgumentTypeError(msg) from None
 
 
 def typed(fn, name, **kw):
@@ -88,8 +100,9 @@ def add_sim_options(p, samples: bool = False):
         type=mode,
         default=None,
         metavar="RULE",
-        help=f"triggering rule: {', '.join(rules.kinds())} (default: the design's trigger.kind, else rule14, "
-        "the paper's rule (14); 'continuous' is accepted as its former name)",
+        help=f"triggering rule: {', '.join(rules.kinds())}, with its parameters as KIND:KEY=VALUE... "
+        "(dynamic:lam=0.1:theta=1) (default: the design's trigger.kind, else rule14, the paper's rule (14); "
+        "'continuous' is accepted as its former name)",
     )
     p.add_argument(
         "--h",

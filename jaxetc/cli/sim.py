@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import checks
+from .. import checks, rules
 from ..design.guarantee import describe, guarantee
 from ..errors import InputError
 from ..outputs import OutputDir, check_output_file, dumps, write_text
@@ -81,6 +81,11 @@ def design_and_system(a):
     from . import SIM_LIBS, shielded_import
 
     design = load_design(a.design)
+    if a.mode is not None:  # KIND[:KEY=VALUE...]: the rule's parameters go into the design's trigger
+        kind, params = rules.parse_spec(a.mode, "--mode")
+        if params:
+            design = design.with_trigger(kind=kind, **params)
+        a.mode = kind
     g = guarantee(design, a.mode, a.h)
     if g["status"] in ("fails", "uncertified") and not a.allow_uncertified:
         raise InputError(

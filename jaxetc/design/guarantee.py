@@ -184,6 +184,10 @@ def guarantee(design: Design, mode: str | None = None, h: float | None = None) -
                 margins = {"lmi8": cert.lmi8_margin, "P": cert.P_margin, "tol": cert.tol}
         if math.isfinite(m) and T > 0:
             margins["T"] = 1.0 - T / m
+        for what, failed in rule.guarantee_checks():  # the rule's own conditions on top of Theorem 1's
+            checked.append(what)
+            if failed is not None:
+                reasons.append(f"{what} fails: {failed}")
     if reasons:
         status = "fails"
     elif is_covered:

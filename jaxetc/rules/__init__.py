@@ -10,7 +10,8 @@ transmission resets, whether it is checked continuously (localised inside each s
 
 The built-in rules: `rule14` (the paper's (14); `continuous` is the same rule under its former name),
 `periodic` (time-triggered at the MASP), `petc` (rule (14)'s condition checked every `h`), `decentralized`
-(Donkers & Heemels 2012) and `quadratic` (a user's own form over `z`, from the design document).
+(Donkers & Heemels 2012), `quadratic` (a user's own form over `z`, from the design document) and `dynamic`
+(rule (14)'s slack filtered into an internal variable `eta`: a rule with memory, `Rule.memory`).
 
 Adding a rule is one class (a subclass of `Rule`) and `register(TheRule)`; the list of kinds exists only
 here (`kinds()`), and `canonical(kind)` resolves an alias or refuses an unknown kind in one line.
@@ -18,10 +19,23 @@ here (`kinds()`), and `canonical(kind)` resolves an alias or refuses an unknown 
 
 from __future__ import annotations
 
+from .. import checks
 from ..errors import InputError
-from .base import Rule
+from .base import Memory, Rule
 
-__all__ = ["Rule", "register", "register_rule", "unregister", "kinds", "canonical", "rule_class", "rule_for", "DEFAULT"]
+__all__ = [
+    "Rule",
+    "Memory",
+    "register",
+    "register_rule",
+    "unregister",
+    "kinds",
+    "canonical",
+    "rule_class",
+    "rule_for",
+    "parse_spec",
+    "DEFAULT",
+]
 
 _RULES: dict[str, type[Rule]] = {}
 _ALIASES: dict[str, str] = {}
@@ -81,10 +95,32 @@ def rule_for(kind, trigger: dict | None = None, where: str = "trigger", **option
     )
 
 
+def parse_spec(spec: str, what: str = "--rules") -> tuple[str, dict]:
+    """A rule on the command line, `kind[:key=value...]` (e.g. `petc:h=0.01`, `dynamic:lam=0.1:theta=1`) ->
+    `(kind, {key: number})`; one-line errors naming `what`. A rule that lists its `spec_keys` refuses others."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise InputError(f"{what}: expected a rule such as rule14 or petc:h=0.01, got {spec!r}")
+    head, *rest = spec.strip().split(":")
+    kind = canonical(head.strip(), what)
+    keys = _RULES[kind].spec_keys
+    params = {}
+    for item in rest:
+        if "=" not in item:
+            raise InputError(f"{what}: expected key=value after {head}:, got {item!r} in {spec!r}")
+        k, v = (x.strip() for x in item.split("=", 1))
+        if not k.isidentifier() or k in ("kind", "gamma", "eps1", "mu"):
+            raise InputError(f"{what}: {k!r} is not a parameter that can be given here ({spec!r})")
+        if keys is not None and k not in keys:
+            raise InputError(f"{what}: the rule {kind} has no parameter {k!r} (expected {', '.join(keys)})")
+        params[k] = checks.finite_number(v, f"{what} {head}:{k}")
+    return kind, params
+
+
 from .decentralized import Decentralized  # noqa: E402
+from .dynamic import Dynamic  # noqa: E402
 from .periodic import Periodic  # noqa: E402
 from .petc import PETC  # noqa: E402
 from .quadratic import Quadratic  # noqa: E402
 from .rule14 import Rule14  # noqa: E402
 
-_BUILTIN = tuple(register(cls).kind for cls in (Rule14, Periodic, PETC, Decentralized, Quadratic))
+_BUILTIN = tuple(register(cls).kind for cls in (Rule14, Periodic, PETC, Decentralized, Quadratic, Dynamic))

@@ -7,7 +7,21 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-__all__ = ["Rule"]
+__all__ = ["Rule", "Memory"]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Memory:
+    """A rule's internal variable, one per node (a dynamic rule): `eta' = -lam eta + z' S_q z` once the dwell time
+    is over (`eta' = -lam eta` within it), `eta(0) = eta0`, unchanged by a transmission; node `q` transmits when
+    `theta phi_q(z) - eta_q >= 0`, `phi_q` its form of `forms` (minus its offset). The kernel follows `eta`
+    exactly along the flow (`sim.tables.memory_polynomials`, Van Loan over a step) and scales it with the
+    square of a renormalisation (the rule is homogeneous of degree 2 in `(z, sqrt(eta))`)."""
+
+    lam: float
+    theta: float
+    S: tuple  # one (nz, nz) symmetric form per node: the integrand of eta
+    eta0: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,6 +41,8 @@ class Rule:
     guarantee: ClassVar[str] = "uncertified"
     #: whether the document's `gamma`, `eps1` are this rule's parameters (rule (14)'s family)
     uses_gain: ClassVar[bool] = False
+    #: the parameters `kind:key=value` may give on the command line (None: not checked there)
+    spec_keys: ClassVar[tuple[str, ...] | None] = None
 
     # --- what the simulator needs (properties, so that a rule's parameters may decide them)
     @property
@@ -80,6 +96,15 @@ class Rule:
         """For a rule whose guarantee is Theorem 1's: the time that must lie in (0, MASP): the dwell time, or
         the sampling period."""
         return None
+
+    def memory(self, design, cl, nz: int) -> Memory | None:
+        """The rule's internal variable (a dynamic rule), or None (a static rule: the default)."""
+        return None
+
+    def guarantee_checks(self) -> list[tuple[str, str | None]]:
+        """What a rule adds to Theorem 1's checks (`guarantee == "theorem1"`): `(what was checked, the reason it
+        fails or None)` each. Default: nothing."""
+        return []
 
     def validate(self, nx: int, ne: int, where: str) -> None:
         """Checks that need the loop's sizes (`nx` states, `ne` errors): a form of the wrong size is refused here."""

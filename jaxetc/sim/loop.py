@@ -79,6 +79,7 @@ class Cfg:
     sampled: bool
     dwell: bool  # the rule's dwell time after each transmission (rule (14))
     always: bool  # a sampled rule that transmits at every sample (time-triggered)
+    memory: bool  # a dynamic rule: an internal variable eta per node (rules.Memory), in the lanes' state
     capacity: int  # lanes of the slow path's buffer
     max_events: int  # 0: no buffer of transmission times
     histogram: bool  # pool all inter-transmission times into a log-binned histogram (a scatter per step)
@@ -104,6 +105,7 @@ class Lanes(NamedTuple):
     scale: Any  # (2, N): the square of the state's scale (a power of two) and its exponent (control only)
     steps: Any  # (N,): iterations of the current condition (queue only)
     ic: Any  # (N,): the condition each lane runs (queue only)
+    eta: Any = None  # (nn, N): a dynamic rule's internal variable (renormalised with z; memory only)
 
 
 class Carry(NamedTuple):
@@ -142,7 +144,8 @@ def make_kernel(cfg: Cfg):
         Nq, N, refill = sizes(z0)
         zeros = jnp.zeros((N,), dt)
         lanes = Lanes(
-            z=z0[:N].astype(dt).T,
+            z=z0[:N, :nz].astype(dt).T,
+            eta=z0[:N, nz:].astype(dt).T if cfg.memory else None,
             t=zeros,
             k=jnp.zeros((N,), jnp.int64),
             dwell=jnp.full((N,), cfg.dwell),
@@ -233,7 +236,8 @@ def make_kernel(cfg: Cfg):
         }
         lanes = L._replace(
             ic=L.ic.at[ridx].set(nic, mode="drop"),
-            z=L.z.at[:, ridx].set(z0[src].astype(dt).T, mode="drop"),
+            z=L.z.at[:, ridx].set(z0[src, :nz].astype(dt).T, mode="drop"),
+            eta=L.eta.at[:, ridx].set(z0[src, nz:].astype(dt).T, mode="drop") if cfg.memory else None,
             done=L.done.at[ridx].set(~(has_new & valid[src]), mode="drop"),
             **upd,
         )
@@ -242,9 +246,12 @@ def make_kernel(cfg: Cfg):
 
     lo, hi = (2.0**-200, 2.0**200) if cfg.dtype == "float64" else (2.0**-20, 2.0**20)
 
-    def renormalised(L: Lanes, z, active):
+    def renormalised(L: Lanes, z, active, eta=None):
         if not cfg.homogeneous:
-            return dict(z=z)
+            return dict(z=z) if eta is None else dict(z=z, eta=eta)
+        if cfg.memory:
+            z, scale, eta = parts.rescale(z, L.scale, active, lo, hi, eta)
+            return dict(z=z, scale=scale, eta=eta)
         z, scale = parts.rescale(z, L.scale, active, lo, hi)
         return dict(z=z, scale=scale)
 
@@ -311,6 +318,12 @@ def make_kernel(cfg: Cfg):
         zb = p["Phi_h"] @ za  # its end, h later
         ta = jnp.where(dwell, t + T, t)
         P, Bc, nrm2 = parts.trigger_poly(p["WB"], off, p["off_basis"], za, nn, D1)
+        if cfg.memory:
+            # a dynamic rule: psi = theta phi - eta with eta(sigma) = e^{-lam sigma h} eta_a + a form of za (in
+            # WB): eta_a enters the polynomial as a per-lane multiple of e^{-lam sigma h}'s coefficients
+            eta_a = jnp.where(dwell[None], L.eta * p["mem_decay_T"], L.eta)  # eta' = -lam eta inside the dwell
+            P = P - eta_a[:, None, :] * p["mem_ex"][None, :, None]
+            Bc = Bc - eta_a[:, None, :] * p["mem_exB"][None, :, None]
         pa = Bc[:, 0]
         pb = Bc[:, deg]
         # at tau = T (dwell lanes), or at the start of a regular step: transmit at once if phi >= 0 (jump
@@ -320,6 +333,8 @@ def make_kernel(cfg: Cfg):
         cross = pb >= 0  # (nn, N)
         # |phi_q - p_q| <= delta on the step: the series' tail and the rounding of the coefficients
         delta = (p["tail"][:, None] + rnd * p["rsum"][:, None]) * nrm2[None] + rnd * off
+        if cfg.memory:
+            delta = delta + (p["mem_tail"] + rnd * p["mem_rsum"]) * jnp.abs(eta_a)
         clear = parts.bernstein_clear(Bc, delta)
         # a crossing step with one sign change of the Bernstein coefficients, none of them within delta of
         # 0: exactly one root in the step, found by Newton from the false position
@@ -357,9 +372,20 @@ def make_kernel(cfg: Cfg):
         fire_t = jnp.where(at_a, ta, ta + s_safe)
         nodes = jnp.where(at_a[None], pa >= 0, first_node)
         adv = stepl & ~deferred & ~found
-        zj = parts.jump(jnp.where(at_a[None], za, parts.state_at(p["Wt"], p["R"], za, s_safe, cfg.taylor)), nodes, keep)
+        z_star = parts.state_at(p["Wt"], p["R"], za, s_safe, cfg.taylor)
+        zj = parts.jump(jnp.where(at_a[None], za, z_star), nodes, keep)
         in_h = fire_t <= horizon
         z_next = jnp.where(fire[None], zj, jnp.where(adv[None], zb, z))
+        eta_next = None
+        if cfg.memory:
+            # eta at the step's end: e^{-lam h} eta_a + za' K za (Van Loan, exact); at a crossing inside the step
+            # the identity eta = theta phi(z) - psi at the crossing; unchanged by the transmission itself
+            prods, _ = parts.packed_products(za)
+            eta_b = p["mem_decay_h"] * eta_a + parts.small_matmul(p["mem_K"], jnp.stack(prods))
+            sg_ev = jnp.broadcast_to(jnp.where(found, s_ev, 0.0)[None], (nn, N))
+            eta_ev = p["mem_theta"] * parts.phi_at(Q, off, z_star) - parts.horner(P, sg_ev)[0]
+            eta_fire = jnp.where(at_a[None], eta_a, eta_ev)
+            eta_next = jnp.where(fire[None], eta_fire, jnp.where(adv[None], eta_b, L.eta))
         t_next = jnp.where(fire, fire_t, jnp.where(adv, ta + h, t))
         covered = active & ~deferred
         final = covered & ((fire & ~in_h) | (t_next >= horizon))
@@ -390,7 +416,12 @@ def make_kernel(cfg: Cfg):
             t=jnp.where(move, t_next, t),
             dwell=jnp.where(active, (fire & cfg.dwell) | (dwell & deferred), L.dwell),
             done=L.done | (active & ((fire & ~in_h) | (t_next >= horizon))),
-            **renormalised(L, jnp.where(move[None], z_next, z), move),
+            **renormalised(
+                L,
+                jnp.where(move[None], z_next, z),
+                move,
+                None if eta_next is None else jnp.where(move[None], eta_next, L.eta),
+            ),
         )
         # a lane that waited for the slow path's buffer made no progress: it does not count against its steps
         return c._replace(lanes=lanes, acc=acc, pooled=pooled), active, covered

@@ -237,11 +237,12 @@ def jump(z, nodes, keep):
     return z * m
 
 
-def rescale(z, scale, active, lo, hi):
+def rescale(z, scale, active, lo, hi, eta=None):
     """Renormalise lanes whose |z|^2 left [lo, hi] by a power of two (exact: no event time changes), and
     keep the scale: `scale` (2, N) holds the square of the state's scale, a power of two, as a float and
     as its exponent. Rare: the conditional only computes the factors (ones when no lane needs one), the
-    scaling itself is an elementwise product that fuses with its neighbours."""
+    scaling itself is an elementwise product that fuses with its neighbours. A dynamic rule's `eta` (nn, N),
+    of degree 2 like `|z|^2`, is scaled by the square of the factor (returned third when given)."""
     nrm2 = rows_sum(z * z, 0)
     need = active & ((nrm2 > hi) | ((nrm2 < lo) & (nrm2 > 0)))
 
@@ -254,4 +255,6 @@ def rescale(z, scale, active, lo, hi):
     z = z * f[None]
     if scale is not None:
         scale = jnp.stack([scale[0] / (f * f), scale[1] + dk])
+    if eta is not None:
+        return z, scale, eta * (f * f)[None]
     return z, scale

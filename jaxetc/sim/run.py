@@ -46,6 +46,7 @@ def make_cfg(
         sampled=system.sampled,
         dwell=system.rule.uses_dwell,
         always=system.rule.always,
+        memory=system.memory is not None,
         capacity=int(capacity),
         max_events=int(max_events),
         histogram=bool(histogram),

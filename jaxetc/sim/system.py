@@ -16,7 +16,7 @@ from .. import checks, rules
 from ..document import Design, load_design
 from ..errors import InputError
 from ..model import closed_loop
-from ..rules import Rule
+from ..rules import Memory, Rule
 from . import tables
 from .tables import N_SUB
 
@@ -63,6 +63,7 @@ class HybridSystem:
     design: Design = None  # type: ignore[assignment]  # always set by from_design; a default keeps the fields' order
     cost_Q: np.ndarray = None  # type: ignore[assignment]
     cost_R: np.ndarray = None  # type: ignore[assignment]
+    memory: Memory | None = None  # a dynamic rule's internal variable (rules.Memory)
 
     @property
     def nz(self) -> int:
@@ -79,6 +80,19 @@ class HybridSystem:
     @property
     def n_nodes(self) -> int:
         return int(self.params["Q"].shape[0])
+
+    @property
+    def n_mem(self) -> int:
+        """Internal variables of the rule carried by each lane (a dynamic rule: one per node)."""
+        return 0 if self.memory is None else self.n_nodes
+
+    def queue_rows(self, zn: np.ndarray, norm2: np.ndarray) -> np.ndarray:
+        """The kernel's queue: the renormalised initial states `zn` (N, nz), and for a dynamic rule its `eta(0)`
+        in the same scale (`eta0 / |z(0)|^2`, `norm2` the squares of the factors) as extra columns."""
+        if self.memory is None:
+            return zn
+        eta = np.full((zn.shape[0], self.n_mem), self.memory.eta0) / np.asarray(norm2, float)[:, None]
+        return np.concatenate([zn, eta], axis=1)
 
     def reset_mask(self) -> np.ndarray:
         return self.rule.reset_mask(self.nx, self.ny, self.nu)
@@ -158,6 +172,12 @@ class HybridSystem:
         if scheme.uses_dwell and not (math.isfinite(Tdw) and Tdw > 0):
             raise InputError(f"trigger.T: expected a positive dwell time for the rule {kind}, got {Tdw}")
         Qs, offsets = scheme.forms(design, cl, nz)
+        mem = scheme.memory(design, cl, nz)
+        if mem is not None and (scheme.sampled or not scheme.homogeneous or any(o != 0 for o in offsets)):
+            raise InputError(
+                f"trigger.kind: the rule {kind} has an internal variable; it must be checked "
+                "continuously and be homogeneous (no offsets)"
+            )
         Qc, cost_Q, cost_R = cost_form(design, nz, cost_q, cost_r)
         # the series of the flow inside a step needs |M| h <= 1
         G = np.zeros((ne, nx))
@@ -177,7 +197,10 @@ class HybridSystem:
             # the trigger functions as polynomials in sigma = s / h on the step: the step is shortened
             # until the tail of their series past the largest degree is below 1e-15 of their size
             while True:
-                W, tail = tables.trigger_polynomials(Qs, M, AB, R, h)
+                if mem is None:
+                    W, tail = tables.trigger_polynomials(Qs, M, AB, R, h)
+                else:
+                    W, tail, ex, ex_tail = tables.memory_polynomials(Qs, mem.S, mem.lam, mem.theta, M, AB, R, h)
                 size = float(np.max(np.linalg.norm(W, 2, axis=(2, 3))))
                 ok = [d for d in tables.DEGREE_CHOICES if np.max(tail[:, d]) <= 1e-15 * size]
                 if ok:
@@ -269,6 +292,20 @@ class HybridSystem:
             "F": F,
             "Qc": Qc,
         }
+        if mem is not None:
+            exd = ex[: degree + 1]
+            params.update(
+                {
+                    "mem_ex": exd,  # e^{-lam sigma h}: monomial and Bernstein coefficients, tail, rounding
+                    "mem_exB": B @ exd,
+                    "mem_tail": np.float64(ex_tail[degree]),
+                    "mem_rsum": np.float64(np.sum(np.abs(B @ exd))),
+                    "mem_decay_T": np.float64(math.exp(-mem.lam * Tdw)),
+                    "mem_decay_h": np.float64(math.exp(-mem.lam * h)),
+                    "mem_K": np.stack([tables.pack_upper(tables.filtered_gramian(F, S, mem.lam, h)) for S in mem.S]),
+                    "mem_theta": np.float64(mem.theta),
+                }
+            )
         for k, v in params.items():
             if not np.all(np.isfinite(v)):
                 raise InputError(f"design: the simulator's table {k} is not finite (matrices too large for float64)")
@@ -286,4 +323,5 @@ class HybridSystem:
             design=design,
             cost_Q=cost_Q,
             cost_R=cost_R,
+            memory=mem,
         )

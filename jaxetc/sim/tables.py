@@ -7,6 +7,8 @@ held values enter through `[A1 B1]`, so the state `s` after a step's start is th
 (the error follows from `e = yhat - y`). Every quadratic form of `z(s)` is then a power series in
 `sigma = s / h` whose coefficients are quadratic forms of `z`:
 - `trigger_polynomials`: the trigger functions of a scheme (`phi = z' Q z - offset`);
+- `memory_polynomials`, `filtered_gramian`: a dynamic rule's, with its internal variable `eta` (a filtered
+  quadratic form of `z`) over a step;
 - `cost_rows`: the running cost as a polynomial in `sigma`, in the plant's own `w = (xp, uhat)`;
 - `bernstein_matrix`, `shift_matrix`: the Bernstein coefficients of a polynomial on [0, 1] and of its
   pieces (the simulator's exclusion and root-count tests);
@@ -29,6 +31,8 @@ __all__ = [
     "expm",
     "flow_series",
     "trigger_polynomials",
+    "memory_polynomials",
+    "filtered_gramian",
     "bernstein_matrix",
     "shift_matrix",
     "series_terms",
@@ -88,6 +92,40 @@ def trigger_polynomials(Qs, M, AB, R, h, extra=EXTRA_TERMS):
         W.append(np.stack(Wm[: DEGREE_CHOICES[-1] + 1]))
         tail.append(2.0 * np.array([norms[m + 1 :].sum() for m in range(DEGREE_CHOICES[-1] + 1)]))
     return np.stack(W), np.stack(tail)
+
+
+def memory_polynomials(Qs, Ss, lam, theta, M, AB, R, h, extra=EXTRA_TERMS):
+    """A dynamic rule's trigger functions on a step as series in sigma = s / h (`jaxetc.rules.Memory`):
+    `psi_q(sigma) = theta phi_q(z(sigma h)) - eta_q(sigma h)` with `eta_q(s) = e^{-lam s} eta_q(0) + I_q(s)`,
+    `I_q(s) = int_0^s e^{-lam (s - r)} z(r)' S_q z(r) dr`. The part that depends on `z(0)`,
+    `theta phi_q - I_q`, has coefficients that are quadratic forms of `z(0)`: with `z(sigma h)' S z(sigma h) =
+    sum_m sigma^m z' G_m z`, `I' = -lam I + g` gives `I_0 = 0`, `I_(m+1) = h (G_m - lam I_m) / (m + 1)`. Returns
+    them and their tails as `trigger_polynomials` does, and `e^{-lam sigma h}`'s coefficients up to the largest
+    degree with their tails (`eta_q(0)` multiplies them in the kernel)."""
+    n = DEGREE_CHOICES[-1] + extra
+    E = flow_series(M, AB, R, h, n)
+    W, tail = [], []
+    for Q, S in zip(Qs, Ss):
+        Wphi, G = _forms(Q, E), _forms(S, E)
+        Im = [np.zeros_like(G[0])]
+        for m in range(n):
+            Im.append(h * (G[m] - lam * Im[m]) / (m + 1))
+        Wm = [theta * a - b for a, b in zip(Wphi, Im)]
+        norms = np.array([np.linalg.norm(w, 2) for w in Wm])
+        W.append(np.stack(Wm[: DEGREE_CHOICES[-1] + 1]))
+        tail.append(2.0 * np.array([norms[m + 1 :].sum() for m in range(DEGREE_CHOICES[-1] + 1)]))
+    x = -lam * h
+    ex = np.array([x**m / math.factorial(m) for m in range(n + 1)])
+    ex_tail = np.array([np.abs(ex[m + 1 :]).sum() * 2.0 for m in range(DEGREE_CHOICES[-1] + 1)])
+    return np.stack(W), np.stack(tail), ex[: DEGREE_CHOICES[-1] + 1], ex_tail
+
+
+def filtered_gramian(F, S, lam, s):
+    """`int_0^s e^{-lam (s - r)} expm(F r)' S expm(F r) dr` (a dynamic rule's `eta` over a step from `z(0)`):
+    `e^{-lam s} K(s)` with `K` Van Loan's integral for `F + lam / 2 I`."""
+    n = F.shape[0]
+    _, K = van_loan(F + 0.5 * lam * np.eye(n), S, s)
+    return math.exp(-lam * s) * K
 
 
 def bernstein_matrix(n):

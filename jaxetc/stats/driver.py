@@ -142,13 +142,14 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     else:
         zc = sample_ball(cnt, system.nz, spec["radius"], spec["seed"], start=start)
     zn0, norm2 = normalise(zc) if system.homogeneous else (zc, np.ones(cnt))
-    zn = zn0
+    zn = system.queue_rows(zn0, norm2)  # a dynamic rule's eta(0) as extra columns
+    nq = zn.shape[1]
     launch = pl.per * ndev
     valid = np.arange(launch) < cnt
     if cnt < launch:  # padding lanes start finished: they contribute nothing
-        zn = np.concatenate([zn, np.zeros((launch - cnt, system.nz))])
+        zn = np.concatenate([zn, np.zeros((launch - cnt, nq))])
     if ndev > 1:
-        zn = zn.reshape(ndev, pl.per, system.nz)
+        zn = zn.reshape(ndev, pl.per, nq)
         valid = valid.reshape(ndev, pl.per)
     cap = max(min(lanes, 16), min(lanes, int(math.ceil(lanes * spec["capacity_fraction"]))))
     cfg = make_cfg(

@@ -41,21 +41,7 @@ COLUMNS = [
 ]
 
 
-def parse_rule(spec: str, what: str = "--rules") -> tuple[str, dict]:
-    """`kind[:key=value...]` -> `(kind, {key: number})`; one-line errors naming `what`."""
-    if not isinstance(spec, str) or not spec.strip():
-        raise InputError(f"{what}: expected a rule such as rule14 or petc:h=0.01, got {spec!r}")
-    head, *rest = spec.strip().split(":")
-    kind = rules.canonical(head.strip(), what)
-    params = {}
-    for item in rest:
-        if "=" not in item:
-            raise InputError(f"{what}: expected key=value after {head}:, got {item!r} in {spec!r}")
-        k, v = (x.strip() for x in item.split("=", 1))
-        if not k.isidentifier() or k in ("kind", "gamma", "eps1", "mu"):
-            raise InputError(f"{what}: {k!r} is not a parameter that can be given here ({spec!r})")
-        params[k] = checks.finite_number(v, f"{what} {head}:{k}")
-    return kind, params
+parse_rule = rules.parse_spec  # `kind[:key=value...]` -> `(kind, {key: number})`
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,0 +1,176 @@
+"""The dynamic rule (jaxetc/rules/dynamic.py, docs/dynamic-rule.md): event times against an independent
+reference, eta >= 0 and the decrease of the storage function V + eta along simulated solutions, its
+guarantee, its parameters' round trip and refusals."""
+
+import math
+import re
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+import jaxetc
+from jaxetc.design.lmi import find_lyapunov
+from jaxetc.errors import InputError
+from jaxetc.model import closed_loop
+
+from .helpers import cli, refused
+from .reference import _slack_form, eta_along, reference_dynamic
+from .test_sim import Z0S, event_time_bound
+
+PARAMS = [(0.1, 1.0, 0.0), (2.0, 0.2, 5.0)]
+
+
+def dyn(lam, theta, eta0=0.0, name="paper-21b"):
+    return jaxetc.load_design(name).with_trigger(kind="dynamic", lam=lam, theta=theta, eta0=eta0)
+
+
+@pytest.mark.parametrize("lam,theta,eta0", PARAMS)
+def test_event_times_agree_with_reference(lam, theta, eta0):
+    d = dyn(lam, theta, eta0)
+    for z0 in Z0S[:2]:
+        ref = reference_dynamic(d, z0, lam, theta, eta0, n_events=120)
+        ours = jaxetc.simulate(d, z0, horizon=20).event_times[:120]
+        assert ours.size == ref.size == 120
+        # the test means something only if crossings were localised inside steps (not all at tau = T)
+        assert np.sum(np.diff(ref) > d.T * (1 + 1e-9)) >= 20
+        # the kernel localises each transmission to 1e-12 s (event_time_bound adds them up over k events); the
+        # reference's brentq to 1e-14 s and its quadrature of eta (relative 1e-13) move a crossing by less than
+        # that again: twice the bound covers both
+        np.testing.assert_array_less(np.abs(ours - ref), 2 * event_time_bound(ref))
+
+
+def test_large_theta_tends_to_rule14():
+    # theta -> inf is rule (14): psi / theta = phi - eta / theta, and |eta| / theta -> 0
+    d = jaxetc.load_design("paper-21b")
+    a = jaxetc.simulate(d, Z0S[0], horizon=5).event_times
+    b = jaxetc.simulate(dyn(0.1, 1e12), Z0S[0], horizon=5).event_times
+    c = jaxetc.simulate(dyn(0.1, 1.0), Z0S[0], horizon=5).event_times
+    assert a.size == b.size
+    assert np.max(np.abs(a - b)) < 1e-6
+    assert c.size < a.size  # and a finite theta transmits less
+
+
+def test_theta_zero_with_eta0_zero_is_periodic_at_T():
+    d = dyn(0.5, 0.0, 0.0)
+    ev = jaxetc.simulate(d, Z0S[1], horizon=1).event_times
+    np.testing.assert_allclose(np.diff(ev), d.T, rtol=1e-12)
+
+
+def _lyapunov(d):
+    """The max-margin P of (8) for the design's trigger, with (8) checked here in float64 (Cholesky)."""
+    cl = closed_loop(d.plant, d.controller)
+    P = find_lyapunov(cl, d.mu, d.eps1)
+    M = np.block(
+        [
+            [cl.A1.T @ P + P @ cl.A1 + cl.A2.T @ cl.A2 + d.eps1 * cl.Cbar.T @ cl.Cbar, P @ cl.B1],
+            [cl.B1.T @ P, -d.mu * np.eye(cl.B1.shape[1])],
+        ]
+    )
+    np.linalg.cholesky(-0.5 * (M + M.T))  # raises where (8) does not hold
+    np.linalg.cholesky(P)
+    return cl, P
+
+
+@pytest.mark.parametrize("lam,theta,eta0", PARAMS)
+def test_eta_nonnegative_and_storage_decreases_along_solutions(lam, theta, eta0):
+    """Along the kernel's solutions, rebuilt independently (expm, eta by quadrature): eta >= 0 everywhere, V + eta
+    non-increasing on every stretch after the dwell time, and eta + theta s = 0 at a crossing inside a step."""
+    d = dyn(lam, theta, eta0)
+    cl, P = _lyapunov(d)
+    F = cl.flow_matrix
+    S = _slack_form(d, cl)
+    nx = cl.A1.shape[0]
+    rng = np.random.default_rng(7)
+    crossings = 0
+    for _ in range(4):
+        z = rng.normal(size=6)
+        z *= 25 * rng.uniform() ** (1 / 6) / np.linalg.norm(z)
+        ev = jaxetc.simulate(d, z, horizon=2.0).event_times
+        eta, t = eta0, 0.0
+        for te in ev:
+            # the dwell time: eta decays; then the flow to te on a grid of 6 pieces
+            zT = scipy.linalg.expm(F * d.T) @ z
+            eta_T = math.exp(-lam * d.T) * eta
+            assert eta >= 0 and eta_T >= 0
+            grid = np.linspace(t + d.T, te, 7)
+            zs, etas = [zT], [eta_T]
+            for a, b in zip(grid[:-1], grid[1:]):
+                etas.append(eta_along(F, S, lam, zs[-1], etas[-1], a, b))
+                zs.append(scipy.linalg.expm(F * (b - a)) @ zs[-1])
+            W = np.array([zz[:nx] @ P @ zz[:nx] + e for zz, e in zip(zs, etas)])
+            size = W[0] + np.dot(zs[0], zs[0])
+            # quadrature (relative 1e-13) and expm (a few ulps of |z|^2 |P|): far below 1e-10 of the size
+            tol = 1e-10 * size
+            assert min(etas) >= -tol
+            assert np.all(np.diff(W) <= tol)
+            zm = zs[-1]
+            if te - t > d.T * (1 + 1e-9):  # a crossing inside a step: eta + theta s = 0 there
+                crossings += 1
+                assert abs(etas[-1] + theta * float(zm @ S @ zm)) <= 1e-8 * size
+            z = zm.copy()
+            z[nx:] = 0.0
+            eta, t = etas[-1], te
+    assert crossings >= 10
+
+
+def test_guarantee_holds_and_lists_the_rules_own_checks():
+    g = jaxetc.guarantee(dyn(0.1, 1.0), "dynamic")
+    assert g["status"] == "holds", g["reasons"]
+    assert any("eta0" in c for c in g["checked"])
+    assert g["margins"]["lmi8"] > g["margins"]["tol"]
+    # the static rule's verdict on a diverging trigger carries over
+    bad = jaxetc.load_design("paper-21b").with_trigger(gamma=1e-3, eps1=1.0, T=1.0)
+    bad = bad.with_trigger(kind="dynamic", lam=0.1, theta=1.0)
+    assert jaxetc.guarantee(bad, "dynamic")["status"] == "fails"
+
+
+def test_document_round_trip(tmp_path):
+    d = dyn(0.3, 2.0, 1.5)
+    p = tmp_path / "d.json"
+    d.save(p)
+    e = jaxetc.load_design(p)
+    assert e.trigger_dict()["kind"] == "dynamic"
+    assert (e.trigger_dict()["lam"], e.trigger_dict()["theta"], e.trigger_dict()["eta0"]) == (0.3, 2.0, 1.5)
+    a = jaxetc.simulate(d, Z0S[0], horizon=2).event_times
+    b = jaxetc.simulate(e, Z0S[0], horizon=2).event_times
+    np.testing.assert_array_equal(a, b)
+
+
+def test_eta0_scales_with_the_state():
+    # homogeneous of degree 2 in (z, sqrt(eta)): (c z0, c^2 eta0) gives the same transmissions as (z0, eta0)
+    z0 = np.array(Z0S[1], float)
+    a = jaxetc.simulate(dyn(1.0, 0.5, 3.0), z0, horizon=3).event_times
+    b = jaxetc.simulate(dyn(1.0, 0.5, 3.0 * 4.0**2), 4.0 * z0, horizon=3).event_times
+    np.testing.assert_array_less(np.abs(a - b), event_time_bound(a))
+
+
+@pytest.mark.parametrize(
+    "fields,what",
+    [
+        ({"lam": 0.0, "theta": 1.0}, "trigger.lam"),
+        ({"lam": -1.0, "theta": 1.0}, "trigger.lam"),
+        ({"lam": 0.1, "theta": -1.0}, "trigger.theta"),
+        ({"lam": 0.1, "theta": 1.0, "eta0": -1.0}, "trigger.eta0"),
+        ({"lam": float("nan"), "theta": 1.0}, "trigger.lam"),
+        ({"theta": 1.0}, "trigger.lam: missing"),
+        ({"lam": 0.1}, "trigger.theta: missing"),
+    ],
+)
+def test_bad_parameters_refused(fields, what):
+    d = jaxetc.load_design("paper-21b").with_trigger(kind="dynamic", **fields)
+    with pytest.raises(InputError, match=what.replace(".", r"\.")):
+        jaxetc.monte_carlo(d, samples=2)
+
+
+def test_cli_mode_with_parameters(capsys):
+    rc, out, err = cli(capsys, "simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--mode", "dynamic:lam=0.1:theta=1")
+    assert rc == 0, err
+    for bad, msg in [
+        ("dynamic:lam=0:theta=1", "--mode: dynamic:lam: expected a positive rate"),
+        ("dynamic:lam=1:theta=-2", "--mode: dynamic:theta: expected a number >= 0"),
+        ("dynamic:lam=1:foo=1", "no parameter 'foo'"),
+        ("dynamic:lam=x", "dynamic:lam"),
+        ("dynamic", "lam: missing"),
+    ]:
+        refused(capsys, "simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--mode", bad, match=re.escape(msg))
