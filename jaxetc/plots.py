@@ -237,11 +237,19 @@ def _num(v) -> float:
 def tune_family(res, path=None):
     """`tune`: the guaranteed T and the measured tau_avg along the certified family of (8), against eps1."""
     ok = [r for r in res.rows if r["certified"]]
+    if any("lam" in r for r in ok):  # the dynamic rule: the best (lam, theta) of each eps1
+        best: dict = {}
+        for r in ok:
+            k = r["eps1"]
+            if k not in best or _num(r["tau_avg"]) > _num(best[k]["tau_avg"]):
+                best[k] = r
+        ok = [best[k] for k in sorted(best)]
     e = np.array([r["eps1"] for r in ok])
     fig, axes = figure(1, 2 if any(r.get("cost_ratio") is not None for r in ok) else 1, figsize=(11, 4), squeeze=False)
     ax = axes[0][0]
     ax.plot(e, [r["T"] for r in ok], "o-", color="C3", label="guaranteed T (certified)")
-    ax.plot(e, [r["tau_avg"] for r in ok], "s-", color="C0", label="measured tau_avg")
+    dyn = " (dynamic rule, best lam, theta)" if any("lam" in r for r in ok) else ""
+    ax.plot(e, [r["tau_avg"] for r in ok], "s-", color="C0", label="measured tau_avg" + dyn)
     # tau_avg >= tau_min >= T is guaranteed: the delta-method interval is intersected with [T, inf) (the true
     # value lies there, so the coverage is kept), never drawn below the guarantee
     lo = [max(_num(r["tau_avg_ci"][0]), r["T"]) for r in ok]

@@ -17,20 +17,24 @@ KW = dict(samples=48, horizon=4.0, seed=3, radius=25.0)
 
 
 def test_each_row_is_its_rule_alone():
-    res = compare("paper-21b", ["rule14", "petc:h=0.01", "periodic", "decentralized:sigma=1e-3:eps=1e-3"], **KW)
+    specs = ["rule14", "petc:h=0.01", "periodic", "decentralized:sigma=1e-3:eps=1e-3", "dynamic:lam=0.1:theta=1"]
+    res = compare("paper-21b", specs, **KW)
+    dyn = jaxetc.load_design("paper-21b").with_trigger(kind="dynamic", lam=0.1, theta=1.0)
     alone = [
         jaxetc.monte_carlo("paper-21b", **KW),
         jaxetc.monte_carlo("paper-21b", mode="petc", h=0.01, **KW),
         jaxetc.monte_carlo("paper-21b", mode="periodic", **KW),
         jaxetc.monte_carlo("paper-21b", mode="decentralized", sigma=1e-3, eps=1e-3, **KW),
+        jaxetc.monte_carlo(dyn, **KW),
     ]
     for row, r in zip(res.rows, alone):
         assert row["tau_avg"] == r.tau_avg and row["tau_min"] == r.tau_min, row["rule"]
         assert row["cost"] == r.summary("cost")["mean"] and row["decay_rate"] == r.summary("decay_rate")["mean"]
         assert row["samples"] == r.samples == 48
     d = jaxetc.load_design("paper-21b")
-    assert [r["guarantee"] for r in res.rows] == ["holds", "not covered", "holds", "not covered"]
-    assert [r["T"] for r in res.rows] == [d.T, 0.01, d.T, 0.0]
+    assert [r["guarantee"] for r in res.rows] == ["holds", "not covered", "holds", "not covered", "holds"]
+    assert [r["T"] for r in res.rows] == [d.T, 0.01, d.T, 0.0, d.T]
+    assert res.rows[4]["tau_avg"] > res.rows[0]["tau_avg"]  # the dynamic rule transmits less than rule (14)
 
 
 def test_the_command_writes_its_table(tmp_path, capsys):
@@ -67,6 +71,8 @@ def test_the_command_writes_its_table(tmp_path, capsys):
         ("petc:h=abc", r"--rules petc:h"),
         ("rule14:gamma=3", r"'gamma' is not a parameter"),
         ("", r"expected at least one rule"),
+        ("dynamic:lam=0.1:foo=1", r"the rule dynamic has no parameter 'foo'"),
+        ("dynamic:lam=-1:theta=1", r"trigger.lam: expected a positive rate"),
     ],
 )
 def test_bad_specs(capsys, spec, match):

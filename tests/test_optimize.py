@@ -479,3 +479,29 @@ def test_target_study_of_the_issue(tmp_path):
         assert o["fresh"]["figures"]["tau_avg"] >= 4 * o["paper_fresh"]["paper-21b"]["tau_avg"]
     else:
         assert r.returncode == 2 and "largest certified T" in r.stderr
+
+
+def test_dynamic_rule_study_searches_lam_and_theta_with_the_design(tmp_path):
+    """`optimize(rule="dynamic")`: lam and theta are parameters of every trial, the winner is a dynamic-rule design
+    whose guarantee holds (Theorem 1's checks and the rule's own) and whose figures are those of that rule."""
+    res = O.optimize(
+        "donkers2012", rule="dynamic", constraints=["decay_rate<=-0.15"], trials=12, seed=3,
+        storage=_url(tmp_path / "d.db"), **SMALL,
+    )  # fmt: skip
+    study = _study(res.storage)
+    assert all({"lam", "theta"} <= set(t.params) for t in study.get_trials())
+    assert res.config["rule"] == "dynamic" and "theta" in res.config["space"]
+    best = res.best
+    tr = best.trigger_dict()
+    assert tr["kind"] == "dynamic" and O.LAM_RANGE[0] <= tr["lam"] <= O.LAM_RANGE[1]
+    assert O.THETA_RANGE[0] <= tr["theta"] <= O.THETA_RANGE[1] and tr["eta0"] == 0.0
+    g = guarantee(best)
+    assert g["status"] == "holds" and any("eta0" in c for c in g["checked"])
+    # the fresh figures are the dynamic rule's: a run of that design alone on the same conditions gives them
+    r = jaxetc.monte_carlo(best, samples=res.fresh["samples"], seed=res.fresh["seed"], horizon=SMALL["horizon"])
+    assert r.system.kind == "dynamic"
+    assert r.tau_avg == res.fresh["tau_avg"]
+    # the trial's parameters are recorded in the document
+    assert best.info["optimize"]["params"]["rule"] == "dynamic"
+    with pytest.raises(jaxetc.InputError, match="--rule"):
+        O.optimize("donkers2012", rule="petc", trials=1, storage=_url(tmp_path / "e.db"), **SMALL)

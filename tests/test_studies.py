@@ -40,7 +40,7 @@ def test_reproduce_quick_writes_report_csv_figures(quick_report):
     report = (out / "report.md").read_text()
     assert "Table I" in report and "paper" in report
     rows = _rows(out)
-    assert len(rows) == 19
+    assert len(rows) == 20
     for slug in rows:
         for kind in ("fig2", "hist"):
             png = out / f"{kind}_{slug}.png"
@@ -70,6 +70,11 @@ def test_reproduce_values_against_the_paper(quick_report):
     assert f("time_triggered", "tau_avg_100") == pytest.approx(f("time_triggered", "T"), rel=1e-9)
     assert f("petc_1e-4", "tau_min_100") >= 1e-4 * (1 - 1e-9)
     assert f("donkers_heemels", "tau_min_100") < f("ours_21b", "T")
+    # the dynamic rule on ours (21b): the same certificate and T, fewer transmissions than rule (14) on that design
+    assert rows["dynamic"]["certified"] == "True" and rows["dynamic"]["guarantee"] == "holds"
+    assert f("dynamic", "T") == f("ours_21b", "T")
+    assert f("dynamic", "tau_min_100") >= f("dynamic", "T") * (1 - 1e-9)
+    assert f("dynamic", "tau_avg_100") > f("ours_21b", "tau_avg_100")
 
 
 def test_tune_on_paper_third_controller():
@@ -83,6 +88,28 @@ def test_tune_on_paper_third_controller():
     # the paper's own eps1 point of the family: mu near 4.8e3, T near 0.0217 (issue text)
     d = jaxetc.emulate(jaxetc.donkers2012(), jaxetc.load_controller(paper_design("paper-21b")), eps1=2.467)
     assert 4.2e3 < d.mu < 5.5e3 and 0.020 < d.T < 0.023
+
+
+def test_tune_dynamic_rule_searches_lam_and_theta(tmp_path, capsys):
+    """`tune --rule dynamic`: every certified point of the eps1 family under each (lam, theta); the chosen design is
+    a dynamic-rule design whose figures are those of a run of it alone, and whose guarantee holds."""
+    res = tune(
+        paper_design("paper-21b"), eps1_grid="1,2.467", samples=30, horizon=10.0, rule="dynamic",
+        lam_grid="0.1,1", theta_grid="1,10",
+    )  # fmt: skip
+    assert len(res.rows) == 8 and {(r["lam"], r["theta"]) for r in res.rows} == {(0.1, 1), (0.1, 10), (1, 1), (1, 10)}
+    tr = res.best.trigger_dict()
+    assert tr["kind"] == "dynamic"
+    row = next(r for r in res.rows if (r["eps1"], r["lam"], r["theta"]) == (res.best.eps1, tr["lam"], tr["theta"]))
+    assert row["tau_avg"] == max(r["tau_avg"] for r in res.rows if r["certified"] and r["feasible"])
+    alone = jaxetc.monte_carlo(res.best, samples=30, horizon=10.0, seed=0)
+    assert alone.system.kind == "dynamic" and alone.tau_avg == row["tau_avg"]
+    assert jaxetc.guarantee(res.best)["status"] == "holds"
+    assert res.to_dict()["best"]["lam"] == tr["lam"]
+    from jaxetc.cli import main
+
+    assert main(["tune", "paper-21b", "--lam-grid", "0.1", "--samples", "2"]) == 2
+    assert "--lam-grid: only with --rule dynamic" in capsys.readouterr().err
 
 
 def test_tune_cli_writes_a_design_that_evaluate_reads(tmp_path):

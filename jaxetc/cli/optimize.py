@@ -96,6 +96,7 @@ def cmd_optimize(a):
             force=a.force,
             progress=not a.quiet,
             out=out,
+            rule=a.rule,
         )
     written, notes = [], []
     if pareto is None:
@@ -229,6 +230,13 @@ def add_parser(sub):
         "--study", default="optimize", metavar="NAME", help="the study's name in the storage (default optimize)"
     )
     p.add_argument("--workers", type=A.workers, default=1, help="local worker processes sharing the study (default 1)")
+    p.add_argument(
+        "--rule",
+        choices=("rule14", "dynamic"),
+        default="rule14",
+        help="the triggering rule of the designs: rule14 (the paper's, default) or dynamic (its lam and theta "
+        "searched with the design; docs/dynamic-rule.md)",
+    )
     A.add_cost_options(p)
     p.add_argument(
         "--out",

@@ -50,6 +50,9 @@ def cmd_tune(a):
             cost_q=a.cost_q,
             cost_r=a.cost_r,
             executor=executor,
+            rule=a.rule,
+            lam_grid=a.lam_grid,
+            theta_grid=a.theta_grid,
         )
     if out is not None:
         res.best.save(out)
@@ -64,19 +67,29 @@ def cmd_tune(a):
             f"jaxetc tune: {len(res.rows)} values of eps1, {sum(r['certified'] for r in res.rows)} certified, "
             f"criterion {res.criterion} ({res.samples} initial conditions, {res.horizon:g} s)"
         )
-        print(f"  {'eps1':>10} {'mu':>10} {'T':>9} {'tau_avg':>9} {'tau_min':>9} {'cost/cont':>9} {'decay':>8}")
+        dyn = a.rule == "dynamic"
+        bt = res.best.trigger_dict()
+        print(
+            f"  {'eps1':>10} {'mu':>10} {'T':>9}"
+            + (f" {'lam':>8} {'theta':>8}" if dyn else "")
+            + f" {'tau_avg':>9} {'tau_min':>9} {'cost/cont':>9} {'decay':>8}"
+        )
         for r in res.rows:
             if r["certified"]:
-                mark = " <" if r["eps1"] == res.best.eps1 else ("" if r["feasible"] else "  (constraint not met)")
+                chosen = r["eps1"] == res.best.eps1 and (not dyn or (r["lam"], r["theta"]) == (bt["lam"], bt["theta"]))
+                mark = " <" if chosen else ("" if r["feasible"] else "  (constraint not met)")
                 print(
-                    f"  {r['eps1']:10.4g} {r['mu']:10.4g} {r['T']:9.4g} {r['tau_avg']:9.4g} {r['tau_min']:9.4g} "
-                    f"{r['cost_ratio']:9.4g} {r['decay_rate']:8.3g}{mark}"
+                    f"  {r['eps1']:10.4g} {r['mu']:10.4g} {r['T']:9.4g}"
+                    + (f" {r['lam']:8.3g} {r['theta']:8.3g}" if dyn else "")
+                    + f" {r['tau_avg']:9.4g} {r['tau_min']:9.4g} {r['cost_ratio']:9.4g} {r['decay_rate']:8.3g}{mark}"
                 )
             else:
                 print(f"  {r['eps1']:10.4g}  not certified: {r['reason']}")
         b = res.best
         print(
-            f"  chosen: eps1 = {b.eps1:.6g}, mu = {b.mu:.6g}, T = {b.T:.6g}, tau_avg = {b.info['tune']['tau_avg']:.6g}"
+            f"  chosen: eps1 = {b.eps1:.6g}, mu = {b.mu:.6g}, T = {b.T:.6g}"
+            + (f", dynamic rule lam = {bt['lam']:.6g}, theta = {bt['theta']:.6g}" if dyn else "")
+            + f", tau_avg = {b.info['tune']['tau_avg']:.6g}"
         )
         for what, p in (("design", out), ("plot", plot)):
             if p is not None:
@@ -275,6 +288,15 @@ def add_parsers(sub):
         default=None,
         help="a,b,c | log:LO:HI:N | rel:LO:HI:N, relative to the design's eps1 (default rel:1e-3:1e2:26)",
     )
+    p.add_argument(
+        "--rule",
+        choices=("rule14", "dynamic"),
+        default="rule14",
+        help="the rule of the triggers: rule14 (the paper's, default) or dynamic (each certified trigger under the "
+        "dynamic rule for every lam, theta of --lam-grid, --theta-grid; docs/dynamic-rule.md)",
+    )
+    p.add_argument("--lam-grid", default=None, help="with --rule dynamic: a,b,c | log:LO:HI:N (default 0.01,0.1,1,10)")
+    p.add_argument("--theta-grid", default=None, help="with --rule dynamic: a,b,c | log:LO:HI:N (default 0.1,1,10)")
     _add_common_sample(p)
     p.add_argument(
         "--criterion",

@@ -106,6 +106,8 @@ def compare(
     if not rule_specs:
         raise InputError("--rules: expected at least one rule")
     parsed = [(s.strip(), *parse_rule(s)) for s in rule_specs]
+    for _spec, kind, params in parsed:  # every rule's parameters checked before any work
+        rules.rule_class(kind).from_trigger(design.with_trigger(kind=kind, **params).trigger_dict(), "trigger", {})
     samples = checks.positive_int(samples, "--samples")
     rows = []
     for spec, kind, params in parsed:

@@ -91,6 +91,11 @@ TIME_SCALE_RANGE = (1e-2, 1e1)  # = jaxetc.design.timescale.AUTO_RANGE
 EPS1_RANGE = (1e-4, 1e2)  # eps1 / mu0
 EPS1_FLOOR = 1e-8  # mu0 is the smallest mu of (8) at eps1 = EPS1_FLOOR * mu of the co-design
 SPACE = "l2,l3:log[1e-4,1e4]; l4:0|log[1e-4,1e6]; s:log[1e-2,1e1]; eps1/mu0:log[1e-4,1e2]"
+# the dynamic rule's own parameters (rule="dynamic", jaxetc/rules/dynamic.py), searched with the design
+LAM_RANGE = (1e-2, 1e2)  # lam (1/s)
+THETA_RANGE = (1e-2, 1e3)  # theta
+RULES = ("rule14", "dynamic")
+DYNAMIC_SPACE = "; lam:log[1e-2,1e2]; theta:log[1e-2,1e3]"
 
 DEFAULT_TRIALS = 800
 DEFAULT_SAMPLES = 100
@@ -246,7 +251,10 @@ def candidate(plant, params: dict, t_safety: float | None = None):
     }
     before = {"gamma": cd.gamma, "eps1": cd.eps1, "T": cd.T, "mu": cd.mu, "masp": cd.masp, "certified": cd.certified}
     info = {"t_safety": t_safety, "mu0": d0.mu, "T_max": d0.T}
-    return dataclasses.replace(d, lmi=lmi, trigger_codesign=before, method="optimized", info=info)
+    d = dataclasses.replace(d, lmi=lmi, trigger_codesign=before, method="optimized", info=info)
+    if "lam" in params:  # the dynamic rule on top of the certified trigger: its guarantee is the same (8) and T
+        d = d.with_trigger(kind="dynamic", lam=float(params["lam"]), theta=float(params["theta"]), eta0=0.0)
+    return d
 
 
 def _figures(design, res) -> dict:
@@ -399,7 +407,7 @@ def _sampler(cfg):
     return PerTrialSeeded()
 
 
-def _suggest(trial) -> dict:
+def _suggest(trial, rule: str = "rule14") -> dict:
     p = {
         "l2": trial.suggest_float("l2", *WEIGHT_RANGE, log=True),
         "l3": trial.suggest_float("l3", *WEIGHT_RANGE, log=True),
@@ -408,6 +416,9 @@ def _suggest(trial) -> dict:
     p["l4"] = trial.suggest_float("l4", *L4_RANGE, log=True) if problem == "21" else 0.0
     p["time_scale"] = trial.suggest_float("time_scale", *TIME_SCALE_RANGE, log=True)
     p["eps1_rel"] = trial.suggest_float("eps1_rel", *EPS1_RANGE, log=True)
+    if rule == "dynamic":
+        p["lam"] = trial.suggest_float("lam", *LAM_RANGE, log=True)
+        p["theta"] = trial.suggest_float("theta", *THETA_RANGE, log=True)
     return p
 
 
@@ -458,7 +469,7 @@ class _Objective:
 
     def __call__(self, trial):
         optuna = _optuna()
-        params = _suggest(trial)
+        params = _suggest(trial, self.cfg.get("rule", "rule14"))
         trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
         same = self._repeat(trial, params)
         if same is not None:
@@ -623,9 +634,12 @@ def _recover(study) -> dict:
     return {"retried": n, "still_running": sum(1 for t in study.get_trials(deepcopy=False) if t.state == TS.RUNNING)}
 
 
-def _config(plant, objective, constraints, samples, radius, horizon, seed, cost_q, cost_r, t_safety, sampler) -> dict:
+def _config(
+    plant, objective, constraints, samples, radius, horizon, seed, cost_q, cost_r, t_safety, sampler, rule="rule14"
+) -> dict:
     from ..outputs import jsonable
 
+    extra = {} if rule == "rule14" else {"rule": rule}  # a study of rule (14) keeps the record it always had
     return jsonable(
         {
             "plant": plant.to_dict(),
@@ -639,7 +653,8 @@ def _config(plant, objective, constraints, samples, radius, horizon, seed, cost_
             "cost_r": cost_r,
             "t_safety": t_safety,
             "sampler": sampler,
-            "space": SPACE,
+            "space": SPACE + (DYNAMIC_SPACE if rule == "dynamic" else ""),
+            **extra,
         }
     )
 
@@ -882,6 +897,7 @@ def _params_doc(t) -> dict:
         "problem": p["problem"],
         "time_scale": p["time_scale"],
         "eps1_rel": p["eps1_rel"],
+        **({"rule": "dynamic", "lam": p["lam"], "theta": p["theta"]} if "lam" in p else {}),
     }
 
 
@@ -937,6 +953,7 @@ def optimize(
     progress: bool = False,
     fresh_samples: int | None = None,
     out=None,
+    rule: str = "rule14",
 ) -> OptimizeResult:
     """Search the certified design space of `plant` (see the module's docstring) and return the best design.
 
@@ -948,6 +965,8 @@ def optimize(
       re-evaluated on `fresh_samples` (default `FRESH_FACTOR * samples`) conditions of seed `seed + 1`.
     - `storage`: an RDB URL (default: a SQLite file beside `out`, else `./optimize.optuna.db`); `study`: the
       study's name in it. `force`: discard a study of that name that was run with other arguments.
+    - `rule`: `rule14` (the paper's) or `dynamic` (jaxetc/rules/dynamic.py: its `lam` and `theta` are searched
+      with the design, log-uniform in LAM_RANGE and THETA_RANGE, `eta0 = 0`).
     - `workers`: local processes sharing the study; `client`: a `dask.distributed.Client` whose workers run
       batches of trials (the storage must be reachable from them).
 
@@ -992,8 +1011,17 @@ def optimize(
     url = _check_storage(
         storage if storage is not None else default_storage(out if out is not None else "optimize.json")
     )
+    from .. import rules
+
+    rule = rules.canonical(rule, "--rule")
+    if rule not in RULES:
+        raise InputError(
+            f"--rule: expected one of {', '.join(RULES)} (the rules whose design is searched), got {rule!r}"
+        )
     sampler = "nsga2" if len(objective) == 2 else "tpe"
-    cfg = _config(plant, objective, constraints, samples, radius, horizon, seed, cost_q, cost_r, t_safety, sampler)
+    cfg = _config(
+        plant, objective, constraints, samples, radius, horizon, seed, cost_q, cost_r, t_safety, sampler, rule
+    )
     st = _open_study(url, study, cfg, force)
     rec = _recover(st)
     before = _n_counted(st)

@@ -29,6 +29,7 @@ __all__ = ["reproduce", "build_rows", "CSV_COLUMNS"]
 
 WEIGHTS = {"19": (1.0, 1.0, 1.0, 0.0), "21a": (1.0, 1.0, 1.0, 1.0), "21b": (1.0, 0.0, 0.0, 1e4)}
 LABEL = {"19": "(19), l = 1,1,1", "21a": "(21), l = 1,1,1,1", "21b": "(21), l = 1,0,0,1e4"}
+DYNAMIC_ROW = (0.1, 1.0)  # lam, theta of Table I's dynamic row (the issue's example of the rule)
 CSV_COLUMNS = [
     "row",
     "description",
@@ -163,6 +164,16 @@ def build_rows(quick: bool, quiet: bool, tune_samples: int, cost_q=None, cost_r=
             large_cap=1000,
         )
     )
+    lam, theta = DYNAMIC_ROW
+    rows.append(
+        Row(
+            "dynamic",
+            f"dynamic rule (lam = {lam:g}, theta = {theta:g}, eta0 = 0; docs/dynamic-rule.md) on ours (21), "
+            "l = 1,0,0,1e4: its certificate and T",
+            ours21b.with_trigger(kind="dynamic", lam=lam, theta=theta, eta0=0.0),
+            mode="dynamic",
+        )
+    )
     p19 = next(r.design for r in rows if r.slug == "paper_19")
     rows.append(
         Row(
@@ -222,7 +233,7 @@ def _row_values(row: Row) -> dict:
     d = row.design
     r100, rl = row.results["r100"], row.results["rl"]
     lmi = d.lmi or {}
-    cont = row.mode == "rule14"
+    cont = row.mode in ("rule14", "dynamic")  # the trigger's gamma, eps1 and T are the rule's
     T = d.T if cont else (row.h if row.mode in ("periodic", "petc") else None)
     vals = {
         "row": row.slug,
@@ -329,7 +340,8 @@ def _report(values, rows, args_d, wall, out: Path) -> str:
     L.append("")
     L.append(
         "`guarantee`: Theorem 1's, re-checked now in float64 for the row's scheme (A1 Hurwitz, T < MASP (15), "
-        "condition (8) with a P: the design's own, or one found by the Lyapunov search for a printed row); PETC and "
+        "condition (8) with a P: the design's own, or one found by the Lyapunov search for a printed row; for the "
+        "dynamic rule also lam > 0, theta >= 0, eta0 >= 0, docs/dynamic-rule.md); PETC and "
         'the decentralised rule are not covered by it. "periodic in effect": every interval of the large sample '
         "equals T, so the trigger never waits past the dwell time. † the decay rate's window (the second half, 10 s) "
         "is shorter than the slowest closed-loop mode's time constant or period (`slowest_mode_s`, "

@@ -22,14 +22,16 @@ from ..design.guarantee import guarantee
 from ..document import Design, load_design
 from ..errors import InputError, JaxetcError
 
-__all__ = ["tune", "TuneResult", "parse_grid"]
+__all__ = ["tune", "TuneResult", "parse_grid", "DYNAMIC_LAM", "DYNAMIC_THETA"]
+
+DYNAMIC_LAM = "0.01,0.1,1,10"  # tune --rule dynamic: the default grids of lam (1/s) and theta
+DYNAMIC_THETA = "0.1,1,10"
 
 
-def parse_grid(spec, center: float | None = None) -> np.ndarray:
+def parse_grid(spec, center: float | None = None, what: str = "--eps1-grid") -> np.ndarray:
     """A grid of positive numbers: `a,b,c`, or `log:LO:HI:N` (N log-spaced from LO to HI), or `rel:LO:HI:N`
     (log-spaced from center*LO to center*HI). Default (None): `rel:1e-3:1e2:26`. At most
     `checks.MAX_GRID` points."""
-    what = "--eps1-grid"
     if spec is None:
         spec = "rel:1e-3:1e2:26"
     if isinstance(spec, (list, tuple, np.ndarray)):
@@ -90,6 +92,7 @@ class TuneResult:
                 "tau_avg": b.get("tau_avg"),
                 "cost_ratio": b.get("cost_ratio"),
                 "decay_rate": b.get("decay_rate"),
+                **({k: b[k] for k in ("rule", "lam", "theta")} if "lam" in b else {}),
             },
         }
 
@@ -123,11 +126,18 @@ def tune(
     cost_q=None,
     cost_r=None,
     executor=None,
+    rule: str = "rule14",
+    lam_grid=None,
+    theta_grid=None,
 ) -> TuneResult:
     """Trace the certified family `eps1 -> (mu_min(eps1), T)` of (8) for the design's controller, evaluate
     each point on the same initial conditions, and return the best certified trigger that meets the
     constraints (`max_cost_ratio`: mean cost / continuous-feedback cost; `max_decay_rate`: mean decay rate)
-    as a design."""
+    as a design.
+
+    `rule="dynamic"` (jaxetc/rules/dynamic.py) evaluates every certified point under the dynamic rule for each
+    `(lam, theta)` of `lam_grid` x `theta_grid` (default DYNAMIC_LAM x DYNAMIC_THETA; `eta0 = 0`): its guarantee is
+    that point's, and the rows carry `lam` and `theta`."""
     from ..design.emulation import emulate
     from ..model import DEFAULT_T_SAFETY
     from ..progress import Progress
@@ -145,15 +155,32 @@ def tune(
     if max_decay_rate is not None:
         max_decay_rate = checks.finite_number(max_decay_rate, "max_decay_rate")
     grid = parse_grid(eps1_grid, center=design.eps1)
+    from .. import rules
+
+    rule = rules.canonical(rule, "--rule")
+    if rule not in ("rule14", "dynamic"):
+        raise InputError(f"--rule: expected rule14 or dynamic (the rules tune searches), got {rule!r}")
+    if rule == "dynamic":
+        lams = parse_grid(DYNAMIC_LAM if lam_grid is None else lam_grid, what="--lam-grid")
+        thetas = parse_grid(DYNAMIC_THETA if theta_grid is None else theta_grid, what="--theta-grid")
+        variants = [(float(a), float(b)) for a in lams for b in thetas]
+        if grid.size * len(variants) > checks.MAX_GRID:
+            raise InputError(
+                f"--lam-grid: {grid.size} x {len(variants)} points with --eps1-grid; at most {checks.MAX_GRID:,}"
+            )
+    elif lam_grid is not None or theta_grid is not None:
+        raise InputError("--lam-grid: only with --rule dynamic")
+    else:
+        variants = [None]
     t_safety = DEFAULT_T_SAFETY if t_safety is None else checks.fraction(t_safety, "t_safety")
     gd = guarantee(design, "rule14")
     if any("not stable" in r for r in gd["reasons"]):
         raise InputError(f"tune: {gd['reasons'][0]}; no trigger of (8) can be certified for this controller")
     rows: list[dict[str, Any]] = []
     designs: list[Design | None] = []
-    bar = Progress(grid.size, "tune: eps1 grid", enabled=progress, unit="pt")
+    bar = Progress(grid.size * len(variants), "tune: eps1 grid", enabled=progress, unit="pt")
     try:
-        for e1 in grid:
+        for e1, var in ((e, v) for e in grid for v in variants):
             row: dict[str, Any] = {
                 "eps1": float(e1),
                 "mu": None,
@@ -170,8 +197,12 @@ def tune(
                 "decay_rate": None,
                 "reason": "",
             }
+            if var is not None:
+                row["lam"], row["theta"] = var
             try:
                 d = emulate(design.plant, design.controller, eps1=float(e1), t_safety=t_safety)
+                if var is not None:  # the dynamic rule on this certified trigger (the same (8) and T)
+                    d = d.with_trigger(kind="dynamic", lam=var[0], theta=var[1], eta0=0.0)
             except JaxetcError as exc:
                 row["reason"] = str(exc)
                 rows.append(row)
@@ -217,7 +248,11 @@ def tune(
             rows.append(row)
             designs.append(d)
             bar.update_to(len(rows))
-            bar.status(f"eps1 = {e1:.3g}: T = {d.T:.4g}, tau_avg = {r.tau_avg:.4g}")
+            bar.status(
+                f"eps1 = {e1:.3g}"
+                + ("" if var is None else f", lam = {var[0]:.3g}, theta = {var[1]:.3g}")
+                + f": T = {d.T:.4g}, tau_avg = {r.tau_avg:.4g}"
+            )
     finally:
         bar.close()
     cert = [i for i, r in enumerate(rows) if r["certified"]]
@@ -256,6 +291,7 @@ def tune(
         "cost_ratio": rows[b]["cost_ratio"],
         "decay_rate": rows[b]["decay_rate"],
         "from": design.method,
+        **({"rule": "dynamic", "lam": rows[b]["lam"], "theta": rows[b]["theta"]} if rule == "dynamic" else {}),
         "constraints": {"max_cost_ratio": max_cost_ratio, "max_decay_rate": max_decay_rate},
     }
     best = dataclasses.replace(best, method="tuned", info=info, lmi=dict(best.lmi or {}), cost=design.cost)
