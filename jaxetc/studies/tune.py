@@ -160,6 +160,7 @@ def tune(
     rule = rules.canonical(rule, "--rule")
     if rule not in ("rule14", "dynamic"):
         raise InputError(f"--rule: expected rule14 or dynamic (the rules tune searches), got {rule!r}")
+    variants: list[tuple[float, float] | None] = [None]
     if rule == "dynamic":
         lams = parse_grid(DYNAMIC_LAM if lam_grid is None else lam_grid, what="--lam-grid")
         thetas = parse_grid(DYNAMIC_THETA if theta_grid is None else theta_grid, what="--theta-grid")
@@ -170,8 +171,6 @@ def tune(
             )
     elif lam_grid is not None or theta_grid is not None:
         raise InputError("--lam-grid: only with --rule dynamic")
-    else:
-        variants = [None]
     t_safety = DEFAULT_T_SAFETY if t_safety is None else checks.fraction(t_safety, "t_safety")
     gd = guarantee(design, "rule14")
     if any("not stable" in r for r in gd["reasons"]):
