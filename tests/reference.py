@@ -16,7 +16,9 @@ import scipy.optimize
 from jaxetc.model import closed_loop
 
 
-def reference_events(design, z0, n_events=50, horizon=20.0, scan=None, xtol=1e-14):
+def reference_events(design, z0, n_events=50, horizon=20.0, scan=None, xtol=1e-14, lost=None):
+    """Rule (14)'s transmission times; `lost(k)`: whether transmission k (0, 1, ...) is lost (its clock resets, the
+    held values, hence e, do not change)."""
     cl = closed_loop(design.plant, design.controller)
     F = cl.flow_matrix
     nx = cl.A1.shape[0]
@@ -55,7 +57,8 @@ def reference_events(design, z0, n_events=50, horizon=20.0, scan=None, xtol=1e-1
             break
         events.append(t)
         z = flow(z, tau)
-        z[nx:] = 0.0
+        if lost is None or not lost(len(events) - 1):
+            z[nx:] = 0.0
         z = z / np.linalg.norm(z)
     return np.array(events)
 

@@ -50,6 +50,17 @@ def mode(value: str) -> str:
         raise argparse.ArgumentTypeError(msg) from None
 
 
+def loss(value: str):
+    """`--loss P[:M]` (jaxetc.channel), checked when the command line is parsed."""
+    from ..channel import parse_loss
+
+    try:
+        return parse_loss(value)
+    except InputError as exc:
+        msg = str(exc)
+        raise argparse.ArgumentTypeError(msg[len("--loss: ") :] if msg.startswith("--loss: ") else msg) from None
+
+
 def typed(fn, name, **kw):
     return _Typed(fn, name, **kw)
 
@@ -121,6 +132,14 @@ def add_sim_options(p, samples: bool = False):
     )
     p.add_argument("--sigma", dest="dh_sigma", type=pair, action=deprecated, new="--dh-sigma", help=argparse.SUPPRESS)
     p.add_argument("--eps", dest="dh_eps", type=pair, action=deprecated, new="--dh-eps", help=argparse.SUPPRESS)
+    p.add_argument(
+        "--loss",
+        type=loss,
+        default=None,
+        metavar="P[:M]",
+        help="lost packets: each transmission lost with probability P in [0, 1), at most M in a row (default none); "
+        "a lost one resets the clock but not the held values (jaxetc/channel.py)",
+    )
     p.add_argument(
         "--dtype", choices=("float64", "float32"), default="float64", help="arithmetic of the kernel (default float64)"
     )

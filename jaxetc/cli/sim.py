@@ -99,7 +99,7 @@ def design_and_system(a):
     cr = getattr(a, "cost_r", None)
     try:
         system = HybridSystem.from_design(
-            design, mode=a.mode, h=a.h, sigma=a.dh_sigma, eps=a.dh_eps, cost_q=cq, cost_r=cr
+            design, mode=a.mode, h=a.h, sigma=a.dh_sigma, eps=a.dh_eps, cost_q=cq, cost_r=cr, loss=a.loss
         )
     except (OverflowError, ZeroDivisionError) as exc:  # a table of the simulator beyond float64
         kind = a.mode or design.trigger_extra.get("kind", "rule14")
@@ -110,6 +110,11 @@ def design_and_system(a):
             + (f", --h {h:.3g}" if h is not None else "")
             + "; a smaller --h or T"
         ) from None
+    if system.loss is not None:
+        g["channel"] = (
+            f"nominal: Theorem 1 assumes every packet arrives; {system.loss.p:g} of the transmissions are lost here "
+            "(--loss), which it does not cover"
+        )
     return design, g, system
 
 
@@ -261,6 +266,8 @@ def cmd_evaluate(a):
             csvw.abort()
     summary = res.to_dict()
     summary["design_T"] = design.T
+    if system.loss is not None:
+        summary["loss"] = system.loss.to_dict()
     summary["guarantee"] = g
     if od is not None:
         write_text(od.path("summary.json"), dumps(summary, indent=2) + "\n")

@@ -188,6 +188,7 @@ def cmd_compare(a):
             cost_r=a.cost_r,
             executor=executor,
             progress=not a.quiet,
+            loss=a.loss,
         )
     if od is not None:
         buf = io.StringIO()
@@ -372,6 +373,13 @@ def add_parsers(sub):
     )
     _add_common_sample(p)
     A.add_cost_options(p)
+    p.add_argument(
+        "--loss",
+        type=A.loss,
+        default=None,
+        metavar="P[:M]",
+        help="lost packets, the same draws for every rule (common random numbers; jaxetc/channel.py)",
+    )
     p.add_argument(
         "--out", default=None, metavar="DIR", help="folder for compare.csv, compare.json, compare.png, written whole"
     )

@@ -209,7 +209,12 @@ def guarantee(design: Design, mode: str | None = None, h: float | None = None) -
 
 
 def describe(g: dict) -> str:
-    """The guarantee in one line, as the commands print it."""
+    """The guarantee in one line, as the commands print it (with the caveat of a lossy channel, `g["channel"]`)."""
+    text = _describe(g)
+    return text + (f" [{g['channel']}]" if g.get("channel") else "")
+
+
+def _describe(g: dict) -> str:
     if g["status"] == "holds":
         src = {"verified": "the document's P", "found": "a P found by the Lyapunov search"}.get(g["certificate"], "")
         return "holds" + (f" (condition (8) certified with {src})" if src else "")

@@ -87,6 +87,8 @@ class Cfg:
     dtype: str
     lanes: int = 0  # lanes that run a longer queue of initial conditions (0: one lane per condition)
     refill: int = 16  # at most this many lanes take a new condition per iteration
+    loss: bool = False  # lost packets (jaxetc.channel): each lane carries its condition's key
+    loss_max: int = 0  # at most this many consecutive losses (0: no limit)
 
     def accumulators(self):
         return accumulators_for(self.max_events, self.histogram, self.control, self.n_nodes)
@@ -106,6 +108,8 @@ class Lanes(NamedTuple):
     steps: Any  # (N,): iterations of the current condition (queue only)
     ic: Any  # (N,): the condition each lane runs (queue only)
     eta: Any = None  # (nn, N): a dynamic rule's internal variable (renormalised with z; memory only)
+    key: Any = None  # (N,) uint64: the condition's key for its losses (jaxetc.channel; loss only)
+    lost_run: Any = None  # (N,) int32: consecutive losses so far (loss with a limit only)
 
 
 class Carry(NamedTuple):
@@ -133,6 +137,7 @@ def make_kernel(cfg: Cfg):
     D1 = deg + 1
     accs = cfg.accumulators()
     nsym = nz * (nz + 1) // 2
+    n_mem = cfg.n_nodes if cfg.memory else 0  # the queue's columns: z, then eta(0), then the loss key's parts
     rnd = 4 * (nsym + D1) * jnp.finfo(dt).eps  # relative rounding of a Bernstein coefficient
 
     def sizes(z0):
@@ -145,7 +150,9 @@ def make_kernel(cfg: Cfg):
         zeros = jnp.zeros((N,), dt)
         lanes = Lanes(
             z=z0[:N, :nz].astype(dt).T,
-            eta=z0[:N, nz:].astype(dt).T if cfg.memory else None,
+            eta=z0[:N, nz : nz + n_mem].astype(dt).T if cfg.memory else None,
+            key=parts.lane_keys(z0[:N, nz + n_mem :].T) if cfg.loss else None,
+            lost_run=jnp.zeros((N,), jnp.int32) if cfg.loss and cfg.loss_max else None,
             t=zeros,
             k=jnp.zeros((N,), jnp.int64),
             dwell=jnp.full((N,), cfg.dwell),
@@ -231,13 +238,14 @@ def make_kernel(cfg: Cfg):
         mask = jnp.zeros((N,), bool).at[ridx].set(True, mode="drop")
         upd = {
             f: jnp.where(mask, getattr(fresh_lanes, f), getattr(L, f))
-            for f in ("t", "k", "dwell", "status", "steps", "scale")
+            for f in ("t", "k", "dwell", "status", "steps", "scale", "lost_run")
             if getattr(L, f) is not None
         }
         lanes = L._replace(
             ic=L.ic.at[ridx].set(nic, mode="drop"),
             z=L.z.at[:, ridx].set(z0[src, :nz].astype(dt).T, mode="drop"),
-            eta=L.eta.at[:, ridx].set(z0[src, nz:].astype(dt).T, mode="drop") if cfg.memory else None,
+            eta=L.eta.at[:, ridx].set(z0[src, nz : nz + n_mem].astype(dt).T, mode="drop") if cfg.memory else None,
+            key=L.key.at[ridx].set(parts.lane_keys(z0[src, nz + n_mem :].T), mode="drop") if cfg.loss else None,
             done=L.done.at[ridx].set(~(has_new & valid[src]), mode="drop"),
             **upd,
         )
@@ -254,6 +262,17 @@ def make_kernel(cfg: Cfg):
             return dict(z=z, scale=scale, eta=eta)
         z, scale = parts.rescale(z, L.scale, active, lo, hi)
         return dict(z=z, scale=scale)
+
+    def lost(p, c: Carry, fire):
+        """Which of this iteration's transmissions are lost (jaxetc.channel), and the lanes' run of losses."""
+        L = c.lanes
+        u = parts.loss_draw(L.key, c.acc[0]["n_ev"])
+        lo = fire & (u < p["loss_p"])
+        run = None
+        if cfg.loss_max:
+            lo = lo & (L.lost_run < cfg.loss_max)
+            run = jnp.where(fire, jnp.where(lo, L.lost_run + 1, 0), L.lost_run)
+        return lo, run
 
     def apply(c: Carry, step_ctx, tr_ctx):
         acc, pooled = list(c.acc), list(c.pooled)
@@ -283,7 +302,14 @@ def make_kernel(cfg: Cfg):
         else:
             nodes = parts.phi_at(p["Q"], p["off"][:, None], z1) >= 0
             fire = inside & jnp.any(nodes, axis=0)
-        zn = jnp.where(fire[None], parts.jump(z1, nodes, keep), z1)
+        upd = {}
+        if cfg.loss:  # a lost transmission used the channel but changed no held value
+            lo, run = lost(p, c, fire)
+            zn = jnp.where(fire[None], parts.jump(z1, nodes & ~lo[None], keep), z1)
+            if run is not None:
+                upd["lost_run"] = jnp.where(active, run, L.lost_run)
+        else:
+            zn = jnp.where(fire[None], parts.jump(z1, nodes, keep), z1)
         final = active & (k1 >= k_last + 1)  # this period holds the horizon (k_last h <= H < k1 h)
         ctx = SampledStep(covered=active, t0=L.t, z0=z, t_end=t1, final=final, scale=L.scale, horizon=horizon, params=p)
         acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=t1, nodes=nodes, n_before=None, t_last=None))
@@ -296,6 +322,7 @@ def make_kernel(cfg: Cfg):
             t=jnp.where(move, t1, L.t),
             done=done,
             **renormalised(L, jnp.where(move[None], zn, z), move),
+            **upd,
         )
         return c._replace(lanes=lanes, acc=acc, pooled=pooled), active, active
 
@@ -373,7 +400,14 @@ def make_kernel(cfg: Cfg):
         nodes = jnp.where(at_a[None], pa >= 0, first_node)
         adv = stepl & ~deferred & ~found
         z_star = parts.state_at(p["Wt"], p["R"], za, s_safe, cfg.taylor)
-        zj = parts.jump(jnp.where(at_a[None], za, z_star), nodes, keep)
+        upd = {}
+        if cfg.loss:  # a lost transmission used the channel (tau resets) but changed no held value (e kept)
+            lo, run = lost(p, c, fire)
+            zj = parts.jump(jnp.where(at_a[None], za, z_star), nodes & ~lo[None], keep)
+            if run is not None:
+                upd["lost_run"] = jnp.where(active & ~deferred, run, L.lost_run)
+        else:
+            zj = parts.jump(jnp.where(at_a[None], za, z_star), nodes, keep)
         in_h = fire_t <= horizon
         z_next = jnp.where(fire[None], zj, jnp.where(adv[None], zb, z))
         eta_next = None
@@ -422,6 +456,7 @@ def make_kernel(cfg: Cfg):
                 move,
                 None if eta_next is None else jnp.where(move[None], eta_next, L.eta),
             ),
+            **upd,
         )
         # a lane that waited for the slow path's buffer made no progress: it does not count against its steps
         return c._replace(lanes=lanes, acc=acc, pooled=pooled), active, covered

@@ -44,6 +44,8 @@ __all__ = [
     "slow_roots",
     "jump",
     "rescale",
+    "lane_keys",
+    "loss_draw",
     "NEWTON",
     "REFINE_MAX",
     "N_SUB",
@@ -258,3 +260,21 @@ def rescale(z, scale, active, lo, hi, eta=None):
     if eta is not None:
         return z, scale, eta * (f * f)[None]
     return z, scale
+
+
+def lane_keys(parts_):
+    """A condition's 64-bit key from its KEY_PARTS 16-bit parts (floats, most significant first; `jaxetc.channel`)."""
+    key = jnp.zeros(parts_.shape[1:], jnp.uint64)
+    for q in range(parts_.shape[0]):
+        key = (key << jnp.uint64(16)) | parts_[q].astype(jnp.uint64)
+    return key
+
+
+def loss_draw(key, k):
+    """`u = (splitmix64(key ^ k) >> 11) 2^-53` in [0, 1): the draw of transmission `k` of the condition of `key`
+    (`jaxetc.channel.uniform`, the same in uint64 arithmetic, which wraps)."""
+    x = (key ^ k.astype(jnp.uint64)) + jnp.uint64(0x9E3779B97F4A7C15)
+    z = (x ^ (x >> jnp.uint64(30))) * jnp.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> jnp.uint64(27))) * jnp.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> jnp.uint64(31))
+    return (z >> jnp.uint64(11)).astype(jnp.float64) * (2.0**-53)

@@ -47,6 +47,8 @@ def make_cfg(
         dwell=system.rule.uses_dwell,
         always=system.rule.always,
         memory=system.memory is not None,
+        loss=system.loss is not None,
+        loss_max=system.loss.m if system.loss is not None else 0,
         capacity=int(capacity),
         max_events=int(max_events),
         histogram=bool(histogram),

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from .. import checks, rules
+from .. import channel, checks, rules
 from ..document import Design, load_design
 from ..errors import InputError
 from ..model import closed_loop
@@ -64,6 +64,7 @@ class HybridSystem:
     cost_Q: np.ndarray = None  # type: ignore[assignment]
     cost_R: np.ndarray = None  # type: ignore[assignment]
     memory: Memory | None = None  # a dynamic rule's internal variable (rules.Memory)
+    loss: channel.Loss | None = None  # lost packets (jaxetc.channel); None: every packet arrives
 
     @property
     def nz(self) -> int:
@@ -86,13 +87,23 @@ class HybridSystem:
         """Internal variables of the rule carried by each lane (a dynamic rule: one per node)."""
         return 0 if self.memory is None else self.n_nodes
 
-    def queue_rows(self, zn: np.ndarray, norm2: np.ndarray) -> np.ndarray:
-        """The kernel's queue: the renormalised initial states `zn` (N, nz), and for a dynamic rule its `eta(0)`
-        in the same scale (`eta0 / |z(0)|^2`, `norm2` the squares of the factors) as extra columns."""
-        if self.memory is None:
-            return zn
-        eta = np.full((zn.shape[0], self.n_mem), self.memory.eta0) / np.asarray(norm2, float)[:, None]
-        return np.concatenate([zn, eta], axis=1)
+    def queue_rows(self, zn: np.ndarray, norm2: np.ndarray, gids=None, seed: int = 0) -> np.ndarray:
+        """The kernel's queue: the renormalised initial states `zn` (N, nz); for a dynamic rule its `eta(0)` in the
+        same scale (`eta0 / |z(0)|^2`, `norm2` the squares of the factors); with lost packets the keys of the
+        conditions `gids` (their indices in the run) for `seed` (`jaxetc.channel`), as extra columns."""
+        cols = [zn]
+        if self.memory is not None:
+            cols.append(np.full((zn.shape[0], self.n_mem), self.memory.eta0) / np.asarray(norm2, float)[:, None])
+        if self.loss is not None and self.loss.active:
+            gids = np.arange(zn.shape[0]) if gids is None else gids
+            cols.append(channel.condition_keys(seed, gids))
+        return zn if len(cols) == 1 else np.concatenate(cols, axis=1)
+
+    @property
+    def queue_width(self) -> int:
+        """Columns of the kernel's queue (`queue_rows`)."""
+        lossy = self.loss is not None and self.loss.active
+        return self.nz + self.n_mem + (channel.KEY_PARTS if lossy else 0)
 
     def reset_mask(self) -> np.ndarray:
         return self.rule.reset_mask(self.nx, self.ny, self.nu)
@@ -129,6 +140,7 @@ class HybridSystem:
         T: float | None = None,
         cost_q=None,
         cost_r=None,
+        loss=None,
     ) -> HybridSystem:
         """Build the simulator's matrices for a design.
 
@@ -142,7 +154,9 @@ class HybridSystem:
           below 1e-15 of its size past degree DEGREE_CHOICES[-1]; a given `h` that needs it is refused.
         - `cost_q`, `cost_r`: the weights of the control cost (scalars times identity or matrices;
           default the design's `cost`, else `Q = I`, `R = 0`).
+        - `loss`: lost packets, `jaxetc.channel.Loss` or `"P[:M]"` (default none).
         """
+        loss = channel.parse_loss(loss)
         design = load_design(design)
         tr = design.trigger_dict()  # the rule reads its parameters there (T, gamma, eps1 and its own)
         kind = rules.canonical(mode or tr.get("kind", rules.DEFAULT))
@@ -292,6 +306,8 @@ class HybridSystem:
             "F": F,
             "Qc": Qc,
         }
+        if loss is not None and loss.active:
+            params["loss_p"] = np.float64(loss.p)
         if mem is not None:
             exd = ex[: degree + 1]
             params.update(
@@ -324,4 +340,5 @@ class HybridSystem:
             cost_Q=cost_Q,
             cost_R=cost_R,
             memory=mem,
+            loss=loss if loss is not None and loss.active else None,
         )

@@ -110,6 +110,7 @@ def _system_of(spec):
                 spec["eps"],
                 cost_q=spec["cost_q"],
                 cost_r=spec["cost_r"],
+                loss=spec.get("loss"),
             )
         )
     return _SYSTEMS[key]
@@ -142,7 +143,8 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     else:
         zc = sample_ball(cnt, system.nz, spec["radius"], spec["seed"], start=start)
     zn0, norm2 = normalise(zc) if system.homogeneous else (zc, np.ones(cnt))
-    zn = system.queue_rows(zn0, norm2)  # a dynamic rule's eta(0) as extra columns
+    # a dynamic rule's eta(0), the conditions' keys for lost packets, as extra columns
+    zn = system.queue_rows(zn0, norm2, start + np.arange(cnt), spec.get("loss_seed") or 0)
     nq = zn.shape[1]
     launch = pl.per * ndev
     valid = np.arange(launch) < cnt
@@ -380,6 +382,8 @@ def run_key(spec: dict) -> str:
             "max_steps",
         )
     }
+    if spec.get("loss") is not None:
+        blob["loss"], blob["loss_seed"] = spec["loss"], spec["loss_seed"]
     if spec.get("z0") is not None:
         blob["z0"] = hashlib.sha256(np.ascontiguousarray(spec["z0"], float).tobytes()).hexdigest()
     from ..outputs import dumps
@@ -416,6 +420,7 @@ def monte_carlo(
     client=None,
     rows_sink=None,
     force_store: bool = False,
+    loss=None,
 ):
     """Monte Carlo evaluation: `samples` initial conditions uniform in the ball of `radius` in `(x, e)`
     space with `tau(0) = 0` (Table I's protocol), or the given `z0` (array (N, nz)).
@@ -431,6 +436,8 @@ def monte_carlo(
       baseline and their ratio, and the decay rate, per condition.
     - `keep_rows=False` keeps no per-condition rows in memory (the figures come from the merged partial
       results); `rows_sink(chunk_result)` receives each chunk's rows as it finishes (in chunk order).
+    - `loss`: lost packets (`jaxetc.channel.Loss`, or `"P[:M]"`): transmission k of condition i is lost by a
+      counter-based draw of (`seed`, i, k), the same whatever the chunks, devices or cluster.
     - `store`: a folder (or `ChunkStore`) where finished chunks are kept; a rerun with the same arguments
       computes only the missing ones (without `chunk_size`, in the store's chunks); a store of another run is
       refused, or discarded with `force_store=True`. `executor` runs the chunks elsewhere: a
@@ -442,12 +449,22 @@ def monte_carlo(
     from .result import MonteCarloResult
 
     ex = as_executor(executor, "executor") if executor is not None else as_executor(client, "client")
+    from ..channel import parse_loss
+
+    loss = parse_loss(loss, "loss")
     if isinstance(design, HybridSystem):
         system = design
-        if cost_q is not None or cost_r is not None:
-            system = HybridSystem.from_design(system.design, system.kind, system.h, cost_q=cost_q, cost_r=cost_r)
+        if cost_q is not None or cost_r is not None or loss is not None:
+            system = HybridSystem.from_design(
+                system.design.with_trigger(kind=system.kind, **system.rule.fields()),
+                system.kind,
+                system.h,
+                cost_q=system.cost_Q if cost_q is None else cost_q,
+                cost_r=system.cost_R if cost_r is None else cost_r,
+                loss=system.loss if loss is None else loss,
+            )
     else:
-        system = HybridSystem.from_design(design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r)
+        system = HybridSystem.from_design(design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss)
     horizon = checks.positive_number(horizon, "horizon", unit=" (seconds)")
     if dtype not in ("float64", "float32"):
         raise InputError(f"dtype: expected 'float64' or 'float32', got {dtype!r}")
@@ -516,6 +533,9 @@ def monte_carlo(
             "devices": devices,
             "keep_z0": bool(keep_rows),
         }
+        if system.loss is not None:  # only then: the keys of runs without losses stay what they were
+            spec["loss"] = system.loss.to_dict()
+            spec["loss_seed"] = int(checks.seed(seed))
         spec["key"] = run_key(spec)
         return spec
 

@@ -107,7 +107,7 @@ class SimulationResult:
 TRAJECTORY_COLUMNS = ("t", "transmission", "xp", "xc", "y", "uhat", "e", "norm_z")
 
 
-def _sample(system: HybridSystem, z0, events, nodes, horizon, dt):
+def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
     """The states on the grid 0, dt, 2 dt, ... <= horizon and at each transmission (after its reset)."""
     import scipy.linalg
 
@@ -132,7 +132,7 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt):
     z = zk[0]
     for i, te in enumerate(events):
         z = scipy.linalg.expm(F * (te - tk[-1])) @ z
-        bits = int(nodes[i]) if nodes is not None else 1
+        bits = 0 if lost is not None and lost[i] else (int(nodes[i]) if nodes is not None else 1)
         for q in range(mask.shape[0]):
             if bits >> q & 1:
                 z = z * (1 - mask[q])
@@ -172,14 +172,19 @@ def simulate(
     dt: float | None = None,
     cost_q=None,
     cost_r=None,
+    loss=None,
+    seed: int = 0,
 ) -> SimulationResult:
     """Simulate one trajectory from `z0 = (x(0), e(0))`, `tau(0) = 0`: its transmissions, its cost (`cost_q`,
-    `cost_r` as in `monte_carlo`), decay rate and, with `dt`, its states on a grid of step `dt` seconds."""
+    `cost_r` as in `monte_carlo`), decay rate and, with `dt`, its states on a grid of step `dt` seconds. `loss`
+    (`jaxetc.channel`): lost packets, drawn for condition 0 of `seed`."""
     system = (
         design
         if isinstance(design, HybridSystem)
-        else HybridSystem.from_design(design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r)
+        else HybridSystem.from_design(design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss)
     )
+    if loss is not None and isinstance(design, HybridSystem):
+        raise InputError("loss: give it to HybridSystem.from_design (this system is built already)")
     horizon = checks.positive_number(horizon, "horizon", unit=" (seconds)")
     z = checks.initial_conditions(z0, system.nz)
     if z.shape[0] != 1:
@@ -193,7 +198,15 @@ def simulate(
                 f"dt: {horizon / dt:.3g} grid points over {horizon:g} s; at most {MAX_GRID_POINTS:,} (a larger dt)"
             )
     r = monte_carlo(
-        system, z0=z, horizon=horizon, dtype=dtype, first_events=max_events, max_steps=max_steps, devices=1, cost=True
+        system,
+        z0=z,
+        horizon=horizon,
+        dtype=dtype,
+        first_events=max_events,
+        max_steps=max_steps,
+        devices=1,
+        cost=True,
+        seed=seed,
     )
     rows = r.rows
     n = int(rows["n_events"][0])
@@ -203,7 +216,10 @@ def simulate(
     if dt is not None:
         if n > max_events:
             raise InputError(f"dt: the trajectory has {n} transmissions, more than max_events = {max_events}; raise it")
-        traj = _sample(system, z[0], ev, None if nodes is None else nodes[0, : ev.size], horizon, dt)
+        from ..channel import lost_mask
+
+        lost = lost_mask(system.loss, seed, 0, ev.size)
+        traj = _sample(system, z[0], ev, None if nodes is None else nodes[0, : ev.size], horizon, dt, lost)
     T = system.T if system.rule.uses_dwell else (system.h if system.rule.always else 0.0)
     return SimulationResult(
         event_times=ev,

@@ -85,6 +85,7 @@ def compare(
     cost_r=None,
     executor=None,
     progress: bool = False,
+    loss=None,
 ) -> CompareResult:
     """The design under each rule of `rule_specs` (strings `kind[:key=value...]`), on the same initial conditions.
 
@@ -94,6 +95,7 @@ def compare(
         samples, radius, horizon, seed: the initial conditions and the simulated time, common to every rule.
         cost_q, cost_r: the cost's weights, as in `monte_carlo`.
         executor: where the chunks run (`jaxetc.executors`).
+        loss: lost packets (`jaxetc.channel`), drawn per condition and transmission index: the same for every rule.
 
     Returns:
         A `CompareResult`, one row a rule in the order given.
@@ -124,6 +126,7 @@ def compare(
             keep_rows=False,
             executor=executor,
             progress=progress,
+            loss=loss,
         )
         rule = r.system.rule  # the smallest time between transmissions by construction: the dwell time, the period
         T = r.T if rule.uses_dwell else (r.h if rule.sampled else 0.0)

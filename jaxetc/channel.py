@@ -1,0 +1,110 @@
+"""The network channel between the plant and the controller: lost packets (NumPy only).
+
+`Loss(p, m)`: each transmission is lost with probability `p`; with `m > 0`, at most `m` consecutive ones are (the
+next is delivered). A lost transmission used the channel: it counts as a transmission, the clock `tau` resets (the
+dwell time of (14) starts again), but the held values `y_hat`, `u_hat` do not change, so `e` is not reset and the
+trigger fires again as soon as the rule allows. On the command line `--loss P[:M]`, in Python `loss=Loss(p, m)` or
+`loss="P[:M]"`.
+
+The draws are counter-based: transmission `k` (0, 1, ...) of condition `i` (its index in the run) with seed `s`
+is lost when `u(s, i, k) < p`, `u = (splitmix64(key_i ^ k) >> 11) 2^-53`, `key_i = splitmix64(splitmix64(s) ^ i)`
+(SplitMix64, Steele, Lea, Flood 2014). A condition's losses are therefore the same whatever the chunk, the device
+count or the cluster that runs it, and the same for every rule at a given transmission index (common random
+numbers). The host computes `key_i` (`condition_keys`) and hands it to the kernel as four 16-bit parts (exact in
+float32 and float64); the kernel forms `u` per transmission.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from . import checks
+from .errors import InputError
+
+__all__ = ["Loss", "parse_loss", "splitmix64", "condition_keys", "uniform", "lost_mask", "KEY_PARTS"]
+
+KEY_PARTS = 4  # 16-bit parts of a condition's key in the kernel's queue
+_M64 = (1 << 64) - 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Loss:
+    """Packet loss: probability `p` in [0, 1), at most `m` consecutive losses (0: no limit)."""
+
+    p: float
+    m: int = 0
+
+    def __post_init__(self):
+        p = checks.finite_number(self.p, "--loss P")
+        if not 0.0 <= p < 1.0:
+            raise InputError(f"--loss: expected a probability P in [0, 1), got {self.p!r}")
+        m = checks.nonneg_int(self.m, "--loss M (most consecutive losses)")
+        object.__setattr__(self, "p", float(p))
+        object.__setattr__(self, "m", int(m))
+
+    @property
+    def active(self) -> bool:
+        return self.p > 0.0
+
+    def to_dict(self) -> dict:
+        return {"p": self.p, "m": self.m}
+
+    def __str__(self) -> str:
+        return f"{self.p:g}" + (f":{self.m}" if self.m else "")
+
+
+def parse_loss(spec, what: str = "--loss") -> Loss | None:
+    """`P[:M]` (a string), a number, a `Loss`, a dict `{"p", "m"}` or None -> a `Loss` (None: no loss)."""
+    if spec is None or isinstance(spec, Loss):
+        return spec
+    if isinstance(spec, dict):
+        return Loss(spec.get("p", 0.0), spec.get("m", 0))
+    if isinstance(spec, (int, float)) and not isinstance(spec, bool):
+        return Loss(float(spec))
+    if not isinstance(spec, str) or not spec.strip():
+        raise InputError(f"{what}: expected P or P:M (a probability in [0, 1), at most M consecutive), got {spec!r}")
+    head, *rest = spec.strip().split(":")
+    if len(rest) > 1:
+        raise InputError(f"{what}: expected P or P:M, got {spec!r}")
+    p = checks.finite_number(head, f"{what} P")
+    m = checks.nonneg_int(rest[0], f"{what} M") if rest else 0
+    return Loss(p, m)
+
+
+def splitmix64(x: int) -> int:
+    """One step of SplitMix64 on a 64-bit integer (Python ints: exact)."""
+    x = (x + 0x9E3779B97F4A7C15) & _M64
+    z = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    return z ^ (z >> 31)
+
+
+def condition_keys(seed: int, gids) -> np.ndarray:
+    """`key_i` of conditions `gids` as (len, KEY_PARTS) 16-bit parts, most significant first (floats)."""
+    s = splitmix64(int(seed) & _M64)
+    out = np.zeros((len(gids), KEY_PARTS))
+    for j, g in enumerate(gids):
+        k = splitmix64(s ^ int(g))
+        out[j] = [(k >> (16 * (KEY_PARTS - 1 - q))) & 0xFFFF for q in range(KEY_PARTS)]
+    return out
+
+
+def uniform(seed: int, gid: int, k: int) -> float:
+    """The draw `u(seed, gid, k)` in [0, 1) (the kernel forms the same in uint64)."""
+    key = splitmix64(splitmix64(int(seed) & _M64) ^ int(gid))
+    return (splitmix64(key ^ int(k)) >> 11) * 2.0**-53
+
+
+def lost_mask(loss: Loss | None, seed: int, gid: int, n: int) -> np.ndarray:
+    """Which of the first `n` transmissions of condition `gid` are lost (the kernel's rule, on the host)."""
+    out = np.zeros(n, bool)
+    if loss is None or not loss.active:
+        return out
+    run = 0
+    for k in range(n):
+        lo = uniform(seed, gid, k) < loss.p and (loss.m == 0 or run < loss.m)
+        out[k] = lo
+        run = run + 1 if lo else 0
+    return out

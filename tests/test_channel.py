@@ -1,0 +1,109 @@
+"""Lost packets (jaxetc/channel.py): counter-based draws, the kernel against an independent reference, invariance
+to chunks and devices, p = 0 bit-identical, and the refusals."""
+
+import numpy as np
+import pytest
+
+import jaxetc
+from jaxetc.channel import Loss, lost_mask, parse_loss
+from jaxetc.errors import InputError
+
+from .helpers import cli, refused
+from .reference import reference_events
+from .test_sim import Z0S, event_time_bound
+
+M64 = (1 << 64) - 1
+
+
+def _mix(x):
+    # SplitMix64's finaliser (Steele, Lea, Flood 2014), written here apart from jaxetc's
+    x = (x + 0x9E3779B97F4A7C15) % (1 << 64)
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) % (1 << 64)
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) % (1 << 64)
+    return x ^ (x >> 31)
+
+
+def _lost(p, m, seed, gid):
+    """The documented rule: transmission k of condition gid is lost when u(seed, gid, k) < p, at most m in a row."""
+    key = _mix(_mix(seed) ^ gid)
+    run, memo = 0, {}
+
+    def lost(k):
+        nonlocal run
+        if k not in memo:
+            assert k == len(memo)  # asked in order
+            u = (_mix(key ^ k) >> 11) / 2.0**53
+            lo = u < p and (m == 0 or run < m)
+            run = run + 1 if lo else 0
+            memo[k] = lo
+        return memo[k]
+
+    return lost
+
+
+@pytest.mark.parametrize("p,m", [(0.3, 0), (0.6, 2)])
+def test_transmission_times_agree_with_reference(p, m):
+    d = jaxetc.load_design("paper-21b")
+    for seed, z0 in ((0, Z0S[0]), (5, Z0S[2])):
+        ref = reference_events(d, z0, 120, horizon=20, lost=_lost(p, m, seed, 0))
+        ours = jaxetc.simulate(d, z0, horizon=20, loss=Loss(p, m), seed=seed).event_times[:120]
+        assert ours.size == ref.size == 120
+        # the same error bound as rule (14)'s test against this reference (tests/test_sim.py): a localisation error of
+        # 1e-12 s per transmission adding up, and the rounding of t_k; twice for the two simulators
+        np.testing.assert_array_less(np.abs(ours - ref), 2 * event_time_bound(ref))
+        # losses happened, and the kernel's pattern is the documented one: a lost transmission leaves e, so the next
+        # one comes at once after the dwell time
+        mask = lost_mask(Loss(p, m), seed, 0, 120)
+        f = _lost(p, m, seed, 0)
+        assert mask.any() and mask.tolist() == [f(k) for k in range(120)]
+        iet = np.diff(ours)
+        assert np.allclose(iet[mask[:-1]], d.T, rtol=1e-9)
+        if m:
+            edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))  # starts and ends of the runs of losses
+            runs = edges[1::2] - edges[::2]
+            assert runs.max() == m
+
+
+def test_no_loss_is_bit_identical_and_loss_changes_the_figures():
+    d = jaxetc.load_design("paper-21b")
+    kw = dict(samples=300, seed=2, horizon=10.0)
+    a = jaxetc.monte_carlo(d, **kw)
+    b = jaxetc.monte_carlo(d, loss=0.0, **kw)
+    for k in ("n_events", "t_first", "t_last", "iet_min", "cost", "decay_rate"):
+        np.testing.assert_array_equal(a.rows[k], b.rows[k])
+    assert a.tau_avg == b.tau_avg
+    c = jaxetc.monte_carlo(d, loss="0.3", **kw)
+    assert c.tau_avg < a.tau_avg and c.tau_min == pytest.approx(d.T, rel=1e-9)
+
+
+def test_draws_do_not_depend_on_chunks_devices_or_other_conditions():
+    d = jaxetc.load_design("paper-21b")
+    kw = dict(samples=200, seed=4, horizon=5.0, loss="0.4:3")
+    a = jaxetc.monte_carlo(d, **kw)
+    b = jaxetc.monte_carlo(d, chunk_size=48, devices=1, **kw)
+    for k in ("n_events", "t_first", "t_last", "iet_min", "cost"):
+        np.testing.assert_array_equal(a.rows[k], b.rows[k], err_msg=k)
+    # the first conditions in a run of their own: the same draws (the same indices and seed), so the same
+    # transmissions; their times within the bound of two localisations per transmission (another batch of lanes
+    # may round differently)
+    z = a.rows["z0"][:3]
+    c = jaxetc.monte_carlo(d, z0=z, seed=4, horizon=5.0, loss="0.4:3")
+    np.testing.assert_array_equal(c.rows["n_events"], a.rows["n_events"][:3])
+    for i in range(3):
+        tl = a.rows["t_last"][i]
+        assert abs(c.rows["t_last"][i] - tl) <= 2 * event_time_bound(np.full(a.rows["n_events"][i], tl))[-1]
+    # another seed: other losses
+    e = jaxetc.monte_carlo(d, z0=z, seed=5, horizon=5.0, loss="0.4:3")
+    assert not np.array_equal(e.rows["n_events"], c.rows["n_events"])
+
+
+def test_parse_and_refusals(capsys):
+    assert parse_loss("0.25") == Loss(0.25) and parse_loss("0.5:3") == Loss(0.5, 3) and parse_loss(None) is None
+    for bad, msg in [("1", r"\[0, 1\)"), ("-0.1", r"\[0, 1\)"), ("0.5:-1", "M"), ("x", "--loss P"), ("0.1:2:3", "P:M")]:
+        with pytest.raises(InputError, match=msg):
+            parse_loss(bad)
+    refused(capsys, "evaluate", "paper-21b", "--samples", "4", "--loss", "1.5", match=r"--loss")
+    refused(capsys, "simulate", "paper-21b", "--z0", "1,1,1,1,1,1", "--loss", "0.2:x", match=r"--loss")
+    rc, out, err = cli(capsys, "simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--horizon", "2", "--loss", "0.3")
+    assert rc == 0, err
+    assert "nominal" in out + err  # the guarantee is Theorem 1's for a loop without losses, and says so
