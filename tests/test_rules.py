@@ -12,6 +12,7 @@ import dataclasses
 import json
 
 import numpy as np
+import scipy.linalg
 import pytest
 
 import jaxetc
@@ -135,10 +136,44 @@ def test_quadratic_rule_from_the_document(tmp_path, capsys):
     _same_rows(rs, petc)
 
 
+def test_quadratic_kmax_forces_a_sample():
+    """`kmax` (ETCetera's): a transmission forced kmax periods after the last. A form that never fires transmits at
+    exactly every kmax h; rule (14)'s form checked every h transmits as a plain NumPy loop over the samples says."""
+    base = jaxetc.load_design("paper-21b")
+    cl = base.closed_loop
+    nz = cl.A1.shape[0] + cl.B1.shape[1]
+    doc = base.to_dict()
+    h, kmax = 0.01, 3
+    doc["trigger"] = {"kind": "quadratic", "Q": (-np.eye(nz)).tolist(), "h": h, "kmax": kmax}
+    r = jaxetc.simulate(doc, [3, 1, -2, 5, 0.5, -1], horizon=1.0)
+    k = np.arange(1, r.n_events + 1) * kmax
+    np.testing.assert_array_equal(r.event_times, k * h)  # t = k h, formed as the kernel forms it
+    assert r.n_events == 100 // kmax
+    # rule (14)'s form with kmax = 4: the reference loop
+    Q = rule14_form(base, cl, nz)
+    doc["trigger"] = {"kind": "quadratic", "Q": Q.tolist(), "h": h, "kmax": 4}
+    z0 = np.array([10.0, -10, 0, 0, 0, 0])
+    ours = jaxetc.simulate(doc, z0, horizon=3.0).event_times
+    Phi = scipy.linalg.expm(cl.flow_matrix * h)
+    z, last, ref = z0.copy(), 0, []
+    for i in range(1, 301):
+        z = Phi @ z
+        if z @ Q @ z >= 0 or i - last >= 4:
+            z[cl.A1.shape[0] :] = 0.0
+            ref.append(i * h)
+            last = i
+    assert not any(b - a > 4 * h * (1 + 1e-9) for a, b in zip(ref, ref[1:]))  # never more than kmax h apart
+    assert any(b - a < 3.5 * h for a, b in zip(ref, ref[1:]))  # and the form did fire before kmax at times
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=0)
+    assert jaxetc.load_design(doc).trigger_dict()["kmax"] == 4
+
+
 @pytest.mark.parametrize(
     "trigger, match",
     [
         ({"kind": "nonesuch"}, r"trigger\.kind: expected one of rule14, periodic, petc, decentralized, quadratic"),
+        ({"kind": "quadratic", "Q": np.eye(6).tolist(), "kmax": 3}, r"trigger\.kmax: needs a sampling period h"),
+        ({"kind": "quadratic", "Q": np.eye(6).tolist(), "h": 0.01, "kmax": 0}, r"trigger\.kmax"),
         ({"kind": "quadratic"}, r"trigger\.Q: missing"),
         ({"kind": "quadratic", "Q": [[1, 2], [3, 4]]}, r"trigger\.Q: expected a symmetric matrix"),
         ({"kind": "quadratic", "Q": np.eye(3).tolist()}, r"trigger\.Q: expected a 6 x 6 matrix over z = \(x, e\)"),

@@ -62,6 +62,11 @@ class Rule:
         return False
 
     @property
+    def forced_after(self) -> int:
+        """A sampled rule's forced transmission: `k` periods after the last one whatever the trigger (0: none)."""
+        return int(getattr(self, "kmax", 0) or 0)
+
+    @property
     def always(self) -> bool:
         """A sampled rule that transmits at every sample (time-triggered): its forms are not evaluated."""
         return False

@@ -4,7 +4,7 @@
 `Q` an `nz x nz` symmetric matrix over `z = (x, e)` (`x = (xp, xc)`, `e = (e_y, e_u)`), `offset` a number
 (default 0; with an offset the rule is not homogeneous), `T` an optional dwell time (no transmission within
 `T` of the last), `h` an optional sampling period (the rule is then checked only at multiples of `h`, as
-PETC), `reset` which components of `e` a transmission sets to zero (0 or 1 each, default all). A form over
+PETC), `kmax` with `h`: a transmission forced `kmax h` after the last (ETCetera's `kmax`), `reset` which components of `e` a transmission sets to zero (0 or 1 each, default all). A form over
 `(x, x_hat)` (ETCetera's `Qbar`) maps to one over `(x, e)` by `x_hat = x + e`. Evaluated at full speed, but
 nothing certifies it: it runs only with `--allow-uncertified` (`allow_uncertified=True`), and says so.
 """
@@ -32,6 +32,7 @@ class Quadratic(Rule):
     has_dwell: bool = False
     period: float | None = None
     reset: tuple = ()
+    kmax: int = 0  # sampled only: a transmission forced kmax periods after the last (0: none)
 
     @classmethod
     def from_trigger(cls, trigger, where, options):
@@ -43,8 +44,6 @@ class Quadratic(Rule):
         if not np.all(np.abs(Q - Q.T) <= 1e-12 * max(float(np.max(np.abs(Q))), 1e-300)):
             raise InputError(f"{where}.Q: expected a symmetric matrix (z' Q z uses its symmetric part only)")
         offset = checks.finite_number(trigger.get("offset", 0.0), f"{where}.offset")
-        if "kmax" in trigger:
-            raise InputError(f"{where}.kmax: not supported yet (a forced sample after kmax periods)")
         T = trigger.get("T")
         has_dwell = T is not None and checks.nonneg_number(T, f"{where}.T") > 0
         # sampled when the document gives a period; --h then replaces it (else --h is the simulator's step)
@@ -53,20 +52,26 @@ class Quadratic(Rule):
             period = checks.positive_number(options.get("h", trigger["h"]), f"{where}.h", unit=" (seconds)")
         if has_dwell and period is not None:
             raise InputError(f"{where}: give a dwell time T or a sampling period h, not both")
+        kmax = 0
+        if trigger.get("kmax") is not None:
+            if period is None:
+                raise InputError(f"{where}.kmax: needs a sampling period h (a sample is forced kmax h after the last)")
+            kmax = checks.positive_int(trigger["kmax"], f"{where}.kmax")
         reset = trigger.get("reset")
         if reset is not None:
             r = checks.numbers_list(reset, f"{where}.reset")
             if any(v not in (0.0, 1.0) for v in r):
                 raise InputError(f"{where}.reset: expected 0 or 1 for each component of e, got {reset!r}")
             reset = tuple(int(v) for v in r)
-        return cls(Q=Q, offset=offset, has_dwell=has_dwell, period=period, reset=reset or ())
+        return cls(Q=Q, offset=offset, has_dwell=has_dwell, period=period, reset=reset or (), kmax=kmax)
 
     def __eq__(self, other):
         return (
             type(other) is type(self)
             and np.array_equal(self.Q, other.Q)
             and self.offset == other.offset
-            and (self.has_dwell, self.period, self.reset) == (other.has_dwell, other.period, other.reset)
+            and (self.has_dwell, self.period, self.reset, self.kmax)
+            == (other.has_dwell, other.period, other.reset, other.kmax)
         )
 
     __hash__ = None  # type: ignore[assignment]
@@ -85,6 +90,8 @@ class Quadratic(Rule):
         d = {"Q": self.Q.tolist(), "offset": self.offset}
         if self.reset:
             d["reset"] = list(self.reset)
+        if self.kmax:
+            d["kmax"] = self.kmax
         return d
 
     @property

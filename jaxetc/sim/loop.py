@@ -89,6 +89,7 @@ class Cfg:
     refill: int = 16  # at most this many lanes take a new condition per iteration
     loss: bool = False  # lost packets (jaxetc.channel): each lane carries its condition's key
     loss_max: int = 0  # at most this many consecutive losses (0: no limit)
+    kmax: int = 0  # a sampled rule's transmission forced kmax periods after the last (0: none)
 
     def accumulators(self):
         return accumulators_for(self.max_events, self.histogram, self.control, self.n_nodes)
@@ -110,6 +111,7 @@ class Lanes(NamedTuple):
     eta: Any = None  # (nn, N): a dynamic rule's internal variable (renormalised with z; memory only)
     key: Any = None  # (N,) uint64: the condition's key for its losses (jaxetc.channel; loss only)
     lost_run: Any = None  # (N,) int32: consecutive losses so far (loss with a limit only)
+    k_tx: Any = None  # (N,) int64: the sample index of the last transmission (kmax only)
 
 
 class Carry(NamedTuple):
@@ -153,6 +155,7 @@ def make_kernel(cfg: Cfg):
             eta=z0[:N, nz : nz + n_mem].astype(dt).T if cfg.memory else None,
             key=parts.lane_keys(z0[:N, nz + n_mem :].T) if cfg.loss else None,
             lost_run=jnp.zeros((N,), jnp.int32) if cfg.loss and cfg.loss_max else None,
+            k_tx=jnp.zeros((N,), jnp.int64) if cfg.kmax else None,
             t=zeros,
             k=jnp.zeros((N,), jnp.int64),
             dwell=jnp.full((N,), cfg.dwell),
@@ -238,7 +241,7 @@ def make_kernel(cfg: Cfg):
         mask = jnp.zeros((N,), bool).at[ridx].set(True, mode="drop")
         upd = {
             f: jnp.where(mask, getattr(fresh_lanes, f), getattr(L, f))
-            for f in ("t", "k", "dwell", "status", "steps", "scale", "lost_run")
+            for f in ("t", "k", "dwell", "status", "steps", "scale", "lost_run", "k_tx")
             if getattr(L, f) is not None
         }
         lanes = L._replace(
@@ -296,13 +299,18 @@ def make_kernel(cfg: Cfg):
         k1 = L.k + 1
         t1 = k1.astype(dt) * h
         inside = active & (k1 <= k_last)
+        upd = {}
         if cfg.always:
             nodes = jnp.ones((1, N), bool)
             fire = inside
         else:
             nodes = parts.phi_at(p["Q"], p["off"][:, None], z1) >= 0
             fire = inside & jnp.any(nodes, axis=0)
-        upd = {}
+            if cfg.kmax:  # kmax periods without a transmission: one is forced, by every node
+                forced = inside & (k1 - L.k_tx >= cfg.kmax)
+                nodes = nodes | forced[None]
+                fire = fire | forced
+                upd["k_tx"] = jnp.where(fire, k1, L.k_tx)
         if cfg.loss:  # a lost transmission used the channel but changed no held value
             lo, run = lost(p, c, fire)
             zn = jnp.where(fire[None], parts.jump(z1, nodes & ~lo[None], keep), z1)

@@ -48,6 +48,7 @@ def make_cfg(
         always=system.rule.always,
         memory=system.memory is not None,
         loss=system.loss is not None,
+        kmax=system.rule.forced_after if system.sampled else 0,
         loss_max=system.loss.m if system.loss is not None else 0,
         capacity=int(capacity),
         max_events=int(max_events),
