@@ -12,8 +12,8 @@ import dataclasses
 import json
 
 import numpy as np
-import scipy.linalg
 import pytest
+import scipy.linalg
 
 import jaxetc
 from jaxetc import rules
