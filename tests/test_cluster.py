@@ -435,3 +435,49 @@ def test_a_small_run_uses_every_worker_and_says_a_cluster_is_slow_for_it(capsys)
     assert rc == 0, err
     assert "2 of 2 worker(s)" in out  # 400 conditions: one chunk a worker, not one chunk for both
     assert "jaxetc: note: 400 conditions on a cluster" in err
+
+
+def test_a_users_rule_and_lost_packets_run_on_the_cluster(client):
+    """A rule defined and registered only here (a local class: Dask pickles it by value) runs on workers that never
+    imported it, and lost packets are drawn there as here (counter-based keys): the same figures as one machine."""
+    import dataclasses
+
+    from jaxetc import rules
+    from jaxetc.rules import Rule
+
+    @dataclasses.dataclass(frozen=True)
+    class Relative(Rule):
+        kind = "cluster_relative"
+        sigma: float = 0.5
+
+        @classmethod
+        def from_trigger(cls, trigger, where, options):
+            return cls(sigma=float(trigger.get("sigma", 0.5)))
+
+        def fields(self):
+            return {"sigma": self.sigma}
+
+        @property
+        def uses_dwell(self):
+            return True
+
+        def forms(self, design, cl, nz):
+            nx = cl.A1.shape[0]
+            Q = np.zeros((nz, nz))
+            Q[:nx, :nx] = -(self.sigma**2) * cl.Cbar.T @ cl.Cbar
+            Q[nx:, nx:] = np.eye(nz - nx)
+            return [Q], [0.0]
+
+        def default_step(self, design, T, lam):
+            return min(2.5 * T, 0.15 / lam)
+
+    rules.register(Relative)
+    try:
+        d = jaxetc.load_design("paper-21b").with_trigger(kind="cluster_relative", sigma=0.5)
+        kw = dict(samples=2 * CHUNK, horizon=HORIZON, chunk_size=CHUNK, loss="0.2:2")
+        here = jaxetc.monte_carlo(d, devices=1, **kw)
+        there = jaxetc.monte_carlo(d, client=client, **kw)
+        assert there.system.kind == "cluster_relative" and there.meta["chunks"] == 2
+        _same(there, here)
+    finally:
+        rules.unregister("cluster_relative")

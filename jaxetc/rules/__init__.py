@@ -71,6 +71,11 @@ def unregister(kind: str) -> None:
             _ALIASES.pop(name, None)
 
 
+def is_builtin(kind: str) -> bool:
+    """One of jaxetc's own rules (known in every process), not a user's."""
+    return _ALIASES.get(kind, kind) in _BUILTIN
+
+
 def kinds() -> tuple[str, ...]:
     """The registered kinds (canonical names), in registration order."""
     return tuple(_RULES)

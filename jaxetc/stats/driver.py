@@ -99,6 +99,12 @@ def _system_of(spec):
         if len(_SYSTEMS) > 8:
             _SYSTEMS.clear()
         s = spec.get("system")
+        cls = spec.get("rule_class")
+        if s is None and cls is not None:  # a user's rule, registered in the process that made the run
+            from .. import rules
+
+            if spec["mode"] not in rules.kinds():
+                rules.register(cls)
         _SYSTEMS[key] = (
             s
             if s is not None
@@ -533,6 +539,10 @@ def monte_carlo(
             "devices": devices,
             "keep_z0": bool(keep_rows),
         }
+        from .. import rules
+
+        if not rules.is_builtin(system.kind):  # a user's rule travels with the run (Dask pickles it by value
+            spec["rule_class"] = type(system.rule)  # where its module is not importable on the workers)
         if system.loss is not None:  # only then: the keys of runs without losses stay what they were
             spec["loss"] = system.loss.to_dict()
             spec["loss_seed"] = int(checks.seed(seed))
