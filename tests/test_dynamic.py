@@ -174,3 +174,29 @@ def test_cli_mode_with_parameters(capsys):
         ("dynamic", "lam: missing"),
     ]:
         refused(capsys, "simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--mode", bad, match=re.escape(msg))
+
+
+def test_trajectory_has_eta_nonnegative_and_zero_slack_at_crossings():
+    """`simulate(..., dt)` reconstructs eta on the host (Van Loan from each transmission): >= 0 on the grid and at
+    every transmission; at a transmission after the dwell time (a crossing), eta + theta s = 0."""
+    lam, theta = 0.1, 1.0
+    d = dyn(lam, theta)
+    cl = closed_loop(d.plant, d.controller)
+    S = _slack_form(d, cl)
+    r = jaxetc.simulate(d, Z0S[0], horizon=3.0, dt=0.01)
+    tr = r.trajectory
+    eta = np.asarray(tr["eta"])[:, 0]
+    scale = np.max(np.asarray(tr["norm_z"])) ** 2
+    assert np.min(eta) >= -1e-12 * scale
+    ev = np.flatnonzero(np.asarray(tr["transmission"]) == 1)
+    t = np.asarray(tr["t"])
+    n = 0
+    for j, i in enumerate(ev[1:], 1):
+        if t[i] - t[ev[j - 1]] > d.T * (1 + 1e-9):
+            # a row holds the state after its transmission (e reset): the state just before it is the previous
+            # row's, flowed to the transmission
+            zprev = np.r_[tr["xp"][i - 1], tr["xc"][i - 1], tr["e"][i - 1]]
+            zm = scipy.linalg.expm(cl.flow_matrix * (t[i] - t[i - 1])) @ zprev
+            assert abs(eta[i] + theta * float(zm @ S @ zm)) <= 1e-8 * scale
+            n += 1
+    assert n >= 5

@@ -104,7 +104,7 @@ class SimulationResult:
         return trajectory(self, path, title)
 
 
-TRAJECTORY_COLUMNS = ("t", "transmission", "xp", "xc", "y", "uhat", "e", "norm_z")
+TRAJECTORY_COLUMNS = ("t", "transmission", "xp", "xc", "y", "uhat", "e", "norm_z")  # and "eta" for a dynamic rule
 
 
 def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
@@ -146,7 +146,7 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
     e = Z[:, nx:]
     y = xp @ design.plant.C.T
     uhat = xc @ design.controller.C.T + e[:, ny:]
-    return {
+    out = {
         "t": times,
         "transmission": is_ev.astype(int),
         "xp": xp,
@@ -156,6 +156,37 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
         "e": e,
         "norm_z": np.linalg.norm(Z, axis=1),
     }
+    if system.memory is not None:
+        out["eta"] = _eta(system, F, zk, tk, times, ev_index)
+    return out
+
+
+def _eta(system: HybridSystem, F, zk, tk, times, ev_index) -> np.ndarray:
+    """A dynamic rule's `eta` (one column a node) at `times`, exactly on the host: from each transmission `eta`
+    decays through the dwell time, then `eta(t) = e^{-lam s} eta(t_k + T) + z' (filtered Gramian of S over s) z`
+    with `z = z(t_k + T)`, `s = t - t_k - T` (`sim.tables.filtered_gramian`, Van Loan); a transmission leaves it."""
+    import math
+
+    import scipy.linalg
+
+    from ..sim.tables import filtered_gramian
+
+    mem = system.memory
+    assert mem is not None
+    T = system.T
+
+    def at(k, eta_k, s):
+        if s <= T:
+            return eta_k * math.exp(-mem.lam * s)
+        zT = scipy.linalg.expm(F * T) @ zk[k]
+        r = s - T
+        quad = np.array([zT @ filtered_gramian(F, S, mem.lam, r) @ zT for S in mem.S])
+        return eta_k * math.exp(-mem.lam * (T + r)) + quad
+
+    eta = [np.full(len(mem.S), mem.eta0, float)]
+    for k in range(1, len(tk)):
+        eta.append(at(k - 1, eta[k - 1], tk[k] - tk[k - 1]))
+    return np.array([at(k, eta[k], t - tk[k]) for t, k in zip(times, ev_index)])
 
 
 def simulate(
