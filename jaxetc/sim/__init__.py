@@ -1,7 +1,8 @@
 """The JAX hybrid simulator (never imports cvxpy).
 
-- `schemes`: rule (14), periodic, PETC, decentralised: each owns its trigger's quadratic forms, its reset
-  mask, its default step, its homogeneity;
+- the rules (rule (14), periodic, PETC, decentralised, quadratic, dynamic) are `jaxetc.rules`, each owning its
+  trigger's quadratic forms, reset mask, default step, homogeneity and memory; the channel (lost packets) is
+  `jaxetc.channel`;
 - `tables`: host-side tables (the series of the flow, the trigger's polynomial, Bernstein and shift
   matrices, Van Loan integrals);
 - `system`: `HybridSystem`, the one NumPy -> JAX crossing;
