@@ -142,6 +142,31 @@ def test_xla_flags_xla_would_abort_on_are_one_line(tmp_path, flags, match):
     assert p.returncode == 2 and len(lines) == 1 and re.search(match, lines[0]), p.stderr[-1500:]
 
 
+def test_an_address_space_limit_xla_would_abort_under_is_one_line(tmp_path):
+    """`ulimit -v` of 1.5 GiB: XLA aborts (pthread_create failed) without the check; with it, one line and exit 2, and a
+    design (no XLA backend) still runs."""
+    import resource
+    import subprocess
+    import sys
+
+    from jaxetc.sim.jaxconf import MIN_ADDRESS_SPACE
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (int(1.5 * 2**30), resource.getrlimit(resource.RLIMIT_AS)[1]))
+
+    def run(*argv):
+        return subprocess.run(
+            [sys.executable, "-m", "jaxetc", *argv], capture_output=True, text=True, cwd=tmp_path, timeout=300,
+            preexec_fn=limit,
+        )  # fmt: skip
+
+    p = run("evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2", "--quiet")
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "ulimit -v" in lines[0], p.stderr[-1500:]
+    assert f"{MIN_ADDRESS_SPACE / 2**30:.0f} GiB" in lines[0]
+    assert run("design", "donkers2012", "--json").returncode == 0
+
+
 def test_an_interrupted_import_leaves_nothing_half_imported(tmp_path, monkeypatch):
     """A package whose import is interrupted after its first submodule (as cvxpy's by Ctrl-C): nothing of it stays
     in sys.modules, so the next import runs afresh (it had left 'cvxpy' without its attributes for good)."""

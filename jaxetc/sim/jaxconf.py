@@ -96,9 +96,30 @@ def check_xla_flags() -> None:
     os.environ[_CHECKED] = flags
 
 
+MIN_ADDRESS_SPACE = 3 << 30  # bytes: XLA's threads and allocator reserve address space (a small run needs ~1.8 GiB)
+
+
+def check_address_space() -> None:
+    """An address-space limit (`ulimit -v`) below MIN_ADDRESS_SPACE is refused in one line before XLA starts: under
+    it XLA aborts (`std::bad_alloc` at 1 GiB, `pthread_create failed` at 1.5 GiB), which no handler can catch."""
+    try:
+        import resource
+    except ImportError:  # not on this platform
+        return
+    soft, _hard = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY and soft < MIN_ADDRESS_SPACE:
+        from ..errors import InputError
+
+        raise InputError(
+            f"ulimit -v: the address-space limit is {soft / 2**30:.2g} GiB; the simulator (XLA) needs at least "
+            f"{MIN_ADDRESS_SPACE / 2**30:.0f} GiB of address space (not of memory): raise it (ulimit -v unlimited)"
+        )
+
+
 def configure() -> None:
     if _DONE["configured"]:
         return
+    check_address_space()
     check_xla_flags()
     if not _backend_started() and not os.environ.get("JAXETC_NO_HOST_DEVICES"):
         if DEVICE_FLAG not in os.environ.get("XLA_FLAGS", ""):
