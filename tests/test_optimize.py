@@ -334,8 +334,7 @@ def test_pareto_returns_only_non_dominated_feasible_points(tmp_path):
 
 def test_cli_writes_design_storage_and_figures(tmp_path):
     out = tmp_path / "best.json"
-    r = subprocess.run(
-        [
+    cmd = [
             sys.executable,
             "-m",
             "jaxetc",
@@ -355,11 +354,8 @@ def test_cli_writes_design_storage_and_figures(tmp_path):
             str(out),
             "--json",
             "--quiet",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    ]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     d = json.loads(r.stdout)
     assert d["guarantee"]["holds"] and d["trials"]["finished"] == 12
@@ -373,6 +369,25 @@ def test_cli_writes_design_storage_and_figures(tmp_path):
         text=True,
         timeout=120,
     )
+    assert r.returncode == 2 and "exists already" in r.stderr
+    # killed after writing --out but before its plots: the same command finishes the run (its study is complete:
+    # nothing is recomputed but the winner's fresh evaluation), and rewrites the same design
+    before = out.read_text()
+    (tmp_path / "best_history.png").unlink()
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (tmp_path / "best_history.png").exists()
+    new, old = json.loads(out.read_text()), json.loads(before)
+    for k in ("plant", "controller", "trigger", "certificate"):
+        assert new[k] == old[k], k
+    assert new["info"]["optimize"]["fresh"] == old["info"]["optimize"]["fresh"]
+    assert new["info"]["optimize"]["trials"]["run_here"] == 0  # nothing was recomputed
+    # a document that is not this study's is still never overwritten
+    (tmp_path / "best_history.png").unlink()
+    doc = json.loads(before)
+    doc["info"]["optimize"]["study"] = "another"
+    out.write_text(json.dumps(doc))
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "exists already" in r.stderr
 
 

@@ -16,10 +16,27 @@ from ..errors import InputError
 from . import args as A
 
 
-def _paths(a):
+def _own_outputs(out: Path, storage: str, study: str) -> bool:
+    """Whether `out` is the document this very study wrote (same storage, same study): a run killed after writing it
+    but before its plots is then resumed by the same command, its outputs rewritten, without --force."""
+    import json
+
+    from ..studies import optimize as O
+
+    try:
+        doc = json.loads(out.read_text())
+        docs = doc["designs"] if doc.get("jaxetc") == "pareto front" else [doc]
+        o = docs[0]["info"]["optimize"]
+    except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError):
+        return False
+    return o.get("storage") == O._public_url(storage) and o.get("study") == study
+
+
+def _paths(a, storage=None):
     from ..outputs import check_output_file
 
     out = Path(a.out if a.out is not None else "optimize.json")
+    own = False
     stem = out.stem
     files = {}
     if a.pareto is None:
@@ -38,7 +55,14 @@ def _paths(a):
         "history": "--out (its _history.png)",
         "importances": "--out (its _importances.png)",
     }
-    return out, {k: check_output_file(p, a.force, what[k]) for k, p in files.items()}
+    # a run of this very study killed after its document but before the rest: the same command finishes it
+    own = (
+        storage is not None
+        and out.is_file()
+        and not all(p.exists() for k, p in files.items() if k != "importances")  # importances may be skipped
+        and _own_outputs(out, storage, a.study)
+    )
+    return out, {k: check_output_file(p, a.force or own, what[k]) for k, p in files.items()}
 
 
 def _g(v, fmt=".4g"):
@@ -64,8 +88,9 @@ def cmd_optimize(a):
     maximize = a.maximize or "tau_avg"
     if a.workers > 1 and a.cluster:
         raise InputError("--workers: give either --workers (local processes) or --cluster, not both")
-    out, files = _paths(a)
+    out = Path(a.out if a.out is not None else "optimize.json")
     storage = a.storage if a.storage is not None else O.default_storage(out)
+    out, files = _paths(a, storage)
     if a.cluster and O._is_sqlite(storage) and not a.cluster.startswith("local:"):
         host = a.cluster.split("://", 1)[-1].split(":", 1)[0]
         if host not in ("localhost", "127.0.0.1", "::1"):

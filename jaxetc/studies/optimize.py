@@ -1140,7 +1140,7 @@ def optimize(
                 "paper_fresh": {k: {f: v["fresh"][f] for f in FIGURES} for k, v in paper.items()},
                 "trials": counts,
                 "sampler": "TPE (optuna, seeded per trial)",
-                "space": SPACE,
+                "space": cfg["space"],
                 "storage": _public_url(url),
                 "study": study,
                 "rebuilt_identical": same,
