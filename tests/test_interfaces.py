@@ -284,3 +284,12 @@ def test_sweep_does_not_write_into_another_commands_folder(tmp_path, capsys):
         match=r"holds another command's results .*--force",
     )
     assert sorted(os.listdir(out)) == before
+
+
+def test_sweep_and_optimize_have_the_same_workers_default():
+    from jaxetc.cli import build_parser
+
+    p = build_parser()
+    sweep = p.parse_args(["sweep", "donkers2012", "--grid", "1,0,0,{1e-2..1e4:3}"])
+    opt = p.parse_args(["optimize", "donkers2012"])
+    assert sweep.workers == opt.workers == 1

@@ -340,7 +340,9 @@ def add_parsers(sub):
     p.add_argument("--polish", action="store_true", help="polish each co-designed trigger through (8)")
     A.add_cost_options(p)
     p.add_argument("--out", default=None, metavar="DIR", help="output folder, resumable (default sweep_out)")
-    p.add_argument("--workers", type=A.workers, default=2, help="local worker processes (default 2)")
+    p.add_argument(
+        "--workers", type=A.workers, default=1, help="local worker processes (default 1, as optimize: this process)"
+    )
     _add_run_flags(p, "discard a previous sweep in --out", "print the rows as JSON", "no progress bar")
     p.set_defaults(func=cmd_sweep)
 
