@@ -37,10 +37,10 @@ class Loss:
     m: int = 0
 
     def __post_init__(self):
-        p = checks.finite_number(self.p, "--loss P")
+        p = checks.finite_number(self.p, "loss P")
         if not 0.0 <= p < 1.0:
-            raise InputError(f"--loss: expected a probability P in [0, 1), got {self.p!r}")
-        m = checks.nonneg_int(self.m, "--loss M (most consecutive losses)")
+            raise InputError(f"loss: expected a probability P in [0, 1), got {self.p!r}")
+        m = checks.nonneg_int(self.m, "loss M (most consecutive losses)")
         object.__setattr__(self, "p", float(p))
         object.__setattr__(self, "m", int(m))
 
@@ -62,6 +62,8 @@ def parse_loss(spec, what: str = "--loss") -> Loss | None:
     if isinstance(spec, dict):
         return Loss(spec.get("p", 0.0), spec.get("m", 0))
     if isinstance(spec, (int, float)) and not isinstance(spec, bool):
+        if not 0.0 <= spec < 1.0:
+            raise InputError(f"{what}: expected a probability P in [0, 1), got {spec!r}")
         return Loss(float(spec))
     if not isinstance(spec, str) or not spec.strip():
         raise InputError(f"{what}: expected P or P:M (a probability in [0, 1), at most M consecutive), got {spec!r}")
@@ -70,6 +72,8 @@ def parse_loss(spec, what: str = "--loss") -> Loss | None:
         raise InputError(f"{what}: expected P or P:M, got {spec!r}")
     p = checks.finite_number(head, f"{what} P")
     m = checks.nonneg_int(rest[0], f"{what} M") if rest else 0
+    if not 0.0 <= p < 1.0:
+        raise InputError(f"{what}: expected a probability P in [0, 1), got {head!r}")
     return Loss(p, m)
 
 

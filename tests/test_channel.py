@@ -107,3 +107,18 @@ def test_parse_and_refusals(capsys):
     rc, out, err = cli(capsys, "simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--horizon", "2", "--loss", "0.3")
     assert rc == 0, err
     assert "nominal" in out + err  # the guarantee is Theorem 1's for a loop without losses, and says so
+
+
+def test_compare_with_losses_records_them(capsys):
+    rc, out, err = cli(
+        capsys, "compare", "paper-21b", "--rules", "rule14,periodic", "--samples", "16", "--horizon", "2",
+        "--loss", "0.2", "--quiet",
+    )  # fmt: skip
+    assert rc == 0, err
+    assert "lost packets: 0.2" in out and "nominal" in out
+    from jaxetc.studies.compare import compare
+
+    res = compare("paper-21b", ["rule14"], samples=16, horizon=2.0, loss="0.2")
+    assert res.to_dict()["loss"] == {"p": 0.2, "m": 0}
+    alone = jaxetc.monte_carlo("paper-21b", samples=16, horizon=2.0, seed=0, loss="0.2")
+    assert res.rows[0]["tau_avg"] == alone.tau_avg

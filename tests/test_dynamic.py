@@ -2,6 +2,7 @@
 reference, eta >= 0 and the decrease of the storage function V + eta along simulated solutions, its
 guarantee, its parameters' round trip and refusals."""
 
+import json
 import math
 import re
 
@@ -200,3 +201,14 @@ def test_trajectory_has_eta_nonnegative_and_zero_slack_at_crossings():
             assert abs(eta[i] + theta * float(zm @ S @ zm)) <= 1e-8 * scale
             n += 1
     assert n >= 5
+
+
+def test_mode_overrides_part_of_a_dynamic_document(tmp_path, capsys):
+    """`--mode dynamic:theta=5` on a dynamic document keeps its lam; `--mode dynamic` keeps both."""
+    p = tmp_path / "d.json"
+    dyn(0.3, 2.0).save(p)
+    for mode in ("dynamic", "dynamic:theta=5"):
+        rc, out, err = cli(capsys, "simulate", p, "--z0", "10,-10,0,0,0,0", "--horizon", "1", "--mode", mode, "--json")
+        assert rc == 0, (mode, err)
+    a = jaxetc.simulate(dyn(0.3, 5.0), Z0S[0], horizon=1).event_times
+    assert json.loads(out)["event_times"] == a.tolist()

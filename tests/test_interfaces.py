@@ -145,20 +145,16 @@ def test_xla_flags_xla_would_abort_on_are_one_line(tmp_path, flags, match):
 def test_an_address_space_limit_xla_would_abort_under_is_one_line(tmp_path):
     """`ulimit -v` of 1.5 GiB: XLA aborts (pthread_create failed) without the check; with it, one line and exit 2, and a
     design (no XLA backend) still runs."""
-    import resource
+    import shlex
     import subprocess
     import sys
 
     from jaxetc.sim.jaxconf import MIN_ADDRESS_SPACE
 
-    def limit():
-        resource.setrlimit(resource.RLIMIT_AS, (int(1.5 * 2**30), resource.getrlimit(resource.RLIMIT_AS)[1]))
-
     def run(*argv):
-        return subprocess.run(
-            [sys.executable, "-m", "jaxetc", *argv], capture_output=True, text=True, cwd=tmp_path, timeout=300,
-            preexec_fn=limit,
-        )  # fmt: skip
+        # the limit set by the shell, not by a preexec_fn (a fork of this multithreaded process running Python)
+        cmd = f"ulimit -v {int(1.5 * 2**20)} && exec {shlex.quote(sys.executable)} -m jaxetc " + shlex.join(argv)
+        return subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, cwd=tmp_path, timeout=300)
 
     p = run("evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2", "--quiet")
     lines = p.stderr.strip().splitlines()

@@ -173,7 +173,7 @@ def test_quadratic_kmax_forces_a_sample():
     [
         ({"kind": "nonesuch"}, r"trigger\.kind: expected one of rule14, periodic, petc, decentralized, quadratic"),
         ({"kind": "quadratic", "Q": np.eye(6).tolist(), "kmax": 3}, r"trigger\.kmax: needs a sampling period h"),
-        ({"kind": "quadratic", "Q": np.eye(6).tolist(), "h": 0.01, "kmax": 0}, r"trigger\.kmax"),
+        ({"kind": "quadratic", "Q": np.eye(6).tolist(), "h": 0.01, "kmax": -1}, r"trigger\.kmax"),
         ({"kind": "quadratic"}, r"trigger\.Q: missing"),
         ({"kind": "quadratic", "Q": [[1, 2], [3, 4]]}, r"trigger\.Q: expected a symmetric matrix"),
         ({"kind": "quadratic", "Q": np.eye(3).tolist()}, r"trigger\.Q: expected a 6 x 6 matrix over z = \(x, e\)"),

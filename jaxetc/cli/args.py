@@ -35,9 +35,13 @@ def mode(value: str) -> str:
     (`dynamic:lam=0.1:theta=1`), checked when the command line is parsed."""
     try:
         kind, params = rules.parse_spec(value, "--mode")
-        if rules.rule_class(kind).spec_keys is not None:  # its parameters are its own: checked now
+        cls = rules.rule_class(kind)
+        if cls.spec_keys is not None:  # the values given are checked now (the others come from the document)
+            import dataclasses
+
+            base = {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
             try:
-                rules.rule_class(kind).from_trigger(params, f"{kind}:", {})
+                cls.from_trigger({**base, **params}, f"{kind}:", {})
             except InputError as exc:  # "dynamic:lam: expected ...", kept whole after argparse's "--mode: "
                 raise argparse.ArgumentTypeError(str(exc)) from None
         return kind + "".join(f":{k}={v!r}" for k, v in params.items())

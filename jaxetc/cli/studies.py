@@ -209,6 +209,11 @@ def cmd_compare(a):
         f"jaxetc compare: {len(res.rows)} rules on the same {res.samples} initial conditions (seed {res.seed}, radius "
         f"{res.radius:g}), {res.horizon:g} s"
     )
+    if res.loss is not None:
+        print(
+            f"  lost packets: {res.loss['p']:g} of the transmissions (the same draws for every rule); the guarantees "
+            "are the nominal loop's: Theorem 1 assumes every packet arrives"
+        )
     print(
         f"  {'rule':<34} {'guarantee':>12} {'T':>9} {'tau_min':>9} {'tau_avg [95% CI]':>28} {'cost':>9} {'cost/cont':>9} "
         f"{'decay':>7}"

@@ -54,9 +54,9 @@ class Quadratic(Rule):
             raise InputError(f"{where}: give a dwell time T or a sampling period h, not both")
         kmax = 0
         if trigger.get("kmax") is not None:
-            if period is None:
+            kmax = checks.nonneg_int(trigger["kmax"], f"{where}.kmax")  # 0: none
+            if kmax and period is None:
                 raise InputError(f"{where}.kmax: needs a sampling period h (a sample is forced kmax h after the last)")
-            kmax = checks.positive_int(trigger["kmax"], f"{where}.kmax")
         reset = trigger.get("reset")
         if reset is not None:
             r = checks.numbers_list(reset, f"{where}.reset")

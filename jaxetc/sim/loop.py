@@ -489,6 +489,8 @@ def make_kernel(cfg: Cfg):
                 c, active, progressed = flow_body(p, c, horizon)
             L = c.lanes
             bad = active & ~parts.rows_all(jnp.isfinite(L.z), 0)
+            if cfg.memory:  # a rule's internal variable beyond the dtype is a non-finite state too
+                bad = bad | (active & ~parts.rows_all(jnp.isfinite(L.eta), 0))
             status = jnp.where(bad, NON_FINITE, L.status)
             done = L.done | bad
             if refill:

@@ -74,7 +74,9 @@ def kernel_params(system: HybridSystem, cfg: Cfg, horizon: float) -> dict:
         ke = sampling_instants(h, horizon)
         Phi_end, K_end = tables.van_loan(F, Qc, max(horizon - ke * h, 0.0))
         p["Phi_end"], p["K_end"] = Phi_end, tables.pack_upper(K_end)
-    return {k: np.asarray(v, dtype=cfg.dtype) for k, v in p.items()}
+    # the loss probability stays float64 whatever the dtype: the kernel's draws are float64, compared with the same
+    # p as the host's (jaxetc.channel.lost_mask)
+    return {k: np.asarray(v, dtype="float64" if k == "loss_p" else cfg.dtype) for k, v in p.items()}
 
 
 def sampling_instants(h: float, horizon: float) -> int:

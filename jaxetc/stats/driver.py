@@ -91,6 +91,23 @@ def plan(n: int, ndev: int, lanes: int | None = None, chunk_size: int | None = N
 _SYSTEMS: dict = {}
 
 
+def _shipped(cls) -> bytes | None:
+    """A user's rule class as bytes that travel in a run's spec to processes that never registered it (a cluster's
+    workers, a process pool): cloudpickle (dask's own) pickles a class defined in a function or in `__main__` by value;
+    a class from a module goes by reference, so that module must be importable where the chunks run. None where it
+    cannot be pickled (the workers then need the rule registered by their own imports)."""
+    import importlib
+
+    try:
+        pickler = importlib.import_module("cloudpickle")
+    except ImportError:
+        pickler = importlib.import_module("pickle")
+    try:
+        return pickler.dumps(cls)
+    except Exception:
+        return None
+
+
 def _system_of(spec):
     from ..sim.system import HybridSystem
 
@@ -104,7 +121,9 @@ def _system_of(spec):
             from .. import rules
 
             if spec["mode"] not in rules.kinds():
-                rules.register(cls)
+                import pickle
+
+                rules.register(pickle.loads(cls))
         _SYSTEMS[key] = (
             s
             if s is not None
@@ -541,8 +560,8 @@ def monte_carlo(
         }
         from .. import rules
 
-        if not rules.is_builtin(system.kind):  # a user's rule travels with the run (Dask pickles it by value
-            spec["rule_class"] = type(system.rule)  # where its module is not importable on the workers)
+        if not rules.is_builtin(system.kind):
+            spec["rule_class"] = _shipped(type(system.rule))
         if system.loss is not None:  # only then: the keys of runs without losses stay what they were
             spec["loss"] = system.loss.to_dict()
             spec["loss_seed"] = int(checks.seed(seed))

@@ -51,6 +51,7 @@ class CompareResult:
     horizon: float
     seed: int
     radius: float
+    loss: dict | None = None  # lost packets (jaxetc.channel), the same draws for every rule; None: none
 
     def to_dict(self) -> dict:
         return {
@@ -59,6 +60,7 @@ class CompareResult:
             "horizon": self.horizon,
             "seed": self.seed,
             "radius": self.radius,
+            "loss": self.loss,
         }
 
     def plot(self, path=None):
@@ -149,4 +151,14 @@ def compare(
                 "samples": r.samples,
             }
         )
-    return CompareResult(rows=rows, samples=samples, horizon=float(horizon), seed=int(seed), radius=float(radius))
+    from ..channel import parse_loss
+
+    lo = parse_loss(loss, "loss")
+    return CompareResult(
+        rows=rows,
+        samples=samples,
+        horizon=float(horizon),
+        seed=int(seed),
+        radius=float(radius),
+        loss=lo.to_dict() if lo is not None and lo.active else None,
+    )

@@ -177,6 +177,7 @@ def tune(
         raise InputError(f"tune: {gd['reasons'][0]}; no trigger of (8) can be certified for this controller")
     rows: list[dict[str, Any]] = []
     designs: list[Design | None] = []
+    family: dict = {}  # eps1 -> its certified design (or why there is none)
     bar = Progress(grid.size * len(variants), "tune: eps1 grid", enabled=progress, unit="pt")
     try:
         for e1, var in ((e, v) for e in grid for v in variants):
@@ -199,7 +200,14 @@ def tune(
             if var is not None:
                 row["lam"], row["theta"] = var
             try:
-                d = emulate(design.plant, design.controller, eps1=float(e1), t_safety=t_safety)
+                if e1 not in family:  # one certified trigger of (8) per eps1, whatever the (lam, theta) on top
+                    try:
+                        family[e1] = emulate(design.plant, design.controller, eps1=float(e1), t_safety=t_safety)
+                    except JaxetcError as exc:
+                        family[e1] = exc
+                if isinstance(family[e1], JaxetcError):
+                    raise family[e1]
+                d = family[e1]
                 if var is not None:  # the dynamic rule on this certified trigger (the same (8) and T)
                     d = d.with_trigger(kind="dynamic", lam=var[0], theta=var[1], eta0=0.0)
             except JaxetcError as exc:
