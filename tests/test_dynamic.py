@@ -30,7 +30,9 @@ def dyn(lam, theta, eta0=0.0, name="paper-21b"):
 def test_event_times_agree_with_reference(lam, theta, eta0):
     d = dyn(lam, theta, eta0)
     for z0 in Z0S[:2]:
-        ref = reference_dynamic(d, z0, lam, theta, eta0, n_events=120)
+        # the reference scans psi every T / 16 for a sign change (every crossing here is simple: a double one inside a
+        # scan step would be missed there and found by the kernel, and the times below would differ)
+        ref = reference_dynamic(d, z0, lam, theta, eta0, n_events=120, scan=d.T / 16)
         ours = jaxetc.simulate(d, z0, horizon=20).event_times[:120]
         assert ours.size == ref.size == 120
         # the test means something only if crossings were localised inside steps (not all at tau = T)
