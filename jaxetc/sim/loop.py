@@ -266,16 +266,19 @@ def make_kernel(cfg: Cfg):
         z, scale = parts.rescale(z, L.scale, active, lo, hi)
         return dict(z=z, scale=scale)
 
-    def lost(p, c: Carry, fire):
-        """Which of this iteration's transmissions are lost (jaxetc.channel), and the lanes' run of losses."""
+    def delivered(p, c: Carry, fire, nodes):
+        """The nodes whose transmission arrives (all of them without lost packets, jaxetc.channel), and the lanes'
+        updated run of losses (a dict for `Lanes._replace`, empty when there is none)."""
+        if not cfg.loss:
+            return nodes, {}
         L = c.lanes
         u = parts.loss_draw(L.key, c.acc[0]["n_ev"])
         lo = fire & (u < p["loss_p"])
-        run = None
+        upd = {}
         if cfg.loss_max:
             lo = lo & (L.lost_run < cfg.loss_max)
-            run = jnp.where(fire, jnp.where(lo, L.lost_run + 1, 0), L.lost_run)
-        return lo, run
+            upd["lost_run"] = jnp.where(fire, jnp.where(lo, L.lost_run + 1, 0), L.lost_run)
+        return nodes & ~lo[None], upd
 
     def apply(c: Carry, step_ctx, tr_ctx):
         acc, pooled = list(c.acc), list(c.pooled)
@@ -299,7 +302,7 @@ def make_kernel(cfg: Cfg):
         k1 = L.k + 1
         t1 = k1.astype(dt) * h
         inside = active & (k1 <= k_last)
-        upd = {}
+        kmax_upd = {}
         if cfg.always:
             nodes = jnp.ones((1, N), bool)
             fire = inside
@@ -310,14 +313,11 @@ def make_kernel(cfg: Cfg):
                 forced = inside & (k1 - L.k_tx >= cfg.kmax)
                 nodes = nodes | forced[None]
                 fire = fire | forced
-                upd["k_tx"] = jnp.where(fire, k1, L.k_tx)
-        if cfg.loss:  # a lost transmission used the channel but changed no held value
-            lo, run = lost(p, c, fire)
-            zn = jnp.where(fire[None], parts.jump(z1, nodes & ~lo[None], keep), z1)
-            if run is not None:
-                upd["lost_run"] = jnp.where(active, run, L.lost_run)
-        else:
-            zn = jnp.where(fire[None], parts.jump(z1, nodes, keep), z1)
+                kmax_upd["k_tx"] = jnp.where(fire, k1, L.k_tx)
+        # a lost transmission used the channel but changed no held value
+        sent, upd = delivered(p, c, fire, nodes)
+        upd.update(kmax_upd)
+        zn = jnp.where(fire[None], parts.jump(z1, sent, keep), z1)
         final = active & (k1 >= k_last + 1)  # this period holds the horizon (k_last h <= H < k1 h)
         ctx = SampledStep(covered=active, t0=L.t, z0=z, t_end=t1, final=final, scale=L.scale, horizon=horizon, params=p)
         acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=t1, nodes=nodes, n_before=None, t_last=None))
@@ -408,14 +408,9 @@ def make_kernel(cfg: Cfg):
         nodes = jnp.where(at_a[None], pa >= 0, first_node)
         adv = stepl & ~deferred & ~found
         z_star = parts.state_at(p["Wt"], p["R"], za, s_safe, cfg.taylor)
-        upd = {}
-        if cfg.loss:  # a lost transmission used the channel (tau resets) but changed no held value (e kept)
-            lo, run = lost(p, c, fire)
-            zj = parts.jump(jnp.where(at_a[None], za, z_star), nodes & ~lo[None], keep)
-            if run is not None:
-                upd["lost_run"] = jnp.where(active & ~deferred, run, L.lost_run)
-        else:
-            zj = parts.jump(jnp.where(at_a[None], za, z_star), nodes, keep)
+        # a lost transmission used the channel (tau resets) but changed no held value (e kept)
+        sent, upd = delivered(p, c, fire, nodes)
+        zj = parts.jump(jnp.where(at_a[None], za, z_star), sent, keep)
         in_h = fire_t <= horizon
         z_next = jnp.where(fire[None], zj, jnp.where(adv[None], zb, z))
         eta_next = None

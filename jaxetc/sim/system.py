@@ -99,12 +99,6 @@ class HybridSystem:
             cols.append(channel.condition_keys(seed, gids))
         return zn if len(cols) == 1 else np.concatenate(cols, axis=1)
 
-    @property
-    def queue_width(self) -> int:
-        """Columns of the kernel's queue (`queue_rows`)."""
-        lossy = self.loss is not None and self.loss.active
-        return self.nz + self.n_mem + (channel.KEY_PARTS if lossy else 0)
-
     def reset_mask(self) -> np.ndarray:
         return self.rule.reset_mask(self.nx, self.ny, self.nu)
 
