@@ -10,8 +10,8 @@
 family of Girard (IEEE TAC 60(7), 2015) and of Dolk, Borgers and Heemels (IEEE TAC 62(1), 2017), whose
 rules with a dwell time ("time regularisation") have this form; in Dolk et al. the filter also runs inside
 the dwell time with the slack of the time-regularised storage function, which needs that function's
-`phi(tau)`; here it only decays there (`eta' = -lam eta <= 0`), the simpler choice of their Remark on
-`eta`'s dynamics, which keeps `eta >= 0` without it. Like (14), jump priority on the boundary: at `tau = T`
+`phi(tau)`; here it only decays there (`eta' = -lam eta <= 0`), the form the project's issue asks for, which
+keeps `eta >= 0` without it. Like (14), jump priority on the boundary: at `tau = T`
 a transmission at once if `eta + theta s <= 0` already.
 
 Why the design's own certificate covers it (docs/dynamic-rule.md has the argument in full):
@@ -32,12 +32,11 @@ So the float64 checks are Theorem 1's (A1 Hurwitz, `T < MASP`, (8) with a certif
 from __future__ import annotations
 
 import dataclasses
-import math
 
 from .. import checks
 from ..errors import InputError
-from .base import Memory, Rule
-from .rule14 import H_PER_T, rule14_form
+from .base import Memory
+from .rule14 import Rule14, rule14_form
 
 __all__ = ["Dynamic"]
 
@@ -55,11 +54,13 @@ def _param(trigger, options, key, where):
 
 
 @dataclasses.dataclass(frozen=True)
-class Dynamic(Rule):
+class Dynamic(Rule14):
+    """Rule (14)'s form, dwell time, step and guarantee time, with an internal variable on top (`memory`)."""
+
     kind = "dynamic"
+    aliases = ()
     doc = "rule (14)'s slack filtered into eta (Girard 2015, Dolk et al. 2017): transmit when eta + theta s <= 0"
-    guarantee = "theorem1"
-    uses_gain = True
+    title = "the dynamic rule"
     spec_keys = ("lam", "theta", "eta0", "T")
     lam: float = 0.1
     theta: float = 1.0
@@ -91,27 +92,8 @@ class Dynamic(Rule):
     def fields(self):
         return {"lam": self.lam, "theta": self.theta, "eta0": self.eta0}
 
-    @property
-    def uses_dwell(self) -> bool:
-        return True
-
-    @property
-    def homogeneous(self) -> bool:
-        return True  # of degree 2 in (z, sqrt(eta)): a renormalisation scales eta by the square of its factor
-
-    def forms(self, design, cl, nz):
-        return [rule14_form(design, cl, nz)], [0.0]  # phi = -s
-
     def memory(self, design, cl, nz):
         return Memory(lam=self.lam, theta=self.theta, S=(-rule14_form(design, cl, nz),), eta0=self.eta0)
-
-    def default_step(self, design, T, lam):
-        if not (math.isfinite(T) and T > 0):
-            raise InputError(f"trigger.T: expected a positive dwell time for the dynamic rule, got {T}")
-        return min(H_PER_T * T, 0.15 / lam)
-
-    def guarantee_time(self, design, h):
-        return float(design.T)
 
     def guarantee_checks(self):
         ok = self.lam > 0 and self.theta >= 0 and self.eta0 >= 0

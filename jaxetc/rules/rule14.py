@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -28,10 +29,11 @@ def rule14_form(design, cl, nz: int) -> np.ndarray:
 @dataclasses.dataclass(frozen=True)
 class Rule14(Rule):
     kind = "rule14"
-    aliases = ("continuous",)  # its name before 0.2: the mode of rule (14), checked continuously
+    aliases: ClassVar[tuple[str, ...]] = ("continuous",)  # its name before 0.2: the mode of rule (14), checked continuously
     doc = "the paper's rule (14) with its dwell time T < MASP"
     guarantee = "theorem1"
     uses_gain = True
+    title: ClassVar[str] = "the rule (14)"  # in messages
 
     @property
     def uses_dwell(self) -> bool:
@@ -42,7 +44,7 @@ class Rule14(Rule):
 
     def default_step(self, design, T, lam):
         if not (math.isfinite(T) and T > 0):
-            raise InputError(f"trigger.T: expected a positive dwell time for the rule (14), got {T}")
+            raise InputError(f"trigger.T: expected a positive dwell time for {self.title}, got {T}")
         return min(H_PER_T * T, 0.15 / lam)
 
     def guarantee_time(self, design, h):
