@@ -23,7 +23,7 @@ import numpy as np
 from . import checks
 from .errors import InputError
 
-__all__ = ["Loss", "parse_loss", "splitmix64", "condition_keys", "uniform", "lost_mask", "KEY_PARTS"]
+__all__ = ["Loss", "parse_loss", "splitmix64", "condition_key", "condition_keys", "uniform", "lost_mask", "KEY_PARTS"]
 
 KEY_PARTS = 4  # 16-bit parts of a condition's key in the kernel's queue
 _M64 = (1 << 64) - 1
@@ -85,20 +85,27 @@ def splitmix64(x: int) -> int:
     return z ^ (z >> 31)
 
 
+def condition_key(seed: int, gid: int) -> int:
+    """`key_i = splitmix64(splitmix64(seed) ^ i)`, the 64-bit key of condition `gid`."""
+    return splitmix64(splitmix64(int(seed) & _M64) ^ int(gid))
+
+
 def condition_keys(seed: int, gids) -> np.ndarray:
     """`key_i` of conditions `gids` as (len, KEY_PARTS) 16-bit parts, most significant first (floats)."""
-    s = splitmix64(int(seed) & _M64)
     out = np.zeros((len(gids), KEY_PARTS))
     for j, g in enumerate(gids):
-        k = splitmix64(s ^ int(g))
+        k = condition_key(seed, g)
         out[j] = [(k >> (16 * (KEY_PARTS - 1 - q))) & 0xFFFF for q in range(KEY_PARTS)]
     return out
 
 
+def _draw(key: int, k: int) -> float:
+    return (splitmix64(key ^ int(k)) >> 11) * 2.0**-53
+
+
 def uniform(seed: int, gid: int, k: int) -> float:
     """The draw `u(seed, gid, k)` in [0, 1) (the kernel forms the same in uint64)."""
-    key = splitmix64(splitmix64(int(seed) & _M64) ^ int(gid))
-    return (splitmix64(key ^ int(k)) >> 11) * 2.0**-53
+    return _draw(condition_key(seed, gid), k)
 
 
 def lost_mask(loss: Loss | None, seed: int, gid: int, n: int) -> np.ndarray:
@@ -106,9 +113,9 @@ def lost_mask(loss: Loss | None, seed: int, gid: int, n: int) -> np.ndarray:
     out = np.zeros(n, bool)
     if loss is None or not loss.active:
         return out
-    run = 0
+    key, run = condition_key(seed, gid), 0
     for k in range(n):
-        lo = uniform(seed, gid, k) < loss.p and (loss.m == 0 or run < loss.m)
+        lo = _draw(key, k) < loss.p and (loss.m == 0 or run < loss.m)
         out[k] = lo
         run = run + 1 if lo else 0
     return out

@@ -29,7 +29,9 @@ def rule14_form(design, cl, nz: int) -> np.ndarray:
 @dataclasses.dataclass(frozen=True)
 class Rule14(Rule):
     kind = "rule14"
-    aliases: ClassVar[tuple[str, ...]] = ("continuous",)  # its name before 0.2: the mode of rule (14), checked continuously
+    aliases: ClassVar[tuple[str, ...]] = (
+        "continuous",
+    )  # its name before 0.2: the mode of rule (14), checked continuously
     doc = "the paper's rule (14) with its dwell time T < MASP"
     guarantee = "theorem1"
     uses_gain = True

@@ -85,9 +85,15 @@ def trigger_polynomials(Qs, M, AB, R, h, extra=EXTRA_TERMS):
     `tail[q, m] >= sum_(m' > m) |W_q,m'|_2` (twice the sum of its `extra` next terms)."""
     n = DEGREE_CHOICES[-1] + extra
     E = flow_series(M, AB, R, h, n)
+    return _kept_with_tails([_forms(Q, E) for Q in Qs])
+
+
+def _kept_with_tails(series):
+    """Each node's series of coefficient matrices (`extra` terms past the largest degree) kept up to the largest
+    degree, `(nq, D + 1, nz, nz)`, and `tail[q, m] >= sum_(m' > m) |W_q,m'|_2` (twice the sum of the terms kept
+    after m)."""
     W, tail = [], []
-    for Q in Qs:
-        Wm = _forms(Q, E)
+    for Wm in series:
         norms = np.array([np.linalg.norm(w, 2) for w in Wm])
         W.append(np.stack(Wm[: DEGREE_CHOICES[-1] + 1]))
         tail.append(2.0 * np.array([norms[m + 1 :].sum() for m in range(DEGREE_CHOICES[-1] + 1)]))
@@ -104,20 +110,18 @@ def memory_polynomials(Qs, Ss, lam, theta, M, AB, R, h, extra=EXTRA_TERMS):
     degree with their tails (`eta_q(0)` multiplies them in the kernel)."""
     n = DEGREE_CHOICES[-1] + extra
     E = flow_series(M, AB, R, h, n)
-    W, tail = [], []
+    series = []
     for Q, S in zip(Qs, Ss):
         Wphi, G = _forms(Q, E), _forms(S, E)
         Im = [np.zeros_like(G[0])]
         for m in range(n):
             Im.append(h * (G[m] - lam * Im[m]) / (m + 1))
-        Wm = [theta * a - b for a, b in zip(Wphi, Im)]
-        norms = np.array([np.linalg.norm(w, 2) for w in Wm])
-        W.append(np.stack(Wm[: DEGREE_CHOICES[-1] + 1]))
-        tail.append(2.0 * np.array([norms[m + 1 :].sum() for m in range(DEGREE_CHOICES[-1] + 1)]))
+        series.append([theta * a - b for a, b in zip(Wphi, Im)])
+    W, tail = _kept_with_tails(series)
     x = -lam * h
     ex = np.array([x**m / math.factorial(m) for m in range(n + 1)])
     ex_tail = np.array([np.abs(ex[m + 1 :]).sum() * 2.0 for m in range(DEGREE_CHOICES[-1] + 1)])
-    return np.stack(W), np.stack(tail), ex[: DEGREE_CHOICES[-1] + 1], ex_tail
+    return W, tail, ex[: DEGREE_CHOICES[-1] + 1], ex_tail
 
 
 def filtered_gramian(F, S, lam, s):
