@@ -168,8 +168,7 @@ def build_rows(quick: bool, quiet: bool, tune_samples: int, cost_q=None, cost_r=
     rows.append(
         Row(
             "dynamic",
-            f"dynamic rule (lam = {lam:g}, theta = {theta:g}, eta0 = 0; docs/dynamic-rule.md) on ours (21), "
-            "l = 1,0,0,1e4: its certificate and T",
+            f"dynamic rule (lam = {lam:g}, theta = {theta:g}) on ours (21), l = 1,0,0,1e4",
             ours21b.with_trigger(kind="dynamic", lam=lam, theta=theta, eta0=0.0),
             mode="dynamic",
         )
