@@ -21,6 +21,7 @@ from .errors import SolverError as SolverError
 from .model import ClosedLoop as ClosedLoop
 from .model import Controller as Controller
 from .model import Plant as Plant
+from .model import StaticGain as StaticGain
 from .model import closed_loop as closed_loop
 from .model import dwell_time as dwell_time
 from .model import masp as masp
@@ -89,6 +90,7 @@ __all__ = [
     "ClosedLoop",
     "Controller",
     "Plant",
+    "StaticGain",
     "closed_loop",
     "dwell_time",
     "masp",

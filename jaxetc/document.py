@@ -25,7 +25,7 @@ import numpy as np
 from . import rules
 from .checks import MAX_GAMMA
 from .errors import InputError
-from .model import Controller, Plant, closed_loop, dwell_time, masp
+from .model import Controller, Plant, StaticGain, closed_loop, dwell_time, masp
 from .outputs import jsonable, read_json, write_text
 
 __all__ = ["Design", "load_design", "load_plant", "load_controller", "design_from_dict", "plant_from_dict"]
@@ -36,7 +36,7 @@ class Design:
     """A controller with its triggering rule (14) for a plant, and how it was obtained."""
 
     plant: Plant
-    controller: Controller
+    controller: Controller | StaticGain
     gamma: float
     eps1: float
     T: float
@@ -117,9 +117,10 @@ class Design:
     def summary(self) -> str:
         lines = [f"jaxetc design ({self.method})"]
         lines.append(f"  plant: n = {self.plant.n}, nu = {self.plant.nu}, ny = {self.plant.ny}")
-        for k in ("A", "B", "C"):  # one row a line, the columns aligned under each other
+        names = ("K",) if self.controller.static else ("A", "B", "C")
+        for k in names:  # one row a line, the columns aligned under each other
             text = np.array2string(getattr(self.controller, k), precision=5, separator=", ")
-            head = f"  controller {k}c = "
+            head = f"  controller {k}c = " if k != "K" else "  controller K (u = K y_hat) = "
             lines.append(head + text.replace("\n", "\n" + " " * len(head)))
         lines.append(
             f"  trigger: gamma = {self.gamma:.6g} (mu = {self.mu:.6g}), eps1 = {self.eps1:.6g}, "
@@ -213,7 +214,25 @@ def plant_from_dict(d, where="plant") -> Plant:
     return _abc(d, where, Plant)
 
 
-def controller_from_dict(d, where="controller") -> Controller:
+def controller_from_dict(d, where="controller") -> Controller | StaticGain:
+    """`{"A", "B", "C"}` (the dynamic controller (3)) or `{"K"}` (a static gain `u = K y_hat`)."""
+    if isinstance(d, dict) and "K" in d:
+        unknown = sorted(set(d) - {"K"})
+        if unknown:
+            raise InputError(
+                f"{where}: unexpected field(s) {', '.join(map(repr, unknown))} beside 'K' (a static gain has only K)"
+            )
+        from . import checks
+
+        try:
+            return StaticGain(checks.matrix(d["K"], f"{where}.K"))
+        except InputError as exc:
+            text = str(exc)
+            if text.startswith("controller."):
+                raise InputError(f"{where}.{text[len('controller.') :]}") from None
+            raise
+    if isinstance(d, dict) and not all(k in d for k in "ABC"):
+        raise InputError(f"{where}: expected an object with matrices 'A', 'B', 'C' (or 'K', a static gain)")
     return _abc(d, where, Controller)
 
 
@@ -239,7 +258,9 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
         extra["kind"] = kind  # an alias (`continuous`) is written back under the rule's name
     extra.update(_trigger_extras(tr, f"{where}.trigger"))
     rule = rule_cls.from_trigger(tr, f"{where}.trigger", {})  # the rule's own parameters, checked here
-    rule.validate(2 * plant.n, plant.ny + plant.nu, f"{where}.trigger")
+    cl = closed_loop(plant, controller)
+    rule.validate(cl.nx, cl.ne, f"{where}.trigger")
+    rule.check_loop(cl, f"{where}.trigger")
     extra.update({k: v for k, v in rule.fields().items() if k in tr})  # as the rule reads them (a pair, a list)
     if rule_cls.uses_gain or "gamma" in tr or "mu" in tr:
         if "gamma" in tr:
@@ -257,7 +278,6 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
         eps1 = _num(tr, "eps1", f"{where}.trigger", positive=True)
     else:
         gamma, eps1 = 0.0, 1.0
-    cl = closed_loop(plant, controller)
     if "T" in tr:
         T = _num(tr, "T", f"{where}.trigger", nonneg=True)
     elif rule.uses_dwell:
@@ -368,12 +388,13 @@ def load_plant(src) -> Plant:
     return plant_from_dict(d, "PLANT" if not isinstance(src, (str, Path)) else str(src))
 
 
-def load_controller(src, plant: Plant | None = None) -> Controller:
-    """A Controller from `{"A","B","C"}`, a design document (its controller), or a shipped design's name."""
+def load_controller(src, plant: Plant | None = None) -> Controller | StaticGain:
+    """A Controller from `{"A","B","C"}` (or a StaticGain from `{"K"}`), a design document (its controller), or a
+    shipped design's name."""
     from . import examples
     from .model import is_state_space
 
-    if isinstance(src, Controller):
+    if isinstance(src, Controller | StaticGain):
         c = src
     elif is_state_space(src):
         c = Controller(src)

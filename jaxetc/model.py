@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -16,6 +17,7 @@ from .errors import InputError, NotStabilizableError
 __all__ = [
     "Plant",
     "Controller",
+    "StaticGain",
     "ClosedLoop",
     "closed_loop",
     "masp",
@@ -182,6 +184,7 @@ class Controller:
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
+    static: ClassVar[bool] = False  # a dynamic controller: y and u both cross the network (the paper's setting)
 
     def __init__(self, A, B=None, C=None):
         _init_abc(self, A, B, C, "Controller")
@@ -209,8 +212,48 @@ class Controller:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class StaticGain:
+    """Static feedback `u = K y_hat` (ETCetera's convention: `A + B K C` is the closed loop with `e = 0`): only `y`
+    crosses the network (the controller sits at the actuator), so `e = y_hat - y` has the outputs' size. On a plant
+    with `C = I` it is state feedback `u = K x_hat`, the setting of Tabuada's rule (IEEE TAC 52(9), 2007). In the
+    document: `"controller": {"K": [[...]]}`."""
+
+    K: np.ndarray
+    static: ClassVar[bool] = True
+
+    def __init__(self, K):
+        K = matrix(K, "controller.K")
+        if K.shape[0] > MAX_IO or K.shape[1] > MAX_IO:
+            raise InputError(f"controller.K: shape {K.shape} is above the supported maximum of {MAX_IO} inputs/outputs")
+        K.setflags(write=False)
+        object.__setattr__(self, "K", K)
+
+    @property
+    def n(self) -> int:
+        return 0
+
+    def to_dict(self) -> dict:
+        return {"K": self.K.tolist()}
+
+    def check_fits(self, plant: Plant) -> None:
+        if self.K.shape != (plant.nu, plant.ny):
+            raise InputError(
+                f"controller.K: expected shape ({plant.nu}, {plant.ny}) (the plant's inputs x outputs), "
+                f"got {self.K.shape}"
+            )
+
+    def time_scaled(self, s: float) -> StaticGain:
+        """A static gain has no time scale: itself."""
+        return self
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class ClosedLoop:
-    """The matrices of the hybrid model (5)-(6): `x' = A1 x + B1 e`, `e' = A2 x + B2 e`."""
+    """The matrices of the hybrid model (5)-(6): `x' = A1 x + B1 e`, `e' = A2 x + B2 e`.
+
+    `x = (xp, xc)` and `e = (e_y, e_u)` for a dynamic controller (3); `x = xp` and `e = e_y` for a static gain.
+    Between transmissions `e' = G x'` (the held values do not move), and the input the plant receives is
+    `uhat = Cu (x, e)`."""
 
     A1: np.ndarray
     B1: np.ndarray
@@ -220,6 +263,19 @@ class ClosedLoop:
     n: int
     ny: int
     nu: int
+    G: np.ndarray  # (ne, nx): e' = G x' between transmissions, G = diag(-Cp, -Cc) (6)
+    Cu: np.ndarray  # (nu, nx + ne): uhat = Cc xc + e_u, or K (y + e_y) for a static gain
+    Mopen: np.ndarray  # (nx, nx): A1 + B1 G, how x flows between transmissions: diag(Ap, Ac), or Ap
+    static: bool = False
+
+    @property
+    def nx(self) -> int:
+        return int(self.A1.shape[0])
+
+    @property
+    def ne(self) -> int:
+        """The size of `e`: what crosses the network (`ny + nu`, or `ny` for a static gain)."""
+        return int(self.B1.shape[1])
 
     @property
     def L(self) -> float:
@@ -232,9 +288,12 @@ class ClosedLoop:
         return np.block([[self.A1, self.B1], [self.A2, self.B2]])
 
 
-def closed_loop(plant: Plant, controller: Controller) -> ClosedLoop:
-    """The closed-loop matrices of (6) (with `A2 = G A1`, `B2 = G B1`, `G = diag(-Cp, -Cc)`)."""
+def closed_loop(plant: Plant, controller: Controller | StaticGain) -> ClosedLoop:
+    """The closed-loop matrices of (6) (with `A2 = G A1`, `B2 = G B1`, `G = diag(-Cp, -Cc)`); for a static gain
+    `u = K y_hat` the same model with `x = xp`, `e = e_y`: `A1 = Ap + Bp K Cp`, `B1 = Bp K`, `G = -Cp`."""
     controller.check_fits(plant)
+    if isinstance(controller, StaticGain):
+        return _static_loop(plant, controller)
     Ap, Bp, Cp = plant.A, plant.B, plant.C
     Ac, Bc, Cc = controller.A, controller.B, controller.C
     n, nu, ny = plant.n, plant.nu, plant.ny
@@ -244,7 +303,32 @@ def closed_loop(plant: Plant, controller: Controller) -> ClosedLoop:
     A2 = G @ A1  # (6)
     B2 = G @ B1  # (6)
     Cbar = np.hstack([Cp, np.zeros((ny, n))])
-    return ClosedLoop(A1=A1, B1=B1, A2=A2, B2=B2, Cbar=Cbar, n=n, ny=ny, nu=nu)
+    Cu = np.hstack([np.zeros((nu, n)), Cc, np.zeros((nu, ny)), np.eye(nu)])
+    Mopen = np.block([[Ap, np.zeros((n, n))], [np.zeros((n, n)), Ac]])  # = A1 + B1 G, exactly
+    return ClosedLoop(A1=A1, B1=B1, A2=A2, B2=B2, Cbar=Cbar, n=n, ny=ny, nu=nu, G=G, Cu=Cu, Mopen=Mopen)
+
+
+def _static_loop(plant: Plant, controller: StaticGain) -> ClosedLoop:
+    """(5)-(6) for `u = K y_hat`: `xp' = Ap xp + Bp K (Cp xp + e)`, `e' = -Cp xp'`."""
+    Ap, Bp, Cp, K = plant.A, plant.B, plant.C, controller.K
+    A1 = Ap + Bp @ K @ Cp  # (6) with x = xp
+    B1 = Bp @ K  # (6)
+    G = -Cp
+    Cu = np.hstack([K @ Cp, K])
+    return ClosedLoop(
+        A1=A1,
+        B1=B1,
+        A2=G @ A1,
+        B2=G @ B1,
+        Cbar=Cp.copy(),
+        n=plant.n,
+        ny=plant.ny,
+        nu=plant.nu,
+        G=G,
+        Cu=Cu,
+        Mopen=Ap.copy(),
+        static=True,
+    )
 
 
 def masp(gamma: float, L: float) -> float:

@@ -189,3 +189,87 @@ def reference_dynamic(design, z0, lam, theta, eta0=0.0, n_events=30, horizon=20.
         nrm2 = float(z @ z)
         z, eta = z / math.sqrt(nrm2), eta_ev / nrm2  # eta is of degree 2, like |z|^2
     return np.array(events)
+
+
+def state_feedback_flow(A, B, K):
+    """`F` of `z = (x, e)`, `e = x_hat - x`, for `u = K x_hat` on `x' = A x + B u` (C = I), built here from its
+    definition: `x' = (A + B K) x + B K e`, `e' = -x'`."""
+    A, B, K = (np.asarray(M, float) for M in (A, B, K))
+    top = np.hstack([A + B @ K, B @ K])
+    return np.vstack([top, -top])
+
+
+def reference_relative(A, B, K, sigma, z0, n_events=50, horizon=20.0, T=0.0, scan=1e-3, xtol=1e-14, memory=None):
+    """Tabuada's rule `|e|^2 >= sigma^2 |x|^2` checked continuously (after a dwell time `T` if given: at `tau = T`
+    a transmission at once if it holds), afresh: `expm` at every time asked for, a scan of step `scan` for the
+    first sign change, brentq. `memory = (lam, theta, eta0)`: Girard's rule, a transmission when
+    `eta + theta s <= 0`, `s = sigma^2 |x|^2 - |e|^2`, `eta' = -lam eta + s` (after T; `-lam eta` within it),
+    eta by quadrature (`eta_along`). Returns the transmission times."""
+    F = state_feedback_flow(A, B, K)
+    n = F.shape[0] // 2
+    S = np.zeros_like(F)
+    S[:n, :n] = sigma**2 * np.eye(n)
+    S[n:, n:] = -np.eye(n)
+    lam, theta, eta0 = memory if memory is not None else (0.0, 1.0, 0.0)
+
+    def flow(z, s):
+        return scipy.linalg.expm(F * s) @ z
+
+    def psi(zs, eta_s):  # >= 0: a transmission
+        return -(eta_s + theta * float(zs @ S @ zs)) if memory is not None else -float(zs @ S @ zs)
+
+    z = np.asarray(z0, float)
+    eta = float(eta0)
+    t = 0.0
+    events = []
+    while len(events) < n_events and t < horizon:
+        a, za = T, flow(z, T)
+        eta_a = math.exp(-lam * T) * eta
+        if T > 0 and psi(za, eta_a) >= 0:
+            tau, eta_ev = T, eta_a
+        else:
+            while True:
+                b = a + scan
+                zb = flow(z, b)
+                eta_b = eta_along(F, S, lam, za, eta_a, a, b) if memory is not None else 0.0
+                if psi(zb, eta_b) >= 0:
+                    break
+                a, za, eta_a = b, zb, eta_b
+                if t + a > horizon:
+                    return np.array(events)
+
+            def g(s, z=z, a=a, za=za, eta_a=eta_a):
+                eta_s = eta_along(F, S, lam, za, eta_a, a, s) if memory is not None else 0.0
+                return psi(flow(z, s), eta_s)
+
+            lo = a if a > 0 else 1e-300
+            tau = scipy.optimize.brentq(g, lo, b, xtol=xtol, rtol=4 * np.finfo(float).eps)
+            eta_ev = eta_along(F, S, lam, za, eta_a, a, tau) if memory is not None else 0.0
+        t += tau
+        if t > horizon:
+            break
+        events.append(t)
+        z = flow(z, tau)
+        z[n:] = 0.0
+        nrm2 = float(z @ z)
+        z, eta = z / math.sqrt(nrm2), eta_ev / nrm2
+    return np.array(events)
+
+
+def reference_relative_sampled(A, B, K, sigma, h, z0, n_samples=400, kmax=0):
+    """Tabuada's rule checked at multiples of `h` only (PETC), a sample forced `kmax h` after the last when
+    `kmax > 0`: the sample indices of the transmissions, by stepping `expm(F h)` afresh."""
+    F = state_feedback_flow(A, B, K)
+    n = F.shape[0] // 2
+    Ph = scipy.linalg.expm(F * h)
+    z = np.asarray(z0, float)
+    last, out = 0, []
+    for k in range(1, n_samples + 1):
+        z = Ph @ z
+        fire = float(z[n:] @ z[n:]) >= sigma**2 * float(z[:n] @ z[:n]) or (kmax and k - last >= kmax)
+        if fire:
+            out.append(k)
+            last = k
+            z[n:] = 0.0
+        z = z / np.linalg.norm(z)
+    return np.array(out)

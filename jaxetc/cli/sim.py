@@ -66,12 +66,11 @@ def load_z0_file(path) -> np.ndarray:
 
 
 def _sizes(src) -> tuple[int, int]:
-    """`(nx, nz)` of a design from its document alone (NumPy): `x = (xp, xc)`, `z = (x, e)`."""
+    """`(nx, nz)` of a design from its document alone (NumPy): `x = (xp, xc)` (`xp` for a static gain), `z = (x, e)`."""
     from ..document import load_design
 
-    d = load_design(src)
-    nx = 2 * d.plant.n
-    return nx, nx + d.plant.ny + d.plant.nu
+    cl = load_design(src).closed_loop
+    return cl.nx, cl.nx + cl.ne
 
 
 def design_and_system(a):

@@ -36,7 +36,7 @@ CERT_TOL = default_tol(16)  # reported default for documentation; checks use def
 def emulation_lhs(cl: ClosedLoop, P: np.ndarray, mu: float, eps1: float) -> np.ndarray:
     """Left-hand side of the emulation condition (8), symmetrised."""
     P = 0.5 * (P + P.T)
-    ne = cl.ny + cl.nu
+    ne = cl.ne
     top_left = cl.A1.T @ P + P @ cl.A1 + cl.A2.T @ cl.A2 + eps1 * cl.Cbar.T @ cl.Cbar  # (8)
     top_right = P @ cl.B1  # (8)
     M = np.block([[top_left, top_right], [top_right.T, -mu * np.eye(ne)]])
@@ -142,4 +142,7 @@ def scaled_closed_loop(cl: ClosedLoop, d: np.ndarray) -> ClosedLoop:
     B1 = cl.B1 / t[:, None]
     A2 = cl.A2 * t[None, :]
     Cbar = cl.Cbar * t[None, :]
-    return dataclasses.replace(cl, A1=A1, B1=B1, A2=A2, Cbar=Cbar)
+    G = cl.G * t[None, :]
+    Cu = cl.Cu * np.concatenate([t, np.ones(cl.ne)])[None, :]
+    Mopen = (cl.Mopen * t[None, :]) / t[:, None]
+    return dataclasses.replace(cl, A1=A1, B1=B1, A2=A2, Cbar=Cbar, G=G, Cu=Cu, Mopen=Mopen)

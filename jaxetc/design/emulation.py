@@ -10,7 +10,7 @@ import numpy as np
 from .. import checks
 from ..document import Design
 from ..errors import InfeasibleError
-from ..model import DEFAULT_T_SAFETY, Controller, closed_loop
+from ..model import DEFAULT_T_SAFETY, Controller, StaticGain, closed_loop
 from .codesign import as_plant
 from .timescale import plant_time_scale
 from .trigger import certify_trigger, emulation_lmi, own_balancing, raise_uncertified, working_loop
@@ -29,6 +29,9 @@ def emulate(
 ) -> Design:
     """Emulation design for a GIVEN controller: condition (8) in `(P, mu, eps1)`.
 
+    The controller may be the paper's dynamic controller (3) or a static gain `u = K y_hat` (`StaticGain`,
+    state feedback on a plant with `C = I`): (8) and its certificate are the same with `x = xp`, `e = e_y`.
+
     With `eps1` given: the smallest `mu` at that `eps1`. Otherwise `min w_mu mu + w_eps eps`,
     `eps = 1/eps1`, over the Schur form of (8), default weights `(1, 1)` (minimising `mu` alone
     is degenerate: its infimum is approached as `eps1 -> 0`, where the trigger reduces to `tau >= T`).
@@ -37,7 +40,7 @@ def emulate(
     from ..document import load_controller
 
     plant = as_plant(plant)
-    controller = controller if isinstance(controller, Controller) else load_controller(controller)
+    controller = controller if isinstance(controller, Controller | StaticGain) else load_controller(controller)
     controller.check_fits(plant)
     w = checks.weights(weights, n=2, what="weights (w_mu, w_eps)")
     S = checks.time_scale(time_scale, allow_auto=False)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +34,7 @@ from ..errors import InputError
 from ..model import masp
 from ..outputs import cache_dir, dumps, write_text
 from .certificate import Certificate, check_certificate
+from .relative import certify_relative
 
 __all__ = ["guarantee", "describe"]
 
@@ -162,6 +164,31 @@ def guarantee(design: Design, mode: str | None = None, h: float | None = None) -
         reasons.append(f"the closed loop is not stable: A1 has an eigenvalue with real part {np.max(eig.real):.4g}")
     is_covered = rule is not None
     cert_state, margins = "absent", {}
+    extra: dict = {}
+    if rule_cls.guarantee == "relative":
+        rel: Any = rule_cls.from_trigger(tr, "trigger", {})  # a rule with `sigma` and `covered` (rules.Tabuada)
+        rel.check_loop(cl, "trigger")
+        if rel.covered:
+            is_covered = True
+            checked.append("Tabuada's condition (S-procedure) with a P certified in float64")
+            if stable:
+                r = certify_relative(cl, rel.sigma)
+                cert_state = "found" if r["ok"] else "failed"
+                margins = dict(r["margins"])
+                if r["reason"]:
+                    reasons.append(r["reason"])
+                extra["tau_bound"] = r["tau_bound"]
+                extra["P_source"] = r["P_source"]
+                checked.append("inter-transmission times >= Tabuada's bound")
+            for what, failed in rel.guarantee_checks():
+                checked.append(what)
+                if failed is not None:
+                    reasons.append(f"{what} fails: {failed}")
+        else:
+            extra["note"] = (
+                "Tabuada's certificate covers the rule checked continuously without a dwell time; "
+                "sampled or with a dwell time nothing is claimed"
+            )
     if rule is not None:
         m = masp(design.gamma, cl.L) if design.gamma > 0 else math.inf
         t = rule.guarantee_time(design, h)
@@ -197,7 +224,7 @@ def guarantee(design: Design, mode: str | None = None, h: float | None = None) -
         reasons.append(f"the {kind} rule is a user's rule: nothing certifies it")
     else:
         status = "not covered"
-    return {
+    out = {
         "status": status,
         "holds": status == "holds",
         "covered": is_covered,
@@ -206,6 +233,8 @@ def guarantee(design: Design, mode: str | None = None, h: float | None = None) -
         "certificate": cert_state,
         "margins": margins,
     }
+    out.update(extra)
+    return out
 
 
 def describe(g: dict) -> str:
@@ -216,9 +245,16 @@ def describe(g: dict) -> str:
 
 def _describe(g: dict) -> str:
     if g["status"] == "holds":
+        if "tau_bound" in g:
+            return (
+                f"holds (Tabuada's condition certified with a P from the {g.get('P_source', 'search')}; "
+                f"inter-transmission times >= {g['tau_bound']:.4g} s)"
+            )
         src = {"verified": "the document's P", "found": "a P found by the Lyapunov search"}.get(g["certificate"], "")
         return "holds" + (f" (condition (8) certified with {src})" if src else "")
     if g["status"] == "not covered":
+        if g.get("note"):
+            return f"not covered ({g['note']})"
         return "not covered (Theorem 1 says nothing about this scheme; no guarantee is claimed)"
     if g["status"] == "uncertified":
         return "UNCERTIFIED: " + "; ".join(g["reasons"])

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..document import Design
 from ..errors import CertificationError, InfeasibleError, InputError, SolverError
-from ..model import DEFAULT_T_SAFETY, Controller, Plant, balancing_scale, closed_loop, dwell_time, masp
+from ..model import DEFAULT_T_SAFETY, Plant, balancing_scale, closed_loop, dwell_time, masp
 from .certificate import Certificate, check_certificate
 from .lmi import CodesignLMI, EmulationLMI, find_lyapunov
 
@@ -66,8 +66,9 @@ def own_balancing(plant: Plant) -> np.ndarray:
     return balancing_scale(plant.scaled(plant_time_scale(plant)))
 
 
-def working_loop(plant: Plant, controller: Controller, d: np.ndarray, s: float):
-    return closed_loop(working_plant(plant, d, s), Controller(s * controller.A, s * controller.B, controller.C))
+def working_loop(plant: Plant, controller, d: np.ndarray, s: float):
+    """The closed loop in the LMIs' coordinates: the plant balanced by `d`, plant and controller on the time scale `s`."""
+    return closed_loop(working_plant(plant, d, s), controller.time_scaled(s))
 
 
 def _score(cert: Certificate):

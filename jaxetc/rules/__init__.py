@@ -11,7 +11,8 @@ transmission resets, whether it is checked continuously (localised inside each s
 The built-in rules: `rule14` (the paper's (14); `continuous` is the same rule under its former name),
 `periodic` (time-triggered at the MASP), `petc` (rule (14)'s condition checked every `h`), `decentralized`
 (Donkers & Heemels 2012), `quadratic` (a user's own form over `z`, from the design document) and `dynamic`
-(rule (14)'s slack filtered into an internal variable `eta`: a rule with memory, `Rule.memory`).
+(rule (14)'s slack filtered into an internal variable `eta`: a rule with memory, `Rule.memory`) and `tabuada`
+(Tabuada 2007's relative rule `|e| >= sigma |x|` for state feedback, sampled, with a dwell time or Girard's memory).
 
 Adding a rule is one class (a subclass of `Rule`) and `register(TheRule)`; the list of kinds exists only
 here (`kinds()`), and `canonical(kind)` resolves an alias or refuses an unknown kind in one line.
@@ -127,5 +128,6 @@ from .periodic import Periodic  # noqa: E402
 from .petc import PETC  # noqa: E402
 from .quadratic import Quadratic  # noqa: E402
 from .rule14 import Rule14  # noqa: E402
+from .tabuada import Tabuada  # noqa: E402
 
-_BUILTIN = tuple(register(cls).kind for cls in (Rule14, Periodic, PETC, Decentralized, Quadratic, Dynamic))
+_BUILTIN = tuple(register(cls).kind for cls in (Rule14, Periodic, PETC, Decentralized, Quadratic, Dynamic, Tabuada))

@@ -37,7 +37,8 @@ class Rule:
     doc: ClassVar[str] = ""
     #: what the guarantee rests on: "theorem1" (A1 Hurwitz, (8) with a P certified in float64, and
     #: `guarantee_time` < MASP (15)), "none" (a scheme the paper compares with: nothing is claimed) or
-    #: "uncertified" (the default, a user's rule: evaluated only with --allow-uncertified, and said so)
+    #: "uncertified" (the default, a user's rule: evaluated only with --allow-uncertified, and said so), or
+    #: "relative" (Tabuada's S-procedure certificate, `jaxetc.design.relative`, where the rule's `covered` says so)
     guarantee: ClassVar[str] = "uncertified"
     #: whether the document's `gamma`, `eps1` are this rule's parameters (rule (14)'s family)
     uses_gain: ClassVar[bool] = False
@@ -110,6 +111,10 @@ class Rule:
         """What a rule adds to Theorem 1's checks (`guarantee == "theorem1"`): `(what was checked, the reason it
         fails or None)` each. Default: nothing."""
         return []
+
+    def check_loop(self, cl, where: str) -> None:
+        """Checks that need the closed loop (`model.ClosedLoop`): a state-feedback rule on a plant with `C != I`, a
+        rule that needs the controller's own transmissions on a static gain, are refused here. Default: none."""
 
     def validate(self, nx: int, ne: int, where: str) -> None:
         """Checks that need the loop's sizes (`nx` states, `ne` errors): a form of the wrong size is refused here."""

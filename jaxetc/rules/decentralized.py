@@ -46,10 +46,17 @@ class Decentralized(Rule):
     def fields(self):
         return {"sigma": list(self.sigma), "eps": list(self.eps)}
 
+    def check_loop(self, cl, where):
+        if cl.static:
+            raise InputError(
+                f"{where}: the decentralized rule has a node for u, which a static gain does not transmit "
+                "(u = K y_hat is computed at the actuator)"
+            )
+
     def forms(self, design, cl, nz):
         nx, ny, nu = cl.A1.shape[0], cl.ny, cl.nu
         Cb = cl.Cbar
-        Cu = np.hstack([np.zeros((nu, nx // 2)), design.controller.C])
+        Cu = cl.Cu[:, :nx]  # u = Cc xc
         Qy = np.zeros((nz, nz))
         Qy[nx : nx + ny, nx : nx + ny] = np.eye(ny)
         Qy[:nx, :nx] = -self.sigma[0] * Cb.T @ Cb

@@ -24,19 +24,18 @@ __all__ = ["HybridSystem", "cost_form"]
 
 
 def cost_form(design: Design, nz: int, Q=None, R=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The integrand of the control cost as a quadratic form of `z = (xp, xc, e_y, e_u)`:
-    `xp' Q xp + uhat' R uhat`, `uhat = Cc xc + e_u` the input the plant receives (held between
-    transmissions). Defaults: `Q = I`, `R = 0`, or the design document's `cost`."""
-    plant, ctrl = design.plant, design.controller
-    n, nu, ny = plant.n, plant.nu, plant.ny
+    """The integrand of the control cost as a quadratic form of `z = (x, e)`: `xp' Q xp + uhat' R uhat`, `uhat`
+    the input the plant receives (held between transmissions: `Cc xc + e_u`, or `K (y + e_y)` for a static gain,
+    `ClosedLoop.Cu`). Defaults: `Q = I`, `R = 0`, or the design document's `cost`."""
+    plant = design.plant
+    cl = closed_loop(plant, design.controller)
+    n, nu = plant.n, plant.nu
     base = design.cost or {}
     Q = checks.psd_matrix(base.get("Q", 1.0) if Q is None else Q, "cost Q", n)
     R = checks.psd_matrix(base.get("R", 0.0) if R is None else R, "cost R", nu)
     Sx = np.zeros((n, nz))
     Sx[:, :n] = np.eye(n)
-    Su = np.zeros((nu, nz))
-    Su[:, n : 2 * n] = ctrl.C
-    Su[:, 2 * n + ny :] = np.eye(nu)
+    Su = cl.Cu
     Qc = Sx.T @ Q @ Sx + Su.T @ R @ Su
     return 0.5 * (Qc + Qc.T), Q, R
 
@@ -117,8 +116,12 @@ class HybridSystem:
         n = self.design.plant.n
         Qx = np.zeros((self.nx, self.nx))
         Qx[:n, :n] = self.cost_Q
-        C = self.design.controller.C
-        Qx[n:, n:] = C.T @ self.cost_R @ C
+        if cl.static:  # uhat = K y with e = 0
+            Cux = cl.Cu[:, : self.nx]
+            Qx += Cux.T @ self.cost_R @ Cux
+        else:  # uhat = Cc xc
+            C = cl.Cu[:, n : self.nx]  # Cc, as closed_loop copied it
+            Qx[n:, n:] = C.T @ self.cost_R @ C
         W = tables.finite_horizon_gramian(cl.A1, Qx, horizon)
         x0 = np.asarray(z0, float)[:, : self.nx]
         return np.einsum("ni,ij,nj->n", x0, W, x0)
@@ -158,8 +161,9 @@ class HybridSystem:
             tr = {}  # another rule than the document's: its parameters are not this one's
         scheme = rules.rule_for(kind, tr, sigma=sigma, eps=eps, h=h)
         cl = closed_loop(design.plant, design.controller)
-        nx, ny, nu = cl.A1.shape[0], cl.ny, cl.nu
-        ne = ny + nu
+        scheme.check_loop(cl, "--mode" if mode is not None else "trigger")
+        nx, ny, ne = cl.nx, cl.ny, cl.ne
+        nu = ne - ny  # the inputs that cross the network (none for a static gain)
         F = cl.flow_matrix
         nz = nx + ne
         T_design = float(design.T if T is None else T)
@@ -168,8 +172,7 @@ class HybridSystem:
         if h is None:
             h, h_src = tr.get("h"), "trigger.h"
         user_h = h is not None
-        n = nx // 2
-        Mopen = np.block([[design.plant.A, np.zeros((n, n))], [np.zeros((n, n)), design.controller.A]])
+        Mopen = cl.Mopen  # diag(Ap, Ac): how x flows between transmissions
         with np.errstate(all="ignore"):
             lam = max(np.max(np.abs(np.linalg.eigvals(cl.A1))), np.max(np.abs(np.linalg.eigvals(Mopen))), 1e-12)
         if not math.isfinite(lam):
@@ -188,10 +191,8 @@ class HybridSystem:
             )
         Qc, cost_Q, cost_R = cost_form(design, nz, cost_q, cost_r)
         # the series of the flow inside a step needs |M| h <= 1
-        G = np.zeros((ne, nx))
-        G[:ny, :n] = -design.plant.C
-        G[ny:, n:] = -design.controller.C
-        M = cl.A1 + cl.B1 @ G  # = diag(Ap, Ac): x flows open-loop between transmissions
+        G = cl.G
+        M = Mopen  # = A1 + B1 G: x flows open-loop between transmissions
         Mn = float(np.linalg.norm(M, 2))
         if not scheme.sampled and Mn * h > 1.0:
             if user_h:
@@ -254,8 +255,7 @@ class HybridSystem:
         Qw[n_p:, n_p:] = cost_R
         Cw = np.zeros((n_p + n_u, nz))
         Cw[:n_p, :n_p] = np.eye(n_p)
-        Cw[n_p:, n_p:nx] = design.controller.C
-        Cw[n_p:, nx + ny :] = np.eye(n_u)
+        Cw[n_p:, :] = cl.Cu
         c_rows, cost_tail, cost_degree_needed = tables.cost_rows(
             Fw, Qw, h if not scheme.sampled else min(h, 1.0 / max(Mn, 1e-300)), degree
         )

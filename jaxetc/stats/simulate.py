@@ -116,8 +116,8 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
     design = system.design
     cl = closed_loop(design.plant, design.controller)
     F = cl.flow_matrix
-    nx, ny = system.nx, system.ny
-    n = nx // 2
+    nx = system.nx
+    n = design.plant.n  # x = (xp, xc); xc is empty for a static gain
     mask = system.reset_mask()  # (nodes, nz)
     grid = np.arange(0.0, horizon + 0.5 * dt, dt)
     grid = grid[grid <= horizon * (1 + 1e-12)]
@@ -145,7 +145,8 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
     xp, xc = Z[:, :n], Z[:, n:nx]
     e = Z[:, nx:]
     y = xp @ design.plant.C.T
-    uhat = xc @ design.controller.C.T + e[:, ny:]
+    # K (y + e_y) for a static gain; Cc xc + e_u
+    uhat = Z @ cl.Cu.T if cl.static else xc @ cl.Cu[:, n:nx].T + e[:, system.ny :]
     out = {
         "t": times,
         "transmission": is_ev.astype(int),
