@@ -1,6 +1,7 @@
 """Kernel throughput of two source trees, side by side: alternating child processes on this machine.
 
     python experiments/bench_paired.py --base /path/to/other/checkout [--pairs 3] [--samples 50000]
+    python experiments/bench_paired.py --base . --this-delay 0.005    # a delay's cost against the nominal kernel
 
 Each pair runs the same Monte Carlo job (paper-21b, 20 s, seed 0; `--mode` another rule) once with the base
 tree's `jaxetc` and once with this one's, in that order then the other (a shared, noisy machine: ratios
@@ -24,15 +25,23 @@ sys.meta_path = [f for f in sys.meta_path if "editable" not in type(f).__module_
 import jaxetc
 a = json.loads(sys.argv[1])
 d = jaxetc.load_design(a["design"])
-r = jaxetc.monte_carlo(d, samples=a["samples"], horizon=a["horizon"], seed=0, mode=a["mode"], h=a["h"])
-r = jaxetc.monte_carlo(d, samples=a["samples"], horizon=a["horizon"], seed=1, mode=a["mode"], h=a["h"])
+kw = {"delay": a["delay"]} if a.get("delay") else {}
+r = jaxetc.monte_carlo(d, samples=a["samples"], horizon=a["horizon"], seed=0, mode=a["mode"], h=a["h"], **kw)
+r = jaxetc.monte_carlo(d, samples=a["samples"], horizon=a["horizon"], seed=1, mode=a["mode"], h=a["h"], **kw)
 print(json.dumps({"ics": r.ic_seconds_per_s, "tau_avg": r.tau_avg, "file": jaxetc.__file__}))
 """
 
 
-def run(tree: Path, args) -> dict:
+def run(tree: Path, args, delay=None) -> dict:
     job = json.dumps(
-        {"design": args.design, "samples": args.samples, "horizon": args.horizon, "mode": args.mode, "h": args.h}
+        {
+            "design": args.design,
+            "samples": args.samples,
+            "horizon": args.horizon,
+            "mode": args.mode,
+            "h": args.h,
+            "delay": delay,
+        }
     )
     out = subprocess.run([sys.executable, "-c", JOB, job, str(tree)], capture_output=True, text=True, check=True)
     res = json.loads(out.stdout.strip().splitlines()[-1])
@@ -50,6 +59,13 @@ def main() -> None:
     p.add_argument("--design", default="paper-21b")
     p.add_argument("--mode", default=None)
     p.add_argument("--h", type=float, default=None)
+    p.add_argument(
+        "--this-delay",
+        type=float,
+        default=None,
+        help="run this tree's job with a delay of the held values' updates (s): with --base this very tree, the "
+        "ratio of the delayed to the nominal throughput",
+    )
     a = p.parse_args()
     print(f"{'pair':>4} {'base IC-s/s':>12} {'this IC-s/s':>12} {'ratio':>6}  tau_avg base / this")
     ratios = []
@@ -57,7 +73,7 @@ def main() -> None:
         order = [(a.base.resolve(), "base"), (HERE, "this")]
         if i % 2:
             order.reverse()
-        got = {name: run(tree, a) for tree, name in order}
+        got = {name: run(tree, a, a.this_delay if name == "this" else None) for tree, name in order}
         ratio = got["this"]["ics"] / got["base"]["ics"]
         ratios.append(ratio)
         print(

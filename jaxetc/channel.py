@@ -1,4 +1,11 @@
-"""The network channel between the plant and the controller: lost packets (NumPy only).
+"""The network channel between the plant and the controller: lost packets and a constant delay (NumPy only).
+
+A delay `d` (`--delay D`, `delay=d`): a transmission at `t_k` samples `y(t_k)`, `u(t_k)`, and the held values take
+them at `t_k + d`; until then they keep the previous ones. So `e` is not reset at `t_k` but jumps at `t_k + d` to
+`e = G (x(t_k + d) - x(t_k))` (`G = diag(-Cp, -Cc)`, `-Cp` for a static gain), and `tau` counts from `t_k`. The kernel
+applies the update inside the dwell time (`Phi_(T-d) J_d` in place of `Phi_T`), or inside the sampling period of a
+sampled rule, so `d` must be below the rule's dwell time `T` or period `h` (`check_delay`); a lost packet (with
+`--loss`) updates nothing.
 
 `Loss(p, m)`: each transmission is lost with probability `p`; with `m > 0`, at most `m` consecutive ones are (the
 next is delivered). A lost transmission used the channel: it counts as a transmission, the clock `tau` resets (the
@@ -23,7 +30,18 @@ import numpy as np
 from . import checks
 from .errors import InputError
 
-__all__ = ["Loss", "parse_loss", "splitmix64", "condition_key", "condition_keys", "uniform", "lost_mask", "KEY_PARTS"]
+__all__ = [
+    "Loss",
+    "parse_loss",
+    "parse_delay",
+    "check_delay",
+    "splitmix64",
+    "condition_key",
+    "condition_keys",
+    "uniform",
+    "lost_mask",
+    "KEY_PARTS",
+]
 
 KEY_PARTS = 4  # 16-bit parts of a condition's key in the kernel's queue
 _M64 = (1 << 64) - 1
@@ -119,3 +137,32 @@ def lost_mask(loss: Loss | None, seed: int, gid: int, n: int) -> np.ndarray:
         out[k] = lo
         run = run + 1 if lo else 0
     return out
+
+
+def parse_delay(d, what: str = "--delay") -> float | None:
+    """A constant delay in seconds (a number >= 0, or its text); 0 and None: no delay (today's kernel)."""
+    if d is None:
+        return None
+    if isinstance(d, str):
+        try:
+            d = float(d)
+        except ValueError:
+            raise InputError(f"{what}: expected a delay in seconds (a number >= 0), got {d!r}") from None
+    v = checks.nonneg_number(d, what)
+    return None if v == 0.0 else float(v)
+
+
+def check_delay(d: float, kind: str, uses_dwell: bool, sampled: bool, T: float, what: str = "--delay") -> None:
+    """A delay the kernel supports: below the dwell time `T` of a rule that has one, or below the sampling period
+    `T = h` of a sampled rule (the update comes before the next transmission can). Refused in one line otherwise."""
+    if not (sampled or uses_dwell):
+        raise InputError(
+            f"{what}: a delay needs a rule with a dwell time T > d (rule14, dynamic, or one with a T) or a sampled "
+            f"rule with a period h > d; the rule {kind} has neither"
+        )
+    if not d < T:
+        what_T = "sampling period h" if sampled else "dwell time T"
+        raise InputError(
+            f"{what}: d = {d:g} s is not below the {what_T} = {T:.6g} s (the held values must be updated "
+            "before the next transmission can come)"
+        )

@@ -1,4 +1,5 @@
-"""Examples shipped with jaxetc: the paper's plant (20) and its published designs (Table I)."""
+"""Examples shipped with jaxetc: the paper's plant (20) and its published designs (Table I); the same plant with its
+whole state measured and the state feedback `K = [1, -4]` of Tabuada (2007) and ETCetera's examples."""
 
 from __future__ import annotations
 
@@ -7,12 +8,29 @@ from typing import Any
 
 from .model import Plant
 
-__all__ = ["donkers2012", "PAPER_ROWS", "paper_design", "PLANTS", "DESIGNS"]
+__all__ = ["donkers2012", "tabuada2007", "state_feedback_design", "PAPER_ROWS", "paper_design", "PLANTS", "DESIGNS"]
 
 
 def donkers2012() -> Plant:
     """Example 2 of Donkers & Heemels 2012, the paper's example (20)."""
     return Plant([[0.0, 1.0], [-2.0, 3.0]], [[0.0], [1.0]], [[-1.0, 4.0]])
+
+
+def tabuada2007() -> Plant:
+    """The paper's plant (20) with its whole state measured (`C = I`): the example of Tabuada (IEEE TAC 52(9),
+    2007) and of ETCetera's examples."""
+    return Plant([[0.0, 1.0], [-2.0, 3.0]], [[0.0], [1.0]], [[1.0, 0.0], [0.0, 1.0]])
+
+
+def state_feedback_design() -> dict:
+    """`u = K x_hat`, `K = [1, -4]` (ETCetera's convention: `A + B K = [[0, 1], [-1, -1]]`) on `tabuada2007`, with
+    Tabuada's rule at `sigma = 0.1` (certified; `tests/test_state_feedback.py`)."""
+    return {
+        "plant": tabuada2007().to_dict(),
+        "controller": {"K": [[1.0, -4.0]]},
+        "trigger": {"kind": "tabuada", "sigma": 0.1},
+        "method": "Tabuada 2007, ETCetera's example (state feedback)",
+    }
 
 
 # The paper's section V, as printed (4 digits); `T` as printed (slightly above the MASP of (15): MASP(sqrt(18433), 4.0586) = 0.011355).
@@ -74,5 +92,6 @@ def paper_design(name: str) -> dict:
     }
 
 
-PLANTS = {"donkers2012": donkers2012}
-DESIGNS = {name: (lambda name=name: paper_design(name)) for name in PAPER_ROWS}
+PLANTS = {"donkers2012": donkers2012, "tabuada2007": tabuada2007}
+DESIGNS: dict[str, Any] = {name: (lambda name=name: paper_design(name)) for name in PAPER_ROWS}
+DESIGNS["tabuada2007-sf"] = state_feedback_design

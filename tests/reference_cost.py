@@ -106,3 +106,139 @@ def continuous_cost(design, z0, horizon, Q=1.0, R=0.0):
     f = lambda r: float((v := scipy.linalg.expm(cl.A1 * r) @ x0) @ Qx @ v)  # noqa: E731
     pts = np.linspace(0.0, horizon, 41)
     return sum(scipy.integrate.quad(f, a, b, epsabs=0.0, epsrel=1e-13, limit=200)[0] for a, b in zip(pts[:-1], pts[1:]))
+
+
+def delayed_update(design, z_k, z_d):
+    """The held values take at `t_k + d` the values sampled at `t_k`: `y_hat = Cp xp(t_k)`, `u_hat = Cc xc(t_k)`;
+    `e = (y_hat - y, u_hat - u)` at `t_k + d` from the states `z_k` (at `t_k`) and `z_d` (at `t_k + d`), written
+    from the definition of `e` (model (5))."""
+    n = design.plant.n
+    Cp, Cc = design.plant.C, design.controller.C
+    ny = Cp.shape[0]
+    z = np.array(z_d, float)
+    z[2 * n : 2 * n + ny] = Cp @ z_k[:n] - Cp @ z_d[:n]
+    z[2 * n + ny :] = Cc @ z_k[n : 2 * n] - Cc @ z_d[n : 2 * n]
+    return z
+
+
+def reference_delay(design, z0, d, horizon=20.0, scan=None, Q=1.0, R=0.0):
+    """Rule (14) with a constant delay `d < T` of the held values' updates, afresh: after a transmission at `t_k`
+    (nothing changes then) the state flows for `d`, the held values take the values sampled at `t_k`
+    (`delayed_update`), the state flows on; no transmission before `t_k + T`, one at `t_k + T` if `phi >= 0` there,
+    else at the first crossing after (a scan of step `scan`, brentq). The cost by adaptive quadrature on every
+    piece of flow, `|x|` at H/2 and H. Returns `(events, cost, decay_rate)` over `[0, horizon]`."""
+    import scipy.optimize
+
+    F, Qc, nx, ny, nu, cl = _blocks(design, Q, R)
+    ne = ny + nu
+    Qphi = np.zeros((nx + ne, nx + ne))
+    Qphi[:nx, :nx] = -design.eps1 * cl.Cbar.T @ cl.Cbar
+    Qphi[nx:, nx:] = design.gamma**2 * np.eye(ne)
+    T = design.T
+    scan = scan or T / 64
+
+    def flow(z, s):
+        return scipy.linalg.expm(F * s) @ z
+
+    def phi(z):
+        return float(z @ Qphi @ z)
+
+    def next_event(zs, ts, t):
+        """The next transmission after the one at `t` (the flow from `zs` at `ts`), or inf beyond the horizon."""
+        if t + T > horizon:
+            return np.inf
+        if phi(flow(zs, t + T - ts)) >= 0:
+            return t + T
+        a = T
+        while phi(flow(zs, t + a + scan - ts)) < 0:
+            a += scan
+            if t + a > horizon:
+                return np.inf
+        return t + scipy.optimize.brentq(
+            lambda s: phi(flow(zs, t + s - ts)), a, a + scan, xtol=1e-14, rtol=4 * np.finfo(float).eps
+        )
+
+    pieces, events = [], []  # pieces: (start, state there, end) of the flow between breakpoints
+    z, t, pending = np.asarray(z0, float), 0.0, False
+    while True:
+        if pending:  # the update of the transmission at t comes at t + d
+            if t + d >= horizon:
+                pieces.append((t, z, horizon))
+                break
+            pieces.append((t, z, t + d))
+            zs, ts = delayed_update(design, z, flow(z, d)), t + d
+        else:
+            zs, ts = z, t
+        te = next_event(zs, ts, t)
+        if te > horizon:
+            pieces.append((ts, zs, horizon))
+            break
+        pieces.append((ts, zs, te))
+        events.append(te)
+        z, t, pending = flow(zs, te - ts), te, True
+    cost, probes = 0.0, {}
+    for t0, za, t1 in pieces:
+        if t1 > t0:
+            val, _ = scipy.integrate.quad(
+                lambda r: float((v := flow(za, r)) @ Qc @ v),  # noqa: B023 (called within the iteration)
+                0.0,
+                t1 - t0,
+                epsabs=0.0,
+                epsrel=1e-13,
+                limit=200,
+            )
+            cost += val
+        for name, tp in (("half", 0.5 * horizon), ("end", horizon)):
+            if t0 < tp <= t1 and name not in probes:
+                probes[name] = np.linalg.norm(flow(za, tp - t0)[:nx])
+    decay = (np.log(probes["end"]) - np.log(probes["half"])) / (0.5 * horizon)
+    return np.array(events), cost, decay
+
+
+def reference_delay_sampled(design, z0, d, h, horizon, always=False, Q=1.0, R=0.0):
+    """PETC (rule (14)'s condition `phi >= 0` at the samples `k h`; every sample when `always`, periodic) with a
+    delay `d < h` of the held values' updates, afresh: the sample indices of the transmissions, the cost by
+    quadrature, the decay rate from `|x|` at H/2 and H."""
+    F, Qc, nx, ny, nu, cl = _blocks(design, Q, R)
+    ne = ny + nu
+    Qphi = np.zeros((nx + ne, nx + ne))
+    Qphi[:nx, :nx] = -design.eps1 * cl.Cbar.T @ cl.Cbar
+    Qphi[nx:, nx:] = design.gamma**2 * np.eye(ne)
+
+    def flow(z, s):
+        return scipy.linalg.expm(F * s) @ z
+
+    pieces, idx = [], []
+    z, t, pending, k = np.asarray(z0, float), 0.0, False, 0
+    while t < horizon:
+        if pending:
+            pieces.append((t, z, min(t + d, horizon)))
+            zs, ts = delayed_update(design, z, flow(z, d)), t + d
+        else:
+            zs, ts = z, t
+        t1 = (k + 1) * h
+        if ts < horizon:
+            pieces.append((ts, zs, min(t1, horizon)))
+        if t1 > horizon:
+            break
+        z, t, k = flow(zs, t1 - ts), t1, k + 1
+        pending = always or float(z @ Qphi @ z) >= 0
+        if pending:
+            idx.append(k)
+    cost, probes = 0.0, {}
+    for t0, za, t1 in pieces:
+        if t1 > t0:
+            val, _ = scipy.integrate.quad(
+                lambda r: float((v := flow(za, r)) @ Qc @ v),  # noqa: B023 (called within the iteration)
+                0.0,
+                t1 - t0,
+                epsabs=0.0,
+                epsrel=1e-13,
+                limit=200,
+            )
+            cost += val
+        for name, tp in (("half", 0.5 * horizon), ("end", horizon)):
+            if t0 < tp <= t1 and name not in probes:
+                probes[name] = np.linalg.norm(flow(za, tp - t0)[:nx])
+    decay = (np.log(probes["end"]) - np.log(probes["half"])) / (0.5 * horizon)
+    return np.array(idx), cost, decay

@@ -121,6 +121,12 @@ def test_guarantee_holds_and_bounds_the_intervals():
     assert r.figures["decay_rate"]["quantiles"]["1"] < 0
 
 
+def test_shipped_example():
+    d = jaxetc.load_design("tabuada2007-sf")
+    assert d.to_dict()["controller"] == {"K": K} and d.plant.to_dict() == doc()["plant"]
+    assert jaxetc.guarantee(d)["status"] == "holds"
+
+
 def test_guarantee_refused_or_not_covered():
     assert jaxetc.guarantee(jaxetc.load_design(doc(0.3)))["status"] == "fails"  # no P certifies sigma = 0.3 here
     for trig in ({"h": 0.05}, {"T": 0.05}):

@@ -65,6 +65,17 @@ def loss(value: str):
         raise argparse.ArgumentTypeError(msg[len("--loss: ") :] if msg.startswith("--loss: ") else msg) from None
 
 
+def delay(value: str):
+    """`--delay D` (seconds, jaxetc.channel), checked when the command line is parsed."""
+    from ..channel import parse_delay
+
+    try:
+        return parse_delay(value)
+    except InputError as exc:
+        msg = str(exc)
+        raise argparse.ArgumentTypeError(msg[len("--delay: ") :] if msg.startswith("--delay: ") else msg) from None
+
+
 def typed(fn, name, **kw):
     return _Typed(fn, name, **kw)
 
@@ -143,6 +154,14 @@ def add_sim_options(p, samples: bool = False):
         metavar="P[:M]",
         help="lost packets: each transmission lost with probability P in [0, 1), at most M in a row (default none); "
         "a lost one resets the clock but not the held values (jaxetc/channel.py)",
+    )
+    p.add_argument(
+        "--delay",
+        type=delay,
+        default=None,
+        metavar="D",
+        help="a constant delay in seconds between a transmission and the update of the held values, below the "
+        "rule's dwell time T (default none; jaxetc/channel.py)",
     )
     p.add_argument(
         "--dtype", choices=("float64", "float32"), default="float64", help="arithmetic of the kernel (default float64)"

@@ -98,7 +98,15 @@ def design_and_system(a):
     cr = getattr(a, "cost_r", None)
     try:
         system = HybridSystem.from_design(
-            design, mode=a.mode, h=a.h, sigma=a.dh_sigma, eps=a.dh_eps, cost_q=cq, cost_r=cr, loss=a.loss
+            design,
+            mode=a.mode,
+            h=a.h,
+            sigma=a.dh_sigma,
+            eps=a.dh_eps,
+            cost_q=cq,
+            cost_r=cr,
+            loss=a.loss,
+            delay=getattr(a, "delay", None),
         )
     except (OverflowError, ZeroDivisionError) as exc:  # a table of the simulator beyond float64
         kind = a.mode or design.trigger_extra.get("kind", "rule14")
@@ -109,11 +117,19 @@ def design_and_system(a):
             + (f", --h {h:.3g}" if h is not None else "")
             + "; a smaller --h or T"
         ) from None
+    notes = []
     if system.loss is not None:
-        g["channel"] = (
+        notes.append(
             f"nominal: Theorem 1 assumes every packet arrives; {system.loss.p:g} of the transmissions are lost here "
             "(--loss), which it does not cover"
         )
+    if system.delay is not None:
+        notes.append(
+            f"nominal: Theorem 1 assumes no delay; the held values are updated {system.delay:g} s after each "
+            "transmission here (--delay), which it does not cover"
+        )
+    if notes:
+        g["channel"] = "; ".join(notes)
     return design, g, system
 
 
@@ -267,6 +283,8 @@ def cmd_evaluate(a):
     summary["design_T"] = design.T
     if system.loss is not None:
         summary["loss"] = system.loss.to_dict()
+    if system.delay is not None:
+        summary["delay"] = system.delay
     summary["guarantee"] = g
     if od is not None:
         write_text(od.path("summary.json"), dumps(summary, indent=2) + "\n")

@@ -189,6 +189,7 @@ def cmd_compare(a):
             executor=executor,
             progress=not a.quiet,
             loss=a.loss,
+            delay=a.delay,
         )
     if od is not None:
         buf = io.StringIO()
@@ -213,6 +214,11 @@ def cmd_compare(a):
         print(
             f"  lost packets: {res.loss['p']:g} of the transmissions (the same draws for every rule); the guarantees "
             "are the nominal loop's: Theorem 1 assumes every packet arrives"
+        )
+    if res.delay is not None:
+        print(
+            f"  delay: the held values are updated {res.delay:g} s after each transmission, for every rule; the "
+            "guarantees are the nominal loop's: Theorem 1 assumes no delay"
         )
     print(
         f"  {'rule':<34} {'guarantee':>12} {'T':>9} {'tau_min':>9} {'tau_avg [95% CI]':>28} {'cost':>9} {'cost/cont':>9} "
@@ -386,6 +392,13 @@ def add_parsers(sub):
         default=None,
         metavar="P[:M]",
         help="lost packets, the same draws for every rule (common random numbers; jaxetc/channel.py)",
+    )
+    p.add_argument(
+        "--delay",
+        type=A.delay,
+        default=None,
+        metavar="D",
+        help="a constant delay in seconds of the held values' updates, for every rule (below each one's dwell time)",
     )
     p.add_argument(
         "--out", default=None, metavar="DIR", help="folder for compare.csv, compare.json, compare.png, written whole"

@@ -77,6 +77,7 @@ class FlowStep(NamedTuple):
     loc_err: jax.Array  # the error estimate of this step's localisation (0 where none)
     found: jax.Array  # a crossing was localised in this step (within the horizon)
     params: dict  # the kernel's traced inputs (HybridSystem.params)
+    pend: jax.Array | None = None  # the dwell time holds a delayed update (jaxetc.channel; delay only)
 
 
 class SampledStep(NamedTuple):
@@ -90,6 +91,7 @@ class SampledStep(NamedTuple):
     scale: jax.Array | None
     horizon: jax.Array
     params: dict
+    pend: jax.Array | None = None  # the period holds a delayed update d after t0 (jaxetc.channel; delay only)
 
 
 class Transmission(NamedTuple):
@@ -388,7 +390,10 @@ class Probes(Accumulator):
     control = True
 
     def init(self, N, dt, cfg):
-        return {"zh": jnp.zeros((cfg.nz, N), dt), "sh": jnp.stack([jnp.full((N,), jnp.nan, dt), jnp.zeros((N,), dt)])}
+        st = {"zh": jnp.zeros((cfg.nz, N), dt), "sh": jnp.stack([jnp.full((N,), jnp.nan, dt), jnp.zeros((N,), dt)])}
+        if cfg.delay:
+            st["ph"] = jnp.zeros((N,), bool)  # the piece holding H / 2 starts with a delayed update
+        return st
 
     def on_step(self, st, pooled, c):
         half_t = 0.5 * c.horizon
@@ -397,10 +402,16 @@ class Probes(Accumulator):
         else:  # the period [t0, t0 + h): the probe's offset from t0 is the host's (run.kernel_params)
             half = c.covered & (c.t0 <= half_t) & (half_t < c.t_end)
         sh = jnp.stack([half_t - c.t0, c.scale[1]])
-        return {"zh": jnp.where(half[None], c.z0, st["zh"]), "sh": jnp.where(half[None], sh, st["sh"])}, pooled
+        out = {"zh": jnp.where(half[None], c.z0, st["zh"]), "sh": jnp.where(half[None], sh, st["sh"])}
+        if "ph" in st:
+            out["ph"] = jnp.where(half, c.pend, st["ph"])
+        return out, pooled
 
     def write_out(self, vals, lane):
-        return {**vals, "ze": lane["z"], "se": jnp.concatenate([lane["t"][None], lane["scale"]])}
+        out = {**vals, "ze": lane["z"], "se": jnp.concatenate([lane["t"][None], lane["scale"]])}
+        if lane.get("pend") is not None:
+            out["pe"] = lane["pend"]
+        return out
 
     def finish(self, res, p, cfg, horizon):
         """`lnx_half`, `lnx_end` (log |x| with the state's scale) and `cost_end` (the cost over the last piece,
@@ -413,9 +424,14 @@ class Probes(Accumulator):
             xh = p["Phi_half"][:nx] @ zh
             xe = p["Phi_end"][:nx] @ ze
             ce = _packed_dot(p["K_end"], ze)
+            if cfg.delay:  # the pieces that hold a delayed update (run.kernel_params)
+                ph, pe = res.pop("ph"), res.pop("pe")
+                xh = jnp.where(ph[None], p["delay_Phi_half"][:nx] @ zh, xh)
+                xe = jnp.where(pe[None], p["delay_Phi_end"][:nx] @ ze, xe)
+                ce = jnp.where(pe, _packed_dot(p["delay_K_end"], ze), ce)
         else:
-            xh, _ = _advance(p, cfg, zh, jnp.nan_to_num(rh), cost=False)
-            xe, ce = _advance(p, cfg, ze, jnp.nan_to_num(re), cost=True)
+            xh, _ = _advance(p, cfg, zh, jnp.nan_to_num(rh), cost=False, pend=res.pop("ph", None))
+            xe, ce = _advance(p, cfg, ze, jnp.nan_to_num(re), cost=True, pend=res.pop("pe", None))
         ln2 = float(np.log(2.0))
         res["lnx_half"] = 0.5 * ln2 * sh[1] + 0.5 * jnp.log(rows_sum(xh * xh, 0))
         res["lnx_end"] = 0.5 * ln2 * se[2] + 0.5 * jnp.log(rows_sum(xe * xe, 0))
@@ -423,12 +439,21 @@ class Probes(Accumulator):
         return res
 
 
-def _advance(p, cfg, z, r, cost):
+def _advance(p, cfg, z, r, cost, pend=None):
     """`x(r)` from states `z` (nz, M) flowing for `r` (M,) seconds without a transmission: `k = floor(r / h)`
     periods of `exp(F h)` (with `K(h)` for the cost), then the series of the flow over the rest; and the
-    cost integral over `[0, r]`."""
+    cost integral over `[0, r]`. `pend`: where a delayed update is due at `d` (`r >= d`), it is applied first
+    (`J_d`, with the cost `K(d)` over `[0, d]`)."""
     from .parts import state_at
 
+    c0 = None
+    if pend is not None:
+        d = p["delay_d"]
+        go = pend & (r >= d)
+        if cost:
+            c0 = jnp.where(go, _packed_dot(p["delay_K"], z), 0.0)
+        z = jnp.where(go[None], p["delay_J"] @ z, z)
+        r = jnp.where(go, r - d, r)
     h = p["h"]
     k = jnp.floor(r / h).astype(jnp.int64)
     zero = jnp.zeros_like(r)
@@ -445,6 +470,8 @@ def _advance(p, cfg, z, r, cost):
     zr = state_at(p["Wt"], p["R"], z, rho, cfg.taylor)
     if cost:
         c = c + _poly_integral(_cost_poly(p, z), rho / h)
+        if c0 is not None:
+            c = c + c0
     return zr[: cfg.nx], c
 
 
@@ -470,9 +497,14 @@ class Cost(Accumulator):
             prods, _ = packed_products(small_matmul(c.params["Cw"], c.za))
             ww = jnp.stack(prods)
             dwell = small_matmul(c.params["cost_dwell_row"][None], ww)[0]
+            if c.pend is not None:  # [t0, t0 + d] from the state at the transmission, [t0 + d, ta] from w at ta
+                late = small_matmul(c.params["delay_dwell_row"][None], ww)[0] + _packed_dot(c.params["delay_K"], c.z0)
+                dwell = jnp.where(c.pend, late, dwell)
             piece = _poly_integral(small_matmul(c.params["cost_rows"], ww), c.sig_hi) + jnp.where(c.dwell, dwell, 0.0)
         else:
             piece = _packed_dot(c.params["K_h"], c.z0)
+            if c.pend is not None:  # the period holds a delayed update
+                piece = jnp.where(c.pend, _packed_dot(c.params["delay_Kp"], c.z0), piece)
         # the last piece, to the horizon, comes from the probe
         return {"cost": st["cost"] + jnp.where(c.covered & ~c.final, c.scale[0] * piece, 0.0)}, pooled
 

@@ -90,6 +90,7 @@ class Cfg:
     loss: bool = False  # lost packets (jaxetc.channel): each lane carries its condition's key
     loss_max: int = 0  # at most this many consecutive losses (0: no limit)
     kmax: int = 0  # a sampled rule's transmission forced kmax periods after the last (0: none)
+    delay: bool = False  # a constant delay: the held values are updated d after a transmission (jaxetc.channel)
 
     def accumulators(self):
         return accumulators_for(self.max_events, self.histogram, self.control, self.n_nodes)
@@ -112,6 +113,7 @@ class Lanes(NamedTuple):
     key: Any = None  # (N,) uint64: the condition's key for its losses (jaxetc.channel; loss only)
     lost_run: Any = None  # (N,) int32: consecutive losses so far (loss with a limit only)
     k_tx: Any = None  # (N,) int64: the sample index of the last transmission (kmax only)
+    pend: Any = None  # (N,) bool: the lane's dwell time holds the delayed update of its last transmission (delay only)
 
 
 class Carry(NamedTuple):
@@ -156,6 +158,7 @@ def make_kernel(cfg: Cfg):
             key=parts.lane_keys(z0[:N, nz + n_mem :].T) if cfg.loss else None,
             lost_run=jnp.zeros((N,), jnp.int32) if cfg.loss and cfg.loss_max else None,
             k_tx=jnp.zeros((N,), jnp.int64) if cfg.kmax else None,
+            pend=jnp.zeros((N,), bool) if cfg.delay else None,
             t=zeros,
             k=jnp.zeros((N,), jnp.int64),
             dwell=jnp.full((N,), cfg.dwell),
@@ -204,6 +207,8 @@ def make_kernel(cfg: Cfg):
             "z": L.z[:, lanes_idx],
             "t": L.t[lanes_idx],
             "scale": None if L.scale is None else L.scale[:, lanes_idx],
+            # the last piece starts with a dwell time that holds a delayed update (delay only)
+            "pend": None if L.pend is None else L.pend[lanes_idx],
         }
         return [a.write_out({k: v[..., lanes_idx] for k, v in s.items()}, lane) for a, s in zip(accs, c.acc)]
 
@@ -241,7 +246,7 @@ def make_kernel(cfg: Cfg):
         mask = jnp.zeros((N,), bool).at[ridx].set(True, mode="drop")
         upd = {
             f: jnp.where(mask, getattr(fresh_lanes, f), getattr(L, f))
-            for f in ("t", "k", "dwell", "status", "steps", "scale", "lost_run", "k_tx")
+            for f in ("t", "k", "dwell", "status", "steps", "scale", "lost_run", "k_tx", "pend")
             if getattr(L, f) is not None
         }
         lanes = L._replace(
@@ -298,7 +303,12 @@ def make_kernel(cfg: Cfg):
         keep = 1.0 - p["reset"]
         active = ~L.done
         z = L.z
-        z1 = p["Phi_h"] @ z
+        pend = None
+        if cfg.delay:  # a period that follows a delivered transmission holds its update, d after it
+            pend = active & L.pend
+            z1 = jnp.where(pend[None], p["delay_DT"] @ z, p["Phi_h"] @ z)
+        else:
+            z1 = p["Phi_h"] @ z
         k1 = L.k + 1
         t1 = k1.astype(dt) * h
         inside = active & (k1 <= k_last)
@@ -317,14 +327,19 @@ def make_kernel(cfg: Cfg):
         # a lost transmission used the channel but changed no held value
         sent, upd = delivered(p, c, fire, nodes)
         upd.update(kmax_upd)
-        zn = jnp.where(fire[None], parts.jump(z1, sent, keep), z1)
+        # with a delay nothing changes at the sample: the update comes d later, within the next period
+        zn = z1 if cfg.delay else jnp.where(fire[None], parts.jump(z1, sent, keep), z1)
         final = active & (k1 >= k_last + 1)  # this period holds the horizon (k_last h <= H < k1 h)
-        ctx = SampledStep(covered=active, t0=L.t, z0=z, t_end=t1, final=final, scale=L.scale, horizon=horizon, params=p)
+        ctx = SampledStep(
+            covered=active, t0=L.t, z0=z, t_end=t1, final=final, scale=L.scale, horizon=horizon, params=p, pend=pend
+        )
         acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=t1, nodes=nodes, n_before=None, t_last=None))
         done = L.done | (active & (k1 >= k_last))
         if cfg.control:
             done = L.done | final  # the last period to the horizon is covered for the cost and decay rate
         move = active & ~final if cfg.control else active  # a lane's last period leaves its state at its start
+        if cfg.delay:  # a lane that does not move keeps its state, and the update pending in it
+            upd["pend"] = jnp.where(move, fire & parts.rows_any(sent, 0), L.pend)
         lanes = L._replace(
             k=jnp.where(move, k1, L.k),
             t=jnp.where(move, t1, L.t),
@@ -349,7 +364,13 @@ def make_kernel(cfg: Cfg):
         active = ~L.done
         z, t = L.z, L.t
         dwell = L.dwell & active
-        za = jnp.where(dwell[None], p["Phi_T"] @ z, z)  # start of the step to check
+        if cfg.delay:  # after a delivered transmission the dwell time holds the update of the held values
+            pend = dwell & L.pend
+            zT = jnp.where(pend[None], p["delay_DT"] @ z, p["Phi_T"] @ z)
+            za = jnp.where(dwell[None], zT, z)
+        else:
+            pend = None
+            za = jnp.where(dwell[None], p["Phi_T"] @ z, z)  # start of the step to check
         zb = p["Phi_h"] @ za  # its end, h later
         ta = jnp.where(dwell, t + T, t)
         P, Bc, nrm2 = parts.trigger_poly(p["WB"], off, p["off_basis"], za, nn, D1)
@@ -410,7 +431,11 @@ def make_kernel(cfg: Cfg):
         z_star = parts.state_at(p["Wt"], p["R"], za, s_safe, cfg.taylor)
         # a lost transmission used the channel (tau resets) but changed no held value (e kept)
         sent, upd = delivered(p, c, fire, nodes)
-        zj = parts.jump(jnp.where(at_a[None], za, z_star), sent, keep)
+        if cfg.delay:  # nothing changes at the transmission: the update comes d later, inside the dwell time
+            zj = jnp.where(at_a[None], za, z_star)
+            pend_next = jnp.where(fire, parts.rows_any(sent, 0), L.pend & deferred)
+        else:
+            zj = parts.jump(jnp.where(at_a[None], za, z_star), sent, keep)
         in_h = fire_t <= horizon
         z_next = jnp.where(fire[None], zj, jnp.where(adv[None], zb, z))
         eta_next = None
@@ -445,10 +470,13 @@ def make_kernel(cfg: Cfg):
             loc_err=le,
             found=found & in_h,
             params=p,
+            pend=None if pend is None else pend & covered,
         )
         ev = fire & in_h
         acc, pooled = apply(c, ctx, Transmission(ev=ev, t_ev=fire_t, nodes=nodes, n_before=None, t_last=None))
         move = active & ~final if cfg.control else active  # a lane's last piece leaves its state at its start
+        if cfg.delay:  # a lane that does not move keeps its state, and the update pending in it
+            upd["pend"] = jnp.where(move, pend_next, L.pend)
         lanes = L._replace(
             t=jnp.where(move, t_next, t),
             dwell=jnp.where(active, (fire & cfg.dwell) | (dwell & deferred), L.dwell),

@@ -48,6 +48,7 @@ def make_cfg(
         always=system.rule.always,
         memory=system.memory is not None,
         loss=system.loss is not None,
+        delay=system.delay is not None,
         kmax=system.rule.forced_after if system.sampled else 0,
         loss_max=system.loss.m if system.loss is not None else 0,
         capacity=int(capacity),
@@ -74,6 +75,17 @@ def kernel_params(system: HybridSystem, cfg: Cfg, horizon: float) -> dict:
         ke = sampling_instants(h, horizon)
         Phi_end, K_end = tables.van_loan(F, Qc, max(horizon - ke * h, 0.0))
         p["Phi_end"], p["K_end"] = Phi_end, tables.pack_upper(K_end)
+        if system.delay is not None:  # the same offsets from a sample whose delayed update is due d after it
+            d, J = system.delay, system.params["delay_J"]
+            r = max(0.5 * horizon - kh * h, 0.0)
+            p["delay_Phi_half"] = tables.expm(F * (r - d)) @ J if r >= d else p["Phi_half"]
+            r = max(horizon - ke * h, 0.0)
+            if r >= d:
+                Phi_r, K_r = tables.van_loan(F, Qc, r - d)
+                K_d = tables.van_loan(F, Qc, d)[1]
+                p["delay_Phi_end"], p["delay_K_end"] = Phi_r @ J, tables.pack_upper(K_d + J.T @ K_r @ J)
+            else:
+                p["delay_Phi_end"], p["delay_K_end"] = Phi_end, p["K_end"]
     # the loss probability stays float64 whatever the dtype: the kernel's draws are float64, compared with the same
     # p as the host's (jaxetc.channel.lost_mask)
     return {k: np.asarray(v, dtype="float64" if k == "loss_p" else cfg.dtype) for k, v in p.items()}

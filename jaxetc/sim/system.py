@@ -64,6 +64,7 @@ class HybridSystem:
     cost_R: np.ndarray = None  # type: ignore[assignment]
     memory: Memory | None = None  # a dynamic rule's internal variable (rules.Memory)
     loss: channel.Loss | None = None  # lost packets (jaxetc.channel); None: every packet arrives
+    delay: float | None = None  # a constant delay between a transmission and the update of the held values (s)
 
     @property
     def nz(self) -> int:
@@ -138,6 +139,7 @@ class HybridSystem:
         cost_q=None,
         cost_r=None,
         loss=None,
+        delay=None,
     ) -> HybridSystem:
         """Build the simulator's matrices for a design.
 
@@ -152,8 +154,12 @@ class HybridSystem:
         - `cost_q`, `cost_r`: the weights of the control cost (scalars times identity or matrices;
           default the design's `cost`, else `Q = I`, `R = 0`).
         - `loss`: lost packets, `jaxetc.channel.Loss` or `"P[:M]"` (default none).
+        - `delay`: a constant delay `d` (seconds) between a transmission at `t_k` and the update of the held values
+          at `t_k + d` with the values sampled at `t_k` (`e(t_k + d) = G (x(t_k + d) - x(t_k))`); `d` must be below
+          the rule's dwell time (no transmission can come before the update). 0 or None: none (today's kernel).
         """
         loss = channel.parse_loss(loss)
+        delay = channel.parse_delay(delay)
         design = load_design(design)
         tr = design.trigger_dict()  # the rule reads its parameters there (T, gamma, eps1 and its own)
         kind = rules.canonical(mode or tr.get("kind", rules.DEFAULT))
@@ -182,6 +188,8 @@ class HybridSystem:
         h = checks.positive_number(h, "--h", unit=" (seconds)")
         if scheme.uses_dwell and not (math.isfinite(Tdw) and Tdw > 0):
             raise InputError(f"trigger.T: expected a positive dwell time for the rule {kind}, got {Tdw}")
+        if delay is not None:
+            channel.check_delay(delay, kind, scheme.uses_dwell, scheme.sampled, h if scheme.sampled else Tdw)
         Qs, offsets = scheme.forms(design, cl, nz)
         mem = scheme.memory(design, cl, nz)
         if mem is not None and (scheme.sampled or not scheme.homogeneous or any(o != 0 for o in offsets)):
@@ -302,6 +310,11 @@ class HybridSystem:
         }
         if loss is not None and loss.active:
             params["loss_p"] = np.float64(loss.p)
+        if delay is not None:
+            if len(Qs) != 1:
+                raise InputError(f"--delay: the rule {kind} has {len(Qs)} nodes; a delay is supported for one node")
+            span = h if scheme.sampled else Tdw  # the update comes within the dwell time, or within the period
+            params.update(tables.delay_tables(F, Qc, G, scheme.reset_mask(nx, ny, nu)[0], nx, delay, span, Fw, Qw))
         if mem is not None:
             exd = ex[: degree + 1]
             params.update(
@@ -334,5 +347,6 @@ class HybridSystem:
             cost_Q=cost_Q,
             cost_R=cost_R,
             memory=mem,
+            delay=delay,
             loss=loss if loss is not None and loss.active else None,
         )

@@ -238,3 +238,33 @@ def finite_horizon_gramian(A, Q, H):
     else:
         _, W = van_loan(A, Q, H)
     return 0.5 * (W + W.T)
+
+
+def delay_tables(F, Qc, G, mask, nx: int, d: float, T: float, Fw, Qw) -> dict:
+    """What the kernel needs for a constant delay `d < T` (`jaxetc.channel`): with `z(t_k)` the state at a
+    transmission (not reset), the update at `t_k + d` is `z+ = J_d z(t_k)`: `x` flowed for `d`, and the components
+    of `e` the transmission resets (`mask`) set to `G (x(t_k + d) - x(t_k))`, the others flowed. Then
+    - `delay_DT = exp(F (T - d)) J_d`: the dwell time in one product (in place of `Phi_T` after a delivered
+      transmission);
+    - `delay_J`, `delay_K = K(d)` (Van Loan): the update and the cost over `[t_k, t_k + d]`, for the probes;
+    - `delay_dwell_row`: the cost over `[t_k + d, t_k + T]` as a form of `w = Cw z` at `t_k + T` (as
+      `cost_dwell_row` over the whole dwell time), the cost over `[t_k, t_k + d]` being `z(t_k)' K(d) z(t_k)`;
+    - `delay_Kp`: the cost over `[t_k, t_k + T]` as a form of `z(t_k)`, `K(d) + J_d' K(T - d) J_d` (a sampled rule's
+      period, `T = h`)."""
+    Phi_d, K_d = van_loan(F, Qc, d)
+    m = np.asarray(mask, float)[nx:]
+    J = np.array(Phi_d, float)
+    dx = Phi_d[:nx] - np.eye(nx, F.shape[0])  # x(t_k + d) - x(t_k)
+    J[nx:] = (1.0 - m)[:, None] * Phi_d[nx:] + m[:, None] * (G @ dx)
+    Ts = T - d
+    Einv = expm(-Fw * Ts)
+    row = pack_upper(Einv.T @ van_loan(Fw, Qw, Ts)[1] @ Einv)
+    Phi_s, K_s = van_loan(F, Qc, Ts)
+    return {
+        "delay_DT": Phi_s @ J,
+        "delay_Kp": pack_upper(K_d + J.T @ K_s @ J),
+        "delay_J": J,
+        "delay_K": pack_upper(K_d),
+        "delay_dwell_row": row,
+        "delay_d": np.float64(d),
+    }

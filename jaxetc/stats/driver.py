@@ -136,6 +136,7 @@ def _system_of(spec):
                 cost_q=spec["cost_q"],
                 cost_r=spec["cost_r"],
                 loss=spec.get("loss"),
+                delay=spec.get("delay"),
             )
         )
     return _SYSTEMS[key]
@@ -409,6 +410,8 @@ def run_key(spec: dict) -> str:
     }
     if spec.get("loss") is not None:
         blob["loss"], blob["loss_seed"] = spec["loss"], spec["loss_seed"]
+    if spec.get("delay") is not None:
+        blob["delay"] = spec["delay"]
     if spec.get("z0") is not None:
         blob["z0"] = hashlib.sha256(np.ascontiguousarray(spec["z0"], float).tobytes()).hexdigest()
     from ..outputs import dumps
@@ -446,6 +449,7 @@ def monte_carlo(
     rows_sink=None,
     force_store: bool = False,
     loss=None,
+    delay=None,
 ):
     """Monte Carlo evaluation: `samples` initial conditions uniform in the ball of `radius` in `(x, e)`
     space with `tau(0) = 0` (Table I's protocol), or the given `z0` (array (N, nz)).
@@ -463,6 +467,8 @@ def monte_carlo(
       results); `rows_sink(chunk_result)` receives each chunk's rows as it finishes (in chunk order).
     - `loss`: lost packets (`jaxetc.channel.Loss`, or `"P[:M]"`): transmission k of condition i is lost by a
       counter-based draw of (`seed`, i, k), the same whatever the chunks, devices or cluster.
+    - `delay`: a constant delay (s) between a transmission and the update of the held values (`jaxetc.channel`),
+      below the rule's dwell time.
     - `store`: a folder (or `ChunkStore`) where finished chunks are kept; a rerun with the same arguments
       computes only the missing ones (without `chunk_size`, in the store's chunks); a store of another run is
       refused, or discarded with `force_store=True`. `executor` runs the chunks elsewhere: a
@@ -474,12 +480,13 @@ def monte_carlo(
     from .result import MonteCarloResult
 
     ex = as_executor(executor, "executor") if executor is not None else as_executor(client, "client")
-    from ..channel import parse_loss
+    from ..channel import parse_delay, parse_loss
 
     loss = parse_loss(loss, "loss")
+    delay = parse_delay(delay, "delay")
     if isinstance(design, HybridSystem):
         system = design
-        if cost_q is not None or cost_r is not None or loss is not None:
+        if cost_q is not None or cost_r is not None or loss is not None or delay is not None:
             system = HybridSystem.from_design(
                 system.design.with_trigger(kind=system.kind, **system.rule.fields()),
                 system.kind,
@@ -487,9 +494,12 @@ def monte_carlo(
                 cost_q=system.cost_Q if cost_q is None else cost_q,
                 cost_r=system.cost_R if cost_r is None else cost_r,
                 loss=system.loss if loss is None else loss,
+                delay=system.delay if delay is None else delay,
             )
     else:
-        system = HybridSystem.from_design(design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss)
+        system = HybridSystem.from_design(
+            design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss, delay=delay
+        )
     horizon = checks.positive_number(horizon, "horizon", unit=" (seconds)")
     if dtype not in ("float64", "float32"):
         raise InputError(f"dtype: expected 'float64' or 'float32', got {dtype!r}")
@@ -565,6 +575,8 @@ def monte_carlo(
         if system.loss is not None:  # only then: the keys of runs without losses stay what they were
             spec["loss"] = system.loss.to_dict()
             spec["loss_seed"] = int(checks.seed(seed))
+        if system.delay is not None:
+            spec["delay"] = system.delay
         spec["key"] = run_key(spec)
         return spec
 

@@ -126,22 +126,36 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
     order = np.lexsort((~is_ev, times))  # at a tie the transmission first (both rows: the state after it)
     times, is_ev = times[order], is_ev[order]
     ev_index = np.searchsorted(events, times, side="right")  # transmissions at or before each point
-    # the states after each transmission
+    # the states after each transmission (with a delay: at it, not reset, and a breakpoint d later at the update)
     zk = [np.asarray(z0, float)]
     tk = [0.0]
+    bz, bt = [zk[0]], [0.0]  # the breakpoints of the flow: transmissions and delayed updates
+    d = system.delay
     z = zk[0]
     for i, te in enumerate(events):
-        z = scipy.linalg.expm(F * (te - tk[-1])) @ z
+        z = scipy.linalg.expm(F * (te - bt[-1])) @ z
         bits = 0 if lost is not None and lost[i] else (int(nodes[i]) if nodes is not None else 1)
-        for q in range(mask.shape[0]):
-            if bits >> q & 1:
-                z = z * (1 - mask[q])
-        zk.append(z)
+        if d is None:
+            for q in range(mask.shape[0]):
+                if bits >> q & 1:
+                    z = z * (1 - mask[q])
+            bz.append(z)
+            bt.append(te)
+        else:
+            bz.append(z)
+            bt.append(te)
+            if bits:  # the held values take the values sampled at te, d later
+                J = np.asarray(system.params["delay_J"], float)
+                z = J @ z
+                bz.append(z)
+                bt.append(te + d)
+        zk.append(bz[-1] if d is None else bz[-2 if bits else -1])
         tk.append(te)
+    b_index = np.searchsorted(np.asarray(bt), times, side="right") - 1  # the last breakpoint at or before each point
     Z = np.empty((times.size, system.nz))
-    for j, (t, k) in enumerate(zip(times, ev_index)):
-        s = t - tk[k]
-        Z[j] = zk[k] if s == 0 else scipy.linalg.expm(F * s) @ zk[k]
+    for j, (t, k) in enumerate(zip(times, b_index)):
+        s = t - bt[k]
+        Z[j] = bz[k] if s == 0 else scipy.linalg.expm(F * s) @ bz[k]
     xp, xc = Z[:, :n], Z[:, n:nx]
     e = Z[:, nx:]
     y = xp @ design.plant.C.T
@@ -158,14 +172,16 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
         "norm_z": np.linalg.norm(Z, axis=1),
     }
     if system.memory is not None:
-        out["eta"] = _eta(system, F, zk, tk, times, ev_index)
+        delivered = [False] + [not (lost is not None and lost[i]) for i in range(events.size)]
+        out["eta"] = _eta(system, F, zk, tk, times, ev_index, delivered)
     return out
 
 
-def _eta(system: HybridSystem, F, zk, tk, times, ev_index) -> np.ndarray:
+def _eta(system: HybridSystem, F, zk, tk, times, ev_index, delivered) -> np.ndarray:
     """A dynamic rule's `eta` (one column a node) at `times`, exactly on the host: from each transmission `eta`
     decays through the dwell time, then `eta(t) = e^{-lam s} eta(t_k + T) + z' (filtered Gramian of S over s) z`
-    with `z = z(t_k + T)`, `s = t - t_k - T` (`sim.tables.filtered_gramian`, Van Loan); a transmission leaves it."""
+    with `z = z(t_k + T)`, `s = t - t_k - T` (`sim.tables.filtered_gramian`, Van Loan); a transmission leaves it.
+    With a delay, `z(t_k + T) = exp(F (T - d)) J_d z(t_k)` after a delivered transmission (`delivered[k]`)."""
     import math
 
     import scipy.linalg
@@ -179,7 +195,10 @@ def _eta(system: HybridSystem, F, zk, tk, times, ev_index) -> np.ndarray:
     def at(k, eta_k, s):
         if s <= T:
             return eta_k * math.exp(-mem.lam * s)
-        zT = scipy.linalg.expm(F * T) @ zk[k]
+        if system.delay is not None and delivered[k]:
+            zT = np.asarray(system.params["delay_DT"], float) @ zk[k]
+        else:
+            zT = scipy.linalg.expm(F * T) @ zk[k]
         r = s - T
         quad = np.array([zT @ filtered_gramian(F, S, mem.lam, r) @ zT for S in mem.S])
         return eta_k * math.exp(-mem.lam * (T + r)) + quad
@@ -206,17 +225,19 @@ def simulate(
     cost_r=None,
     loss=None,
     seed: int = 0,
+    delay=None,
 ) -> SimulationResult:
     """Simulate one trajectory from `z0 = (x(0), e(0))`, `tau(0) = 0`: its transmissions, its cost (`cost_q`,
     `cost_r` as in `monte_carlo`), decay rate and, with `dt`, its states on a grid of step `dt` seconds. `loss`
-    (`jaxetc.channel`): lost packets, drawn for condition 0 of `seed`."""
+    (`jaxetc.channel`): lost packets, drawn for condition 0 of `seed`; `delay`: a constant delay (s) of the held
+    values' updates."""
     system = (
         design
         if isinstance(design, HybridSystem)
-        else HybridSystem.from_design(design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss)
+        else HybridSystem.from_design(design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss, delay=delay)
     )
-    if loss is not None and isinstance(design, HybridSystem):
-        raise InputError("loss: give it to HybridSystem.from_design (this system is built already)")
+    if (loss is not None or delay is not None) and isinstance(design, HybridSystem):
+        raise InputError("loss, delay: give them to HybridSystem.from_design (this system is built already)")
     horizon = checks.positive_number(horizon, "horizon", unit=" (seconds)")
     z = checks.initial_conditions(z0, system.nz)
     if z.shape[0] != 1:

@@ -52,6 +52,7 @@ class CompareResult:
     seed: int
     radius: float
     loss: dict | None = None  # lost packets (jaxetc.channel), the same draws for every rule; None: none
+    delay: float | None = None  # a constant delay (s) of the held values' updates (jaxetc.channel); None: none
 
     def to_dict(self) -> dict:
         return {
@@ -61,6 +62,7 @@ class CompareResult:
             "seed": self.seed,
             "radius": self.radius,
             "loss": self.loss,
+            "delay": self.delay,
         }
 
     def plot(self, path=None):
@@ -88,6 +90,7 @@ def compare(
     executor=None,
     progress: bool = False,
     loss=None,
+    delay=None,
 ) -> CompareResult:
     """The design under each rule of `rule_specs` (strings `kind[:key=value...]`), on the same initial conditions.
 
@@ -98,6 +101,8 @@ def compare(
         cost_q, cost_r: the cost's weights, as in `monte_carlo`.
         executor: where the chunks run (`jaxetc.executors`).
         loss: lost packets (`jaxetc.channel`), drawn per condition and transmission index: the same for every rule.
+        delay: a constant delay (s) between a transmission and the update of the held values, for every rule (each
+            must have a dwell time above it).
 
     Returns:
         A `CompareResult`, one row a rule in the order given.
@@ -129,6 +134,7 @@ def compare(
             executor=executor,
             progress=progress,
             loss=loss,
+            delay=delay,
         )
         rule = r.system.rule  # the smallest time between transmissions by construction: the dwell time, the period
         T = r.T if rule.uses_dwell else (r.h if rule.sampled else 0.0)
@@ -151,9 +157,10 @@ def compare(
                 "samples": r.samples,
             }
         )
-    from ..channel import parse_loss
+    from ..channel import parse_delay, parse_loss
 
     lo = parse_loss(loss, "loss")
+    dl = parse_delay(delay, "delay")
     return CompareResult(
         rows=rows,
         samples=samples,
@@ -161,4 +168,5 @@ def compare(
         seed=int(seed),
         radius=float(radius),
         loss=lo.to_dict() if lo is not None and lo.active else None,
+        delay=dl,
     )
