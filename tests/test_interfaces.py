@@ -289,3 +289,26 @@ def test_sweep_and_optimize_have_the_same_workers_default():
     sweep = p.parse_args(["sweep", "donkers2012", "--grid", "1,0,0,{1e-2..1e4:3}"])
     opt = p.parse_args(["optimize", "donkers2012"])
     assert sweep.workers == opt.workers == 1
+
+
+def test_importing_configures_nothing_and_the_first_run_configures_jax():
+    """Issue 18: no global side effect on import; JAX is configured by the first simulation (x64, one XLA host device
+    per core, set before the backend starts)."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import os, sys\n"
+        "import jaxetc, jaxetc.sim, jaxetc.sim.run, jaxetc.stats.driver, jaxetc.studies.compare\n"
+        "assert 'XLA_FLAGS' not in os.environ, os.environ.get('XLA_FLAGS')\n"
+        "import jax\n"
+        "assert not jax.config.jax_enable_x64\n"
+        "r = jaxetc.monte_carlo('paper-21b', samples=20, horizon=1.0)\n"
+        "n = len(os.sched_getaffinity(0))\n"
+        "assert jax.config.jax_enable_x64 and len(jax.devices()) == n, (jax.config.jax_enable_x64, jax.devices(), n)\n"
+        "print('ok', r.samples)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXETC_NO_HOST_DEVICES", "JAX_ENABLE_X64")}
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0 and p.stdout.startswith("ok"), p.stderr[-2000:]

@@ -13,10 +13,9 @@
 - `loop`: the kernel that assembles them over a typed lane state; `run`: compilation, devices, slices.
 One trajectory (`simulate`) is the driver's run of one condition: `jaxetc.stats.simulate`.
 
-Importing this package configures JAX once (`jaxconf`): float64, one XLA host device per CPU core (set
-before JAX loads), and the persistent compilation cache.
+Importing this package changes nothing in JAX or the environment. JAX is configured by one explicit call,
+`jaxconf.configure()` (float64, one XLA host device per CPU core, the persistent compilation cache), made once
+before the first simulation: by `jaxconf.devices()` and `run.run_batch`, which every run goes through (the driver,
+the workers of a cluster, the bench). The device count is read by XLA when its backend starts (the first array
+or `jax.devices()`): a caller who uses JAX before jaxetc keeps the device count it started with.
 """
-
-from . import jaxconf as _jaxconf
-
-_jaxconf.configure()

@@ -1,9 +1,11 @@
-"""JAX's configuration for jaxetc, applied once when `jaxetc.sim` is imported.
+"""JAX's configuration for jaxetc, applied by one explicit call (`configure`, idempotent) before the first
+simulation, never on import:
 
 - float64 (`jax_enable_x64`); kernels may still run in float32 (`dtype="float32"`);
 - one XLA host device per CPU core (of this process's affinity), so that Monte Carlo batches are sharded over all cores; this has to
   be set (`XLA_FLAGS`) before JAX starts its CPU backend (its first array or `jax.devices()`; importing JAX
-  does not start it, and cvxpy imports JAX), so it does not apply when the caller used JAX first;
+  does not start it, and cvxpy imports JAX), so it does not apply when the caller used JAX first (XLA reads
+  the variable no more; setting it then changes nothing but the environment of the processes started later);
   `JAXETC_NO_HOST_DEVICES=1` keeps JAX's default (one device);
 - JAX's persistent compilation cache in a per-user folder, so that a repeated run does not compile its
   kernels again: `$JAXETC_CACHE_DIR`, else `$XDG_CACHE_HOME/jaxetc/jax`, else `~/.cache/jaxetc/jax`.
@@ -45,17 +47,6 @@ def xla_flags(devices: int | None) -> str:
     worker process to start with."""
     flags = re.sub(DEVICE_FLAG + r"=\d+", "", os.environ.get("XLA_FLAGS", "")).strip()
     return f"{flags} {DEVICE_FLAG}={devices}".strip() if devices is not None else flags
-
-
-def _backend_started() -> bool:
-    """Whether JAX has started a backend (after which XLA_FLAGS is read no more). Importing JAX does not
-    start one: cvxpy imports JAX, and a design solved before a simulation must not leave the simulation
-    on one device (the bench, reproduce, tune, sweep and optimize had run on one)."""
-    if "jax" not in sys.modules:
-        return False
-    xb = sys.modules.get("jax._src.xla_bridge")
-    backends = getattr(xb, "_backends", None)
-    return True if backends is None else bool(backends)
 
 
 _CHECKED = "JAXETC_XLA_FLAGS_CHECKED"  # the XLA_FLAGS a parent process has already had XLA accept
@@ -117,11 +108,13 @@ def check_address_space() -> None:
 
 
 def configure() -> None:
+    """Configure JAX for jaxetc, once (later calls return at once); see the module's docstring. Refuses in one line
+    an address-space limit or `XLA_FLAGS` that XLA would abort on."""
     if _DONE["configured"]:
         return
     check_address_space()
     check_xla_flags()
-    if not _backend_started() and not os.environ.get("JAXETC_NO_HOST_DEVICES"):
+    if not os.environ.get("JAXETC_NO_HOST_DEVICES"):
         if DEVICE_FLAG not in os.environ.get("XLA_FLAGS", ""):
             os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {DEVICE_FLAG}={cores()}").strip()
     import jax
@@ -170,8 +163,9 @@ def pin_process(cores: set[int] | None) -> None:
 
 
 def devices() -> list:
-    """`jax.devices()`, or a one-line error where the backend JAX was told to use is not here
-    (`JAX_PLATFORMS=cuda` without a GPU had ended in "unexpected AssertionError")."""
+    """`jax.devices()` (JAX configured first, `configure`), or a one-line error where the backend JAX was told to use
+    is not here (`JAX_PLATFORMS=cuda` without a GPU had ended in "unexpected AssertionError")."""
+    configure()
     import jax
 
     from ..errors import InputError

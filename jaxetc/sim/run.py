@@ -17,6 +17,7 @@ import numpy as np
 
 from .. import checks
 from ..errors import InputError
+from . import jaxconf
 from .loop import Cfg, make_kernel
 from .system import HybridSystem
 
@@ -271,6 +272,7 @@ def run_batch(
 ):
     """Run one launch: `z0` (ndev, per, nz) or (per, nz), already renormalised. Returns the kernel's
     outputs as NumPy arrays (per-condition arrays flattened over devices) and the compile time."""
+    jaxconf.configure()  # once, before the first array (a no-op after that)
     if p is None:
         p = kernel_params(system, cfg, horizon)
     zj = jnp.asarray(z0.astype(cfg.dtype))

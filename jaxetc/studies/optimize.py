@@ -696,7 +696,7 @@ def _worker_env(index: int, workers: int):
     """Spawned worker `index` of `workers`: one XLA host device (set before JAX loads; the parent's device
     count is dropped), pinned to a core of its own where there are enough (`sim.jaxconf.pin_process`)."""
     os.environ["JAXETC_NO_HOST_DEVICES"] = "1"
-    from ..sim import jaxconf  # configures JAX, whose backend reads XLA_FLAGS only when it starts
+    from ..sim import jaxconf  # configures nothing: the first run does, after the flags below (XLA reads them then)
 
     os.environ["XLA_FLAGS"] = jaxconf.xla_flags(None)
     jaxconf.pin_process(jaxconf.worker_cores(index, workers))

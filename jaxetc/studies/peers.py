@@ -141,6 +141,10 @@ def diffrax_events(design, z0, horizon=20.0, keep=50, rtol=1e-9, atol=1e-12, max
     import jax.numpy as jnp
     import optimistix as optx
 
+    from ..sim import jaxconf
+
+    jaxconf.configure()  # float64 before the first array
+
     F, Q, nx = forms(design)
     T = float(design.T)
     Fj, Qj = jnp.asarray(F), jnp.asarray(Q)
