@@ -114,6 +114,17 @@ class Design:
         extra.update(kw)
         return dataclasses.replace(self, **base, trigger_extra=extra)
 
+    def for_rule(self, kind: str, params: dict | None = None) -> Design:
+        """This design under the rule `kind` with `params` (`--mode kind:key=value...`, a row of `compare`): the rule
+        reads its parameters from the trigger. A rule whose `T` is its own optional dwell time (`Rule.own_dwell`:
+        tabuada, quadratic) does not inherit another rule's dwell time: `T = 0` unless `params` give one."""
+        params = dict(params or {})
+        cur = rules.canonical(self.trigger_extra.get("kind", rules.DEFAULT), "trigger.kind")
+        kind = rules.canonical(kind)
+        if kind != cur and rules.rule_class(kind).own_dwell and "T" not in params:
+            params["T"] = 0.0
+        return self.with_trigger(kind=kind, **params)
+
     def summary(self) -> str:
         lines = [f"jaxetc design ({self.method})"]
         lines.append(f"  plant: n = {self.plant.n}, nu = {self.plant.nu}, ny = {self.plant.ny}")

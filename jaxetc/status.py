@@ -34,7 +34,7 @@ class Status(enum.IntEnum):
 _MESSAGES = {
     Status.OK: "ok",
     Status.NON_FINITE: "non-finite state",
-    Status.MAX_STEPS: "maximum number of steps reached; increase max_steps",
+    Status.MAX_STEPS: "maximum number of steps reached; increase max_steps (--max-steps)",
     Status.EVENTS_FULL: "event buffer full; increase max_events (statistics are still complete)",
     Status.COST_OVERFLOW: "cost beyond float64 at this initial size (reported as inf); transmissions unaffected",
 }

@@ -119,7 +119,7 @@ def test_refusals(capsys, tmp_path):
         capsys, "evaluate", "paper-21b", "--samples", "50", "--horizon", "2", "--delay", "0.005", "--out", str(out)
     )
     assert rc == 0, err
-    assert "Theorem 1 assumes no delay" in stdout
+    assert "the guarantee assumes no delay" in stdout
     assert json.loads((out / "summary.json").read_text())["delay"] == 0.005
     rc, stdout, err = cli(
         capsys,

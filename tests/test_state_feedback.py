@@ -194,3 +194,31 @@ def test_refusals(capsys, tmp_path):
         jaxetc.guarantee(jaxetc.load_design("paper-21b").with_trigger(kind="tabuada", sigma=0.1))
     msg = refused(capsys, "evaluate", "paper-21b", "--mode", "tabuada:sigma=0.1", "--samples", "10")
     assert re.search(r"C = I", msg)
+
+
+def test_what_an_adversary_found(capsys, tmp_path):
+    """One-line refusals where a run would be degenerate or the rule's parameters would come from another rule."""
+    sf = "tabuada2007-sf"
+    z = ["--z0", "1,1,0,0", "--horizon", "1"]
+    # theta = 0 without a dwell time transmits at once after every transmission; sigma^2 that underflows likewise
+    refused(
+        capsys, "simulate", sf, *z, "--mode", "tabuada:sigma=0.1:lam=1:theta=0", match=r"theta: expected a number > 0"
+    )
+    refused(capsys, "simulate", sf, *z, "--mode", "tabuada:sigma=1e-300", match=r"sigma\^2 = 0 is not a positive")
+    # rule (14)'s gamma and eps1 do not exist on a tabuada design
+    refused(capsys, "simulate", sf, *z, "--mode", "petc", "--h", "0.05", match=r"reads rule \(14\)'s gamma and eps1")
+    refused(capsys, "compare", sf, "--samples", "10", match=r"--rules: rule14 reads rule \(14\)'s gamma")
+    # a lost packet would be sent again at the same instant by a rule with neither dwell time nor period
+    refused(capsys, "evaluate", sf, "--samples", "10", "--loss", "0.3", match=r"--loss: the rule tabuada has neither")
+    # --mode tabuada on a rule (14) design does not inherit its dwell time: the rule is checked continuously
+    d = jaxetc.emulate(Plant(A, B, np.eye(2)), StaticGain(K))
+    p = tmp_path / "em.json"
+    d.save(p)
+    rc, out, err = cli(capsys, "simulate", str(p), *z, "--mode", "tabuada:sigma=0.1", "--json")
+    assert rc == 0, err
+    res = json.loads(out)
+    assert res["guarantee"]["status"] == "holds" and res["rule"] == {"kind": "tabuada", "sigma": 0.1}
+    iet = np.diff(res["event_times"])
+    assert iet.min() < d.T  # not periodic at the design's T
+    rc, out, err = cli(capsys, "simulate", str(p), *z, "--delay", "0.01", "--json")
+    assert rc == 0 and json.loads(out)["delay"] == 0.01, err

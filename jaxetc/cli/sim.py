@@ -73,6 +73,26 @@ def _sizes(src) -> tuple[int, int]:
     return cl.nx, cl.nx + cl.ne
 
 
+def _channel_record(system) -> dict:
+    """The rule and its parameters, the lost packets and the delay of a run, as its JSON records them."""
+    out: dict = {"rule": {"kind": system.kind, **system.rule.fields()}}
+    if system.loss is not None:
+        out["loss"] = system.loss.to_dict()
+    if system.delay is not None:
+        out["delay"] = system.delay
+    return out
+
+
+def _order(src) -> tuple[str, str]:
+    """The parts of `z = (x, e)` in words, for messages: `x = (xp, xc)`, `e = (e_y, e_u)`; `x = xp`, `e = e_y` for a
+    static gain."""
+    from ..document import load_design
+
+    if load_design(src).controller.static:
+        return "x = xp", "e = e_y"
+    return "x = (xp, xc)", "e = (e_y, e_u)"
+
+
 def design_and_system(a):
     """The design, its guarantee for the chosen scheme (refused unless --allow-uncertified when it does not
     hold), and the simulator's system."""
@@ -82,8 +102,8 @@ def design_and_system(a):
     design = load_design(a.design)
     if a.mode is not None:  # KIND[:KEY=VALUE...]: the rule's parameters go into the design's trigger
         kind, params = rules.parse_spec(a.mode, "--mode")
-        if params:
-            design = design.with_trigger(kind=kind, **params)
+        if params or rules.rule_class(kind).own_dwell:
+            design = design.for_rule(kind, params)
         a.mode = kind
     g = guarantee(design, a.mode, a.h)
     if g["status"] in ("fails", "uncertified") and not a.allow_uncertified:
@@ -120,12 +140,12 @@ def design_and_system(a):
     notes = []
     if system.loss is not None:
         notes.append(
-            f"nominal: Theorem 1 assumes every packet arrives; {system.loss.p:g} of the transmissions are lost here "
-            "(--loss), which it does not cover"
+            f"nominal: the guarantee assumes every packet arrives; {system.loss.p:g} of the transmissions are lost "
+            "here (--loss), which it does not cover"
         )
     if system.delay is not None:
         notes.append(
-            f"nominal: Theorem 1 assumes no delay; the held values are updated {system.delay:g} s after each "
+            f"nominal: the guarantee assumes no delay; the held values are updated {system.delay:g} s after each "
             "transmission here (--delay), which it does not cover"
         )
     if notes:
@@ -142,9 +162,8 @@ def cmd_simulate(a):
     z0 = checks.numbers_list(a.z0, "--z0")
     nx, nz = _sizes(a.design)
     if len(z0) != nz:
-        raise InputError(
-            f"--z0: expected {nz} values (x = (xp, xc): {nx}, then e = (e_y, e_u): {nz - nx}), got {len(z0)}"
-        )
+        xs, es = _order(a.design)
+        raise InputError(f"--z0: expected {nz} values ({xs}: {nx}, then {es}: {nz - nx}), got {len(z0)}")
     if a.dt is not None and a.horizon / a.dt > MAX_SAMPLED_POINTS:
         raise InputError(
             f"--dt: {a.horizon / a.dt:.3g} points on the grid over {a.horizon:g} s; at most "
@@ -173,6 +192,7 @@ def cmd_simulate(a):
         d = res.to_dict()
         if a.dt is None:
             d.pop("trajectory", None)
+        d.update(_channel_record(system))
         print(dumps(d))
     else:
         iet = res.inter_event_times
@@ -199,7 +219,8 @@ def cmd_evaluate(a):
     z0 = load_z0_file(a.z0_file) if a.z0_file is not None else None  # before the heavy imports
     nz = _sizes(a.design)[1] if z0 is not None else None
     if z0 is not None and z0.shape[1] != nz:
-        raise InputError(f"--z0-file: expected {nz} columns (x = (xp, xc), then e = (e_y, e_u)), got {z0.shape[1]}")
+        xs, es = _order(a.design)
+        raise InputError(f"--z0-file: expected {nz} columns ({xs}, then {es}), got {z0.shape[1]}")
     design, g, system = design_and_system(a)
     from ..stats.driver import monte_carlo
     from ..stats.export import CsvWriter
@@ -281,10 +302,7 @@ def cmd_evaluate(a):
             csvw.abort()
     summary = res.to_dict()
     summary["design_T"] = design.T
-    if system.loss is not None:
-        summary["loss"] = system.loss.to_dict()
-    if system.delay is not None:
-        summary["delay"] = system.delay
+    summary.update(_channel_record(system))
     summary["guarantee"] = g
     if od is not None:
         write_text(od.path("summary.json"), dumps(summary, indent=2) + "\n")

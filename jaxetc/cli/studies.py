@@ -213,12 +213,12 @@ def cmd_compare(a):
     if res.loss is not None:
         print(
             f"  lost packets: {res.loss['p']:g} of the transmissions (the same draws for every rule); the guarantees "
-            "are the nominal loop's: Theorem 1 assumes every packet arrives"
+            "are the nominal loop's: they assume every packet arrives"
         )
     if res.delay is not None:
         print(
             f"  delay: the held values are updated {res.delay:g} s after each transmission, for every rule; the "
-            "guarantees are the nominal loop's: Theorem 1 assumes no delay"
+            "guarantees are the nominal loop's: they assume no delay"
         )
     print(
         f"  {'rule':<34} {'guarantee':>12} {'T':>9} {'tau_min':>9} {'tau_avg [95% CI]':>28} {'cost':>9} {'cost/cont':>9} "

@@ -178,6 +178,8 @@ def guarantee(design: Design, mode: str | None = None, h: float | None = None) -
                 if r["reason"]:
                     reasons.append(r["reason"])
                 extra["tau_bound"] = r["tau_bound"]
+                if not (r["tau_bound"] > 0):
+                    reasons.append(f"Tabuada's bound on the inter-transmission times is {r['tau_bound']:g} s")
                 extra["P_source"] = r["P_source"]
                 checked.append("inter-transmission times >= Tabuada's bound")
             for what, failed in rel.guarantee_checks():

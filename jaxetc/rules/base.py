@@ -42,6 +42,9 @@ class Rule:
     guarantee: ClassVar[str] = "uncertified"
     #: whether the document's `gamma`, `eps1` are this rule's parameters (rule (14)'s family)
     uses_gain: ClassVar[bool] = False
+    #: whether the trigger's `T` is this rule's own optional dwell time (0: none), not rule (14)'s: a design of another
+    #: rule put under this one (`Design.for_rule`) does not pass its `T` on
+    own_dwell: ClassVar[bool] = False
     #: the parameters `kind:key=value` may give on the command line (None: not checked there)
     spec_keys: ClassVar[tuple[str, ...] | None] = None
 

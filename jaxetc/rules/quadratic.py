@@ -27,6 +27,7 @@ __all__ = ["Quadratic"]
 class Quadratic(Rule):
     kind = "quadratic"
     doc = "a user's quadratic form over z = (x, e): transmit when z' Q z >= offset"
+    own_dwell = True
     Q: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
     offset: float = 0.0
     has_dwell: bool = False

@@ -52,6 +52,7 @@ class Tabuada(Rule):
     kind = "tabuada"
     doc = "Tabuada 2007: transmit when |e| >= sigma |x| (state feedback, C = I); h, kmax, T, Girard's lam/theta"
     guarantee = "relative"
+    own_dwell = True
     spec_keys = ("sigma", "h", "kmax", "T", "lam", "theta", "eta0")
     sigma: float = 0.1
     period: float | None = None
@@ -68,6 +69,10 @@ class Tabuada(Rule):
                 f"{_name(where, 'sigma')}: missing (Tabuada's rule needs sigma > 0, e.g. tabuada:sigma=0.3)"
             )
         sigma = checks.positive_number(trigger["sigma"], _name(where, "sigma"))
+        if not (sigma * sigma > 0 and math.isfinite(sigma * sigma)):
+            raise InputError(
+                f"{_name(where, 'sigma')}: sigma^2 = {sigma * sigma:g} is not a positive float64, got {sigma:g}"
+            )
         period = None
         if trigger.get("h") is not None:
             period = checks.positive_number(options.get("h", trigger["h"]), _name(where, "h"), unit=" (seconds)")
@@ -81,7 +86,7 @@ class Tabuada(Rule):
         T = trigger.get("T")
         has_dwell = T is not None and checks.nonneg_number(T, _name(where, "T")) > 0
         if has_dwell and period is not None:
-            raise InputError(f"{where}: give a dwell time T or a sampling period h, not both")
+            raise InputError(f"{where.rstrip(':')}: give a dwell time T or a sampling period h, not both")
         lam = trigger.get("lam")
         theta = trigger.get("theta")
         eta0 = trigger.get("eta0")
@@ -96,13 +101,20 @@ class Tabuada(Rule):
             theta = checks.finite_number(theta, _name(where, "theta"))
             if not theta >= 0:
                 raise InputError(f"{_name(where, 'theta')}: expected a number >= 0, got {theta:g}")
+            if theta == 0 and not has_dwell:
+                raise InputError(
+                    f"{_name(where, 'theta')}: expected a number > 0 without a dwell time (with theta = 0 the rule "
+                    "transmits whenever eta = 0, at once after a transmission)"
+                )
             eta0 = checks.finite_number(0.0 if eta0 is None else eta0, _name(where, "eta0"))
             if not eta0 >= 0:
                 raise InputError(
                     f"{_name(where, 'eta0')}: expected a number >= 0 (eta starts non-negative), got {eta0:g}"
                 )
             if period is not None:
-                raise InputError(f"{where}: Girard's dynamic rule (lam, theta) is checked continuously; no h with it")
+                raise InputError(
+                    f"{where.rstrip(':')}: Girard's dynamic rule (lam, theta) is checked continuously; no h with it"
+                )
         return cls(
             sigma=sigma,
             period=period,

@@ -166,6 +166,17 @@ class HybridSystem:
         if mode is not None and rules.canonical(tr.get("kind", rules.DEFAULT), "trigger.kind") != kind:
             tr = {}  # another rule than the document's: its parameters are not this one's
         scheme = rules.rule_for(kind, tr, sigma=sigma, eps=eps, h=h)
+        doc_kind = rules.canonical(design.trigger_extra.get("kind", rules.DEFAULT), "trigger.kind")
+        if type(scheme).uses_gain and not rules.rule_class(doc_kind).uses_gain and not design.gamma > 0:
+            raise InputError(
+                f"--mode: the rule {kind} reads rule (14)'s gamma and eps1 from the design, and this design's trigger "
+                f"({doc_kind}) has none; emulate the controller for a rule (14) trigger first"
+            )
+        if loss is not None and loss.active and not (scheme.uses_dwell or scheme.sampled):
+            raise InputError(
+                f"--loss: the rule {kind} has neither a dwell time nor a sampling period, so a lost packet would be "
+                "sent again at the same instant (the held values did not change); give the rule a T or an h"
+            )
         cl = closed_loop(design.plant, design.controller)
         scheme.check_loop(cl, "--mode" if mode is not None else "trigger")
         nx, ny, ne = cl.nx, cl.ny, cl.ne
