@@ -47,7 +47,7 @@ def main() -> None:
     a = p.parse_args()
     plant = jaxetc.donkers2012()
     t0 = time.time()
-    best = None
+    best: dict = {}  # per rule family (rule14, dynamic): the best point that meets the constraints
     print(f"{'k':>6} {'T':>7} {'rule':>24} {'tau_min':>8} {'tau_avg':>8} {'cost':>8} {'decay':>7}")
     for k in np.round(np.linspace(-1.9, -0.8, 12), 3):
         d = jaxetc.emulate(plant, StaticGain([[float(k)]]))
@@ -62,22 +62,26 @@ def main() -> None:
             name = kind + "".join(f":{q}={v:g}" for q, v in params.items())
             print(f"{k:6.3f} {d.T:7.4f} {name:>24} {f['tau_min']:8.4f} {f['tau_avg']:8.4f} {f['cost']:8.1f} {f['decay']:7.3f}")
             ok = d.T >= 0.07 and f["cost"] <= 3.7e3 and f["decay"] <= -0.2
-            if ok and (best is None or f["tau_avg"] > best[0]["tau_avg"]):
-                best = (f, dd, name, k)
-    if best is None:
+            if ok and (kind not in best or f["tau_avg"] > best[kind][0]["tau_avg"]):
+                best[kind] = (f, dd, name, k)
+    if not best:
         print("no point meets the constraints")
         return
-    f, dd, name, k = best
-    g = evaluate(dd, a.fresh, seed=12345)
-    dd.save(a.out)
-    lo, hi = g["ci"]
-    print(
-        f"\nbest on the tuning seed: k = {k:g}, {name}, T = {dd.T:.4f} s\n"
-        f"fresh ({a.fresh} conditions, seed 12345): tau_min {g['tau_min']:.4f} s, tau_avg {g['tau_avg']:.4f} s "
-        f"(95% CI {lo:.4f} .. {hi:.4f}), cost {g['cost']:.1f}, decay rate {g['decay']:.3f} /s; "
-        f"guarantee: {jaxetc.guarantee(dd)['status']}; written to {a.out} ({time.time() - t0:.0f} s in all)"
-    )
-    assert math.isfinite(g["tau_avg"])
+    top = max(best.values(), key=lambda b: b[0]["tau_avg"])
+    for kind, (_f, dd, name, k) in best.items():
+        g = evaluate(dd, a.fresh, seed=12345)
+        lo, hi = g["ci"]
+        print(
+            f"\nbest {kind} on the tuning seed: k = {k:g}, {name}, T = {dd.T:.4f} s\n"
+            f"  fresh ({a.fresh} conditions, seed 12345): tau_min {g['tau_min']:.4f} s, tau_avg {g['tau_avg']:.4f} s "
+            f"(95% CI {lo:.4f} .. {hi:.4f}), cost {g['cost']:.1f}, decay rate {g['decay']:.3f} /s; "
+            f"guarantee: {jaxetc.guarantee(dd)['status']}"
+        )
+        assert math.isfinite(g["tau_avg"])
+        if dd is top[1]:
+            dd.save(a.out)
+            print(f"  written to {a.out}")
+    print(f"({time.time() - t0:.0f} s in all)")
 
 
 if __name__ == "__main__":
