@@ -520,3 +520,17 @@ def test_dynamic_rule_study_searches_lam_and_theta_with_the_design(tmp_path):
     assert best.info["optimize"]["params"]["rule"] == "dynamic"
     with pytest.raises(jaxetc.InputError, match="--rule"):
         O.optimize("donkers2012", rule="petc", trials=1, storage=_url(tmp_path / "e.db"), **SMALL)
+
+
+def test_a_search_with_a_lossy_late_channel(tmp_path):
+    """--loss and --delay reach every evaluation of the search and are part of the study's record (a study of
+    another channel is refused); the paper's printed designs, whose T is below the delay, are reported as not
+    evaluated."""
+    url = _url(tmp_path / "s.db")
+    res = O.optimize("donkers2012", trials=6, seed=0, storage=url, loss="0.1", delay=0.0115, **SMALL)
+    cfg = _study(url).user_attrs["jaxetc"]
+    assert all("skipped" in v and "0.0115" in v["skipped"] for v in res.paper.values())
+    assert res.best.T > 0.0115
+    assert cfg["delay"] == 0.0115 and cfg["loss"] == {"p": 0.1, "m": 0}
+    with pytest.raises(jaxetc.InputError, match="other arguments"):
+        O.optimize("donkers2012", trials=6, seed=0, storage=url, loss="0.1", delay=0.03, **SMALL)

@@ -122,6 +122,8 @@ def cmd_optimize(a):
             progress=not a.quiet,
             out=out,
             rule=a.rule,
+            loss=a.loss,
+            delay=a.delay,
         )
     written, notes = [], []
     if pareto is None:
@@ -174,6 +176,9 @@ def cmd_optimize(a):
         print(_row("winner (fresh)", res.fresh))
         print(_row("winner (search)", res.search))
         for k, v in res.paper.items():
+            if "skipped" in v:
+                print(f"  {k}: not evaluated ({v['skipped']})")
+                continue
             print(_row(k, v["fresh"]) + ("" if v["fresh_feasible"] else "  (constraints not met)"))
         unmet = [k for k, ok in fr["constraints_met"].items() if not ok]
         if unmet:
@@ -191,6 +196,9 @@ def cmd_optimize(a):
         for r in res.pareto:
             print(_row(f"#{r['trial']}", r))
         for k, v in res.paper.items():
+            if "skipped" in v:
+                print(f"  {k}: not evaluated ({v['skipped']})")
+                continue
             print(_row(k, v["search"]) + ("" if v["feasible"] else "  (constraints not met)"))
     for n in notes:
         print(f"  note: {n}")
@@ -273,6 +281,21 @@ def add_parser(sub):
         "--force",
         action="store_true",
         help="overwrite the output files, and discard a study of that name run with other arguments",
+    )
+    p.add_argument(
+        "--loss",
+        type=A.loss,
+        default=None,
+        metavar="P[:M]",
+        help="lost packets in every evaluation of the search (jaxetc/channel.py; default none)",
+    )
+    p.add_argument(
+        "--delay",
+        type=A.delay,
+        default=None,
+        metavar="D",
+        help="a constant delay in seconds of the held values' updates in every evaluation (a candidate whose T is "
+        "not above it is not simulated; default none)",
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

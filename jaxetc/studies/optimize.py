@@ -283,6 +283,8 @@ def _evaluate(design, cfg, seed, samples, devices=None, executor=None) -> dict:
         keep_rows=False,
         devices=devices,
         executor=executor,
+        loss=cfg.get("loss"),
+        delay=cfg.get("delay"),
     )
     f = _figures(design, res)
     lo, hi = res.tau_avg_ci
@@ -635,11 +637,28 @@ def _recover(study) -> dict:
 
 
 def _config(
-    plant, objective, constraints, samples, radius, horizon, seed, cost_q, cost_r, t_safety, sampler, rule="rule14"
+    plant,
+    objective,
+    constraints,
+    samples,
+    radius,
+    horizon,
+    seed,
+    cost_q,
+    cost_r,
+    t_safety,
+    sampler,
+    rule="rule14",
+    loss=None,
+    delay=None,
 ) -> dict:
     from ..outputs import jsonable
 
-    extra = {} if rule == "rule14" else {"rule": rule}  # a study of rule (14) keeps the record it always had
+    extra: dict = {} if rule == "rule14" else {"rule": rule}  # a study of rule (14) keeps the record it always had
+    if loss is not None:  # the channel only when set: the studies of a nominal channel keep their record
+        extra["loss"] = loss.to_dict()
+    if delay is not None:
+        extra["delay"] = delay
     return jsonable(
         {
             "plant": plant.to_dict(),
@@ -954,6 +973,8 @@ def optimize(
     fresh_samples: int | None = None,
     out=None,
     rule: str = "rule14",
+    loss=None,
+    delay=None,
 ) -> OptimizeResult:
     """Search the certified design space of `plant` (see the module's docstring) and return the best design.
 
@@ -967,6 +988,8 @@ def optimize(
       study's name in it. `force`: discard a study of that name that was run with other arguments.
     - `rule`: `rule14` (the paper's) or `dynamic` (jaxetc/rules/dynamic.py: its `lam` and `theta` are searched
       with the design, log-uniform in LAM_RANGE and THETA_RANGE, `eta0 = 0`).
+    - `loss`, `delay`: lost packets and a constant delay (`jaxetc.channel`) in every evaluation (a candidate whose
+      dwell time is not above the delay is not simulated: its reason says so).
     - `workers`: local processes sharing the study; `client`: a `dask.distributed.Client` whose workers run
       batches of trials (the storage must be reachable from them).
 
@@ -1019,8 +1042,24 @@ def optimize(
             f"--rule: expected one of {', '.join(RULES)} (the rules whose design is searched), got {rule!r}"
         )
     sampler = "nsga2" if len(objective) == 2 else "tpe"
+    from ..channel import parse_delay, parse_loss
+
+    lo = parse_loss(loss, "--loss")
     cfg = _config(
-        plant, objective, constraints, samples, radius, horizon, seed, cost_q, cost_r, t_safety, sampler, rule
+        plant,
+        objective,
+        constraints,
+        samples,
+        radius,
+        horizon,
+        seed,
+        cost_q,
+        cost_r,
+        t_safety,
+        sampler,
+        rule,
+        loss=lo if lo is not None and lo.active else None,
+        delay=parse_delay(delay, "--delay"),
     )
     st = _open_study(url, study, cfg, force)
     rec = _recover(st)
@@ -1066,7 +1105,11 @@ def optimize(
     paper: dict[str, dict[str, Any]] = {}
     for name in PAPER:
         pd = load_design(name)
-        fs = _evaluate(pd, cfg, seed, samples)
+        try:
+            fs = _evaluate(pd, cfg, seed, samples)
+        except JaxetcError as exc:  # a delay at or above a printed design's T: that design cannot run with it
+            paper[name] = {"skipped": str(exc).splitlines()[0][:300]}
+            continue
         paper[name] = {"search": fs, "feasible": all(c.holds(fs[c.name]) for c in constraints)}
     result = OptimizeResult(
         best=None,
@@ -1109,6 +1152,8 @@ def optimize(
         best = candidate(plant, t_best.params, t_safety)
         fresh = _evaluate(best, cfg, seed + 1, fresh_samples)
         for name in PAPER:
+            if "skipped" in paper[name]:
+                continue
             fp = _evaluate(load_design(name), cfg, seed + 1, fresh_samples)
             paper[name]["fresh"] = fp
             paper[name]["fresh_feasible"] = all(c.holds(fp[c.name]) for c in constraints)
@@ -1137,7 +1182,7 @@ def optimize(
                     "figures": fresh,
                     "constraints_met": {str(c): c.holds(fresh[c.name]) for c in constraints},
                 },
-                "paper_fresh": {k: {f: v["fresh"][f] for f in FIGURES} for k, v in paper.items()},
+                "paper_fresh": {k: {f: v["fresh"][f] for f in FIGURES} for k, v in paper.items() if "fresh" in v},
                 "trials": counts,
                 "sampler": "TPE (optuna, seeded per trial)",
                 "space": cfg["space"],
@@ -1246,7 +1291,7 @@ def pareto_plot(result, path) -> None:
     pts = [(lab if lab in front else "", x, y) for lab, x, y in result.points] or [
         (f"#{r['trial']}", r[a], r[b]) for r in result.pareto
     ]
-    ref = [(k, v["search"][a], v["search"][b]) for k, v in result.paper.items()]
+    ref = [(k, v["search"][a], v["search"][b]) for k, v in result.paper.items() if "skipped" not in v]
     unit = {"T": " (s)", "tau_avg": " (s)", "tau_min": " (s)", "decay_rate": " (1/s)"}
     tradeoff(
         pts,
