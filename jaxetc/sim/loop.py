@@ -34,22 +34,19 @@ iteration.
 
 A queue of `Nq` initial conditions runs on `N` lanes: a lane whose trajectory is finished writes its
 figures out and takes the next condition (at most `refill` lanes per iteration), so that lanes do not wait
-for the slowest of their batch. The kernel runs in slices (`step(..., it_end)`): the host calls it until
+for the slowest of their batch (`sim/queue.py`: the lanes' state, their first values, the hand-in and the refill). The kernel runs in slices (`step(..., it_end)`): the host calls it until
 every condition is done, reports progress and checks for Ctrl-C between slices.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, NamedTuple
-
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ..status import Status
 from . import parts
-from .accumulators import FlowStep, SampledStep, Transmission, accumulators_for
+from .accumulators import FlowStep, SampledStep, Transmission
+from .queue import Carry, Cfg, LaneQueue, Lanes
 
 # the status codes the kernel writes, as Python ints (constants of the compiled step)
 OK, NON_FINITE, MAX_STEPS, EVENTS_FULL = (
@@ -65,67 +62,6 @@ QUEUE_SLACK = 4
 TRACE_COUNT = {"n": 0}  # incremented each time a kernel step is traced (tests check no recompilation)
 
 
-@dataclasses.dataclass(frozen=True)
-class Cfg:
-    """The static configuration of a kernel (one compilation each)."""
-
-    kind: str  # the rule's kind (for the cache key and messages; the kernel reads the flags below)
-    nz: int
-    nx: int
-    n_nodes: int
-    taylor: int
-    degree: int
-    homogeneous: bool
-    sampled: bool
-    dwell: bool  # the rule's dwell time after each transmission (rule (14))
-    always: bool  # a sampled rule that transmits at every sample (time-triggered)
-    memory: bool  # a dynamic rule: an internal variable eta per node (rules.Memory), in the lanes' state
-    capacity: int  # lanes of the slow path's buffer
-    max_events: int  # 0: no buffer of transmission times
-    histogram: bool  # pool all inter-transmission times into a log-binned histogram (a scatter per step)
-    control: bool  # cost and decay rate (the state's scale, the probes at H / 2 and H)
-    dtype: str
-    lanes: int = 0  # lanes that run a longer queue of initial conditions (0: one lane per condition)
-    refill: int = 16  # at most this many lanes take a new condition per iteration
-    loss: bool = False  # lost packets (jaxetc.channel): each lane carries its condition's key
-    loss_max: int = 0  # at most this many consecutive losses (0: no limit)
-    kmax: int = 0  # a sampled rule's transmission forced kmax periods after the last (0: none)
-    delay: bool = False  # a constant delay: the held values are updated d after a transmission (jaxetc.channel)
-
-    def accumulators(self):
-        return accumulators_for(self.max_events, self.histogram, self.control, self.n_nodes)
-
-
-class Lanes(NamedTuple):
-    """The evolving state of the lanes."""
-
-    z: jax.Array  # (nz, N): the state (x, e), lane-minor, renormalised
-    t: jax.Array  # (N,): its time
-    k: jax.Array  # (N,): sampled schemes: t = k h exactly
-    dwell: jax.Array  # (N,) bool: the next iteration first applies the dwell time T
-    done: jax.Array  # (N,) bool: the lane's trajectory is finished
-    status: jax.Array  # (N,) int32
-    # the optional parts are None where unused (Any: the kernel's code reads them only where they are set)
-    scale: Any  # (2, N): the square of the state's scale (a power of two) and its exponent (control only)
-    steps: Any  # (N,): iterations of the current condition (queue only)
-    ic: Any  # (N,): the condition each lane runs (queue only)
-    eta: Any = None  # (nn, N): a dynamic rule's internal variable (renormalised with z; memory only)
-    key: Any = None  # (N,) uint64: the condition's key for its losses (jaxetc.channel; loss only)
-    lost_run: Any = None  # (N,) int32: consecutive losses so far (loss with a limit only)
-    k_tx: Any = None  # (N,) int64: the sample index of the last transmission (kmax only)
-    pend: Any = None  # (N,) bool: the lane's dwell time holds the delayed update of its last transmission (delay only)
-
-
-class Carry(NamedTuple):
-    lanes: Lanes
-    acc: tuple  # one lane state (dict) per accumulator
-    pooled: tuple  # one pooled state (dict) per accumulator
-    results: Any  # per-condition results (queue only, else None): one (rows, Nq) buffer per dtype
-    next: Any  # the next condition of the queue (queue only, else None)
-    finished: jax.Array  # conditions finished (progress)
-    it: jax.Array  # iterations
-
-
 def make_kernel(cfg: Cfg):
     """`(init, step, finish)` for one configuration:
     - `init(p, z0, valid) -> carry` (z0: (Nq, nz) the queue, renormalised by the host);
@@ -139,126 +75,10 @@ def make_kernel(cfg: Cfg):
     cap = cfg.capacity
     deg = cfg.degree
     D1 = deg + 1
-    accs = cfg.accumulators()
+    queue = LaneQueue(cfg)  # the lanes' first state, the hand-in of finished conditions and the refill (sim/queue.py)
+    accs = queue.accs
     nsym = nz * (nz + 1) // 2
-    n_mem = cfg.n_nodes if cfg.memory else 0  # the queue's columns: z, then eta(0), then the loss key's parts
     rnd = 4 * (nsym + D1) * jnp.finfo(dt).eps  # relative rounding of a Bernstein coefficient
-
-    def sizes(z0):
-        Nq = z0.shape[0]
-        N = min(cfg.lanes, Nq) if cfg.lanes else Nq
-        return Nq, N, N < Nq
-
-    def init(p, z0, valid):
-        Nq, N, refill = sizes(z0)
-        zeros = jnp.zeros((N,), dt)
-        lanes = Lanes(
-            z=z0[:N, :nz].astype(dt).T,
-            eta=z0[:N, nz : nz + n_mem].astype(dt).T if cfg.memory else None,
-            key=parts.lane_keys(z0[:N, nz + n_mem :].T) if cfg.loss else None,
-            lost_run=jnp.zeros((N,), jnp.int32) if cfg.loss and cfg.loss_max else None,
-            k_tx=jnp.zeros((N,), jnp.int64) if cfg.kmax else None,
-            pend=jnp.zeros((N,), bool) if cfg.delay else None,
-            t=zeros,
-            k=jnp.zeros((N,), jnp.int64),
-            dwell=jnp.full((N,), cfg.dwell),
-            done=~valid[:N],
-            status=jnp.zeros((N,), jnp.int32),
-            scale=jnp.stack([zeros + 1.0, zeros]) if cfg.control else None,
-            steps=jnp.zeros((N,), jnp.int64) if refill else None,
-            ic=jnp.arange(N) if refill else None,
-        )
-        acc = tuple(a.init(N, dt, cfg) for a in accs)
-        pooled = tuple(a.pooled_init(dt) for a in accs)
-        c = Carry(
-            lanes=lanes,
-            acc=acc,
-            pooled=pooled,
-            results=None,
-            next=jnp.asarray(N, jnp.int64) if refill else None,
-            finished=jnp.asarray(0, jnp.int64),
-            it=jnp.asarray(0, jnp.int64),
-        )
-        if refill:
-            _, rows = layout(gathered(c, jnp.arange(N)))
-            c = c._replace(results={g: jnp.zeros((r, Nq), jnp.dtype(g)) for g, r in rows.items()})
-        return c
-
-    def layout(vals):
-        """The static layout of the per-condition results (`vals`: what the accumulators hand in): for each
-        dtype one (rows, Nq) buffer, and where each leaf sits in it (lane axis last everywhere)."""
-        lay, rows = [], {}
-        for i, st in enumerate(vals):
-            for k, v in sorted(st.items()):  # sorted: the same whatever the order the dicts were built in
-                g = jnp.dtype(v.dtype).name
-                r = int(np.prod(v.shape[:-1], dtype=int))
-                lay.append((i, k, g, rows.get(g, 0), r, v.shape[:-1]))
-                rows[g] = rows.get(g, 0) + r
-        rows["int32"] = rows.get("int32", 0) + 1  # the status, last row of the int32 buffer
-        return lay, rows
-
-    def gathered(c: Carry, lanes_idx):
-        """Each accumulator's leaves at the lanes `lanes_idx`, as it hands them in (`write_out`), with the
-        lanes' count of transmissions and their final state (a lane's last iteration leaves its state at
-        the start of the piece that reaches the horizon)."""
-        L = c.lanes
-        lane = {
-            "n_ev": c.acc[0]["n_ev"][lanes_idx],
-            "z": L.z[:, lanes_idx],
-            "t": L.t[lanes_idx],
-            "scale": None if L.scale is None else L.scale[:, lanes_idx],
-            # the last piece starts with a dwell time that holds a delayed update (delay only)
-            "pend": None if L.pend is None else L.pend[lanes_idx],
-        }
-        return [a.write_out({k: v[..., lanes_idx] for k, v in s.items()}, lane) for a, s in zip(accs, c.acc)]
-
-    def flush(c: Carry, lanes_idx, ics) -> Carry:
-        """Write the figures of the lanes `lanes_idx` to the results of the conditions `ics` (an index Nq
-        is dropped): one scatter per dtype."""
-        L = c.lanes
-        n = lanes_idx.shape[0]
-        st = jnp.where(~L.done[lanes_idx], MAX_STEPS, L.status[lanes_idx])  # still running: step limit
-        vals = gathered(c, lanes_idx)
-        lay, rows = layout(vals)
-        blocks: dict[str, list] = {g: [] for g in rows}
-        for i, k, g, _off, r, _shp in lay:
-            blocks[g].append(vals[i][k].reshape(r, n))
-        blocks["int32"].append(st.astype(jnp.int32)[None])
-        res = {g: c.results[g].at[:, ics].set(jnp.concatenate(b), mode="drop") for g, b in blocks.items()}
-        return c._replace(results=res)
-
-    def take_next(c: Carry, z0, valid, fresh_lanes, fresh_acc) -> Carry:
-        """Lanes whose condition is finished (at most n_take of them) write it out and start the next one.
-        Their fresh state is set by selects against a mask (no scatter per field)."""
-        L = c.lanes
-        Nq = z0.shape[0]
-        N = L.t.shape[0]
-        n_take = max(1, min(N, cfg.refill))
-        fin = L.done & (L.ic < Nq)
-        ridx = jnp.nonzero(fin, size=n_take, fill_value=N)[0]
-        rv = ridx < N
-        gi = jnp.minimum(ridx, N - 1)
-        c = flush(c, gi, jnp.where(rv, L.ic[gi], Nq))
-        new_ic = c.next + jnp.arange(n_take)
-        has_new = rv & (new_ic < Nq)
-        nic = jnp.where(has_new, new_ic, Nq)
-        src = jnp.minimum(nic, Nq - 1)
-        mask = jnp.zeros((N,), bool).at[ridx].set(True, mode="drop")
-        upd = {
-            f: jnp.where(mask, getattr(fresh_lanes, f), getattr(L, f))
-            for f in ("t", "k", "dwell", "status", "steps", "scale", "lost_run", "k_tx", "pend")
-            if getattr(L, f) is not None
-        }
-        lanes = L._replace(
-            ic=L.ic.at[ridx].set(nic, mode="drop"),
-            z=L.z.at[:, ridx].set(z0[src, :nz].astype(dt).T, mode="drop"),
-            eta=L.eta.at[:, ridx].set(z0[src, nz : nz + n_mem].astype(dt).T, mode="drop") if cfg.memory else None,
-            key=L.key.at[ridx].set(parts.lane_keys(z0[src, nz + n_mem :].T), mode="drop") if cfg.loss else None,
-            done=L.done.at[ridx].set(~(has_new & valid[src]), mode="drop"),
-            **upd,
-        )
-        acc = tuple(a.refill(s, mask, f) for a, s, f in zip(accs, c.acc, fresh_acc))
-        return c._replace(lanes=lanes, acc=acc, next=c.next + jnp.sum(rv), finished=c.finished + jnp.sum(rv))
 
     lo, hi = (2.0**-200, 2.0**200) if cfg.dtype == "float64" else (2.0**-20, 2.0**20)
 
@@ -494,10 +314,10 @@ def make_kernel(cfg: Cfg):
 
     def step(p, c: Carry, z0, valid, horizon, max_steps, it_end, k_last):
         TRACE_COUNT["n"] += 1
-        Nq, N, refill = sizes(z0)
+        Nq, N, refill = queue.sizes(z0)
         fresh = None
         if refill:  # what a lane starts a new condition with
-            fresh = init(p, z0[:N], jnp.ones((N,), bool))
+            fresh = queue.init(p, z0[:N], jnp.ones((N,), bool))
             fresh = fresh._replace(lanes=fresh.lanes._replace(steps=jnp.zeros((N,), jnp.int64)))
 
         def body(c):
@@ -505,7 +325,7 @@ def make_kernel(cfg: Cfg):
                 # lanes whose condition ended in the last iteration hand it in and take the next one first:
                 # the figures are read from the carried buffers, so XLA does not fuse (and recompute) this
                 # iteration's updates into the hand-in
-                c = take_next(c, z0, valid, fresh.lanes, fresh.acc)
+                c = queue.take_next(c, z0, valid, fresh.lanes, fresh.acc)
             if cfg.sampled:
                 c, active, progressed = sampled_body(p, c, horizon, k_last)
             else:
@@ -538,23 +358,23 @@ def make_kernel(cfg: Cfg):
     def pending(c: Carry, z0, max_steps):
         """Whether the kernel has more to do (the host's loop over slices), and how many conditions are
         finished (lanes that are done, padding included, without a queue)."""
-        Nq, N, refill = sizes(z0)
+        Nq, N, refill = queue.sizes(z0)
         more = more_to_do(c, Nq, N, refill, max_steps)
         if refill:
             return more, c.finished + jnp.sum(c.lanes.done & (c.lanes.ic < Nq))
         return more, jnp.sum(c.lanes.done)
 
     def finish(p, c: Carry, z0, horizon):
-        Nq, N, refill = sizes(z0)
+        Nq, N, refill = queue.sizes(z0)
         per = {}
         if refill:
-            c = flush(c, jnp.arange(N), c.lanes.ic)  # anything left (only after the step limit)
-            lay, rows = layout(gathered(c, jnp.arange(N)))
+            c = queue.flush(c, jnp.arange(N), c.lanes.ic)  # anything left (only after the step limit)
+            lay, rows = queue.layout(queue.gathered(c, jnp.arange(N)))
             for _i, k, g, off, r, shp in lay:
                 per[k] = c.results[g][off : off + r].reshape(shp + (Nq,))
             status = c.results["int32"][rows["int32"] - 1]
         else:
-            for v in gathered(c, jnp.arange(N)):
+            for v in queue.gathered(c, jnp.arange(N)):
                 per.update(v)
             status = jnp.where(~c.lanes.done, MAX_STEPS, c.lanes.status)
         if cfg.max_events:
@@ -568,4 +388,4 @@ def make_kernel(cfg: Cfg):
             pooled.update(pl)
         return {"per": per, "pooled": pooled, "iterations": c.it}
 
-    return init, step, finish
+    return queue.init, step, finish

@@ -136,7 +136,7 @@ def _source_digest() -> str:
 
 
 def _register_pytrees(export) -> None:
-    from .loop import Carry, Lanes
+    from .queue import Carry, Lanes
 
     for cls in (Lanes, Carry):
         try:
