@@ -23,9 +23,7 @@ import numpy as np
 import jaxetc
 from jaxetc import StaticGain
 
-RULES = [("rule14", {})] + [
-    ("dynamic", {"lam": lam, "theta": th}) for lam in (0.1, 1.0) for th in (1.0, 10.0)
-]
+RULES = [("rule14", {})] + [("dynamic", {"lam": lam, "theta": th}) for lam in (0.1, 1.0) for th in (1.0, 10.0)]
 
 
 def evaluate(d, samples, seed):
@@ -60,7 +58,9 @@ def main() -> None:
                 continue
             f = evaluate(dd, a.samples, seed=1)
             name = kind + "".join(f":{q}={v:g}" for q, v in params.items())
-            print(f"{k:6.3f} {d.T:7.4f} {name:>24} {f['tau_min']:8.4f} {f['tau_avg']:8.4f} {f['cost']:8.1f} {f['decay']:7.3f}")
+            print(
+                f"{k:6.3f} {d.T:7.4f} {name:>24} {f['tau_min']:8.4f} {f['tau_avg']:8.4f} {f['cost']:8.1f} {f['decay']:7.3f}"
+            )
             ok = d.T >= 0.07 and f["cost"] <= 3.7e3 and f["decay"] <= -0.2
             if ok and (kind not in best or f["tau_avg"] > best[kind][0]["tau_avg"]):
                 best[kind] = (f, dd, name, k)
