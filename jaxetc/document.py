@@ -114,14 +114,23 @@ class Design:
         extra.update(kw)
         return dataclasses.replace(self, **base, trigger_extra=extra)
 
+    @property
+    def kind(self) -> str:
+        """The canonical kind of the document's rule (`trigger.kind`, default rule (14))."""
+        return rules.canonical(self.trigger_extra.get("kind", rules.DEFAULT), "trigger.kind")
+
+    def lacks_gain_for(self, kind: str) -> bool:
+        """Whether the rule `kind` would read rule (14)'s `gamma`, `eps1` from this design while its trigger (a rule
+        of its own, tabuada, quadratic...) has none (`gamma = 0`)."""
+        return rules.rule_class(kind).uses_gain and not rules.rule_class(self.kind).uses_gain and not self.gamma > 0
+
     def for_rule(self, kind: str, params: dict | None = None) -> Design:
         """This design under the rule `kind` with `params` (`--mode kind:key=value...`, a row of `compare`): the rule
         reads its parameters from the trigger. A rule whose `T` is its own optional dwell time (`Rule.own_dwell`:
         tabuada, quadratic) does not inherit another rule's dwell time: `T = 0` unless `params` give one."""
         params = dict(params or {})
-        cur = rules.canonical(self.trigger_extra.get("kind", rules.DEFAULT), "trigger.kind")
         kind = rules.canonical(kind)
-        if kind != cur and rules.rule_class(kind).own_dwell and "T" not in params:
+        if kind != self.kind and rules.rule_class(kind).own_dwell and "T" not in params:
             params["T"] = 0.0
         return self.with_trigger(kind=kind, **params)
 

@@ -54,26 +54,32 @@ def mode(value: str) -> str:
         raise argparse.ArgumentTypeError(msg) from None
 
 
-def loss(value: str):
-    """`--loss P[:M]` (jaxetc.channel), checked when the command line is parsed."""
-    from ..channel import parse_loss
+def _channel(parse_name: str, flag: str, value: str):
+    """`value` parsed by `jaxetc.channel.<parse_name>` when the command line is parsed; its one-line error without
+    the flag's name (argparse says "argument FLAG: " before it)."""
+    from .. import channel
 
     try:
-        return parse_loss(value)
+        return getattr(channel, parse_name)(value)
     except InputError as exc:
         msg = str(exc)
-        raise argparse.ArgumentTypeError(msg[len("--loss: ") :] if msg.startswith("--loss: ") else msg) from None
+        raise argparse.ArgumentTypeError(msg[len(flag) + 2 :] if msg.startswith(flag + ": ") else msg) from None
+
+
+def loss(value: str):
+    """`--loss P[:M]` (jaxetc.channel), checked when the command line is parsed."""
+    return _channel("parse_loss", "--loss", value)
 
 
 def delay(value: str):
     """`--delay D` (seconds, jaxetc.channel), checked when the command line is parsed."""
-    from ..channel import parse_delay
+    return _channel("parse_delay", "--delay", value)
 
-    try:
-        return parse_delay(value)
-    except InputError as exc:
-        msg = str(exc)
-        raise argparse.ArgumentTypeError(msg[len("--delay: ") :] if msg.startswith("--delay: ") else msg) from None
+
+def add_channel_options(p, loss_help: str, delay_help: str) -> None:
+    """`--loss P[:M]` and `--delay D` (jaxetc/channel.py), with what each means for the command."""
+    p.add_argument("--loss", type=loss, default=None, metavar="P[:M]", help=loss_help)
+    p.add_argument("--delay", type=delay, default=None, metavar="D", help=delay_help)
 
 
 def typed(fn, name, **kw):
@@ -147,21 +153,12 @@ def add_sim_options(p, samples: bool = False):
     )
     p.add_argument("--sigma", dest="dh_sigma", type=pair, action=deprecated, new="--dh-sigma", help=argparse.SUPPRESS)
     p.add_argument("--eps", dest="dh_eps", type=pair, action=deprecated, new="--dh-eps", help=argparse.SUPPRESS)
-    p.add_argument(
-        "--loss",
-        type=loss,
-        default=None,
-        metavar="P[:M]",
-        help="lost packets: each transmission lost with probability P in [0, 1), at most M in a row (default none); "
+    add_channel_options(
+        p,
+        "lost packets: each transmission lost with probability P in [0, 1), at most M in a row (default none); "
         "a lost one resets the clock but not the held values (jaxetc/channel.py)",
-    )
-    p.add_argument(
-        "--delay",
-        type=delay,
-        default=None,
-        metavar="D",
-        help="a constant delay in seconds between a transmission and the update of the held values, below the "
-        "rule's dwell time T (default none; jaxetc/channel.py)",
+        "a constant delay in seconds between a transmission and the update of the held values, below the "
+        "rule's dwell time T or sampling period h (default none; jaxetc/channel.py)",
     )
     p.add_argument(
         "--dtype", choices=("float64", "float32"), default="float64", help="arithmetic of the kernel (default float64)"

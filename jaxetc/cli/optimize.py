@@ -282,19 +282,10 @@ def add_parser(sub):
         action="store_true",
         help="overwrite the output files, and discard a study of that name run with other arguments",
     )
-    p.add_argument(
-        "--loss",
-        type=A.loss,
-        default=None,
-        metavar="P[:M]",
-        help="lost packets in every evaluation of the search (jaxetc/channel.py; default none)",
-    )
-    p.add_argument(
-        "--delay",
-        type=A.delay,
-        default=None,
-        metavar="D",
-        help="a constant delay in seconds of the held values' updates in every evaluation (a candidate whose T is "
+    A.add_channel_options(
+        p,
+        "lost packets in every evaluation of the search (jaxetc/channel.py; default none)",
+        "a constant delay in seconds of the held values' updates in every evaluation (a candidate whose T is "
         "not above it is not simulated; default none)",
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")

@@ -386,19 +386,11 @@ def add_parsers(sub):
     )
     _add_common_sample(p)
     A.add_cost_options(p)
-    p.add_argument(
-        "--loss",
-        type=A.loss,
-        default=None,
-        metavar="P[:M]",
-        help="lost packets, the same draws for every rule (common random numbers; jaxetc/channel.py)",
-    )
-    p.add_argument(
-        "--delay",
-        type=A.delay,
-        default=None,
-        metavar="D",
-        help="a constant delay in seconds of the held values' updates, for every rule (below each one's dwell time)",
+    A.add_channel_options(
+        p,
+        "lost packets, the same draws for every rule (common random numbers; jaxetc/channel.py)",
+        "a constant delay in seconds of the held values' updates, for every rule (below each one's dwell time or "
+        "sampling period)",
     )
     p.add_argument(
         "--out", default=None, metavar="DIR", help="folder for compare.csv, compare.json, compare.png, written whole"

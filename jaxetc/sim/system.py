@@ -166,11 +166,10 @@ class HybridSystem:
         if mode is not None and rules.canonical(tr.get("kind", rules.DEFAULT), "trigger.kind") != kind:
             tr = {}  # another rule than the document's: its parameters are not this one's
         scheme = rules.rule_for(kind, tr, sigma=sigma, eps=eps, h=h)
-        doc_kind = rules.canonical(design.trigger_extra.get("kind", rules.DEFAULT), "trigger.kind")
-        if type(scheme).uses_gain and not rules.rule_class(doc_kind).uses_gain and not design.gamma > 0:
+        if design.lacks_gain_for(kind):
             raise InputError(
                 f"--mode: the rule {kind} reads rule (14)'s gamma and eps1 from the design, and this design's trigger "
-                f"({doc_kind}) has none; emulate the controller for a rule (14) trigger first"
+                f"({design.kind}) has none; emulate the controller for a rule (14) trigger first"
             )
         if loss is not None and loss.active and not (scheme.uses_dwell or scheme.sampled):
             raise InputError(

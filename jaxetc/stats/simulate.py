@@ -131,26 +131,23 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
     tk = [0.0]
     bz, bt = [zk[0]], [0.0]  # the breakpoints of the flow: transmissions and delayed updates
     d = system.delay
+    J = None if d is None else np.asarray(system.params["delay_J"], float)  # the delayed update (sim.tables)
     z = zk[0]
     for i, te in enumerate(events):
         z = scipy.linalg.expm(F * (te - bt[-1])) @ z
         bits = 0 if lost is not None and lost[i] else (int(nodes[i]) if nodes is not None else 1)
-        if d is None:
+        if J is None:  # the reset at the transmission
             for q in range(mask.shape[0]):
                 if bits >> q & 1:
                     z = z * (1 - mask[q])
-            bz.append(z)
-            bt.append(te)
-        else:
-            bz.append(z)
-            bt.append(te)
-            if bits:  # the held values take the values sampled at te, d later
-                J = np.asarray(system.params["delay_J"], float)
-                z = J @ z
-                bz.append(z)
-                bt.append(te + d)
-        zk.append(bz[-1] if d is None else bz[-2 if bits else -1])
+        bz.append(z)
+        bt.append(te)
+        zk.append(z)
         tk.append(te)
+        if J is not None and bits:  # d later the held values take the values sampled at te
+            z = J @ z
+            bz.append(z)
+            bt.append(te + d)
     b_index = np.searchsorted(np.asarray(bt), times, side="right") - 1  # the last breakpoint at or before each point
     Z = np.empty((times.size, system.nz))
     for j, (t, k) in enumerate(zip(times, b_index)):

@@ -115,12 +115,11 @@ def compare(
     if not rule_specs:
         raise InputError("--rules: expected at least one rule")
     parsed = [(s.strip(), *parse_rule(s)) for s in rule_specs]
-    doc_kind = rules.canonical(design.trigger_extra.get("kind", rules.DEFAULT), "trigger.kind")
     for spec, kind, _params in parsed:
-        if rules.rule_class(kind).uses_gain and not rules.rule_class(doc_kind).uses_gain and not design.gamma > 0:
+        if design.lacks_gain_for(kind):
             raise InputError(
-                f"--rules: {spec} reads rule (14)'s gamma and eps1 from the design, which its trigger ({doc_kind}) does "
-                "not have; give --rules with rules of their own (e.g. tabuada:sigma=0.1,tabuada:sigma=0.1:h=0.05)"
+                f"--rules: {spec} reads rule (14)'s gamma and eps1 from the design, which its trigger ({design.kind}) "
+                "does not have; give --rules with rules of their own (e.g. tabuada:sigma=0.1,tabuada:sigma=0.1:h=0.05)"
             )
     for _spec, kind, params in parsed:  # every rule's parameters checked before any work
         rules.rule_class(kind).from_trigger(design.for_rule(kind, params).trigger_dict(), "trigger", {})
