@@ -147,70 +147,15 @@ def reference_dynamic(design, z0, lam, theta, eta0=0.0, n_events=30, horizon=20.
     S = _slack_form(design, cl)
     T = design.T
     scan = scan or T / 64
-
-    def flow(z, s):
-        return scipy.linalg.expm(F * s) @ z
-
-    def psi(zs, eta_s):
-        return -(eta_s + theta * float(zs @ S @ zs))
-
-    z = np.asarray(z0, float)
-    eta = float(eta0)
-    t = 0.0
-    events = []
-    while len(events) < n_events and t < horizon:
-        zT = flow(z, T)
-        etaT = math.exp(-lam * T) * eta
-        if psi(zT, etaT) >= 0:
-            tau, eta_ev = T, etaT
-        else:
-            a, za, eta_a = T, zT, etaT
-            while True:
-                b = a + scan
-                zb = flow(z, b)
-                eta_b = eta_along(F, S, lam, za, eta_a, a, b)
-                if psi(zb, eta_b) >= 0:
-                    break
-                a, za, eta_a = b, zb, eta_b
-                if t + a > horizon:
-                    return np.array(events)
-
-            def g(s, z=z, a=a, za=za, eta_a=eta_a):
-                return psi(flow(z, s), eta_along(F, S, lam, za, eta_a, a, s))
-
-            tau = scipy.optimize.brentq(g, a, b, xtol=xtol, rtol=4 * np.finfo(float).eps)
-            eta_ev = eta_along(F, S, lam, za, eta_a, a, tau)
-        t += tau
-        if t > horizon:
-            break
-        events.append(t)
-        z = flow(z, tau)
-        z[nx:] = 0.0
-        nrm2 = float(z @ z)
-        z, eta = z / math.sqrt(nrm2), eta_ev / nrm2  # eta is of degree 2, like |z|^2
-    return np.array(events)
+    return _filtered_events(F, nx, S, T, z0, (lam, theta, eta0), n_events, horizon, scan, xtol)
 
 
-def state_feedback_flow(A, B, K):
-    """`F` of `z = (x, e)`, `e = x_hat - x`, for `u = K x_hat` on `x' = A x + B u` (C = I), built here from its
-    definition: `x' = (A + B K) x + B K e`, `e' = -x'`."""
-    A, B, K = (np.asarray(M, float) for M in (A, B, K))
-    top = np.hstack([A + B @ K, B @ K])
-    return np.vstack([top, -top])
-
-
-def reference_relative(A, B, K, sigma, z0, n_events=50, horizon=20.0, T=0.0, scan=1e-3, xtol=1e-14, memory=None):
-    """Tabuada's rule `|e|^2 >= sigma^2 |x|^2` checked continuously (after a dwell time `T` if given: at `tau = T`
-    a transmission at once if it holds), afresh: `expm` at every time asked for, a scan of step `scan` for the
-    first sign change, brentq. `memory = (lam, theta, eta0)`: Girard's rule, a transmission when
-    `eta + theta s <= 0`, `s = sigma^2 |x|^2 - |e|^2`, `eta' = -lam eta + s` (after T; `-lam eta` within it),
-    eta by quadrature (`eta_along`). Returns the transmission times."""
-    F = state_feedback_flow(A, B, K)
-    n = F.shape[0] // 2
-    S = np.zeros_like(F)
-    S[:n, :n] = sigma**2 * np.eye(n)
-    S[n:, n:] = -np.eye(n)
-    lam, theta, eta0 = memory if memory is not None else (0.0, 1.0, 0.0)
+def _filtered_events(F, nx, S, T, z0, memory, n_events, horizon, scan, xtol):
+    """The transmission times of a rule with the slack form `S` (`s = z' S z`) afresh: no transmission while
+    `tau < T` (`eta' = -lam eta`); at `tau = T` (when `T > 0`) one if `psi >= 0` already, else at the first sign
+    change of `psi` after (a scan of step `scan`, then brentq); `psi = -(eta + theta s)` with `memory = (lam, theta,
+    eta0)` (`eta' = -lam eta + s`, by quadrature, `eta_along`), `psi = -s` without. A transmission resets `e` (the
+    components past `nx`); the state is renormalised, `eta` with it (degree 2, like `|z|^2`)."""
 
     def flow(z, s):
         return scipy.linalg.expm(F * s) @ z
@@ -218,6 +163,7 @@ def reference_relative(A, B, K, sigma, z0, n_events=50, horizon=20.0, T=0.0, sca
     def psi(zs, eta_s):  # >= 0: a transmission
         return -(eta_s + theta * float(zs @ S @ zs)) if memory is not None else -float(zs @ S @ zs)
 
+    lam, theta, eta0 = memory if memory is not None else (0.0, 1.0, 0.0)
     z = np.asarray(z0, float)
     eta = float(eta0)
     t = 0.0
@@ -250,10 +196,32 @@ def reference_relative(A, B, K, sigma, z0, n_events=50, horizon=20.0, T=0.0, sca
             break
         events.append(t)
         z = flow(z, tau)
-        z[n:] = 0.0
+        z[nx:] = 0.0
         nrm2 = float(z @ z)
         z, eta = z / math.sqrt(nrm2), eta_ev / nrm2
     return np.array(events)
+
+
+def state_feedback_flow(A, B, K):
+    """`F` of `z = (x, e)`, `e = x_hat - x`, for `u = K x_hat` on `x' = A x + B u` (C = I), built here from its
+    definition: `x' = (A + B K) x + B K e`, `e' = -x'`."""
+    A, B, K = (np.asarray(M, float) for M in (A, B, K))
+    top = np.hstack([A + B @ K, B @ K])
+    return np.vstack([top, -top])
+
+
+def reference_relative(A, B, K, sigma, z0, n_events=50, horizon=20.0, T=0.0, scan=1e-3, xtol=1e-14, memory=None):
+    """Tabuada's rule `|e|^2 >= sigma^2 |x|^2` checked continuously (after a dwell time `T` if given: at `tau = T`
+    a transmission at once if it holds), afresh: `expm` at every time asked for, a scan of step `scan` for the
+    first sign change, brentq. `memory = (lam, theta, eta0)`: Girard's rule, a transmission when
+    `eta + theta s <= 0`, `s = sigma^2 |x|^2 - |e|^2`, `eta' = -lam eta + s` (after T; `-lam eta` within it),
+    eta by quadrature (`eta_along`). Returns the transmission times."""
+    F = state_feedback_flow(A, B, K)
+    n = F.shape[0] // 2
+    S = np.zeros_like(F)
+    S[:n, :n] = sigma**2 * np.eye(n)
+    S[n:, n:] = -np.eye(n)
+    return _filtered_events(F, n, S, T, z0, memory, n_events, horizon, scan, xtol)
 
 
 def reference_relative_sampled(A, B, K, sigma, h, z0, n_samples=400, kmax=0):

@@ -70,6 +70,35 @@ def replay(design, z0, events, horizon, Q=1.0, R=0.0, nodes=None):
     return cost, decay
 
 
+def _quad_cost(F, Qc, z, s):
+    """`int_0^s z(r)' Qc z(r) dr` along the flow from `z` by adaptive quadrature (relative 1e-13)."""
+    val, _ = scipy.integrate.quad(
+        lambda r: float((v := scipy.linalg.expm(F * r) @ z) @ Qc @ v), 0.0, s, epsabs=0.0, epsrel=1e-13, limit=200
+    )
+    return val
+
+
+def _rule14_phi(design, cl, nx, ne):
+    """Rule (14)'s `phi = gamma^2 |e|^2 - eps1 |y|^2` as a form over `z` (a transmission where it is >= 0)."""
+    Q = np.zeros((nx + ne, nx + ne))
+    Q[:nx, :nx] = -design.eps1 * cl.Cbar.T @ cl.Cbar
+    Q[nx:, nx:] = design.gamma**2 * np.eye(ne)
+    return Q
+
+
+def _figures_of_pieces(F, Qc, nx, pieces, horizon):
+    """The cost over the pieces of flow `(start, state there, end)` by quadrature, and the decay rate from `|x|` at
+    H/2 and H."""
+    cost, probes = 0.0, {}
+    for t0, za, t1 in pieces:
+        if t1 > t0:
+            cost += _quad_cost(F, Qc, za, t1 - t0)
+        for name, tp in (("half", 0.5 * horizon), ("end", horizon)):
+            if t0 < tp <= t1 and name not in probes:
+                probes[name] = np.linalg.norm((scipy.linalg.expm(F * (tp - t0)) @ za)[:nx])
+    return cost, (np.log(probes["end"]) - np.log(probes["half"])) / (0.5 * horizon)
+
+
 def dense_cost(design, z0, events, horizon, Q=1.0, R=0.0):
     """The same cost by adaptive quadrature of the integrand on each interval (a check of `replay`)."""
     F, Qc, nx, ny, nu, _ = _blocks(design, Q, R)
@@ -79,16 +108,7 @@ def dense_cost(design, z0, events, horizon, Q=1.0, R=0.0):
     for te in sorted(list(events) + [horizon]):
         s = min(te, horizon) - t
         if s > 0:
-            zz = z
-            val, _ = scipy.integrate.quad(
-                lambda r: float((v := scipy.linalg.expm(F * r) @ zz) @ Qc @ v),  # noqa: B023 (called within the iteration)
-                0.0,
-                s,
-                epsabs=0.0,
-                epsrel=1e-13,
-                limit=200,
-            )
-            cost += val
+            cost += _quad_cost(F, Qc, z, s)
         if te >= horizon:
             break
         z = scipy.linalg.expm(F * (te - t)) @ z
@@ -130,10 +150,7 @@ def reference_delay(design, z0, d, horizon=20.0, scan=None, Q=1.0, R=0.0):
     import scipy.optimize
 
     F, Qc, nx, ny, nu, cl = _blocks(design, Q, R)
-    ne = ny + nu
-    Qphi = np.zeros((nx + ne, nx + ne))
-    Qphi[:nx, :nx] = -design.eps1 * cl.Cbar.T @ cl.Cbar
-    Qphi[nx:, nx:] = design.gamma**2 * np.eye(ne)
+    Qphi = _rule14_phi(design, cl, nx, ny + nu)
     T = design.T
     scan = scan or T / 64
 
@@ -176,22 +193,7 @@ def reference_delay(design, z0, d, horizon=20.0, scan=None, Q=1.0, R=0.0):
         pieces.append((ts, zs, te))
         events.append(te)
         z, t, pending = flow(zs, te - ts), te, True
-    cost, probes = 0.0, {}
-    for t0, za, t1 in pieces:
-        if t1 > t0:
-            val, _ = scipy.integrate.quad(
-                lambda r: float((v := flow(za, r)) @ Qc @ v),  # noqa: B023 (called within the iteration)
-                0.0,
-                t1 - t0,
-                epsabs=0.0,
-                epsrel=1e-13,
-                limit=200,
-            )
-            cost += val
-        for name, tp in (("half", 0.5 * horizon), ("end", horizon)):
-            if t0 < tp <= t1 and name not in probes:
-                probes[name] = np.linalg.norm(flow(za, tp - t0)[:nx])
-    decay = (np.log(probes["end"]) - np.log(probes["half"])) / (0.5 * horizon)
+    cost, decay = _figures_of_pieces(F, Qc, nx, pieces, horizon)
     return np.array(events), cost, decay
 
 
@@ -200,10 +202,7 @@ def reference_delay_sampled(design, z0, d, h, horizon, always=False, Q=1.0, R=0.
     delay `d < h` of the held values' updates, afresh: the sample indices of the transmissions, the cost by
     quadrature, the decay rate from `|x|` at H/2 and H."""
     F, Qc, nx, ny, nu, cl = _blocks(design, Q, R)
-    ne = ny + nu
-    Qphi = np.zeros((nx + ne, nx + ne))
-    Qphi[:nx, :nx] = -design.eps1 * cl.Cbar.T @ cl.Cbar
-    Qphi[nx:, nx:] = design.gamma**2 * np.eye(ne)
+    Qphi = _rule14_phi(design, cl, nx, ny + nu)
 
     def flow(z, s):
         return scipy.linalg.expm(F * s) @ z
@@ -225,20 +224,5 @@ def reference_delay_sampled(design, z0, d, h, horizon, always=False, Q=1.0, R=0.
         pending = always or float(z @ Qphi @ z) >= 0
         if pending:
             idx.append(k)
-    cost, probes = 0.0, {}
-    for t0, za, t1 in pieces:
-        if t1 > t0:
-            val, _ = scipy.integrate.quad(
-                lambda r: float((v := flow(za, r)) @ Qc @ v),  # noqa: B023 (called within the iteration)
-                0.0,
-                t1 - t0,
-                epsabs=0.0,
-                epsrel=1e-13,
-                limit=200,
-            )
-            cost += val
-        for name, tp in (("half", 0.5 * horizon), ("end", horizon)):
-            if t0 < tp <= t1 and name not in probes:
-                probes[name] = np.linalg.norm(flow(za, tp - t0)[:nx])
-    decay = (np.log(probes["end"]) - np.log(probes["half"])) / (0.5 * horizon)
+    cost, decay = _figures_of_pieces(F, Qc, nx, pieces, horizon)
     return np.array(idx), cost, decay
