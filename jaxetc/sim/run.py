@@ -82,9 +82,7 @@ def kernel_params(system: HybridSystem, cfg: Cfg, horizon: float) -> dict:
             p["delay_Phi_half"] = tables.expm(F * (r - d)) @ J if r >= d else p["Phi_half"]
             r = max(horizon - ke * h, 0.0)
             if r >= d:
-                Phi_r, K_r = tables.van_loan(F, Qc, r - d)
-                K_d = tables.van_loan(F, Qc, d)[1]
-                p["delay_Phi_end"], p["delay_K_end"] = Phi_r @ J, tables.pack_upper(K_d + J.T @ K_r @ J)
+                p["delay_Phi_end"], p["delay_K_end"] = tables.delayed_piece(F, Qc, J, d, r)
             else:
                 p["delay_Phi_end"], p["delay_K_end"] = Phi_end, p["K_end"]
     # the loss probability stays float64 whatever the dtype: the kernel's draws are float64, compared with the same

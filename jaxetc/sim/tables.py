@@ -259,12 +259,20 @@ def delay_tables(F, Qc, G, mask, nx: int, d: float, T: float, Fw, Qw) -> dict:
     Ts = T - d
     Einv = expm(-Fw * Ts)
     row = pack_upper(Einv.T @ van_loan(Fw, Qw, Ts)[1] @ Einv)
-    Phi_s, K_s = van_loan(F, Qc, Ts)
+    DT, Kp = delayed_piece(F, Qc, J, d, T)
     return {
-        "delay_DT": Phi_s @ J,
-        "delay_Kp": pack_upper(K_d + J.T @ K_s @ J),
+        "delay_DT": DT,
+        "delay_Kp": Kp,
         "delay_J": J,
         "delay_K": pack_upper(K_d),
         "delay_dwell_row": row,
         "delay_d": np.float64(d),
     }
+
+
+def delayed_piece(F, Qc, J, d: float, r: float):
+    """The flow and the cost over `[0, r]`, `r >= d`, from the state at a transmission whose delayed update `J`
+    (`delay_tables`) comes at `d`: `(exp(F (r - d)) J, K(d) + J' K(r - d) J)`, the cost packed (`pack_upper`)."""
+    K_d = van_loan(F, Qc, d)[1]
+    Phi_r, K_r = van_loan(F, Qc, r - d)
+    return Phi_r @ J, pack_upper(K_d + J.T @ K_r @ J)
