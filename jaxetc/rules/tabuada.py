@@ -31,6 +31,7 @@ import numpy as np
 from .. import checks
 from ..errors import InputError
 from .base import Memory, Rule
+from .rule14 import H_PER_T
 
 __all__ = ["Tabuada", "relative_form"]
 
@@ -170,7 +171,7 @@ class Tabuada(Rule):
         if self.period is not None:
             return self.period
         if self.has_dwell:
-            return min(2.5 * T, 0.15 / lam)
+            return min(H_PER_T * T, 0.15 / lam)  # rule (14)'s default
         return 0.15 / lam
 
     def guarantee_checks(self):
