@@ -12,6 +12,8 @@ Everything is imported lazily: importing `jaxetc` imports neither cvxpy nor JAX,
 imports cvxpy and the design front end never imports JAX.
 """
 
+from .environment import Disturbance as Disturbance
+from .environment import Noise as Noise
 from .errors import CertificationError as CertificationError
 from .errors import InfeasibleError as InfeasibleError
 from .errors import InputError as InputError
@@ -91,6 +93,8 @@ __all__ = [
     "Controller",
     "Plant",
     "StaticGain",
+    "Disturbance",
+    "Noise",
     "closed_loop",
     "dwell_time",
     "masp",

@@ -48,6 +48,7 @@ class Design:
     method: str = "given"
     info: dict = dataclasses.field(default_factory=dict)
     cost: dict | None = None  # {"Q": n x n, "R": nu x nu}: the weights of the control cost (checked)
+    environment: dict | None = None  # {"disturbance": SPEC, "noise": SPEC}: the run's default (jaxetc.environment)
 
     @property
     def mu(self) -> float:
@@ -99,6 +100,8 @@ class Design:
             d["info"] = self.info
         if self.cost is not None:
             d["cost"] = {k: np.asarray(v).tolist() for k, v in self.cost.items()}
+        if self.environment is not None:
+            d["environment"] = dict(self.environment)
         return jsonable(d)
 
     def to_json(self) -> str:
@@ -211,15 +214,21 @@ def _abc(d, where, cls):
 
     if not isinstance(d, dict) or not all(k in d for k in "ABC"):
         raise InputError(f"{where}: expected an object with matrices 'A', 'B', 'C'")
-    unknown = sorted(set(d) - {"A", "B", "C", "D", "dt"})
+    allowed = {"A", "B", "C", "D", "dt"} | ({"E"} if cls is Plant else set())
+    unknown = sorted(set(d) - allowed)
     if unknown:
-        raise InputError(f"{where}: unexpected field(s) {', '.join(map(repr, unknown))} (expected 'A', 'B', 'C')")
+        expected = "'A', 'B', 'C'" + (", 'E'" if cls is Plant else "")
+        raise InputError(f"{where}: unexpected field(s) {', '.join(map(repr, unknown))} (expected {expected})")
     checks.continuous_time(d.get("dt"), f"{where}.dt")
+    extra = {}
+    if cls is Plant and d.get("E") is not None:  # the disturbance input (jaxetc.environment)
+        extra["E"] = checks.matrix(d["E"], f"{where}.E")
     try:
         obj = cls(
             checks.matrix(d["A"], f"{where}.A"),
             checks.matrix(d["B"], f"{where}.B"),
             checks.matrix(d["C"], f"{where}.C"),
+            **extra,
         )
     except InputError as exc:  # the shapes, the order: named as the document's fields
         text, prefix = str(exc), f"{cls.__name__}."
@@ -305,6 +314,16 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
     else:
         T = 0.0
     cost = check_cost(d.get("cost"), plant, where=f"{where}.cost") if d.get("cost") is not None else None
+    environment = None
+    if d.get("environment") is not None:
+        from .environment import parse_signal
+
+        env_d = d["environment"]
+        if not isinstance(env_d, dict) or set(env_d) - {"disturbance", "noise"}:
+            raise InputError(
+                f"{where}.environment: expected an object with 'disturbance' and/or 'noise' (signal specs)"
+            )
+        environment = {k: str(parse_signal(v, f"{where}.environment.{k}")) for k, v in env_d.items() if v is not None}
     for k in ("lmi", "certificate", "polish", "trigger_codesign", "info"):
         if d.get(k) is not None and not isinstance(d[k], dict):
             raise InputError(f"{where}.{k}: expected an object, got {type(d[k]).__name__}")
@@ -327,6 +346,7 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
         method=d.get("method", "given"),
         info=d.get("info") or {},
         cost=cost,
+        environment=environment or None,
     )
 
 

@@ -88,18 +88,34 @@ def _check_shapes(A, B, C, cls_name):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Plant:
-    """Linear plant (2): `xp' = A xp + B u`, `y = C xp`.
+    """Linear plant (2): `xp' = A xp + B u`, `y = C xp`; with a disturbance `w` (`jaxetc.environment`),
+    `xp' = A xp + B u + E w`.
 
     Arguments may be nested lists, NumPy arrays, or a continuous-time python-control `StateSpace`
-    with zero `D`, passed as `Plant.from_state_space(sys)` or as the only argument.
+    with zero `D`, passed as `Plant.from_state_space(sys)` or as the only argument. `E` (n, nw) is optional: it
+    only matters to a run with a disturbance, which without it enters at the plant's input (`E = B`).
     """
 
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
+    E: np.ndarray | None = None
 
-    def __init__(self, A, B=None, C=None):
+    def __init__(self, A, B=None, C=None, E=None):
         _init_abc(self, A, B, C, "Plant")
+        if E is not None:
+            E = matrix(E, "Plant.E")
+            if E.shape[0] != self.A.shape[0]:
+                raise InputError(f"Plant.E: expected {self.A.shape[0]} rows (the order of A), got shape {E.shape}")
+            if E.shape[1] > MAX_IO:
+                raise InputError(f"Plant.E: {E.shape[1]} disturbance inputs, above the supported maximum of {MAX_IO}")
+            E.setflags(write=False)
+        object.__setattr__(self, "E", E)
+
+    @property
+    def disturbance_input(self) -> np.ndarray:
+        """`E`, or `B` where the plant has none (a disturbance at the plant's input)."""
+        return self.B if self.E is None else self.E
 
     @classmethod
     def from_state_space(cls, sys) -> Plant:
@@ -118,11 +134,14 @@ class Plant:
         return self.C.shape[0]
 
     def to_dict(self) -> dict:
-        return {"A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist()}
+        d = {"A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist()}
+        if self.E is not None:
+            d["E"] = self.E.tolist()
+        return d
 
     def scaled(self, s: float) -> Plant:
-        """The plant on the time scale `t' = t / s`: `(s A, s B, C)`."""
-        return Plant(s * self.A, s * self.B, self.C)
+        """The plant on the time scale `t' = t / s`: `(s A, s B, C)` (and `s E`)."""
+        return Plant(s * self.A, s * self.B, self.C, None if self.E is None else s * self.E)
 
     def check_stabilizable_detectable(self, tol: float = 1e-8) -> None:
         """PBH test: raise NotStabilizableError naming the offending eigenvalue.

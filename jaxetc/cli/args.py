@@ -76,10 +76,45 @@ def delay(value: str):
     return _channel("parse_delay", "--delay", value)
 
 
-def add_channel_options(p, loss_help: str, delay_help: str) -> None:
-    """`--loss P[:M]` and `--delay D` (jaxetc/channel.py), with what each means for the command."""
+def add_channel_options(p, loss_help: str, delay_help: str, environment: bool = False) -> None:
+    """`--loss P[:M]` and `--delay D` (jaxetc/channel.py), with what each means for the command; with `environment`,
+    `--disturbance SPEC` and `--noise SPEC` (jaxetc/environment.py)."""
     p.add_argument("--loss", type=loss, default=None, metavar="P[:M]", help=loss_help)
     p.add_argument("--delay", type=delay, default=None, metavar="D", help=delay_help)
+    if environment:
+        p.add_argument(
+            "--disturbance",
+            type=_signal("--disturbance"),
+            default=None,
+            metavar="SPEC",
+            help="a disturbance w on the plant, xp' = A xp + B u + E w (E from the plant, else B): "
+            "gauss:std=S:hold=H[:lowpass=F], uniform:..., sine:amp=A:freq=F[:phase=P], step:amp=A[:at=T0], "
+            "pulse:amp=A:at=T0:width=W, terms joined by + (jaxetc/environment.py; default the design's environment)",
+        )
+        p.add_argument(
+            "--noise",
+            type=_signal("--noise"),
+            default=None,
+            metavar="SPEC",
+            help="measurement noise v on the plant's output, seen by the trigger and the transmitted value "
+            "(the same models as --disturbance, independent draws)",
+        )
+
+
+def _signal(flag: str):
+    """A signal spec (jaxetc.environment.parse_signal), checked when the command line is parsed."""
+
+    def parse(value: str):
+        from ..environment import parse_signal
+
+        try:
+            return parse_signal(value, flag)
+        except InputError as exc:
+            msg = str(exc)
+            raise argparse.ArgumentTypeError(msg[len(flag) + 2 :] if msg.startswith(flag + ": ") else msg) from None
+
+    parse.__name__ = "signal"
+    return parse
 
 
 def typed(fn, name, **kw):
@@ -159,6 +194,7 @@ def add_sim_options(p, samples: bool = False):
         "a lost one resets the clock but not the held values (jaxetc/channel.py)",
         "a constant delay in seconds between a transmission and the update of the held values, below the "
         "rule's dwell time T or sampling period h (default none; jaxetc/channel.py)",
+        environment=True,
     )
     p.add_argument(
         "--dtype", choices=("float64", "float32"), default="float64", help="arithmetic of the kernel (default float64)"

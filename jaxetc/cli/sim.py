@@ -80,6 +80,8 @@ def _channel_record(system) -> dict:
         out["loss"] = system.loss.to_dict()
     if system.delay is not None:
         out["delay"] = system.delay
+    if system.env is not None:
+        out["environment"] = system.env.to_dict()
     return out
 
 
@@ -127,6 +129,7 @@ def design_and_system(a):
             cost_r=cr,
             loss=a.loss,
             delay=getattr(a, "delay", None),
+            env=_environment(a),
         )
     except (OverflowError, ZeroDivisionError) as exc:  # a table of the simulator beyond float64
         kind = a.mode or design.trigger_extra.get("kind", "rule14")
@@ -148,9 +151,25 @@ def design_and_system(a):
             f"nominal: the guarantee assumes no delay; the held values are updated {system.delay:g} s after each "
             "transmission here (--delay), which it does not cover"
         )
+    if system.env is not None:
+        notes.append(
+            "nominal: the guarantee assumes no disturbance and no measurement noise; "
+            + ", ".join(f"{k} {v}" for k, v in system.env.to_dict().items())
+            + " here, which it does not cover (only practical convergence is left)"
+        )
     if notes:
         g["channel"] = "; ".join(notes)
     return design, g, system
+
+
+def _environment(a):
+    """The run's disturbance and noise from `--disturbance`, `--noise` (None: the design's, if any)."""
+    w, v = getattr(a, "disturbance", None), getattr(a, "noise", None)
+    if w is None and v is None:
+        return None
+    from ..environment import Environment
+
+    return Environment(w, v)  # inactive (zero signals): none, whatever the design's environment
 
 
 def cmd_simulate(a):
@@ -244,6 +263,8 @@ def cmd_evaluate(a):
         "cost_r": a.cost_r,
         "first_events": a.first_events,
     }
+    if system.env is not None:
+        spec_key["environment"] = system.env.to_dict()
     # not the chunk size: a resumed run without --chunk-size keeps its chunk store's, and the store refuses another
     if a.out is not None:
         od = OutputDir(a.out, EVALUATE_FILES, a.force, key=spec_key)
@@ -326,6 +347,12 @@ def cmd_evaluate(a):
                 f"  cost = {c['mean']:.6g} (95% CI {c['ci'][0]:.6g} .. {c['ci'][1]:.6g}), cost / continuous feedback = "
                 f"{r['mean']:.4g}, decay rate = {d['mean']:.4g} /s"
             )
+            if system.env is not None:
+                lg, ub = res.summary("l2_gain"), res.summary("ultimate_bound")
+                print(
+                    f"  empirical L2 gain w -> xp = {lg['mean']:.4g} (95% CI {lg['ci'][0]:.4g} .. {lg['ci'][1]:.4g}), "
+                    f"ultimate bound max |xp| over [H/2, H] = {ub['mean']:.4g}"
+                )
         print(
             f"  status: {res.status_counts}; wall {res.wall_s:.2f} s + compilation {res.compile_s:.2f} s, "
             f"{res.ic_seconds_per_s:.0f} IC-s/s on "

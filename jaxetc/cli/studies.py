@@ -190,6 +190,8 @@ def cmd_compare(a):
             progress=not a.quiet,
             loss=a.loss,
             delay=a.delay,
+            disturbance=a.disturbance,
+            noise=a.noise,
         )
     if od is not None:
         buf = io.StringIO()
@@ -391,6 +393,7 @@ def add_parsers(sub):
         "lost packets, the same draws for every rule (common random numbers; jaxetc/channel.py)",
         "a constant delay in seconds of the held values' updates, for every rule (below each one's dwell time or "
         "sampling period)",
+        environment=True,
     )
     p.add_argument(
         "--out", default=None, metavar="DIR", help="folder for compare.csv, compare.json, compare.png, written whole"

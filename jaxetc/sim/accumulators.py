@@ -49,6 +49,7 @@ __all__ = [
     "Probes",
     "Cost",
     "Decay",
+    "Energy",
     "accumulators_for",
     "HIST_BINS",
     "hist_edges",
@@ -535,13 +536,71 @@ class Decay(Accumulator):
             return {"decay_rate": (np.asarray(out["lnx_end"], float) - np.asarray(out["lnx_half"], float)) / (H / 2)}
 
 
-def accumulators_for(first_events: int, histogram: bool, control: bool, nodes: int) -> list:
-    """The accumulators of a run, in the kernel's order (`Transmissions` first: the others read its count)."""
+class Energy(Accumulator):
+    """With a disturbance or noise (`jaxetc.environment`): `l2_x = int_0^H |xp|^2 dt`, `l2_w = int_0^H |w|^2 dt`
+    (exact: forms of the plant's `(xp, uhat, a)` over each piece, as the cost), the empirical L2 gains
+    `l2_gain = sqrt(l2_x / l2_w)` and `l2_gain_cost = sqrt(cost / l2_w)`, and `ultimate_bound`, the largest `|xp|` over
+    `[H/2, H]` at the starts of the simulator's pieces and at `H` (pieces are at most `h` long and end at every
+    transmission and every boundary of a held value: a lower bound on the supremum, sampled at least every `h`)."""
+
+    name = "energy"
+    control = True
+
+    def init(self, N, dt, cfg):
+        z = jnp.zeros((N,), dt)
+        return {"l2x": z, "l2w": z, "ub": z}
+
+    def on_step(self, st, pooled, c):
+        p = c.params
+        prods, _ = packed_products(small_matmul(p["Cw"], c.z0))
+        ww = jnp.stack(prods)
+        lx = _poly_integral(small_matmul(p["l2_rows"][0], ww), c.sig_hi)
+        lw = _poly_integral(small_matmul(p["l2_rows"][1], ww), c.sig_hi)
+        add = c.covered & ~c.final  # the last piece, to the horizon, in finish (from the probe's state)
+        xp2 = small_matmul(p["xp_row"][None], ww)[0]
+        late = c.covered & (c.t0 >= 0.5 * c.horizon)
+        return {
+            "l2x": st["l2x"] + jnp.where(add, lx, 0.0),
+            "l2w": st["l2w"] + jnp.where(add, lw, 0.0),
+            "ub": jnp.where(late, jnp.maximum(st["ub"], xp2), st["ub"]),
+        }, pooled
+
+    def finish(self, res, p, cfg, horizon):
+        from .parts import state_at
+
+        ze, se = res["ze"], res["se"]  # the probe's: the last piece's start (read before Probes takes them)
+        rho = jnp.clip(horizon - se[0], 0.0, p["h"])
+        prods, _ = packed_products(small_matmul(p["Cw"], ze))
+        ww = jnp.stack(prods)
+        res["l2x"] = res["l2x"] + _poly_integral(small_matmul(p["l2_rows"][0], ww), rho / p["h"])
+        res["l2w"] = res["l2w"] + _poly_integral(small_matmul(p["l2_rows"][1], ww), rho / p["h"])
+        zH = state_at(p["Wt"], p["R"], ze, rho, cfg.taylor)
+        prods, _ = packed_products(small_matmul(p["Cw"], zH))
+        res["ub"] = jnp.maximum(res["ub"], small_matmul(p["xp_row"][None], jnp.stack(prods))[0])
+        return res
+
+    def rows(self, out, info):
+        lx, lw = np.asarray(out["l2x"], float), np.asarray(out["l2w"], float)
+        cost = np.asarray(out["cost"], float) + np.asarray(out["cost_end"], float)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            pos = lw > 0
+            return {
+                "l2_x": lx,
+                "l2_w": lw,
+                "l2_gain": np.where(pos, np.sqrt(np.maximum(lx, 0.0) / np.where(pos, lw, 1.0)), np.nan),
+                "l2_gain_cost": np.where(pos, np.sqrt(np.maximum(cost, 0.0) / np.where(pos, lw, 1.0)), np.nan),
+                "ultimate_bound": np.sqrt(np.asarray(out["ub"], float)),
+            }
+
+
+def accumulators_for(first_events: int, histogram: bool, control: bool, nodes: int, env: bool = False) -> list:
+    """The accumulators of a run, in the kernel's order (`Transmissions` first: the others read its count;
+    `Energy` before `Probes`, whose finish takes the last piece's state)."""
     accs = [Transmissions(), Diagnostics()]
     if histogram:
         accs.append(PooledHistogram())
     if first_events:
         accs.append(FirstEvents(first_events, nodes))
     if control:
-        accs += [Probes(), Cost(), Decay()]
+        accs += ([Energy()] if env else []) + [Probes(), Cost(), Decay()]
     return accs

@@ -312,6 +312,183 @@ def make_kernel(cfg: Cfg):
         # a lane that waited for the slow path's buffer made no progress: it does not count against its steps
         return c._replace(lanes=lanes, acc=acc, pooled=pooled), active, covered
 
+    def env_signal(p, L: Lanes, name: str):
+        """The next boundary (N,) of a held signal of the environment, or None."""
+        kind = getattr(cfg, f"env_{name}")
+        if not kind:
+            return None
+        j = getattr(L, f"j{name}")
+        return parts.held_boundary(kind, j, p[f"env_{name}_hold"], p[f"env_{name}_at"], p[f"env_{name}_width"], dt)
+
+    def env_jumps(p, L: Lanes, z, moved, t_next, tbs):
+        """The held values whose boundary the lanes `moved` reached (`t_next >= tb`) take the next interval's
+        values; a held noise shifts the error the trigger reads, `e_y -= dv`. Returns `z` and the new indices."""
+        upd = {}
+        for name, stream in (("w", 1), ("v", 2)):
+            kind = getattr(cfg, f"env_{name}")
+            if not kind:
+                continue
+            j = getattr(L, f"j{name}")
+            hit = moved & (t_next >= tbs[name])
+            idx = getattr(cfg, f"env_{name}_idx")
+            new = parts.held_values(
+                kind,
+                parts.stream_key(L.key, stream),
+                j + 1,
+                len(idx),
+                p[f"env_{name}_std"],
+                p[f"env_{name}_at"],
+                p[f"env_{name}_width"],
+                dt,
+            )
+            rows = [z[i] for i in range(nz)]
+            for q, i in enumerate(idx):
+                if name == "v":  # e_y = y_hat - (y + v)
+                    ey = cfg.env_ey[q]
+                    rows[ey] = jnp.where(hit, rows[ey] - p["env_v_cvh"][q] * (new[q] - rows[i]), rows[ey])
+                rows[i] = jnp.where(hit, new[q], rows[i])
+            z = jnp.stack(rows)
+            upd[f"j{name}"] = jnp.where(hit, j + 1, j)
+        return z, upd
+
+    def env_body(p, c: Carry, horizon):
+        """With a disturbance or noise (`jaxetc.environment`): one piece per iteration, ending at the step's end `h`,
+        at the next boundary of a held value, or at the end of the dwell time, whichever comes first. The flow is
+        the series of the augmented loop (`parts.state_at`); outside the dwell time the trigger's polynomial on the
+        piece is that of the step rescaled to it (`p(r sigma)`, `r` the piece over `h`), with its own Bernstein
+        coefficients; the localisation is the flow kernel's (fast path, slow path)."""
+        L = c.lanes
+        N = L.t.shape[0]
+        Q = p["Q"]
+        nn = Q.shape[0]
+        off = p["off"][:, None]
+        h = p["h"]
+        T = p["T"]
+        keep = 1.0 - p["reset"]
+        tol = jnp.maximum(jnp.asarray(1e-12, dt), 64 * jnp.finfo(dt).eps * h)
+        active = ~L.done
+        z, t = L.z, L.t
+        tbs = {k: env_signal(p, L, k) for k in ("w", "v")}
+        te = t + h
+        for v in tbs.values():
+            if v is not None:
+                te = jnp.minimum(te, v)
+        in_dw = jnp.zeros((N,), bool)
+        if cfg.dwell:
+            in_dw = active & (t < L.t_dw)
+            te = jnp.where(in_dw, jnp.minimum(te, L.t_dw), te)
+        s_len = jnp.maximum(te - t, 0.0)
+        r = s_len / h
+        prods, nrm2 = parts.packed_products(z)
+        P = (p["WM"] @ jnp.stack(prods)).reshape(nn, D1, N) - off[:, :, None] * p["off_basis"][0][None, :, None]
+        if cfg.memory:
+            P = P - L.eta[:, None, :] * p["mem_ex"][None, :, None]
+        rp = [jnp.ones_like(r)]
+        for _ in range(deg):
+            rp.append(rp[-1] * r)
+        P = P * jnp.stack(rp)[None]  # p(r sigma): the piece in its own sigma in [0, 1]
+        Bc = jnp.einsum("jm,qmn->qjn", p["Bmat"], P)
+        pa = Bc[:, 0]
+        pb = Bc[:, deg]
+        check = active & ~in_dw
+        at_a = check & parts.rows_any(pa >= 0, 0)
+        stepl = check & ~at_a
+        cross = pb >= 0
+        # |phi - p| on the piece: the series' tail, the rounding of the monomial coefficients, of their rescaling
+        # and of the Bernstein product (a row of the Bernstein matrix sums to at most D1)
+        eps = jnp.finfo(dt).eps
+        delta = (p["tail"][:, None] + D1 * rnd * p["rsum_m"][:, None]) * nrm2[None] + D1 * rnd * off
+        delta = delta + 4 * D1 * eps * parts.rows_sum(jnp.abs(P), 1)
+        if cfg.memory:
+            delta = delta + (p["mem_tail"] + D1 * rnd * p["mem_rsum"]) * jnp.abs(L.eta)
+        clear = parts.bernstein_clear(Bc, delta)
+        sgn = Bc >= 0
+        simple = (parts.rows_sum((sgn[:, 1:] != sgn[:, :-1]).astype(jnp.int32), 1) == 1) & ~parts.rows_any(
+            jnp.abs(Bc[:, 1:deg]) <= delta[:, None], 1
+        )
+        sg, err_m = parts.fast_roots(P, pa, pb, h)
+        err_m = err_m * r[None]  # in seconds of this piece
+        s_m = jnp.where(cross, sg, jnp.inf)
+        slow = stepl & parts.rows_any((~cross & ~clear) | (cross & ~(simple & (err_m <= tol))), 0)
+        idx = jnp.nonzero(slow, size=cap, fill_value=N)[0]
+
+        def fast_path(_):
+            return (
+                jnp.full((nn, N), jnp.inf, dt),
+                jnp.zeros((nn, N), dt),
+                jnp.zeros((N,), bool),
+                jnp.zeros((N,), jnp.int64),
+            )
+
+        s_sl, e_sl, proc, nofound = jax.lax.cond(
+            jnp.any(slow), lambda _: parts.slow_roots(P, delta, p["SB"], idx, N, h, tol), fast_path, None
+        )
+        deferred = slow & ~proc
+        use_sl = proc[None]
+        s_node = jnp.where(use_sl, s_sl, s_m)
+        e_node = jnp.where(use_sl, e_sl, jnp.where(cross, err_m, 0.0))
+        s_ev = parts.rows_min(s_node, 0)
+        found = stepl & ~deferred & jnp.isfinite(s_ev)
+        s_off = jnp.where(found, s_ev, 0.0) * s_len  # seconds into the piece
+        first_node = s_node <= s_ev[None]
+        fire = at_a | found
+        fire_t = t + s_off
+        nodes = jnp.where(at_a[None], pa >= 0, first_node)
+        adv = active & ~deferred & ~fire  # the piece covered to its end (the dwell time's pieces too)
+        z_star = parts.state_at(p["Wt"], p["R"], z, s_off, cfg.taylor)
+        z_end = parts.state_at(p["Wt"], p["R"], z, s_len, cfg.taylor)
+        sent, upd = delivered(p, c, fire, nodes)
+        in_h = fire_t <= horizon
+        z_next = jnp.where(fire[None], parts.jump(z_star, sent, keep), jnp.where(adv[None], z_end, z))
+        t_next = jnp.where(fire, fire_t, jnp.where(adv, te, t))
+        eta_next = None
+        if cfg.memory:
+            # eta = theta phi - psi at the crossing or the piece's end; within the dwell time eta' = -lam eta
+            sg_ev = jnp.broadcast_to(jnp.where(found, s_ev, 1.0)[None], (nn, N))
+            zz = jnp.where(found[None], z_star, z_end)
+            eta_f = p["mem_theta"] * parts.phi_at(Q, off, zz) - parts.horner(P, sg_ev)[0]
+            eta_d = L.eta * jnp.exp(-p["mem_lam"] * s_len)[None]
+            eta_adv = jnp.where(in_dw[None], eta_d, eta_f)
+            eta_next = jnp.where(at_a[None], L.eta, jnp.where((found | adv)[None], eta_adv, L.eta))
+        covered = active & ~deferred
+        final = covered & ((fire & ~in_h) | (t_next >= horizon))
+        le = parts.rows_min(jnp.where(first_node, e_node, jnp.inf), 0)
+        t_end = jnp.where(fire, fire_t, te)
+        ctx = FlowStep(
+            covered=covered,
+            t0=t,
+            z0=z,
+            dwell=jnp.zeros((N,), bool),
+            ta=t,
+            za=z,
+            sig_hi=jnp.where(covered, jnp.where(fire, s_off, s_len) / h, 0.0),
+            t_end=t_end,
+            final=final,
+            scale=L.scale,
+            horizon=horizon,
+            unresolved=nofound,
+            loc_err=le,
+            found=found & in_h,
+            params=p,
+        )
+        ev = fire & in_h
+        acc, pooled = apply(c, ctx, Transmission(ev=ev, t_ev=fire_t, nodes=nodes, n_before=None, t_last=None))
+        move = active & ~final if cfg.control else active
+        z_new = jnp.where(move[None], z_next, z)
+        z_new, jupd = env_jumps(p, L, z_new, move & (fire | adv), t_next, tbs)
+        upd.update(jupd)
+        if cfg.dwell:
+            upd["t_dw"] = jnp.where(move & fire, fire_t + T, L.t_dw)
+        if eta_next is not None:
+            upd["eta"] = jnp.where(move[None], eta_next, L.eta)
+        lanes = L._replace(
+            t=jnp.where(move, t_next, t),
+            z=z_new,
+            done=L.done | (active & ((fire & ~in_h) | (t_next >= horizon))),
+            **upd,
+        )
+        return c._replace(lanes=lanes, acc=acc, pooled=pooled), active, covered
+
     def step(p, c: Carry, z0, valid, horizon, max_steps, it_end, k_last):
         TRACE_COUNT["n"] += 1
         Nq, N, refill = queue.sizes(z0)
@@ -328,6 +505,8 @@ def make_kernel(cfg: Cfg):
                 c = queue.take_next(c, z0, valid, fresh.lanes, fresh.acc)
             if cfg.sampled:
                 c, active, progressed = sampled_body(p, c, horizon, k_last)
+            elif cfg.env:
+                c, active, progressed = env_body(p, c, horizon)
             else:
                 c, active, progressed = flow_body(p, c, horizon)
             L = c.lanes

@@ -19,6 +19,7 @@ axis would become a separate, slow kernel.
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -46,6 +47,10 @@ __all__ = [
     "rescale",
     "lane_keys",
     "loss_draw",
+    "splitmix64",
+    "stream_key",
+    "held_values",
+    "held_boundary",
     "NEWTON",
     "REFINE_MAX",
     "N_SUB",
@@ -270,11 +275,54 @@ def lane_keys(parts_):
     return key
 
 
+def splitmix64(x):
+    """One step of SplitMix64 in uint64 arithmetic, which wraps (`jaxetc.channel.splitmix64`)."""
+    x = x + jnp.uint64(0x9E3779B97F4A7C15)
+    z = (x ^ (x >> jnp.uint64(30))) * jnp.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> jnp.uint64(27))) * jnp.uint64(0x94D049BB133111EB)
+    return z ^ (z >> jnp.uint64(31))
+
+
 def loss_draw(key, k):
     """`u = (splitmix64(key ^ k) >> 11) 2^-53` in [0, 1): the draw of transmission `k` of the condition of `key`
     (`jaxetc.channel.uniform`, the same in uint64 arithmetic, which wraps)."""
-    x = (key ^ k.astype(jnp.uint64)) + jnp.uint64(0x9E3779B97F4A7C15)
-    z = (x ^ (x >> jnp.uint64(30))) * jnp.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> jnp.uint64(27))) * jnp.uint64(0x94D049BB133111EB)
-    z = z ^ (z >> jnp.uint64(31))
+    z = splitmix64(key ^ k.astype(jnp.uint64))
     return (z >> jnp.uint64(11)).astype(jnp.float64) * (2.0**-53)
+
+
+def stream_key(key, stream: int):
+    """A condition's key for one of the environment's streams (`jaxetc.environment.stream_key`)."""
+    from ..environment import _M64, _STREAM_MUL
+
+    return splitmix64(key ^ jnp.uint64((stream * _STREAM_MUL) & _M64))
+
+
+def held_values(kind: str, skey, j, nd: int, std, at, width, dt):
+    """The held values (nd, N) of hold interval `j` (N,) of a model (`jaxetc.environment.held_value`, the same
+    draws): Gaussian by Box and Muller from two uniforms, uniform on `[-sqrt(3) std, sqrt(3) std]`, a step, a pulse."""
+    jj = j.astype(jnp.uint64)
+    out = []
+    for i in range(nd):
+        if kind == "gauss":
+            c = jnp.uint64(2) * (jj * jnp.uint64(nd) + jnp.uint64(i))
+            u1 = loss_draw(skey, c)
+            u2 = loss_draw(skey, c + jnp.uint64(1))
+            g = jnp.sqrt(-2.0 * jnp.log(1.0 - u1)) * jnp.cos(2.0 * jnp.pi * u2)
+            out.append((std * g).astype(dt))
+        elif kind == "uniform":
+            u = loss_draw(skey, jj * jnp.uint64(nd) + jnp.uint64(i))
+            out.append((std * math.sqrt(3.0) * (2.0 * u - 1.0)).astype(dt))
+        elif kind == "step":
+            out.append(jnp.where(j >= 1, std, 0.0).astype(dt))
+        else:  # pulse
+            out.append(jnp.where(j == 1, std, 0.0).astype(dt))
+    return jnp.stack(out)
+
+
+def held_boundary(kind: str, j, hold, at, width, dt):
+    """The end of hold interval `j` (`jaxetc.environment.boundary`; inf: none)."""
+    if kind in ("gauss", "uniform"):
+        return (j + 1).astype(dt) * hold
+    if kind == "step":
+        return jnp.where(j == 0, at, jnp.inf).astype(dt)
+    return jnp.where(j == 0, at, jnp.where(j == 1, at + width, jnp.inf)).astype(dt)

@@ -52,9 +52,24 @@ class Cfg:
     loss_max: int = 0  # at most this many consecutive losses (0: no limit)
     kmax: int = 0  # a sampled rule's transmission forced kmax periods after the last (0: none)
     delay: bool = False  # a constant delay: the held values are updated d after a transmission (jaxetc.channel)
+    # a disturbance and noise (jaxetc.environment): the kernel's pieces (`loop.env_body`); the held models of w and v
+    # ("" none; gauss, uniform, step, pulse), the indices of their held values in z, the components of e_y in z, and
+    # the hold interval at t = 0
+    env: bool = False
+    env_w: str = ""
+    env_v: str = ""
+    env_w_idx: tuple = ()
+    env_v_idx: tuple = ()
+    env_ey: tuple = ()
+    env_j0: tuple = (0, 0)
+
+    @property
+    def keyed(self) -> bool:
+        """Lanes carry their condition's key (lost packets, the environment's draws)."""
+        return self.loss or self.env
 
     def accumulators(self):
-        return accumulators_for(self.max_events, self.histogram, self.control, self.n_nodes)
+        return accumulators_for(self.max_events, self.histogram, self.control, self.n_nodes, self.env)
 
 
 class Lanes(NamedTuple):
@@ -75,6 +90,9 @@ class Lanes(NamedTuple):
     lost_run: Any = None  # (N,) int32: consecutive losses so far (loss with a limit only)
     k_tx: Any = None  # (N,) int64: the sample index of the last transmission (kmax only)
     pend: Any = None  # (N,) bool: the lane's dwell time holds the delayed update of its last transmission (delay only)
+    jw: Any = None  # (N,) int64: the hold interval of the disturbance's held value (env with a held w only)
+    jv: Any = None  # (N,) int64: the same for the noise (env with a held v only)
+    t_dw: Any = None  # (N,): the end of the dwell time (env with a dwell time only: the dwell is split into pieces)
 
 
 class Carry(NamedTuple):
@@ -109,10 +127,14 @@ class LaneQueue:
         lanes = Lanes(
             z=z0[:N, : self.nz].astype(self.dt).T,
             eta=z0[:N, self.nz : self.nz + self.n_mem].astype(self.dt).T if self.cfg.memory else None,
-            key=parts.lane_keys(z0[:N, self.nz + self.n_mem :].T) if self.cfg.loss else None,
+            key=parts.lane_keys(z0[:N, self.nz + self.n_mem :].T) if self.cfg.keyed else None,
             lost_run=jnp.zeros((N,), jnp.int32) if self.cfg.loss and self.cfg.loss_max else None,
             k_tx=jnp.zeros((N,), jnp.int64) if self.cfg.kmax else None,
             pend=jnp.zeros((N,), bool) if self.cfg.delay else None,
+            jw=jnp.full((N,), self.cfg.env_j0[0], jnp.int64) if self.cfg.env_w else None,
+            jv=jnp.full((N,), self.cfg.env_j0[1], jnp.int64) if self.cfg.env_v else None,
+            # tau(0) = 0: the dwell time holds from the start (as the flow kernel's first dwell)
+            t_dw=zeros + p["T"] if self.cfg.env and self.cfg.dwell else None,
             t=zeros,
             k=jnp.zeros((N,), jnp.int64),
             dwell=jnp.full((N,), self.cfg.dwell),
@@ -201,7 +223,7 @@ class LaneQueue:
         mask = jnp.zeros((N,), bool).at[ridx].set(True, mode="drop")
         upd = {
             f: jnp.where(mask, getattr(fresh_lanes, f), getattr(L, f))
-            for f in ("t", "k", "dwell", "status", "steps", "scale", "lost_run", "k_tx", "pend")
+            for f in ("t", "k", "dwell", "status", "steps", "scale", "lost_run", "k_tx", "pend", "jw", "jv", "t_dw")
             if getattr(L, f) is not None
         }
         lanes = L._replace(
@@ -211,7 +233,7 @@ class LaneQueue:
             if self.cfg.memory
             else None,
             key=L.key.at[ridx].set(parts.lane_keys(z0[src, self.nz + self.n_mem :].T), mode="drop")
-            if self.cfg.loss
+            if self.cfg.keyed
             else None,
             done=L.done.at[ridx].set(~(has_new & valid[src]), mode="drop"),
             **upd,

@@ -38,7 +38,7 @@ def make_cfg(
 ) -> Cfg:
     return Cfg(
         kind=system.kind,
-        nz=system.nz,
+        nz=system.nk,
         nx=system.nx,
         n_nodes=system.n_nodes,
         taylor=system.taylor,
@@ -58,7 +58,28 @@ def make_cfg(
         control=bool(control),
         dtype=dtype,
         lanes=int(lanes),
+        **_env_cfg(system),
     )
+
+
+def _env_cfg(system: HybridSystem) -> dict:
+    """The static part of a disturbance and noise (`jaxetc.environment`): the held models and where they sit."""
+    if system.env is None or system.aug is None:
+        return {}
+    from .. import environment
+
+    out: dict = {"env": True, "env_ey": tuple(int(i) for i in system.aug.ey_idx)}
+    j0 = [0, 0]
+    for k, (name, sig, idx) in enumerate(
+        (("w", system.env.disturbance, system.aug.w_idx), ("v", system.env.noise, system.aug.v_idx))
+    ):
+        t = None if sig is None else sig.held
+        if t is not None:
+            out[f"env_{name}"] = t.kind
+            out[f"env_{name}_idx"] = tuple(int(i) for i in idx)
+            j0[k] = environment.first_interval(t)
+    out["env_j0"] = tuple(j0)
+    return out
 
 
 def kernel_params(system: HybridSystem, cfg: Cfg, horizon: float) -> dict:

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from .. import channel, checks, rules
+from .. import channel, checks, environment, rules
 from ..document import Design, load_design
 from ..errors import InputError
 from ..model import closed_loop
@@ -65,14 +65,28 @@ class HybridSystem:
     memory: Memory | None = None  # a dynamic rule's internal variable (rules.Memory)
     loss: channel.Loss | None = None  # lost packets (jaxetc.channel); None: every packet arrives
     delay: float | None = None  # a constant delay between a transmission and the update of the held values (s)
+    env: environment.Environment | None = None  # a disturbance and measurement noise (jaxetc.environment)
+    aug: environment.Augmented | None = None  # the loop's flow with the environment's states (env only)
 
     @property
     def nz(self) -> int:
+        """The size of an initial condition `(x, e)`."""
         return self.nx + self.ny + self.nu
 
     @property
+    def na(self) -> int:
+        """The environment's states carried by the kernel after `(x, e)` (0 without one)."""
+        return 0 if self.aug is None else self.aug.na
+
+    @property
+    def nk(self) -> int:
+        """The size of the kernel's state: `(x, e)`, then the environment's states."""
+        return self.nz + self.na
+
+    @property
     def homogeneous(self) -> bool:
-        return self.rule.homogeneous
+        # a disturbance or a noise has its own size: the state is not renormalised
+        return self.rule.homogeneous and self.env is None
 
     @property
     def sampled(self) -> bool:
@@ -91,28 +105,49 @@ class HybridSystem:
         """The kernel's queue: the renormalised initial states `zn` (N, nz); for a dynamic rule its `eta(0)` in the
         same scale (`eta0 / |z(0)|^2`, `norm2` the squares of the factors); with lost packets the keys of the
         conditions `gids` (their indices in the run) for `seed` (`jaxetc.channel`), as extra columns."""
+        gids = np.arange(zn.shape[0]) if gids is None else gids
+        if self.env is not None and self.aug is not None:  # the environment's states at t = 0 (its first draws), e as the trigger reads it
+            keys = [channel.condition_key(seed, g) for g in gids]
+            zn = environment.initial_states(self.aug, self.env, zn, keys, self.nz)
         cols = [zn]
         if self.memory is not None:
             cols.append(np.full((zn.shape[0], self.n_mem), self.memory.eta0) / np.asarray(norm2, float)[:, None])
-        if self.loss is not None and self.loss.active:
-            gids = np.arange(zn.shape[0]) if gids is None else gids
+        if self.keyed:
             cols.append(channel.condition_keys(seed, gids))
         return zn if len(cols) == 1 else np.concatenate(cols, axis=1)
 
+    @property
+    def keyed(self) -> bool:
+        """Each lane carries its condition's key (lost packets, or the environment's draws)."""
+        return (self.loss is not None and self.loss.active) or self.env is not None
+
     def reset_mask(self) -> np.ndarray:
-        return self.rule.reset_mask(self.nx, self.ny, self.nu)
+        m = self.rule.reset_mask(self.nx, self.ny, self.nu)
+        if self.na:  # a transmission leaves the environment's states alone
+            m = np.hstack([m, np.zeros((m.shape[0], self.na))])
+        return m
 
     def steps_for(self, horizon: float) -> float:
         """An upper estimate of the iterations one condition takes over `horizon` (float: may be huge)."""
         base = horizon / self.h
         if self.rule.uses_dwell:
             base += 2 * horizon / max(self.T, 1e-300)
+        if self.env is not None:  # a piece ends at every boundary of a held value
+            for sig in (self.env.disturbance, self.env.noise):
+                t = None if sig is None else sig.held
+                if t is not None and t.random:
+                    base += horizon / t.get("hold")
+                elif t is not None:
+                    base += 2
         return base
 
     def cost_continuous(self, z0: np.ndarray, horizon: float) -> np.ndarray:
         """The cost of the same controller from the same `x(0) = (xp, xc)(0)` with continuous feedback
         (`e = 0` throughout): `x(0)' W(H) x(0)`, `W` the finite-horizon Gramian of `A1` for
-        `diag(Q, Cc' R Cc)` (`tables.finite_horizon_gramian`)."""
+        `diag(Q, Cc' R Cc)` (`tables.finite_horizon_gramian`). NaN with a disturbance or noise (the baseline would
+        need the same signals with continuous feedback, which is not computed)."""
+        if self.env is not None:
+            return np.full(np.asarray(z0).shape[0], np.nan)
         cl = closed_loop(self.design.plant, self.design.controller)
         n = self.design.plant.n
         Qx = np.zeros((self.nx, self.nx))
@@ -140,6 +175,7 @@ class HybridSystem:
         cost_r=None,
         loss=None,
         delay=None,
+        env=None,
     ) -> HybridSystem:
         """Build the simulator's matrices for a design.
 
@@ -157,10 +193,19 @@ class HybridSystem:
         - `delay`: a constant delay `d` (seconds) between a transmission at `t_k` and the update of the held values
           at `t_k + d` with the values sampled at `t_k` (`e(t_k + d) = G (x(t_k + d) - x(t_k))`); `d` must be below
           the rule's dwell time (no transmission can come before the update). 0 or None: none (today's kernel).
+        - `env`: a disturbance and measurement noise (`jaxetc.environment.Environment`, or None: the design
+          document's `environment`, if any). The kernel's state is augmented with the signals' states; its pieces
+          end at the held values' boundaries; the state is not renormalised.
         """
         loss = channel.parse_loss(loss)
         delay = channel.parse_delay(delay)
         design = load_design(design)
+        if env is None and design.environment:
+            env = environment.parse_environment(doc=design.environment)
+        elif env is not None and not isinstance(env, environment.Environment):
+            raise InputError(f"env: expected a jaxetc.environment.Environment, got {type(env).__name__}")
+        if env is not None and not env.active:
+            env = None
         tr = design.trigger_dict()  # the rule reads its parameters there (T, gamma, eps1 and its own)
         kind = rules.canonical(mode or tr.get("kind", rules.DEFAULT))
         if mode is not None and rules.canonical(tr.get("kind", rules.DEFAULT), "trigger.kind") != kind:
@@ -202,6 +247,21 @@ class HybridSystem:
             channel.check_delay(delay, kind, scheme.uses_dwell, scheme.sampled, h if scheme.sampled else Tdw)
         Qs, offsets = scheme.forms(design, cl, nz)
         mem = scheme.memory(design, cl, nz)
+        aug = None
+        if env is not None:
+            if scheme.sampled:
+                raise InputError(
+                    f"--disturbance/--noise: the sampled rule {kind} does not take a disturbance or noise yet "
+                    "(rule14, dynamic, tabuada, quadratic and decentralized do)"
+                )
+            if delay is not None:
+                raise InputError("--delay: a delay together with a disturbance or noise is not supported yet")
+            E = design.plant.disturbance_input
+            aug = environment.augment(cl, E, design.plant.n, env)
+            # the trigger reads (x + Xv v, e) (jaxetc.environment.augment), the cost the true state
+            Qs = [aug.Tm.T @ Q @ aug.Tm for Q in Qs]
+            if mem is not None:
+                mem = dataclasses.replace(mem, S=tuple(aug.Tm.T @ S_ @ aug.Tm for S_ in mem.S))
         if mem is not None and (scheme.sampled or not scheme.homogeneous or any(o != 0 for o in offsets)):
             raise InputError(
                 f"trigger.kind: the rule {kind} has an internal variable; it must be checked "
@@ -211,6 +271,10 @@ class HybridSystem:
         # the series of the flow inside a step needs |M| h <= 1
         G = cl.G
         M = Mopen  # = A1 + B1 G: x flows open-loop between transmissions
+        if aug is not None:  # the flowing part is (x, a), the kernel's state (x, e, a)
+            Qc = aug.Te.T @ Qc @ aug.Te
+            F, M = aug.F, aug.Mf
+            nz = nz + aug.na
         Mn = float(np.linalg.norm(M, 2))
         if not scheme.sampled and Mn * h > 1.0:
             if user_h:
@@ -220,6 +284,8 @@ class HybridSystem:
             h = 1.0 / Mn
         AB = np.hstack([cl.A1, cl.B1])
         R = np.vstack([np.eye(nx), G])  # z(s) = z(0) + R d(s)
+        if aug is not None:
+            AB, R = aug.AB, aug.R
         if not scheme.sampled:
             # the trigger functions as polynomials in sigma = s / h on the step: the step is shortened
             # until the tail of their series past the largest degree is below 1e-15 of their size
@@ -273,7 +339,21 @@ class HybridSystem:
         Qw[n_p:, n_p:] = cost_R
         Cw = np.zeros((n_p + n_u, nz))
         Cw[:n_p, :n_p] = np.eye(n_p)
-        Cw[n_p:, :] = cl.Cu
+        if aug is None:
+            Cw[n_p:, :] = cl.Cu
+        else:  # w = (xp, uhat, a): the plant is also driven by the disturbance, a flows on its own
+            na = aug.na
+            Cw = np.zeros((n_p + n_u + na, nz))
+            Cw[:n_p, :n_p] = np.eye(n_p)
+            Cw[n_p : n_p + n_u, :] = cl.Cu @ aug.Te
+            Cw[n_p + n_u :, nz - na :] = np.eye(na)
+            Fw = np.zeros((n_p + n_u + na,) * 2)
+            Fw[: n_p + n_u, : n_p + n_u] = tables.input_held_flow(design.plant.A, design.plant.B)
+            Fw[:n_p, n_p + n_u :] = design.plant.disturbance_input @ aug.Cw
+            Fw[n_p + n_u :, n_p + n_u :] = aug.Sa
+            Qw = np.zeros((n_p + n_u + na,) * 2)
+            Qw[:n_p, :n_p] = cost_Q
+            Qw[n_p : n_p + n_u, n_p : n_p + n_u] = cost_R
         c_rows, cost_tail, cost_degree_needed = tables.cost_rows(
             Fw, Qw, h if not scheme.sampled else min(h, 1.0 / max(Mn, 1e-300)), degree
         )
@@ -325,6 +405,8 @@ class HybridSystem:
                 raise InputError(f"--delay: the rule {kind} has {len(Qs)} nodes; a delay is supported for one node")
             span = h if scheme.sampled else Tdw  # the update comes within the dwell time, or within the period
             params.update(tables.delay_tables(F, Qc, G, scheme.reset_mask(nx, ny, nu)[0], nx, delay, span, Fw, Qw))
+        if aug is not None:
+            params.update(_env_params(env, aug, Wsym, B, iu.size, degree, mem, Cw, Fw, h, n_p, cost_Q.shape[0]))
         if mem is not None:
             exd = ex[: degree + 1]
             params.update(
@@ -359,4 +441,38 @@ class HybridSystem:
             memory=mem,
             delay=delay,
             loss=loss if loss is not None and loss.active else None,
+            env=env,
+            aug=aug,
         )
+
+
+def _env_params(env, aug, Wsym, B, nsym, degree, mem, Cw, Fw, h, n_p, _nq) -> dict:
+    """The kernel's inputs for a disturbance or noise (`jaxetc.environment`): the trigger's monomial rows alone and
+    the Bernstein matrix (a piece shorter than `h` rescales its polynomial, then takes its Bernstein coefficients);
+    the held values' models; the rows of `int |xp|^2` and `int |w|^2` over a piece (the empirical L2 gain)."""
+    out = {
+        "WM": Wsym.reshape(-1, nsym),
+        "Bmat": B,
+        "rsum_m": np.max(np.sum(np.abs(Wsym), axis=2), axis=1),
+    }
+    for name, sig, idx, nd in (("w", env.disturbance, aug.w_idx, aug.nw), ("v", env.noise, aug.v_idx, aug.nv)):
+        t = None if sig is None else sig.held
+        if t is None:
+            continue
+        out[f"env_{name}_std"] = np.float64(t.get("std") if t.random else t.get("amp"))
+        out[f"env_{name}_hold"] = np.float64(t.get("hold"))
+        out[f"env_{name}_at"] = np.float64(t.get("at"))
+        out[f"env_{name}_width"] = np.float64(t.get("width"))
+        if name == "v":  # a change of a held v shifts e_y by -dv where v is the held value itself (no filter)
+            out["env_v_cvh"] = np.array([aug.Cv[i, idx[i] - (aug.R.shape[0] - aug.na)] for i in range(nd)])
+    if mem is not None:
+        out["mem_lam"] = np.float64(mem.lam)
+    nwv = Cw.shape[0]
+    na = aug.na
+    Qx = np.zeros((nwv, nwv))
+    Qx[:n_p, :n_p] = np.eye(n_p)
+    Qd = np.zeros((nwv, nwv))
+    Qd[nwv - na :, nwv - na :] = aug.Cw.T @ aug.Cw
+    out["l2_rows"] = np.stack([tables.cost_rows(Fw, Q_, h, degree)[0] for Q_ in (Qx, Qd)])
+    out["xp_row"] = tables.pack_upper(Qx)  # |xp|^2 as a form of the packed products of (xp, uhat, a)
+    return out

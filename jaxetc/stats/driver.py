@@ -108,6 +108,12 @@ def _shipped(cls) -> bytes | None:
         return None
 
 
+def _env_of(spec):
+    from ..environment import parse_environment
+
+    return parse_environment(doc=spec["environment"]) if spec.get("environment") else None
+
+
 def _system_of(spec):
     from ..sim.system import HybridSystem
 
@@ -137,6 +143,7 @@ def _system_of(spec):
                 cost_r=spec["cost_r"],
                 loss=spec.get("loss"),
                 delay=spec.get("delay"),
+                env=_env_of(spec),
             )
         )
     return _SYSTEMS[key]
@@ -412,6 +419,8 @@ def run_key(spec: dict) -> str:
         blob["loss"], blob["loss_seed"] = spec["loss"], spec["loss_seed"]
     if spec.get("delay") is not None:
         blob["delay"] = spec["delay"]
+    if spec.get("environment"):
+        blob["environment"], blob["loss_seed"] = spec["environment"], spec["loss_seed"]
     if spec.get("z0") is not None:
         blob["z0"] = hashlib.sha256(np.ascontiguousarray(spec["z0"], float).tobytes()).hexdigest()
     from ..outputs import dumps
@@ -450,6 +459,8 @@ def monte_carlo(
     force_store: bool = False,
     loss=None,
     delay=None,
+    disturbance=None,
+    noise=None,
 ):
     """Monte Carlo evaluation: `samples` initial conditions uniform in the ball of `radius` in `(x, e)`
     space with `tau(0) = 0` (Table I's protocol), or the given `z0` (array (N, nz)).
@@ -469,6 +480,10 @@ def monte_carlo(
       counter-based draw of (`seed`, i, k), the same whatever the chunks, devices or cluster.
     - `delay`: a constant delay (s) between a transmission and the update of the held values (`jaxetc.channel`),
       below the rule's dwell time.
+    - `disturbance`, `noise`: a disturbance on the plant and noise on its output (`jaxetc.environment`: a spec such
+      as `"gauss:std=0.1:hold=0.01"`, or a `jaxetc.Disturbance`, `jaxetc.Noise`); default the design document's
+      `environment`, if any. Draws are keyed by (`seed`, condition, stream), as the losses. Adds the figures
+      `l2_x`, `l2_w`, `l2_gain`, `l2_gain_cost` and `ultimate_bound` (`sim.accumulators.Energy`).
     - `store`: a folder (or `ChunkStore`) where finished chunks are kept; a rerun with the same arguments
       computes only the missing ones (without `chunk_size`, in the store's chunks); a store of another run is
       refused, or discarded with `force_store=True`. `executor` runs the chunks elsewhere: a
@@ -481,12 +496,14 @@ def monte_carlo(
 
     ex = as_executor(executor, "executor") if executor is not None else as_executor(client, "client")
     from ..channel import parse_delay, parse_loss
+    from ..environment import parse_environment
 
     loss = parse_loss(loss, "loss")
     delay = parse_delay(delay, "delay")
+    env = parse_environment(disturbance, noise) if disturbance is not None or noise is not None else None
     if isinstance(design, HybridSystem):
         system = design
-        if cost_q is not None or cost_r is not None or loss is not None or delay is not None:
+        if cost_q is not None or cost_r is not None or loss is not None or delay is not None or env is not None:
             system = HybridSystem.from_design(
                 system.design.with_trigger(kind=system.kind, **system.rule.fields()),
                 system.kind,
@@ -495,10 +512,11 @@ def monte_carlo(
                 cost_r=system.cost_R if cost_r is None else cost_r,
                 loss=system.loss if loss is None else loss,
                 delay=system.delay if delay is None else delay,
+                env=system.env if env is None else env,
             )
     else:
         system = HybridSystem.from_design(
-            design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss, delay=delay
+            design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss, delay=delay, env=env
         )
     horizon = checks.positive_number(horizon, "horizon", unit=" (seconds)")
     if dtype not in ("float64", "float32"):
@@ -577,6 +595,9 @@ def monte_carlo(
             spec["loss_seed"] = int(checks.seed(seed))
         if system.delay is not None:
             spec["delay"] = system.delay
+        if system.env is not None:  # the keys of the environment's draws: the losses' seed
+            spec["environment"] = system.env.to_dict()
+            spec["loss_seed"] = int(checks.seed(seed))
         spec["key"] = run_key(spec)
         return spec
 

@@ -174,5 +174,25 @@ BUILTIN = tuple(
             horizon=True,
             control=True,
         ),
+        # with a disturbance or noise only (sim.accumulators.Energy writes them)
+        Figure("l2_x", "int |xp|^2 dt over the horizon (disturbance or noise)", horizon=True, control=True),
+        Figure("l2_w", "int |w|^2 dt over the horizon (disturbance)", horizon=True, control=True),
+        Figure(
+            "l2_gain", "sqrt(l2_x / l2_w), the empirical L2 gain from w to xp", summary=True, horizon=True, control=True
+        ),
+        Figure(
+            "l2_gain_cost",
+            "sqrt(cost / l2_w), the empirical L2 gain to the cost output",
+            summary=True,
+            horizon=True,
+            control=True,
+        ),
+        Figure(
+            "ultimate_bound",
+            "the largest |xp| over [H/2, H] (at the simulator's pieces, at most h apart)",
+            summary=True,
+            horizon=True,
+            control=True,
+        ),
     )
 )

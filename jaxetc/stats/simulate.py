@@ -223,18 +223,27 @@ def simulate(
     loss=None,
     seed: int = 0,
     delay=None,
+    disturbance=None,
+    noise=None,
 ) -> SimulationResult:
     """Simulate one trajectory from `z0 = (x(0), e(0))`, `tau(0) = 0`: its transmissions, its cost (`cost_q`,
     `cost_r` as in `monte_carlo`), decay rate and, with `dt`, its states on a grid of step `dt` seconds. `loss`
     (`jaxetc.channel`): lost packets, drawn for condition 0 of `seed`; `delay`: a constant delay (s) of the held
-    values' updates."""
+    values' updates; `disturbance`, `noise`: the signals of `jaxetc.environment`, drawn for condition 0 of `seed`."""
+    from ..environment import parse_environment
+
+    env = parse_environment(disturbance, noise) if disturbance is not None or noise is not None else None
     system = (
         design
         if isinstance(design, HybridSystem)
-        else HybridSystem.from_design(design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss, delay=delay)
+        else HybridSystem.from_design(
+            design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss, delay=delay, env=env
+        )
     )
-    if (loss is not None or delay is not None) and isinstance(design, HybridSystem):
-        raise InputError("loss, delay: give them to HybridSystem.from_design (this system is built already)")
+    if (loss is not None or delay is not None or env is not None) and isinstance(design, HybridSystem):
+        raise InputError(
+            "loss, delay, disturbance, noise: give them to HybridSystem.from_design (this system is built already)"
+        )
     horizon = checks.positive_number(horizon, "horizon", unit=" (seconds)")
     z = checks.initial_conditions(z0, system.nz)
     if z.shape[0] != 1:

@@ -91,6 +91,8 @@ def compare(
     progress: bool = False,
     loss=None,
     delay=None,
+    disturbance=None,
+    noise=None,
 ) -> CompareResult:
     """The design under each rule of `rule_specs` (strings `kind[:key=value...]`), on the same initial conditions.
 
@@ -103,6 +105,8 @@ def compare(
         loss: lost packets (`jaxetc.channel`), drawn per condition and transmission index: the same for every rule.
         delay: a constant delay (s) between a transmission and the update of the held values, for every rule (each
             must have a dwell time above it).
+        disturbance, noise: the signals of `jaxetc.environment`, the same draws for every rule (common random
+            numbers); the rows then also hold the mean `l2_gain` and `ultimate_bound`.
 
     Returns:
         A `CompareResult`, one row a rule in the order given.
@@ -141,6 +145,8 @@ def compare(
             progress=progress,
             loss=loss,
             delay=delay,
+            disturbance=disturbance,
+            noise=noise,
         )
         rule = r.system.rule  # the smallest time between transmissions by construction: the dwell time, the period
         T = r.T if rule.uses_dwell else (r.h if rule.sampled else 0.0)
@@ -163,6 +169,8 @@ def compare(
                 "samples": r.samples,
             }
         )
+        if r.system.env is not None:
+            rows[-1].update({k: r.summary(k)["mean"] for k in ("l2_gain", "ultimate_bound")})
     from ..channel import parse_delay, parse_loss
 
     lo = parse_loss(loss, "loss")

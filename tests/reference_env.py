@@ -1,0 +1,112 @@
+"""An independent reference for a disturbance and measurement noise (not used by jaxetc itself).
+
+The loop is written afresh in its own coordinates, `s = (xp, xc, y_hat, u_hat, w, v)`: the plant
+`xp' = Ap xp + Bp u_hat + E w`, the controller `xc' = Ac xc + Bc y_hat`, the held values, `w` and `v` constant
+between their boundaries (`j hold`), where they take the values `w_of(j)`, `v_of(j)`. Rule (14) reads the measured
+output `ym = Cp xp + v`: `phi = gamma^2 (|y_hat - ym|^2 + |u_hat - Cc xc|^2) - eps1 |ym|^2`; a transmission sets
+`y_hat = ym`, `u_hat = Cc xc`. No transmission within `T` of the last (and of t = 0); after it, at the first instant
+where `phi >= 0` (at once when it holds at the start of a segment). Exact flow by `scipy.linalg.expm` from each
+segment's start, a scan of step `scan` and `brentq`.
+"""
+
+import math
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+
+
+def _flow_matrix(design, E, omega):
+    """The flow of `s = (xp, xc, y_hat, u_hat, w, v, o)`, `o` an oscillator `(sin, cos)` of `omega` rad/s per
+    component of w, added to it."""
+    P, K = design.plant, design.controller
+    n, m, p = P.n, P.nu, P.ny
+    nc = K.A.shape[0]
+    nw = E.shape[1]
+    sizes = [n, nc, p, m, nw, p, 2 * nw]
+    off = np.cumsum([0] + sizes)
+    F = np.zeros((off[-1], off[-1]))
+    xp, xc, yh, uh, w, _v, o = (slice(off[i], off[i + 1]) for i in range(7))
+    F[xp, xp] = P.A
+    F[xp, uh] = P.B
+    F[xp, w] = E
+    F[xp, o] = np.kron(E, [[1.0, 0.0]])  # w + sin
+    F[xc, xc] = K.A
+    F[xc, yh] = K.B
+    F[o, o] = np.kron(np.eye(nw), [[0.0, omega], [-omega, 0.0]])
+    return F, off
+
+
+def reference_env_events(
+    design, z0, E, w_of, hold_w, v_of=None, hold_v=math.inf, n_events=40, horizon=2.0, scan=None, sine=None
+):
+    """Rule (14)'s transmission times with a held disturbance `w_of(j)` (on `[j hold_w, (j + 1) hold_w)`) and a held
+    noise `v_of(j)`; `z0 = (xp, xc, e_y, e_u)` with `e` the true error `y_hat - y` at t = 0. `sine = (amp, freq,
+    phase)` adds `amp sin(2 pi freq t + phase)` to every component of w."""
+    P, K = design.plant, design.controller
+    amp, freq, ph = sine or (0.0, 0.0, 0.0)
+    F, off = _flow_matrix(design, E, 2 * math.pi * freq)
+    n, nc, p = P.n, K.A.shape[0], P.ny
+    xp, xc, yh, uh, w, v, o = (slice(off[i], off[i + 1]) for i in range(7))
+    g2, eps1, T = design.gamma**2, design.eps1, design.T
+    scan = scan or T / 64
+    v_of = v_of or (lambda j: np.zeros(p))
+
+    s = np.zeros(off[-1])
+    z0 = np.asarray(z0, float)
+    s[xp], s[xc] = z0[:n], z0[n : n + nc]
+    s[yh] = z0[n + nc : n + nc + p] + P.C @ s[xp]
+    s[uh] = z0[n + nc + p :] + K.C @ s[xc]
+    jw = jv = 0
+    s[w], s[v] = w_of(0), v_of(0)
+    s[o] = np.tile([amp * math.sin(ph), amp * math.cos(ph)], E.shape[1])
+
+    def phi(q):
+        ym = P.C @ q[xp] + q[v]
+        return g2 * (np.sum((q[yh] - ym) ** 2) + np.sum((q[uh] - K.C @ q[xc]) ** 2)) - eps1 * np.sum(ym**2)
+
+    def flow(q, r):
+        return scipy.linalg.expm(F * r) @ q
+
+    t, tk, events = 0.0, 0.0, []
+    while t < horizon and len(events) < n_events:
+        nb = min((jw + 1) * hold_w, (jv + 1) * hold_v)
+        end = min(nb, horizon)
+        start = max(t, tk + T)
+        te = None
+        if start <= end:
+            q0 = flow(s, start - t)
+            if phi(q0) >= 0:
+                te = start
+            else:
+                a = start
+                while a < end:
+                    b = min(a + scan, end)
+                    if phi(flow(s, b - t)) >= 0:
+                        te = scipy.optimize.brentq(
+                            lambda r: phi(flow(s, r - t)),  # noqa: B023 (called within the iteration)
+                            a,
+                            b,
+                            xtol=1e-14,
+                            rtol=4 * np.finfo(float).eps,
+                        )
+                        break
+                    a = b
+        if te is not None and te <= horizon:
+            s = flow(s, te - t)
+            s[yh] = P.C @ s[xp] + s[v]
+            s[uh] = K.C @ s[xc]
+            t = tk = te
+            events.append(te)
+            continue
+        s = flow(s, end - t)
+        t = end
+        if t >= horizon:
+            break
+        if t >= (jw + 1) * hold_w:
+            jw += 1
+            s[w] = w_of(jw)
+        if t >= (jv + 1) * hold_v:
+            jv += 1
+            s[v] = v_of(jv)
+    return np.array(events)

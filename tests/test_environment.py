@@ -1,0 +1,223 @@
+"""A disturbance and measurement noise (issue 20: jaxetc/environment.py, the kernel's `env_body`)."""
+
+import math
+
+import numpy as np
+import pytest
+
+import jaxetc
+from jaxetc import channel, monte_carlo, simulate
+from jaxetc import environment as env
+from jaxetc.errors import InputError
+
+from .helpers import cli, refused
+from .reference_env import reference_env_events
+from .test_sim import event_time_bound
+
+Z0 = np.array([3.0, 1.0, -2.0, 5.0, 0.5, -1.0])
+H = 1.0
+
+
+def design():
+    """The paper's loop with a trigger that often waits past its dwell time (the paper's designs fire at T)."""
+    return jaxetc.load_design("paper-19").with_trigger(T=0.005, gamma=10.0, eps1=1.0)
+
+
+def _held(spec, stream, seed=0, gid=0, nd=1):
+    """`j -> values` of a signal's held term, from the documented draws (`environment.held_value`)."""
+    t = env.parse_signal(spec).held
+    sk = env.stream_key(channel.condition_key(seed, gid), stream)
+    return (lambda j: np.array([env.held_value(t, sk, j, i, nd) for i in range(nd)])), t.get("hold")
+
+
+@pytest.mark.parametrize(
+    "w, v, sine",
+    [
+        ("gauss:std=2:hold=0.01", "gauss:std=0.05:hold=0.007", None),
+        ("uniform:std=2:hold=0.013+sine:amp=3:freq=5:phase=0.3", None, (3.0, 5.0, 0.3)),
+    ],
+)
+def test_events_agree_with_an_independent_reference(w, v, sine):
+    """Held disturbance and noise, and a sine, against the loop written afresh in its own coordinates (exact expm,
+    scan and brentq): every transmission time within the bound of two runs that localise to 1e-12 s each."""
+    d = design()
+    r = simulate(d, Z0, horizon=H, disturbance=w, noise=v, seed=0)
+    w_of, hw = _held(w, env.STREAM_W)
+    kw = {}
+    if v is not None:
+        v_of, hv = _held(v, env.STREAM_V)
+        kw = dict(v_of=v_of, hold_v=hv)
+    ref = reference_env_events(d, Z0, d.plant.B, w_of, hw, n_events=r.event_times.size + 1, horizon=H, sine=sine, **kw)
+    assert r.status == "ok"
+    assert ref.size == r.event_times.size > 40
+    assert np.all(np.abs(ref - r.event_times) <= event_time_bound(ref))
+    # a discriminating case: many transmissions wait past the dwell time, and the signals move them
+    iet = np.diff(r.event_times)
+    assert np.mean(iet > d.T * (1 + 1e-9)) > 0.1
+    nominal = simulate(d, Z0, horizon=H).event_times
+    assert nominal.size != r.event_times.size or np.max(np.abs(nominal - r.event_times)) > 1e-6
+
+
+def test_l2_of_a_held_disturbance_is_its_closed_form():
+    """`l2_w = sum_j w_j^2 |[j h, (j + 1) h] within [0, H]|`, the draws of condition i; and the L2 gain is the
+    ratio it is defined as."""
+    d = design()
+    spec = "gauss:std=0.5:hold=0.03"
+    r = monte_carlo(d, samples=6, radius=5.0, horizon=H, disturbance=spec, seed=3)
+    for i in range(6):
+        w_of, hold = _held(spec, env.STREAM_W, seed=3, gid=i)
+        n = math.ceil(H / hold)
+        want = sum(float(w_of(j)[0] ** 2) * (min((j + 1) * hold, H) - j * hold) for j in range(n))
+        got = r.rows["l2_w"][i]
+        assert abs(got - want) <= 1e-12 * n * want, (got, want)
+    assert np.allclose(r.rows["l2_gain"], np.sqrt(r.rows["l2_x"] / r.rows["l2_w"]), rtol=4e-16, atol=0)
+    assert np.all(r.rows["ultimate_bound"] > 0)
+
+
+def test_zero_signals_are_the_nominal_kernel():
+    """Zero disturbance and zero noise: today's kernel, bit-identical rows, no environment figures."""
+    d = jaxetc.load_design("paper-21a")
+    a = monte_carlo(d, samples=40, horizon=2.0, seed=1)
+    b = monte_carlo(d, samples=40, horizon=2.0, seed=1, disturbance="gauss:std=0:hold=0.01", noise="sine:amp=0:freq=1")
+    assert b.system.env is None
+    assert set(a.rows) == set(b.rows)
+    for k in a.rows:
+        np.testing.assert_array_equal(a.rows[k], b.rows[k], err_msg=k)
+
+
+def test_draws_do_not_depend_on_chunks_or_devices():
+    """Counter-based keys: a condition's signals, hence its figures, are the same whatever the chunk size, the lanes
+    and the device count."""
+    d = design()
+    kw = dict(
+        samples=48,
+        radius=5.0,
+        horizon=0.5,
+        seed=7,
+        disturbance="gauss:std=1:hold=0.01",
+        noise="uniform:std=0.01:hold=0.02",
+    )
+    a = monte_carlo(d, **kw)
+    b = monte_carlo(d, chunk_size=16, chunk=8, devices=1, **kw)  # (below 8 lanes XLA takes its scalar path)
+    for k in ("n_events", "t_last", "iet_min", "l2_x", "l2_w", "cost", "ultimate_bound", "status"):
+        np.testing.assert_array_equal(a.rows[k], b.rows[k], err_msg=k)
+    c = monte_carlo(d, **{**kw, "seed": 8})
+    assert not np.array_equal(a.rows["l2_w"], c.rows["l2_w"])
+
+
+def test_kernel_draws_are_the_documented_ones():
+    """The kernel's held values after a boundary are `environment.held_value`'s: with a constant input (no feedback
+    effect on w), l2_w over two intervals is w_0^2 h + w_1^2 h for the documented draws of both models."""
+    d = design()
+    for spec in ("gauss:std=1:hold=0.25", "uniform:std=1:hold=0.25"):
+        r = monte_carlo(d, samples=3, radius=1.0, horizon=0.5, disturbance=spec, seed=11)
+        for i in range(3):
+            w_of, h = _held(spec, env.STREAM_W, seed=11, gid=i)
+            want = h * (w_of(0)[0] ** 2 + w_of(1)[0] ** 2)
+            assert abs(r.rows["l2_w"][i] - want) <= 1e-13 * want
+
+
+def test_step_and_pulse_and_the_plants_E():
+    """Deterministic signals: a step's l2_w is amp^2 (H - at); a pulse's amp^2 width; `E` from the plant document."""
+    d = design()
+    r = monte_carlo(d, samples=2, radius=1.0, horizon=H, disturbance="step:amp=2:at=0.25")
+    np.testing.assert_allclose(r.rows["l2_w"], 4 * 0.75, rtol=1e-12)
+    r = monte_carlo(d, samples=2, radius=1.0, horizon=H, disturbance="pulse:amp=2:at=0.25:width=0.1")
+    np.testing.assert_allclose(r.rows["l2_w"], 4 * 0.1, rtol=1e-12)
+    doc = d.to_dict()
+    doc["plant"]["E"] = [[1.0, 0.0], [0.0, 0.5]]
+    d2 = jaxetc.load_design(doc)
+    assert d2.plant.E.shape == (2, 2)
+    r2 = monte_carlo(d2, samples=2, radius=1.0, horizon=H, disturbance="step:amp=2:at=0.25")
+    np.testing.assert_allclose(r2.rows["l2_w"], 2 * 4 * 0.75, rtol=1e-12)  # two components
+    assert jaxetc.load_design(d2.to_dict()).plant.E.tolist() == doc["plant"]["E"]
+
+
+def test_the_design_documents_environment():
+    d = design()
+    doc = d.to_dict()
+    doc["environment"] = {"disturbance": "gauss:std=1:hold=0.01"}
+    a = monte_carlo(jaxetc.load_design(doc), samples=8, radius=2.0, horizon=0.3)
+    b = monte_carlo(d, samples=8, radius=2.0, horizon=0.3, disturbance="gauss:std=1:hold=0.01")
+    np.testing.assert_array_equal(a.rows["l2_w"], b.rows["l2_w"])
+    np.testing.assert_array_equal(a.rows["n_events"], b.rows["n_events"])
+
+
+def test_other_rules_take_a_disturbance():
+    """The dynamic rule and the decentralised one run under a disturbance (no dwell violated, figures finite)."""
+    d = design()
+    for mode in ("dynamic", "decentralized"):
+        dm = d.for_rule("dynamic", {"lam": 1.0, "theta": 1.0}) if mode == "dynamic" else d
+        r = monte_carlo(dm, mode=mode, samples=8, radius=2.0, horizon=0.5, disturbance="gauss:std=1:hold=0.01")
+        assert r.status_counts == {"ok": 8}, (mode, r.status_counts)
+        assert np.all(np.isfinite(r.rows["l2_gain"]))
+        if mode == "dynamic":
+            assert r.tau_min >= d.T * (1 - 1e-12)
+
+
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ("foo:std=1", "unknown model 'foo'"),
+        ("gauss:std=-1:hold=0.01", "std must be >= 0"),
+        ("gauss:std=1:hold=0", "hold must be > 0"),
+        ("gauss:std=1", "needs hold"),
+        ("gauss:std=x:hold=1", "expected a number"),
+        ("gauss:std=1:hold=1:bad=2", "no parameter 'bad'"),
+        ("gauss:std=1:hold=1+step:amp=1", "at most one held term"),
+        ("sine:amp=1:freq", "expected name=value"),
+        ("", "expected a signal"),
+    ],
+)
+def test_bad_specs(spec, match):
+    with pytest.raises(InputError, match=match):
+        env.parse_signal(spec, "--disturbance")
+
+
+def test_refusals_on_the_command_line(capsys, tmp_path):
+    out = tmp_path / "out"
+    refused(
+        capsys, "evaluate", "paper-21a", "--disturbance", "gauss:std=-1:hold=0.01", "--out", out, match="std must be"
+    )
+    refused(capsys, "evaluate", "paper-21a", "--noise", "nope", "--out", out, match="unknown model")
+    refused(
+        capsys,
+        "evaluate",
+        "paper-21a",
+        "--mode",
+        "periodic",
+        "--disturbance",
+        "gauss:std=1:hold=0.01",
+        "--out",
+        out,
+        match="sampled rule",
+    )
+    assert not out.exists()
+    with pytest.raises(InputError, match=r"Plant.E: expected 2 rows"):
+        jaxetc.Plant([[0, 1], [-2, 3]], [[0], [1]], [[1, 0]], E=[[1.0]])
+    doc = jaxetc.load_design("paper-21a").to_dict()
+    doc["plant"]["E"] = [[1.0]]
+    with pytest.raises(InputError, match=r"plant.*E"):
+        jaxetc.load_design(doc)
+
+
+def test_cli_evaluate_reports_the_environment(capsys):
+    rc, text, _ = cli(
+        capsys,
+        "evaluate",
+        "paper-21a",
+        "--samples",
+        20,
+        "--horizon",
+        0.5,
+        "--quiet",
+        "--disturbance",
+        "gauss:std=1:hold=0.01",
+        "--json",
+    )
+    assert rc == 0
+    import json
+
+    d = json.loads(text)
+    assert d["environment"] == {"disturbance": "gauss:hold=0.01:std=1"}
+    assert d["l2_gain"]["mean"] > 0 and "no disturbance" in d["guarantee"]["channel"]
