@@ -2,6 +2,7 @@
 
     python experiments/bench_paired.py --base /path/to/other/checkout [--pairs 3] [--samples 50000]
     python experiments/bench_paired.py --base . --this-delay 0.005    # a delay's cost against the nominal kernel
+    python experiments/bench_paired.py --base . --this-disturbance gauss:std=1:hold=0.01   # a disturbance's cost
 
 Each pair runs the same Monte Carlo job (paper-21b, 20 s, seed 0; `--mode` another rule) once with the base
 tree's `jaxetc` and once with this one's, in that order then the other (a shared, noisy machine: ratios
@@ -26,13 +27,15 @@ import jaxetc
 a = json.loads(sys.argv[1])
 d = jaxetc.load_design(a["design"])
 kw = {"delay": a["delay"]} if a.get("delay") else {}
+if a.get("disturbance"):
+    kw["disturbance"] = a["disturbance"]
 r = jaxetc.monte_carlo(d, samples=a["samples"], horizon=a["horizon"], seed=0, mode=a["mode"], h=a["h"], **kw)
 r = jaxetc.monte_carlo(d, samples=a["samples"], horizon=a["horizon"], seed=1, mode=a["mode"], h=a["h"], **kw)
 print(json.dumps({"ics": r.ic_seconds_per_s, "tau_avg": r.tau_avg, "file": jaxetc.__file__}))
 """
 
 
-def run(tree: Path, args, delay=None) -> dict:
+def run(tree: Path, args, delay=None, disturbance=None) -> dict:
     job = json.dumps(
         {
             "design": args.design,
@@ -41,6 +44,7 @@ def run(tree: Path, args, delay=None) -> dict:
             "mode": args.mode,
             "h": args.h,
             "delay": delay,
+            "disturbance": disturbance,
         }
     )
     out = subprocess.run([sys.executable, "-c", JOB, job, str(tree)], capture_output=True, text=True, check=True)
@@ -66,6 +70,13 @@ def main() -> None:
         help="run this tree's job with a delay of the held values' updates (s): with --base this very tree, the "
         "ratio of the delayed to the nominal throughput",
     )
+    p.add_argument(
+        "--this-disturbance",
+        default=None,
+        metavar="SPEC",
+        help="run this tree's job with a disturbance (jaxetc/environment.py): with --base this very tree, the ratio "
+        "of the disturbed to the nominal throughput",
+    )
     a = p.parse_args()
     print(f"{'pair':>4} {'base IC-s/s':>12} {'this IC-s/s':>12} {'ratio':>6}  tau_avg base / this")
     ratios = []
@@ -73,7 +84,10 @@ def main() -> None:
         order = [(a.base.resolve(), "base"), (HERE, "this")]
         if i % 2:
             order.reverse()
-        got = {name: run(tree, a, a.this_delay if name == "this" else None) for tree, name in order}
+        got = {
+            name: run(tree, a, *((a.this_delay, a.this_disturbance) if name == "this" else (None, None)))
+            for tree, name in order
+        }
         ratio = got["this"]["ics"] / got["base"]["ics"]
         ratios.append(ratio)
         print(

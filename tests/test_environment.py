@@ -221,3 +221,25 @@ def test_cli_evaluate_reports_the_environment(capsys):
     d = json.loads(text)
     assert d["environment"] == {"disturbance": "gauss:hold=0.01:std=1"}
     assert d["l2_gain"]["mean"] > 0 and "no disturbance" in d["guarantee"]["channel"]
+
+
+def test_simulate_without_a_trajectory(capsys, tmp_path):
+    """`simulate` reports the transmissions and the figures; its sampled trajectory is refused (not built yet)."""
+    rc, text, _ = cli(
+        capsys, "simulate", "paper-21a", "--z0", *Z0, "--horizon", 0.5, "--disturbance", "sine:amp=1:freq=3"
+    )
+    assert rc == 0 and "transmissions" in text
+    plot = tmp_path / "t.png"
+    refused(
+        capsys,
+        "simulate",
+        "paper-21a",
+        "--z0",
+        *Z0,
+        "--noise",
+        "sine:amp=1:freq=3",
+        "--plot",
+        plot,
+        match="not built yet",
+    )
+    assert not plot.exists()

@@ -36,7 +36,11 @@ def extra_figures():
 
 
 def test_the_builtin_columns_are_unchanged():
-    assert F.csv_columns() == [
+    """The nominal columns, in their order, then those of a disturbance or noise (issue 20), which only a run with
+    one writes (per_ic.csv writes the figures its rows have)."""
+    env = ["l2_x", "l2_w", "l2_gain", "l2_gain_cost", "ultimate_bound"]
+    assert F.csv_columns()[-len(env) :] == env
+    assert F.csv_columns()[: -len(env)] == [
         "ic",
         "n_events",
         "t_first",
@@ -50,8 +54,16 @@ def test_the_builtin_columns_are_unchanged():
         "cost_ratio",
         "decay_rate",
     ]
-    assert F.summarised() == ("cost", "cost_continuous", "cost_ratio", "decay_rate")
-    assert F.row_bytes() == 12 * 8
+    assert F.summarised() == (
+        "cost",
+        "cost_continuous",
+        "cost_ratio",
+        "decay_rate",
+        "l2_gain",
+        "l2_gain_cost",
+        "ultimate_bound",
+    )
+    assert F.row_bytes() == 17 * 8
 
 
 def test_a_registered_figure_is_in_the_result_the_json_and_the_csv(extra_figures, tmp_path, capsys):
