@@ -226,7 +226,15 @@ def test_cli_evaluate_reports_the_environment(capsys):
 def test_simulate_without_a_trajectory(capsys, tmp_path):
     """`simulate` reports the transmissions and the figures; its sampled trajectory is refused (not built yet)."""
     rc, text, _ = cli(
-        capsys, "simulate", "paper-21a", "--z0", *Z0, "--horizon", 0.5, "--disturbance", "sine:amp=1:freq=3"
+        capsys,
+        "simulate",
+        "paper-21a",
+        "--z0",
+        ",".join(map(str, Z0)),
+        "--horizon",
+        0.5,
+        "--disturbance",
+        "sine:amp=1:freq=3",
     )
     assert rc == 0 and "transmissions" in text
     plot = tmp_path / "t.png"
