@@ -434,4 +434,3 @@ def initial_states(aug: Augmented, env: Environment, z: np.ndarray, keys, nz: in
     v0 = out[:, nz:] @ aug.Cv.T
     out[:, aug.ey_idx] -= v0
     return out
-

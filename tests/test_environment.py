@@ -243,7 +243,7 @@ def test_simulate_without_a_trajectory(capsys, tmp_path):
         "simulate",
         "paper-21a",
         "--z0",
-        *Z0,
+        ",".join(map(str, Z0)),
         "--noise",
         "sine:amp=1:freq=3",
         "--plot",

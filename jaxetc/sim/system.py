@@ -106,7 +106,9 @@ class HybridSystem:
         same scale (`eta0 / |z(0)|^2`, `norm2` the squares of the factors); with lost packets the keys of the
         conditions `gids` (their indices in the run) for `seed` (`jaxetc.channel`), as extra columns."""
         gids = np.arange(zn.shape[0]) if gids is None else gids
-        if self.env is not None and self.aug is not None:  # the environment's states at t = 0 (its first draws), e as the trigger reads it
+        if (
+            self.env is not None and self.aug is not None
+        ):  # the environment's states at t = 0 (its first draws), e as the trigger reads it
             keys = [channel.condition_key(seed, g) for g in gids]
             zn = environment.initial_states(self.aug, self.env, zn, keys, self.nz)
         cols = [zn]
