@@ -191,8 +191,9 @@ def trajectory(res, path=None, title=None):
     inter-transmission times against time (the paper's Figure 2)."""
     ev = res.event_times
     if res.trajectory is not None:
-        fig, axes = figure(3, 1, figsize=(8, 8.2), sharex=True)
         tr = res.trajectory
+        signals = [k for k in ("w", "v") if k in tr]  # a disturbance, a noise (jaxetc.environment)
+        fig, axes = figure(3 + bool(signals), 1, figsize=(8, 8.2 + 2.4 * bool(signals)), sharex=True)
         t = np.asarray(tr["t"])
         ax = axes[0]
         xp = np.asarray(tr["xp"])
@@ -209,7 +210,15 @@ def trajectory(res, path=None, title=None):
             ax.vlines(ev, lo, lo + 0.04 * (hi - lo), color="k", lw=0.4, label="transmissions")
         ax.set_ylabel("input to the plant")
         ax.legend(fontsize=7, loc="upper right")
-        ax_iet = axes[2]
+        if signals:
+            ax = axes[2]
+            for k in signals:
+                sv = np.asarray(tr[k])
+                for j in range(sv.shape[1]):
+                    ax.plot(t, sv[:, j], lw=0.8, label=f"{'disturbance w' if k == 'w' else 'noise v'},{j + 1}")
+            ax.set_ylabel("disturbance, noise")
+            ax.legend(fontsize=7, loc="upper right")
+        ax_iet = axes[2 + bool(signals)]
     else:
         fig, ax_iet = figure(figsize=(7, 3.5))
     ax = ax_iet

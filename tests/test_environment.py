@@ -153,6 +153,8 @@ def test_other_rules_take_a_disturbance():
         assert np.all(np.isfinite(r.rows["l2_gain"]))
         if mode == "dynamic":
             assert r.tau_min >= d.T * (1 - 1e-12)
+            with pytest.raises(InputError, match="dynamic rule is not built yet"):
+                simulate(dm, Z0, horizon=0.1, mode="dynamic", disturbance="sine:amp=1:freq=1", dt=0.01)
 
 
 @pytest.mark.parametrize(
@@ -223,8 +225,25 @@ def test_cli_evaluate_reports_the_environment(capsys):
     assert d["l2_gain"]["mean"] > 0 and "no disturbance" in d["guarantee"]["channel"]
 
 
-def test_simulate_without_a_trajectory(capsys, tmp_path):
-    """`simulate` reports the transmissions and the figures; its sampled trajectory is refused (not built yet)."""
+def test_the_sampled_trajectory_under_a_disturbance_and_noise(capsys, tmp_path):
+    """`simulate --plot/--csv`: the host's reconstruction (exact flow between transmissions and boundaries): the signals
+    on the grid are the documented draws of their hold intervals, and after each transmission the error the trigger
+    reads is 0 (`y_hat = y + v`, including transmissions at a boundary of the noise, which come after its change)."""
+    d = design()
+    w, v = "gauss:std=2:hold=0.01", "gauss:std=0.05:hold=0.007"
+    r = simulate(d, Z0, horizon=0.3, disturbance=w, noise=v, dt=0.001)
+    tr = r.trajectory
+    w_of, hw = _held(w, env.STREAM_W)
+    v_of, hv = _held(v, env.STREAM_V)
+    t = np.asarray(tr["t"])
+    grid = tr["transmission"] == 0
+    np.testing.assert_array_equal(tr["w"][grid, 0], [w_of(int(math.floor(s / hw + 1e-12)))[0] for s in t[grid]])
+    np.testing.assert_array_equal(tr["v"][grid, 0], [v_of(int(math.floor(s / hv + 1e-12)))[0] for s in t[grid]])
+    e_meas = np.asarray(tr["e"]).copy()  # the true e = y_hat - y; the trigger reads y_hat - (y + v)
+    e_meas[:, 0] -= np.asarray(tr["v"])[:, 0]
+    after = tr["transmission"] == 1
+    np.testing.assert_allclose(e_meas[after], 0.0, atol=1e-12)  # a transmission sets y_hat = y + v
+    plot, csvp = tmp_path / "t.png", tmp_path / "t.csv"
     rc, text, _ = cli(
         capsys,
         "simulate",
@@ -235,19 +254,12 @@ def test_simulate_without_a_trajectory(capsys, tmp_path):
         0.5,
         "--disturbance",
         "sine:amp=1:freq=3",
-    )
-    assert rc == 0 and "transmissions" in text
-    plot = tmp_path / "t.png"
-    refused(
-        capsys,
-        "simulate",
-        "paper-21a",
-        "--z0",
-        ",".join(map(str, Z0)),
         "--noise",
-        "sine:amp=1:freq=3",
+        "uniform:std=0.01:hold=0.01",
         "--plot",
         plot,
-        match="not built yet",
+        "--csv",
+        csvp,
     )
-    assert not plot.exists()
+    assert rc == 0 and plot.stat().st_size > 0
+    assert "w_0" in csvp.read_text().splitlines()[0] and "v_0" in csvp.read_text().splitlines()[0]

@@ -107,15 +107,53 @@ class SimulationResult:
 TRAJECTORY_COLUMNS = ("t", "transmission", "xp", "xc", "y", "uhat", "e", "norm_z")  # and "eta" for a dynamic rule
 
 
-def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
-    """The states on the grid 0, dt, 2 dt, ... <= horizon and at each transmission (after its reset)."""
+def _boundaries(system: HybridSystem, seed: int, horizon: float) -> list:
+    """The boundaries of the held values within the horizon (`jaxetc.environment`): `(t, idx, values, shift)` each,
+    the kernel state's entries `idx` taking `values` and the error the trigger reads moving by `shift` (noise)."""
+    from .. import channel, environment
+
+    env, aug = system.env, system.aug
+    out: list = []
+    if env is None or aug is None:
+        return out
+    key = channel.condition_key(seed, 0)
+    for sig, idx, stream, nd, name in (
+        (env.disturbance, aug.w_idx, environment.STREAM_W, aug.nw, "w"),
+        (env.noise, aug.v_idx, environment.STREAM_V, aug.nv, "v"),
+    ):
+        t = None if sig is None else sig.held
+        if t is None:
+            continue
+        sk = environment.stream_key(key, stream)
+        j = environment.first_interval(t)
+        old = np.array([environment.held_value(t, sk, j, i, nd) for i in range(nd)])
+        while True:
+            tb = environment.boundary(t, j)
+            if not tb <= horizon:
+                break
+            j += 1
+            new = np.array([environment.held_value(t, sk, j, i, nd) for i in range(nd)])
+            shift = np.zeros(nd)
+            if name == "v":
+                a0 = system.nz
+                shift = -np.array([aug.Cv[i, idx[i] - a0] for i in range(nd)]) * (new - old)
+            out.append((tb, idx, new, shift))
+            old = new
+    out.sort(key=lambda b: b[0])
+    return out
+
+
+def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None, seed: int = 0):
+    """The states on the grid 0, dt, 2 dt, ... <= horizon and at each transmission (after its reset); with a
+    disturbance or noise the kernel's augmented state, its held values changed at their boundaries (the columns `w`
+    and `v` added, `e` and `y` the true ones, `y_hat - y` and `C xp`)."""
     import scipy.linalg
 
     from ..model import closed_loop
 
     design = system.design
     cl = closed_loop(design.plant, design.controller)
-    F = cl.flow_matrix
+    F = cl.flow_matrix if system.aug is None else system.aug.F
     nx = system.nx
     n = design.plant.n  # x = (xp, xc); xc is empty for a static gain
     mask = system.reset_mask()  # (nodes, nz)
@@ -127,13 +165,33 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
     times, is_ev = times[order], is_ev[order]
     ev_index = np.searchsorted(events, times, side="right")  # transmissions at or before each point
     # the states after each transmission (with a delay: at it, not reset, and a breakpoint d later at the update)
-    zk = [np.asarray(z0, float)]
+    z0 = np.asarray(z0, float)
+    if system.aug is not None:  # (x, e - v(0), a(0)), as the kernel starts
+        z0 = system.queue_rows(z0[None], np.ones(1), np.array([0]), seed)[0, : system.nk]
+    bnd = _boundaries(system, seed, horizon)
+    zk = [z0]
     tk = [0.0]
     bz, bt = [zk[0]], [0.0]  # the breakpoints of the flow: transmissions and delayed updates
     d = system.delay
     J = None if d is None else np.asarray(system.params["delay_J"], float)  # the delayed update (sim.tables)
     z = zk[0]
+    ib = 0
+
+    def held_changes(upto, inclusive):
+        """Apply the boundaries before `upto` (at it too when `inclusive`): a transmission at a boundary comes after
+        it, as the kernel's (a noise's change can make the trigger fire at once there)."""
+        nonlocal z, ib
+        while ib < len(bnd) and (bnd[ib][0] < upto or (inclusive and bnd[ib][0] <= upto)):
+            tb, idx, new, shift = bnd[ib]
+            z = scipy.linalg.expm(F * (tb - bt[-1])) @ z
+            z[idx] = new
+            z[nx : nx + system.ny] += shift
+            bz.append(z.copy())
+            bt.append(tb)
+            ib += 1
+
     for i, te in enumerate(events):
+        held_changes(te, True)
         z = scipy.linalg.expm(F * (te - bt[-1])) @ z
         bits = 0 if lost is not None and lost[i] else (int(nodes[i]) if nodes is not None else 1)
         if J is None:  # the reset at the transmission
@@ -148,11 +206,18 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
             z = J @ z
             bz.append(z)
             bt.append(te + d)
+    held_changes(horizon, True)
     b_index = np.searchsorted(np.asarray(bt), times, side="right") - 1  # the last breakpoint at or before each point
-    Z = np.empty((times.size, system.nz))
+    Z = np.empty((times.size, system.nk))
     for j, (t, k) in enumerate(zip(times, b_index)):
         s = t - bt[k]
         Z[j] = bz[k] if s == 0 else scipy.linalg.expm(F * s) @ bz[k]
+    wv = {}
+    if system.aug is not None:  # the signals, and the true e = y_hat - y (the trigger reads y_hat - (y + v))
+        a = Z[:, system.nz :]
+        wv = {"w": a @ system.aug.Cw.T, "v": a @ system.aug.Cv.T}
+        Z = Z[:, : system.nz].copy()
+        Z[:, nx : nx + system.ny] += wv["v"]
     xp, xc = Z[:, :n], Z[:, n:nx]
     e = Z[:, nx:]
     y = xp @ design.plant.C.T
@@ -167,6 +232,8 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None):
         "uhat": uhat,
         "e": e,
         "norm_z": np.linalg.norm(Z, axis=1),
+        **({"w": wv["w"]} if system.env is not None and system.env.disturbance is not None else {}),
+        **({"v": wv["v"]} if system.env is not None and system.env.noise is not None else {}),
     }
     if system.memory is not None:
         delivered = [False] + [not (lost is not None and lost[i]) for i in range(events.size)]
@@ -250,10 +317,10 @@ def simulate(
         raise InputError(f"z0: expected one initial condition, got {z.shape[0]}")
     checks.initial_size(float(np.max(np.abs(z))), system.homogeneous, system.kind, "z0", dtype)
     max_events = checks.positive_int(max_events, "max_events", maximum=checks.MAX_FIRST_EVENTS)
-    if dt is not None and system.env is not None:
+    if dt is not None and system.env is not None and system.memory is not None:
         raise InputError(
-            "dt: the sampled trajectory (--dt, --plot, --csv) is not built yet under a disturbance or noise; "
-            "the transmissions and figures are"
+            "dt: the sampled trajectory (--dt, --plot, --csv) of a dynamic rule is not built yet under a disturbance "
+            "or noise; its transmissions and figures are"
         )
     if dt is not None:
         dt = checks.positive_number(dt, "dt", unit=" (seconds)")
@@ -283,7 +350,7 @@ def simulate(
         from ..channel import lost_mask
 
         lost = lost_mask(system.loss, seed, 0, ev.size)
-        traj = _sample(system, z[0], ev, None if nodes is None else nodes[0, : ev.size], horizon, dt, lost)
+        traj = _sample(system, z[0], ev, None if nodes is None else nodes[0, : ev.size], horizon, dt, lost, seed)
     T = system.T if system.rule.uses_dwell else (system.h if system.rule.always else 0.0)
     return SimulationResult(
         event_times=ev,
