@@ -534,3 +534,19 @@ def test_a_search_with_a_lossy_late_channel(tmp_path):
     assert cfg["delay"] == 0.0115 and cfg["loss"] == {"p": 0.1, "m": 0}
     with pytest.raises(jaxetc.InputError, match="other arguments"):
         O.optimize("donkers2012", trials=6, seed=0, storage=url, loss="0.1", delay=0.03, **SMALL)
+
+
+def test_a_search_under_a_disturbance(tmp_path):
+    """--disturbance and --noise reach every evaluation of the search (the fresh figures are those of the winner under
+    the same signals) and are part of the study's record (a study under other signals is refused)."""
+    url = _url(tmp_path / "s.db")
+    w = "gauss:std=0.1:hold=0.01"
+    res = O.optimize("donkers2012", trials=2, seed=0, storage=url, disturbance=w, **SMALL)
+    cfg = _study(url).user_attrs["jaxetc"]
+    assert cfg["environment"] == {"disturbance": "gauss:hold=0.01:std=0.1"}
+    r = jaxetc.monte_carlo(
+        res.best, samples=res.fresh["samples"], seed=res.fresh["seed"], horizon=SMALL["horizon"], disturbance=w
+    )
+    assert r.tau_avg == res.fresh["tau_avg"]
+    with pytest.raises(jaxetc.InputError, match="other arguments"):
+        O.optimize("donkers2012", trials=2, seed=0, storage=url, disturbance="gauss:std=0.2:hold=0.01", **SMALL)

@@ -124,6 +124,8 @@ def cmd_optimize(a):
             rule=a.rule,
             loss=a.loss,
             delay=a.delay,
+            disturbance=a.disturbance,
+            noise=a.noise,
         )
     written, notes = [], []
     if pareto is None:
@@ -287,6 +289,7 @@ def add_parser(sub):
         "lost packets in every evaluation of the search (jaxetc/channel.py; default none)",
         "a constant delay in seconds of the held values' updates in every evaluation (a candidate whose T is "
         "not above it is not simulated; default none)",
+        environment=True,
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

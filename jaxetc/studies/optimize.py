@@ -268,6 +268,21 @@ def _figures(design, res) -> dict:
     }
 
 
+def _environment_record(disturbance, noise) -> dict | None:
+    """The study's record of its signals (their specs), None when none is active."""
+    from ..environment import parse_environment
+
+    env = parse_environment(disturbance, noise)
+    return env.to_dict() if env is not None else None
+
+
+def _environment_kw(cfg) -> dict:
+    """The disturbance and noise of a study (its config's `environment`, jaxetc.environment), as monte_carlo takes
+    them."""
+    e = cfg.get("environment") or {}
+    return {k: e[k] for k in ("disturbance", "noise") if e.get(k)}
+
+
 def _evaluate(design, cfg, seed, samples, devices=None, executor=None) -> dict:
     """The figures of one design on the ball's conditions `(seed, samples)`, with the extras kept."""
     from ..stats.driver import monte_carlo
@@ -285,6 +300,7 @@ def _evaluate(design, cfg, seed, samples, devices=None, executor=None) -> dict:
         executor=executor,
         loss=cfg.get("loss"),
         delay=cfg.get("delay"),
+        **_environment_kw(cfg),
     )
     f = _figures(design, res)
     lo, hi = res.tau_avg_ci
@@ -651,6 +667,7 @@ def _config(
     rule="rule14",
     loss=None,
     delay=None,
+    environment=None,
 ) -> dict:
     from ..outputs import jsonable
 
@@ -659,6 +676,8 @@ def _config(
         extra["loss"] = loss.to_dict()
     if delay is not None:
         extra["delay"] = delay
+    if environment:  # a disturbance and noise (jaxetc.environment) only when set, as the channel
+        extra["environment"] = environment
     return jsonable(
         {
             "plant": plant.to_dict(),
@@ -975,6 +994,8 @@ def optimize(
     rule: str = "rule14",
     loss=None,
     delay=None,
+    disturbance=None,
+    noise=None,
 ) -> OptimizeResult:
     """Search the certified design space of `plant` (see the module's docstring) and return the best design.
 
@@ -990,6 +1011,7 @@ def optimize(
       with the design, log-uniform in LAM_RANGE and THETA_RANGE, `eta0 = 0`).
     - `loss`, `delay`: lost packets and a constant delay (`jaxetc.channel`) in every evaluation (a candidate whose
       dwell time is not above the delay is not simulated: its reason says so).
+    - `disturbance`, `noise`: the signals of `jaxetc.environment` in every evaluation (part of the study's record).
     - `workers`: local processes sharing the study; `client`: a `dask.distributed.Client` whose workers run
       batches of trials (the storage must be reachable from them).
 
@@ -1060,6 +1082,7 @@ def optimize(
         rule,
         loss=lo if lo is not None and lo.active else None,
         delay=parse_delay(delay, "--delay"),
+        environment=_environment_record(disturbance, noise),
     )
     st = _open_study(url, study, cfg, force)
     rec = _recover(st)
