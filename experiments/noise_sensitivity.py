@@ -57,12 +57,12 @@ for name, dname, mode, params in cases:
     res[name] = rows
 
 fig, axes = figure(1, 2, figsize=(11, 4))
-for name, *_ in cases:
+for (name, *_), style in zip(cases, ("o-", "s-", "x--")):  # rule (14) and the dynamic rule may overlap
     rows = res[name][1:]
     lv = [r["level"] for r in rows]
-    (ln,) = axes[0].loglog(lv, [r["tau_min"] for r in rows], "o-", label=name)
+    (ln,) = axes[0].loglog(lv, [r["tau_min"] for r in rows], style, label=name, ms=5)
     axes[0].axhline(res[name][0]["tau_min"], color=ln.get_color(), ls=":", lw=0.8)
-    axes[1].loglog(lv, [r["tau_avg"] for r in rows], "o-", color=ln.get_color(), label=name)
+    axes[1].loglog(lv, [r["tau_avg"] for r in rows], style, color=ln.get_color(), label=name, ms=5)
     axes[1].axhline(res[name][0]["tau_avg"], color=ln.get_color(), ls=":", lw=0.8)
 for ax, what in zip(axes, ("tau_min", "tau_avg")):
     ax.set_xlabel("noise std / radius of the initial conditions")

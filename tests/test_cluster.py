@@ -481,3 +481,24 @@ def test_a_users_rule_and_lost_packets_run_on_the_cluster(client):
         _same(there, here)
     finally:
         rules.unregister("cluster_relative")
+
+
+def test_a_disturbance_and_noise_on_the_cluster(client):
+    """The environment's draws (counter-based keys per condition and stream, jaxetc/environment.py) are made on the
+    workers as here: the same figures as one machine, the L2 gain included."""
+    kw = dict(
+        samples=2 * CHUNK,
+        horizon=1.0,
+        chunk_size=CHUNK,
+        disturbance="gauss:std=0.5:hold=0.01",
+        noise="uniform:std=0.01:hold=0.02",
+        radius=2.0,
+    )
+    here = jaxetc.monte_carlo("paper-21b", devices=1, **kw)
+    there = jaxetc.monte_carlo("paper-21b", client=client, **kw)
+    assert there.meta["chunks"] == 2 and there.system.env is not None
+    np.testing.assert_array_equal(there.n_events, here.n_events)
+    np.testing.assert_array_equal(there.status, here.status)
+    for k in ("t_last", "iet_min", "cost", "l2_x", "l2_w", "l2_gain", "ultimate_bound"):  # cost_ratio: NaN here
+        np.testing.assert_allclose(there.row(k), here.row(k), rtol=1e-12, atol=1e-300, err_msg=k)
+    assert there.tau_avg == pytest.approx(here.tau_avg, rel=1e-12)

@@ -144,17 +144,27 @@ def test_the_design_documents_environment():
 
 
 def test_other_rules_take_a_disturbance():
-    """The dynamic rule and the decentralised one run under a disturbance (no dwell violated, figures finite)."""
+    """`compare` under a disturbance: the dynamic rule and the decentralised one run on the same draws (no dwell time
+    violated, figures finite, the rows hold the L2 gain and the ultimate bound)."""
+    from jaxetc.studies.compare import compare
+
     d = design()
-    for mode in ("dynamic", "decentralized"):
-        dm = d.for_rule("dynamic", {"lam": 1.0, "theta": 1.0}) if mode == "dynamic" else d
-        r = monte_carlo(dm, mode=mode, samples=8, radius=2.0, horizon=0.5, disturbance="gauss:std=1:hold=0.01")
-        assert r.status_counts == {"ok": 8}, (mode, r.status_counts)
-        assert np.all(np.isfinite(r.rows["l2_gain"]))
-        if mode == "dynamic":
-            assert r.tau_min >= d.T * (1 - 1e-12)
-            with pytest.raises(InputError, match="dynamic rule is not built yet"):
-                simulate(dm, Z0, horizon=0.1, mode="dynamic", disturbance="sine:amp=1:freq=1", dt=0.01)
+    res = compare(
+        d,
+        ["dynamic:lam=1:theta=1", "decentralized"],
+        samples=8,
+        radius=2.0,
+        horizon=0.5,
+        disturbance="gauss:std=1:hold=0.01",
+    )
+    dyn, dec = res.rows
+    assert dyn["tau_min"] >= d.T * (1 - 1e-12)
+    for row in res.rows:
+        assert np.isfinite(row["l2_gain"]) and row["l2_gain"] > 0 and np.isfinite(row["ultimate_bound"])
+    assert dec["events_per_ic"] > 0
+    with pytest.raises(InputError, match="dynamic rule is not built yet"):
+        dm = d.for_rule("dynamic", {"lam": 1.0, "theta": 1.0})
+        simulate(dm, Z0, horizon=0.1, mode="dynamic", disturbance="sine:amp=1:freq=1", dt=0.01)
 
 
 @pytest.mark.parametrize(
