@@ -1,5 +1,5 @@
 """Issue 20's study: what measurement noise does to the inter-transmission times, and what a disturbance does to the
-state (prints its figures and writes two plots; about 4 minutes on 2 cores).
+state (prints its figures and writes two plots; 39 s with its kernels compiled, about 6 minutes the first time).
 
 1. tau_min and tau_avg against the noise level, 1e-6 to 1e-1 of the output's size (`std = level * radius`: the
    conditions start in the ball of that radius), Gaussian values held `HOLD` s, for
@@ -18,6 +18,8 @@ import argparse
 import json
 import time
 from pathlib import Path
+
+from matplotlib.ticker import MaxNLocator
 
 import jaxetc
 from jaxetc.plots import figure
@@ -103,6 +105,7 @@ for row in l2:
         capsize=3,
         label=row["design"],
     )
+ax.xaxis.set_major_locator(MaxNLocator(4))
 ax.set_xlabel("tau_avg (s)")
 ax.set_ylabel("empirical L2 gain w -> xp")
 ax.grid(alpha=0.3)

@@ -215,9 +215,10 @@ class Environment:
         return {k: str(s) for k, s in (("disturbance", self.disturbance), ("noise", self.noise)) if s is not None}
 
 
-def parse_environment(disturbance=None, noise=None, doc=None) -> Environment | None:
+def parse_environment(disturbance=None, noise=None, doc=None, explicit: bool = False) -> Environment | None:
     """The environment of a run from `--disturbance`, `--noise` (texts or Signals) over the design document's
-    `"environment": {"disturbance": ..., "noise": ...}` (`doc`); None when nothing is active (today's kernel)."""
+    `"environment": {"disturbance": ..., "noise": ...}` (`doc`); None when nothing is active (today's kernel), unless
+    `explicit`: then the Environment itself, inactive (zero signals: none, whatever the design document says)."""
     if doc is not None:
         if not isinstance(doc, dict):
             raise InputError(f"environment: expected an object with 'disturbance' and/or 'noise', got {doc!r}")
@@ -231,7 +232,7 @@ def parse_environment(disturbance=None, noise=None, doc=None) -> Environment | N
     w = parse_signal(disturbance, "--disturbance") if disturbance is not None else None
     v = parse_signal(noise, "--noise") if noise is not None else None
     env = Environment(w, v)
-    return env if env.active else None
+    return env if env.active or explicit else None
 
 
 # --- counter-based draws ---------------------------------------------------------------------------------------

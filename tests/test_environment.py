@@ -141,6 +141,11 @@ def test_the_design_documents_environment():
     b = monte_carlo(d, samples=8, radius=2.0, horizon=0.3, disturbance="gauss:std=1:hold=0.01")
     np.testing.assert_array_equal(a.rows["l2_w"], b.rows["l2_w"])
     np.testing.assert_array_equal(a.rows["n_events"], b.rows["n_events"])
+    # zero signals given explicitly are the run's, over the document's: the nominal loop
+    c = monte_carlo(jaxetc.load_design(doc), samples=8, radius=2.0, horizon=0.3, disturbance="gauss:std=0:hold=0.01")
+    n = monte_carlo(d, samples=8, radius=2.0, horizon=0.3)
+    assert c.system.env is None and "l2_w" not in c.rows
+    np.testing.assert_array_equal(c.rows["t_last"], n.rows["t_last"])
 
 
 def test_other_rules_take_a_disturbance():

@@ -408,7 +408,7 @@ class HybridSystem:
             span = h if scheme.sampled else Tdw  # the update comes within the dwell time, or within the period
             params.update(tables.delay_tables(F, Qc, G, scheme.reset_mask(nx, ny, nu)[0], nx, delay, span, Fw, Qw))
         if aug is not None:
-            params.update(_env_params(env, aug, Wsym, B, iu.size, degree, mem, Cw, Fw, h, n_p, cost_Q.shape[0]))
+            params.update(_env_params(env, aug, Wsym, B, iu.size, degree, mem, Cw, Fw, h, n_p))
         if mem is not None:
             exd = ex[: degree + 1]
             params.update(
@@ -448,7 +448,7 @@ class HybridSystem:
         )
 
 
-def _env_params(env, aug, Wsym, B, nsym, degree, mem, Cw, Fw, h, n_p, _nq) -> dict:
+def _env_params(env, aug, Wsym, B, nsym, degree, mem, Cw, Fw, h, n_p) -> dict:
     """The kernel's inputs for a disturbance or noise (`jaxetc.environment`): the trigger's monomial rows alone and
     the Bernstein matrix (a piece shorter than `h` rescales its polynomial, then takes its Bernstein coefficients);
     the held values' models; the rows of `int |xp|^2` and `int |w|^2` over a piece (the empirical L2 gain)."""

@@ -108,6 +108,11 @@ def _shipped(cls) -> bytes | None:
         return None
 
 
+def _without_environment(d: dict) -> dict:
+    d.pop("environment", None)
+    return d
+
+
 def _env_of(spec):
     from ..environment import parse_environment
 
@@ -500,7 +505,8 @@ def monte_carlo(
 
     loss = parse_loss(loss, "loss")
     delay = parse_delay(delay, "delay")
-    env = parse_environment(disturbance, noise) if disturbance is not None or noise is not None else None
+    # given signals, zero ones included, are the run's (over the design document's environment)
+    env = parse_environment(disturbance, noise, explicit=True) if disturbance is not None or noise is not None else None
     if isinstance(design, HybridSystem):
         system = design
         if cost_q is not None or cost_r is not None or loss is not None or delay is not None or env is not None:
@@ -562,7 +568,10 @@ def monte_carlo(
         spec = {
             # the rule's parameters as its document's trigger (options given in Python or on the command line
             # included), so that a worker rebuilds the same rule from the document alone
-            "design": system.design.with_trigger(kind=system.kind, **system.rule.fields()).to_dict(),
+            # (without its environment: the system's, in "environment" below, is the run's, a zero one included)
+            "design": _without_environment(
+                system.design.with_trigger(kind=system.kind, **system.rule.fields()).to_dict()
+            ),
             "mode": system.kind,
             "h": system.h,
             "sigma": None,

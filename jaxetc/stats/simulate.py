@@ -299,7 +299,8 @@ def simulate(
     values' updates; `disturbance`, `noise`: the signals of `jaxetc.environment`, drawn for condition 0 of `seed`."""
     from ..environment import parse_environment
 
-    env = parse_environment(disturbance, noise) if disturbance is not None or noise is not None else None
+    # given signals, zero ones included, are the run's (over the design document's environment)
+    env = parse_environment(disturbance, noise, explicit=True) if disturbance is not None or noise is not None else None
     system = (
         design
         if isinstance(design, HybridSystem)
