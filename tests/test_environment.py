@@ -141,6 +141,10 @@ def test_the_design_documents_environment():
     b = monte_carlo(d, samples=8, radius=2.0, horizon=0.3, disturbance="gauss:std=1:hold=0.01")
     np.testing.assert_array_equal(a.rows["l2_w"], b.rows["l2_w"])
     np.testing.assert_array_equal(a.rows["n_events"], b.rows["n_events"])
+    # a signal given replaces the document's of its kind only
+    both = {**doc, "environment": {"disturbance": "gauss:std=1:hold=0.01", "noise": "sine:amp=0.01:freq=3"}}
+    m = monte_carlo(jaxetc.load_design(both), samples=8, radius=2.0, horizon=0.3, noise="sine:amp=0.02:freq=3")
+    assert m.system.env.to_dict() == {"disturbance": "gauss:hold=0.01:std=1", "noise": "sine:amp=0.02:freq=3"}
     # zero signals given explicitly are the run's, over the document's: the nominal loop
     c = monte_carlo(jaxetc.load_design(doc), samples=8, radius=2.0, horizon=0.3, disturbance="gauss:std=0:hold=0.01")
     n = monte_carlo(d, samples=8, radius=2.0, horizon=0.3)
@@ -207,7 +211,27 @@ def test_refusals_on_the_command_line(capsys, tmp_path):
         "gauss:std=1:hold=0.01",
         "--out",
         out,
-        match="sampled rule",
+        match="checked at sampling instants",
+    )
+    refused(
+        capsys,
+        "compare",
+        "paper-21a",
+        "--disturbance",
+        "gauss:std=1:hold=0.01",
+        "--out",
+        out,
+        match="periodic is checked",
+    )
+    refused(
+        capsys,
+        "evaluate",
+        "paper-21a",
+        "--disturbance",
+        "sine:amp=1:freq=1e300",
+        "--out",
+        out,
+        match="beyond what the simulator",
     )
     assert not out.exists()
     with pytest.raises(InputError, match=r"Plant.E: expected 2 rows"):

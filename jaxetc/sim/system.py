@@ -20,7 +20,9 @@ from ..rules import Memory, Rule
 from . import tables
 from .tables import N_SUB
 
-__all__ = ["HybridSystem", "cost_form"]
+__all__ = ["HybridSystem", "cost_form", "MAX_SIGNAL_RATE"]
+
+MAX_SIGNAL_RATE = 1e9  # rad/s: the fastest sine or low-pass of a disturbance or noise (jaxetc.environment)
 
 
 def cost_form(design: Design, nz: int, Q=None, R=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -202,10 +204,18 @@ class HybridSystem:
         loss = channel.parse_loss(loss)
         delay = channel.parse_delay(delay)
         design = load_design(design)
-        if env is None and design.environment:
-            env = environment.parse_environment(doc=design.environment)
-        elif env is not None and not isinstance(env, environment.Environment):
+        if env is not None and not isinstance(env, environment.Environment):
             raise InputError(f"env: expected a jaxetc.environment.Environment, got {type(env).__name__}")
+        if design.environment:  # the document's signals, each replaced by one given (a zero one included)
+            doc_env = environment.parse_environment(doc=design.environment, explicit=True)
+            assert doc_env is not None  # explicit: an Environment, active or not
+            if env is None:
+                env = doc_env
+            else:
+                env = environment.Environment(
+                    doc_env.disturbance if env.disturbance is None else env.disturbance,
+                    doc_env.noise if env.noise is None else env.noise,
+                )
         if env is not None and not env.active:
             env = None
         tr = design.trigger_dict()  # the rule reads its parameters there (T, gamma, eps1 and its own)
@@ -253,13 +263,20 @@ class HybridSystem:
         if env is not None:
             if scheme.sampled:
                 raise InputError(
-                    f"--disturbance/--noise: the sampled rule {kind} does not take a disturbance or noise yet "
-                    "(rule14, dynamic, tabuada, quadratic and decentralized do)"
+                    f"--disturbance/--noise: the rule {kind} checked at sampling instants does not take a disturbance "
+                    "or noise yet (the rules checked continuously do: rule14, dynamic, decentralized, tabuada and "
+                    "quadratic without h)"
                 )
             if delay is not None:
                 raise InputError("--delay: a delay together with a disturbance or noise is not supported yet")
             E = design.plant.disturbance_input
             aug = environment.augment(cl, E, design.plant.n, env)
+            rate = float(np.max(np.abs(aug.Sa), initial=0.0))
+            if not (math.isfinite(rate) and rate <= MAX_SIGNAL_RATE):
+                raise InputError(
+                    f"--disturbance/--noise: a signal's rate ({rate:.3g} rad/s: a sine's 2 pi freq, a low-pass's "
+                    f"2 pi cut-off) is beyond what the simulator follows (at most {MAX_SIGNAL_RATE:.0e} rad/s)"
+                )
             # the trigger reads (x + Xv v, e) (jaxetc.environment.augment), the cost the true state
             Qs = [aug.Tm.T @ Q @ aug.Tm for Q in Qs]
             if mem is not None:
@@ -277,7 +294,13 @@ class HybridSystem:
             Qc = aug.Te.T @ Qc @ aug.Te
             F, M = aug.F, aug.Mf
             nz = nz + aug.na
-        Mn = float(np.linalg.norm(M, 2))
+        try:
+            Mn = float(np.linalg.norm(M, 2))
+        except np.linalg.LinAlgError:  # a signal's rate (a sine's freq, a low-pass's cut-off) or E beyond float64
+            raise InputError(
+                "--disturbance/--noise: the signals' time scale (a sine's freq, a low-pass's cut-off) or the plant's E "
+                "is too large to simulate"
+            ) from None
         if not scheme.sampled and Mn * h > 1.0:
             if user_h:
                 raise InputError(

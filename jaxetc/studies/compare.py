@@ -125,8 +125,13 @@ def compare(
                 f"--rules: {spec} reads rule (14)'s gamma and eps1 from the design, which its trigger ({design.kind}) "
                 "does not have; give --rules with rules of their own (e.g. tabuada:sigma=0.1,tabuada:sigma=0.1:h=0.05)"
             )
-    for _spec, kind, params in parsed:  # every rule's parameters checked before any work
-        rules.rule_class(kind).from_trigger(design.for_rule(kind, params).trigger_dict(), "trigger", {})
+    for spec, kind, params in parsed:  # every rule's parameters checked before any work
+        rule = rules.rule_class(kind).from_trigger(design.for_rule(kind, params).trigger_dict(), "trigger", {})
+        if (disturbance is not None or noise is not None) and rule.sampled:
+            raise InputError(
+                f"--rules: {spec} is checked at sampling instants, which does not take a disturbance or noise yet; "
+                "leave it out (the rules checked continuously do: rule14, dynamic, decentralized, tabuada, quadratic)"
+            )
     samples = checks.positive_int(samples, "--samples")
     rows = []
     for spec, kind, params in parsed:
