@@ -109,9 +109,13 @@ def _signal(flag: str):
 
         try:
             return parse_signal(value, flag)
-        except InputError as exc:
+        except InputError as exc:  # without the flag's name, which argparse writes before it
             msg = str(exc)
-            raise argparse.ArgumentTypeError(msg[len(flag) + 2 :] if msg.startswith(flag + ": ") else msg) from None
+            for head in (flag + ": ", flag + " "):
+                if msg.startswith(head):
+                    msg = msg[len(head) :]
+                    break
+            raise argparse.ArgumentTypeError(msg) from None
 
     parse.__name__ = "signal"
     return parse
