@@ -62,8 +62,15 @@ def _channel(parse_name: str, flag: str, value: str):
     try:
         return getattr(channel, parse_name)(value)
     except InputError as exc:
-        msg = str(exc)
-        raise argparse.ArgumentTypeError(msg[len(flag) + 2 :] if msg.startswith(flag + ": ") else msg) from None
+        raise argparse.ArgumentTypeError(_without_flag(str(exc), flag)) from None
+
+
+def _without_flag(msg: str, flag: str) -> str:
+    """A parser's one-line error without the flag's name at its head (argparse writes "argument FLAG: " before it)."""
+    for head in (flag + ": ", flag + " "):
+        if msg.startswith(head):
+            return msg[len(head) :]
+    return msg
 
 
 def loss(value: str):
@@ -109,13 +116,8 @@ def _signal(flag: str):
 
         try:
             return parse_signal(value, flag)
-        except InputError as exc:  # without the flag's name, which argparse writes before it
-            msg = str(exc)
-            for head in (flag + ": ", flag + " "):
-                if msg.startswith(head):
-                    msg = msg[len(head) :]
-                    break
-            raise argparse.ArgumentTypeError(msg) from None
+        except InputError as exc:
+            raise argparse.ArgumentTypeError(_without_flag(str(exc), flag)) from None
 
     parse.__name__ = "signal"
     return parse

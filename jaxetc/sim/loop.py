@@ -114,6 +114,44 @@ def make_kernel(cfg: Cfg):
             acc[i], pooled[i] = a.on_transmission(acc[i], pooled[i], tr)
         return tuple(acc), tuple(pooled)
 
+    def localise(p, P, Bc, pa, pb, delta, stepl, cross, h, tol, r=None):
+        """The crossings of a step's polynomials (`P` monomial, `Bc` Bernstein, `(nn, D1, N)`), in units of the step:
+        per node its root (inf: none) and its error (s), their first, the lanes deferred for want of room in the
+        slow path's buffer and the sub-intervals it left unresolved. A crossing step with one sign change of the
+        Bernstein coefficients, none of them within `delta` of 0, holds exactly one root, found by Newton from the
+        false position (the fast path; `r`: the step is `r h` long, which scales its error); a step where a crossing
+        cannot be excluded, or whose crossing is not simple or not converged, goes to the slow path, on compacted
+        lanes."""
+        N = P.shape[-1]
+        nn = P.shape[0]
+        clear = parts.bernstein_clear(Bc, delta)
+        sgn = Bc >= 0
+        simple = (parts.rows_sum((sgn[:, 1:] != sgn[:, :-1]).astype(jnp.int32), 1) == 1) & ~parts.rows_any(
+            jnp.abs(Bc[:, 1:deg]) <= delta[:, None], 1
+        )
+        sg, err_m = parts.fast_roots(P, pa, pb, h)
+        if r is not None:
+            err_m = err_m * r[None]
+        s_m = jnp.where(cross, sg, jnp.inf)
+        slow = stepl & parts.rows_any((~cross & ~clear) | (cross & ~(simple & (err_m <= tol))), 0)
+        idx = jnp.nonzero(slow, size=cap, fill_value=N)[0]
+
+        def fast_path(_):
+            return (
+                jnp.full((nn, N), jnp.inf, dt),
+                jnp.zeros((nn, N), dt),
+                jnp.zeros((N,), bool),
+                jnp.zeros((N,), jnp.int64),
+            )
+
+        s_sl, e_sl, proc, nofound = jax.lax.cond(
+            jnp.any(slow), lambda _: parts.slow_roots(P, delta, p["SB"], idx, N, h, tol), fast_path, None
+        )
+        use_sl = proc[None]
+        s_node = jnp.where(use_sl, s_sl, s_m)  # in units of the step
+        e_node = jnp.where(use_sl, e_sl, jnp.where(cross, err_m, 0.0))
+        return s_node, e_node, parts.rows_min(s_node, 0), slow & ~proc, nofound
+
     def sampled_body(p, c: Carry, horizon, k_last):
         """Periodic and PETC: one period per iteration; `t = k h` exactly, the last sampling instant within
         the horizon `k_last h` (computed on the host)."""
@@ -211,36 +249,7 @@ def make_kernel(cfg: Cfg):
         delta = (p["tail"][:, None] + rnd * p["rsum"][:, None]) * nrm2[None] + rnd * off
         if cfg.memory:
             delta = delta + (p["mem_tail"] + rnd * p["mem_rsum"]) * jnp.abs(eta_a)
-        clear = parts.bernstein_clear(Bc, delta)
-        # a crossing step with one sign change of the Bernstein coefficients, none of them within delta of
-        # 0: exactly one root in the step, found by Newton from the false position
-        sgn = Bc >= 0
-        simple = (parts.rows_sum((sgn[:, 1:] != sgn[:, :-1]).astype(jnp.int32), 1) == 1) & ~parts.rows_any(
-            jnp.abs(Bc[:, 1:deg]) <= delta[:, None], 1
-        )
-        sg, err_m = parts.fast_roots(P, pa, pb, h)
-        s_m = jnp.where(cross, sg, jnp.inf)
-        # slow path, on compacted lanes: a step where a crossing cannot be excluded, or whose crossing is
-        # not simple or not converged
-        slow = stepl & parts.rows_any((~cross & ~clear) | (cross & ~(simple & (err_m <= tol))), 0)
-        idx = jnp.nonzero(slow, size=cap, fill_value=N)[0]
-
-        def fast_path(_):
-            return (
-                jnp.full((nn, N), jnp.inf, dt),
-                jnp.zeros((nn, N), dt),
-                jnp.zeros((N,), bool),
-                jnp.zeros((N,), jnp.int64),
-            )
-
-        s_sl, e_sl, proc, nofound = jax.lax.cond(
-            jnp.any(slow), lambda _: parts.slow_roots(P, delta, p["SB"], idx, N, h, tol), fast_path, None
-        )
-        deferred = slow & ~proc
-        use_sl = proc[None]
-        s_node = jnp.where(use_sl, s_sl, s_m)  # in units of h
-        e_node = jnp.where(use_sl, e_sl, jnp.where(cross, err_m, 0.0))
-        s_ev = parts.rows_min(s_node, 0)
+        s_node, e_node, s_ev, deferred, nofound = localise(p, P, Bc, pa, pb, delta, stepl, cross, h, tol)
         found = stepl & ~deferred & jnp.isfinite(s_ev)
         s_safe = jnp.where(found, s_ev, 0.0) * h
         first_node = s_node <= s_ev[None]
@@ -401,33 +410,8 @@ def make_kernel(cfg: Cfg):
         delta = delta + 4 * D1 * eps * parts.rows_sum(jnp.abs(P), 1)
         if cfg.memory:
             delta = delta + (p["mem_tail"] + D1 * rnd * p["mem_rsum"]) * jnp.abs(L.eta)
-        clear = parts.bernstein_clear(Bc, delta)
-        sgn = Bc >= 0
-        simple = (parts.rows_sum((sgn[:, 1:] != sgn[:, :-1]).astype(jnp.int32), 1) == 1) & ~parts.rows_any(
-            jnp.abs(Bc[:, 1:deg]) <= delta[:, None], 1
-        )
-        sg, err_m = parts.fast_roots(P, pa, pb, h)
-        err_m = err_m * r[None]  # in seconds of this piece
-        s_m = jnp.where(cross, sg, jnp.inf)
-        slow = stepl & parts.rows_any((~cross & ~clear) | (cross & ~(simple & (err_m <= tol))), 0)
-        idx = jnp.nonzero(slow, size=cap, fill_value=N)[0]
-
-        def fast_path(_):
-            return (
-                jnp.full((nn, N), jnp.inf, dt),
-                jnp.zeros((nn, N), dt),
-                jnp.zeros((N,), bool),
-                jnp.zeros((N,), jnp.int64),
-            )
-
-        s_sl, e_sl, proc, nofound = jax.lax.cond(
-            jnp.any(slow), lambda _: parts.slow_roots(P, delta, p["SB"], idx, N, h, tol), fast_path, None
-        )
-        deferred = slow & ~proc
-        use_sl = proc[None]
-        s_node = jnp.where(use_sl, s_sl, s_m)
-        e_node = jnp.where(use_sl, e_sl, jnp.where(cross, err_m, 0.0))
-        s_ev = parts.rows_min(s_node, 0)
+        # the fast path's error in seconds of this piece (r h long)
+        s_node, e_node, s_ev, deferred, nofound = localise(p, P, Bc, pa, pb, delta, stepl, cross, h, tol, r)
         found = stepl & ~deferred & jnp.isfinite(s_ev)
         s_off = jnp.where(found, s_ev, 0.0) * s_len  # seconds into the piece
         first_node = s_node <= s_ev[None]
