@@ -199,6 +199,7 @@ def _evaluate(out, samples=4 * CHUNK, extra=(), chunks=True):
     ]
 
 
+@pytest.mark.slow  # 54 s; the default run resumes a killed evaluate in one process (test_hardening) and runs clusters
 def test_evaluate_killed_and_resumed(tmp_path):
     out = tmp_path / "ev"
     staging = tmp_path / ".ev.jaxetc-partial" / "chunks"
@@ -405,6 +406,7 @@ def test_cluster_chunk_default():
     assert cluster_chunk(10**8, 20) == CLUSTER_CHUNK_MAX  # nor above
 
 
+@pytest.mark.slow  # 25 s; test_bench_keeps_its_figures_when_the_cluster_part_fails runs the bench's cluster part
 def test_bench_cluster_measures_both_sides():
     from jaxetc.studies.bench import bench_cluster
 

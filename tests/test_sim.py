@@ -435,6 +435,7 @@ def test_exported_kernel_is_kept_and_reused_with_the_same_results(tmp_path):
             np.testing.assert_array_equal(first[k], other[k])
 
 
+@pytest.mark.slow  # 68 s; the default run's queue tests refill lanes, this one with thousands of slow-path waits
 def test_a_queue_with_many_slow_path_waits_cuts_no_condition():
     """The decentralised rule sends many lanes to the slow path's buffer at once; lanes that wait for it
     make no progress. Those waits once counted against the loop's bound over the queue, and conditions of a

@@ -75,7 +75,8 @@ def _run(cache):
     return p.stdout.strip(), p.stderr
 
 
-@pytest.mark.parametrize("damage", ["flipped", "foreign"])
+# a flipped entry in the default run; a foreign one (the same recompute path, 34 s more) behind the marker
+@pytest.mark.parametrize("damage", ["flipped", pytest.param("foreign", marks=pytest.mark.slow)])
 def test_a_bad_kernel_cache_entry_is_exported_again(tmp_path, damage):
     cache = tmp_path / "cache"
     tau, _ = _run(cache)
