@@ -134,6 +134,10 @@ class Noise(Signal):
         object.__setattr__(self, "terms", parse_signal(spec, "noise").terms)
 
 
+BURST_BELOW = 1e-3  # s: the default threshold of the figure `bursts` (inter-transmission times below it)
+MAX_LEVEL = 1e100  # the largest standard deviation or amplitude of a term (squares stay within float64)
+
+
 def _num(text: str, what: str) -> float:
     try:
         v = float(text)
@@ -169,6 +173,9 @@ def _term(text: str, what: str) -> Term:
     for k in ("std", "freq", "at", "lowpass"):
         if k in vals and vals[k] < 0:
             raise InputError(f"{what}: {kind} {k} must be >= 0, got {vals[k]:g}")
+    for k in ("std", "amp"):  # the kernel's forms square the state, which is not renormalised under a signal
+        if k in vals and not abs(vals[k]) <= MAX_LEVEL:
+            raise InputError(f"{what}: {kind} {k} must be at most {MAX_LEVEL:.0e} in size, got {vals[k]:g}")
     for k in ("hold", "width"):
         if k in vals and not vals[k] > 0:
             raise InputError(f"{what}: {kind} {k} must be > 0 (seconds), got {vals[k]:g}")

@@ -230,12 +230,16 @@ def trajectory(res, path=None, title=None):
     ax.legend(loc="upper right", fontsize=8)
     for a in np.atleast_1d(fig.axes):
         a.grid(alpha=0.3)
-    fig.suptitle(
-        title
-        or f"{res.mode}: {res.n_events} transmissions in {res.horizon:g} s; "
-        f"cost {res.cost:.4g} ({res.cost_ratio:.3g} x continuous), decay rate {res.decay_rate:.3g} /s",
-        fontsize=9,
-    )
+    if title is None:
+        # the continuous-feedback baseline is not formed under a disturbance or noise (NaN): no "nan x continuous"
+        ratio = f" ({res.cost_ratio:.3g} x continuous)" if np.isfinite(res.cost_ratio) else ""
+        rob = getattr(res, "robustness", None) or {}
+        gain = f", L2 gain {rob['l2_gain']:.3g}" if np.isfinite(rob.get("l2_gain", np.nan)) else ""
+        title = (
+            f"{res.mode}: {res.n_events} transmissions in {res.horizon:g} s; "
+            f"cost {res.cost:.4g}{ratio}, decay rate {res.decay_rate:.3g} /s{gain}"
+        )
+    fig.suptitle(title, fontsize=9)
     return _finish(fig, path)
 
 

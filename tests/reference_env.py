@@ -110,3 +110,51 @@ def reference_env_events(
             jv += 1
             s[v] = v_of(jv)
     return np.array(events)
+
+
+def reference_env_sampled(
+    design, z0, E, w_of, hold_w, v_of=None, hold_v=math.inf, period=0.01, always=False, horizon=1.0
+):
+    """A sampled rule's transmission times under a held disturbance and noise: at each `k period` (k >= 1, formed as
+    the product `k * period`) within the horizon, after the held values that change at that instant have changed
+    (right-continuous signals), a transmission when rule (14)'s `phi >= 0` (PETC) or always (`always`: periodic).
+    Exact flow by `scipy.linalg.expm` between the instants where something changes, in time order."""
+    P, K = design.plant, design.controller
+    F, off = _flow_matrix(design, E, 0.0)
+    n, nc, p = P.n, K.A.shape[0], P.ny
+    xp, xc, yh, uh, w, v, _o = (slice(off[i], off[i + 1]) for i in range(7))
+    g2, eps1 = design.gamma**2, design.eps1
+    v_of = v_of or (lambda j: np.zeros(p))
+    s = np.zeros(off[-1])
+    z0 = np.asarray(z0, float)
+    s[xp], s[xc] = z0[:n], z0[n : n + nc]
+    s[yh] = z0[n + nc : n + nc + p] + P.C @ s[xp]
+    s[uh] = z0[n + nc + p :] + K.C @ s[xc]
+    jw = jv = 0
+    s[w], s[v] = w_of(0), v_of(0)
+
+    def phi(q):
+        ym = P.C @ q[xp] + q[v]
+        return g2 * (np.sum((q[yh] - ym) ** 2) + np.sum((q[uh] - K.C @ q[xc]) ** 2)) - eps1 * np.sum(ym**2)
+
+    t, k, events = 0.0, 1, []
+    while True:
+        ts = k * period
+        nxt = min(ts, (jw + 1) * hold_w, (jv + 1) * hold_v)
+        if nxt > horizon:
+            break
+        s = scipy.linalg.expm(F * (nxt - t)) @ s
+        t = nxt
+        if t >= (jw + 1) * hold_w:
+            jw += 1
+            s[w] = w_of(jw)
+        if t >= (jv + 1) * hold_v:
+            jv += 1
+            s[v] = v_of(jv)
+        if t >= ts:
+            if always or phi(s) >= 0:
+                s[yh] = P.C @ s[xp] + s[v]
+                s[uh] = K.C @ s[xc]
+                events.append(ts)
+            k += 1
+    return np.array(events)

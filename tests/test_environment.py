@@ -11,7 +11,7 @@ from jaxetc import environment as env
 from jaxetc.errors import InputError
 
 from .helpers import cli, refused
-from .reference_env import reference_env_events
+from .reference_env import reference_env_events, reference_env_sampled
 from .test_sim import event_time_bound
 
 Z0 = np.array([3.0, 1.0, -2.0, 5.0, 0.5, -1.0])
@@ -205,28 +205,6 @@ def test_refusals_on_the_command_line(capsys, tmp_path):
         capsys,
         "evaluate",
         "paper-21a",
-        "--mode",
-        "periodic",
-        "--disturbance",
-        "gauss:std=1:hold=0.01",
-        "--out",
-        out,
-        match="checked at sampling instants",
-    )
-    refused(
-        capsys,
-        "compare",
-        "paper-21a",
-        "--disturbance",
-        "gauss:std=1:hold=0.01",
-        "--out",
-        out,
-        match="periodic is checked",
-    )
-    refused(
-        capsys,
-        "evaluate",
-        "paper-21a",
         "--disturbance",
         "sine:amp=1:freq=1e300",
         "--out",
@@ -302,3 +280,120 @@ def test_the_sampled_trajectory_under_a_disturbance_and_noise(capsys, tmp_path):
     )
     assert rc == 0 and plot.stat().st_size > 0
     assert "w_0" in csvp.read_text().splitlines()[0] and "v_0" in csvp.read_text().splitlines()[0]
+
+
+def test_the_records_of_a_run_under_a_signal(capsys, tmp_path):
+    """What the reports say under a disturbance or noise: compare's JSON names the environment and its CSV has the
+    robustness columns (a nominal comparison keeps its columns), simulate --json has the L2 figures, the plot's title
+    does not read "nan x continuous", and Tabuada's nominal bound on the intervals is not claimed under noise."""
+    import csv
+    import json
+
+    out = tmp_path / "cmp"
+    w = "gauss:std=1:hold=0.01"
+    rc, _, _ = cli(
+        capsys, "compare", "paper-21a", "--rules", "rule14", "--samples", 16, "--horizon", 0.5, "--quiet",
+        "--disturbance", w, "--out", out,
+    )  # fmt: skip
+    assert rc == 0
+    rec = json.loads((out / "compare.json").read_text())
+    assert rec["environment"] == {"disturbance": "gauss:hold=0.01:std=1", "burst_below": 1e-3}
+    rows = list(csv.DictReader((out / "compare.csv").open()))
+    assert float(rows[0]["l2_gain"]) == pytest.approx(rec["rows"][0]["l2_gain"], rel=1e-15) and rows[0]["l2_gain"]
+    nominal = jaxetc.compare("paper-21a", ["rule14"], samples=4, horizon=0.2)
+    assert "environment" not in nominal.to_dict() and "l2_gain" not in nominal.columns
+
+    z0 = ",".join(map(str, Z0))
+    rc, text, _ = cli(capsys, "simulate", "paper-21a", "--z0", z0, "--horizon", 0.5, "--disturbance", w, "--json")
+    d = json.loads(text)
+    r = simulate("paper-21a", Z0, horizon=0.5, disturbance=w)
+    assert rc == 0 and d["l2_gain"] == r.robustness["l2_gain"] > 0 and d["ultimate_bound"] > 0
+    assert math.isnan(r.cost_ratio)
+    fig = jaxetc.plots.trajectory(simulate("paper-21a", Z0, horizon=0.5, disturbance=w, dt=0.01))
+    title = fig._suptitle.get_text()
+    assert "nan" not in title and "L2 gain" in title
+
+    rc, text, _ = cli(
+        capsys, "simulate", "tabuada2007-sf", "--z0", "1,1,0,0", "--horizon", 0.5, "--noise", "gauss:std=1e-3:hold=0.01",
+    )  # fmt: skip
+    line = next(s for s in text.splitlines() if "guarantee" in s)
+    assert rc == 0 and "not claimed" in line and ">=" not in line
+    rc, text, _ = cli(capsys, "simulate", "tabuada2007-sf", "--z0", "1,1,0,0", "--horizon", 0.5)
+    assert ">=" in next(s for s in text.splitlines() if "guarantee" in s)  # the nominal loop keeps its bound
+
+
+def test_signals_and_inputs_beyond_float64_are_refused(capsys, tmp_path):
+    with pytest.raises(InputError, match="std must be at most 1e\\+100"):
+        env.parse_signal("gauss:std=1e308:hold=0.01")
+    with pytest.raises(InputError, match="amp must be at most"):
+        env.parse_signal("sine:amp=-1e200:freq=1")
+    doc = jaxetc.load_design("paper-21b").to_dict()
+    doc["plant"]["E"] = [[1e300], [0.0]]
+    path = tmp_path / "e.json"
+    path.write_text(__import__("json").dumps(doc))
+    refused(
+        capsys, "evaluate", path, "--samples", 4, "--disturbance", "gauss:std=1:hold=0.01", "--out", tmp_path / "o",
+        match="flow matrix has norm 1e\\+300",
+    )  # fmt: skip
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("mode, period", [("petc", 0.002), ("petc", 0.0035), ("periodic", 0.003)])
+def test_sampled_rules_under_a_disturbance_and_noise(mode, period):
+    """PETC and periodic sampling under held w and v against the independent reference: the transmissions sit on the
+    sampling instants `k period` (the same float64 products), so they agree exactly; the signals move them (PETC skips
+    other samples than without them) and the run ends as the sampled kernel's does (the last instant within H)."""
+    d = design()
+    w, v = "gauss:std=2:hold=0.007", "gauss:std=0.05:hold=0.004"
+    r = simulate(d, Z0, horizon=H, mode=mode, h=period, disturbance=w, noise=v, dt=0.01)
+    tr = r.trajectory  # the host's reconstruction: a transmission sets y_hat = y + v
+    after = tr["transmission"] == 1
+    assert after.sum() == r.n_events
+    np.testing.assert_allclose(np.asarray(tr["e"])[after, 0] - np.asarray(tr["v"])[after, 0], 0.0, atol=1e-12)
+    w_of, hw = _held(w, env.STREAM_W)
+    v_of, hv = _held(v, env.STREAM_V)
+    ref = reference_env_sampled(
+        d, Z0, d.plant.B, w_of, hw, v_of, hv, period=period, always=mode == "periodic", horizon=H
+    )
+    assert r.status == "ok" and ref.size > 40
+    np.testing.assert_array_equal(r.event_times, ref)
+    nominal = simulate(d, Z0, horizon=H, mode=mode, h=period)
+    if mode == "petc":
+        assert nominal.event_times.size != ref.size or np.any(nominal.event_times != ref)
+    else:
+        np.testing.assert_array_equal(nominal.event_times, ref)  # every sample, with or without signals
+    assert r.robustness["l2_w"] > 0 and math.isnan(r.cost_ratio)
+
+
+def test_compare_takes_sampled_rules_under_a_signal():
+    """compare's rules, the sampled ones included, on the same draws of a disturbance."""
+    res = jaxetc.compare(
+        "paper-21a", ["rule14", "periodic", "petc:h=0.01"], samples=16, horizon=0.5, disturbance="gauss:std=1:hold=0.01"
+    )
+    assert [r["rule"] for r in res.rows] == ["rule14", "periodic", "petc:h=0.01"]
+    assert all(r["l2_gain"] > 0 for r in res.rows)
+    per = res.rows[1]
+    assert per["tau_min"] == pytest.approx(per["T"], rel=1e-12) and per["tau_avg"] == pytest.approx(per["T"], rel=1e-9)
+
+
+def test_bursts_count_the_short_intervals(capsys):
+    """`bursts`: per condition, the inter-transmission times below `burst_below`, against the count from the kept
+    transmission times; Tabuada's rule without a dwell time under noise has them (Borgers and Heemels), rule (14)'s
+    dwell time keeps them at 0 below T; the option is refused without a signal, and a bad value on the command line."""
+    noise = "gauss:std=1e-2:hold=0.01"
+    m = monte_carlo("tabuada2007-sf", samples=16, horizon=10, noise=noise, first_events=4000, burst_below=0.01)
+    n, ev = m.rows["n_events"], m.rows["first_events"]
+    assert n.max() < 4000
+    counts = [int(np.sum(np.diff(ev[i, : n[i]]) < 0.01)) for i in range(n.size)]
+    assert counts == m.rows["bursts"].tolist() and min(counts) > 0
+    d = design()
+    r = monte_carlo(d, samples=8, horizon=0.5, noise=noise, burst_below=d.T * (1 - 1e-9))
+    assert r.rows["bursts"].tolist() == [0] * 8 and r.tau_min >= d.T * (1 - 1e-9)
+    with pytest.raises(InputError, match="burst_below: the count"):
+        monte_carlo(d, samples=4, horizon=0.5, burst_below=0.01)
+    z0 = ",".join(map(str, Z0))
+    refused(capsys, "simulate", "paper-21a", "--z0", z0, "--burst-below", "0.01", match="--burst-below: the count")
+    refused(capsys, "simulate", "paper-21a", "--z0", z0, "--burst-below", "-1", match="--burst-below")
+    rc, text, _ = cli(capsys, "simulate", "paper-21a", "--z0", z0, "--noise", noise, "--burst-below", "0.5", "--json")
+    d = __import__("json").loads(text)
+    assert rc == 0 and d["burst_below"] == 0.5 and d["bursts"] == int(np.sum(np.diff(d["event_times"]) < 0.5))

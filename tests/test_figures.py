@@ -38,7 +38,7 @@ def extra_figures():
 def test_the_builtin_columns_are_unchanged():
     """The nominal columns, in their order, then those of a disturbance or noise (issue 20), which only a run with
     one writes (per_ic.csv writes the figures its rows have)."""
-    env = ["l2_x", "l2_w", "l2_gain", "l2_gain_cost", "ultimate_bound"]
+    env = ["bursts", "l2_x", "l2_w", "l2_gain", "l2_gain_cost", "ultimate_bound"]
     assert F.csv_columns()[-len(env) :] == env
     assert F.csv_columns()[: -len(env)] == [
         "ic",
@@ -59,11 +59,12 @@ def test_the_builtin_columns_are_unchanged():
         "cost_continuous",
         "cost_ratio",
         "decay_rate",
+        "bursts",
         "l2_gain",
         "l2_gain_cost",
         "ultimate_bound",
     )
-    assert F.row_bytes() == 17 * 8
+    assert F.row_bytes() == 18 * 8
 
 
 def test_a_registered_figure_is_in_the_result_the_json_and_the_csv(extra_figures, tmp_path, capsys):

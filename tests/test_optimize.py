@@ -532,6 +532,8 @@ def test_a_search_with_a_lossy_late_channel(tmp_path):
     assert all("skipped" in v and "0.0115" in v["skipped"] for v in res.paper.values())
     assert res.best.T > 0.0115
     assert cfg["delay"] == 0.0115 and cfg["loss"] == {"p": 0.1, "m": 0}
+    rec = res.best.info["optimize"]  # the design says what it was chosen under
+    assert rec["delay"] == cfg["delay"] and rec["loss"] == cfg["loss"] and "environment" not in rec
     with pytest.raises(jaxetc.InputError, match="other arguments"):
         O.optimize("donkers2012", trials=6, seed=0, storage=url, loss="0.1", delay=0.03, **SMALL)
 
@@ -544,6 +546,7 @@ def test_a_search_under_a_disturbance(tmp_path):
     res = O.optimize("donkers2012", trials=2, seed=0, storage=url, disturbance=w, **SMALL)
     cfg = _study(url).user_attrs["jaxetc"]
     assert cfg["environment"] == {"disturbance": "gauss:hold=0.01:std=0.1"}
+    assert res.best.info["optimize"]["environment"] == cfg["environment"]  # the design says what it was chosen under
     r = jaxetc.monte_carlo(
         res.best, samples=res.fresh["samples"], seed=res.fresh["seed"], horizon=SMALL["horizon"], disturbance=w
     )

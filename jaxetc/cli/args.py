@@ -83,9 +83,9 @@ def delay(value: str):
     return _channel("parse_delay", "--delay", value)
 
 
-def add_channel_options(p, loss_help: str, delay_help: str, environment: bool = False) -> None:
+def add_channel_options(p, loss_help: str, delay_help: str, environment: bool = False, bursts: bool = False) -> None:
     """`--loss P[:M]` and `--delay D` (jaxetc/channel.py), with what each means for the command; with `environment`,
-    `--disturbance SPEC` and `--noise SPEC` (jaxetc/environment.py)."""
+    `--disturbance SPEC` and `--noise SPEC` (jaxetc/environment.py); with `bursts`, `--burst-below S`."""
     p.add_argument("--loss", type=loss, default=None, metavar="P[:M]", help=loss_help)
     p.add_argument("--delay", type=delay, default=None, metavar="D", help=delay_help)
     if environment:
@@ -106,6 +106,28 @@ def add_channel_options(p, loss_help: str, delay_help: str, environment: bool = 
             help="measurement noise v on the plant's output, seen by the trigger and the transmitted value "
             "(the same models as --disturbance, independent draws)",
         )
+    if bursts:
+        p.add_argument(
+            "--burst-below",
+            type=_positive("--burst-below"),
+            default=None,
+            metavar="S",
+            help="under --disturbance or --noise, the figure bursts counts the inter-transmission times below S "
+            "seconds (default 0.001)",
+        )
+
+
+def _positive(flag: str):
+    """A positive number of seconds, checked when the command line is parsed."""
+
+    def parse(value: str):
+        try:
+            return checks.positive_number(float(value), flag, unit=" (seconds)")
+        except (ValueError, InputError) as exc:
+            msg = str(exc) if isinstance(exc, InputError) else f"expected a positive number of seconds, got {value!r}"
+            raise argparse.ArgumentTypeError(_without_flag(msg, flag)) from None
+
+    return parse
 
 
 def _signal(flag: str):
@@ -201,6 +223,7 @@ def add_sim_options(p, samples: bool = False):
         "a constant delay in seconds between a transmission and the update of the held values, below the "
         "rule's dwell time T or sampling period h (default none; jaxetc/channel.py)",
         environment=True,
+        bursts=True,
     )
     p.add_argument(
         "--dtype", choices=("float64", "float32"), default="float64", help="arithmetic of the kernel (default float64)"

@@ -9,6 +9,7 @@ import numpy as np
 
 from .. import checks, rules
 from ..design.guarantee import describe, guarantee
+from ..environment import BURST_BELOW
 from ..errors import InputError
 from ..outputs import OutputDir, check_output_file, dumps, write_text
 from . import args as A
@@ -82,6 +83,7 @@ def _channel_record(system) -> dict:
         out["delay"] = system.delay
     if system.env is not None:
         out["environment"] = system.env.to_dict()
+        out["burst_below"] = system.burst_below
     return out
 
 
@@ -140,6 +142,13 @@ def design_and_system(a):
             + (f", --h {h:.3g}" if h is not None else "")
             + "; a smaller --h or T"
         ) from None
+    burst = getattr(a, "burst_below", None)
+    if burst is not None:
+        if system.env is None:
+            raise InputError("--burst-below: the count of short intervals is a figure of --disturbance or --noise")
+        import dataclasses
+
+        system = dataclasses.replace(system, burst_below=burst)
     notes = []
     if system.loss is not None:
         notes.append(
@@ -265,6 +274,8 @@ def cmd_evaluate(a):
     }
     if system.env is not None:
         spec_key["environment"] = system.env.to_dict()
+        if system.burst_below != BURST_BELOW:  # the default keeps the keys of the folders it wrote
+            spec_key["burst_below"] = system.burst_below
     # not the chunk size: a resumed run without --chunk-size keeps its chunk store's, and the store refuses another
     if a.out is not None:
         od = OutputDir(a.out, EVALUATE_FILES, a.force, key=spec_key)

@@ -170,7 +170,7 @@ def cmd_compare(a):
     import csv
     import io
 
-    from ..studies.compare import COLUMNS, compare, parse_rule
+    from ..studies.compare import compare, parse_rule
 
     specs = [s for s in a.rules.split(",") if s.strip()]
     for s in specs:  # unknown kinds and bad parameters, before any work
@@ -192,15 +192,15 @@ def cmd_compare(a):
             delay=a.delay,
             disturbance=a.disturbance,
             noise=a.noise,
+            burst_below=a.burst_below,
         )
     if od is not None:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
-        w.writerow(COLUMNS)
+        cols = res.columns
+        w.writerow(cols)
         for r in res.rows:
-            w.writerow(
-                ["" if r[c] is None else (repr(float(r[c])) if isinstance(r[c], float) else r[c]) for c in COLUMNS]
-            )
+            w.writerow(["" if r[c] is None else (repr(float(r[c])) if isinstance(r[c], float) else r[c]) for c in cols])
         write_text(od.path("compare.csv"), buf.getvalue())
         write_text(od.path("compare.json"), dumps(res.to_dict(), indent=2) + "\n")
         res.plot(od.path("compare.png"))
@@ -222,9 +222,16 @@ def cmd_compare(a):
             f"  delay: the held values are updated {res.delay:g} s after each transmission, for every rule; the "
             "guarantees are the nominal loop's: they assume no delay"
         )
+    env = res.environment
+    if env is not None:
+        print(
+            "  environment: "
+            + ", ".join(f"{k} {v}" for k, v in env.items())
+            + " (the same draws for every rule); the guarantees are the nominal loop's: they assume neither"
+        )
     print(
         f"  {'rule':<34} {'guarantee':>12} {'T':>9} {'tau_min':>9} {'tau_avg [95% CI]':>28} {'cost':>9} {'cost/cont':>9} "
-        f"{'decay':>7}"
+        f"{'decay':>7}" + (f" {'l2_gain':>9} {'ult_bound':>9}" if env is not None else "")
     )
     g = lambda v, f=".4g": "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, f)  # noqa: E731
     for r in res.rows:
@@ -232,6 +239,7 @@ def cmd_compare(a):
         print(
             f"  {r['rule']:<34} {r['guarantee']:>12} {g(r['T']):>9} {g(r['tau_min']):>9} {ci:>28} {g(r['cost']):>9} "
             f"{g(r['cost_ratio']):>9} {g(r['decay_rate'], '.3g'):>7}"
+            + (f" {g(r['l2_gain']):>9} {g(r['ultimate_bound']):>9}" if env is not None else "")
         )
     if od is not None:
         print(f"  written: {od.target}/compare.csv, compare.json, compare.png")
@@ -394,6 +402,7 @@ def add_parsers(sub):
         "a constant delay in seconds of the held values' updates, for every rule (below each one's dwell time or "
         "sampling period)",
         environment=True,
+        bursts=True,
     )
     p.add_argument(
         "--out", default=None, metavar="DIR", help="folder for compare.csv, compare.json, compare.png, written whole"

@@ -248,6 +248,12 @@ def describe(g: dict) -> str:
 def _describe(g: dict) -> str:
     if g["status"] == "holds":
         if "tau_bound" in g:
+            if g.get("channel"):  # the bound is the nominal loop's: noise, for one, can take it to 0
+                return (
+                    f"holds for the nominal loop (Tabuada's condition certified with a P from the "
+                    f"{g.get('P_source', 'search')}); its bound on the inter-transmission times, "
+                    f"{g['tau_bound']:.4g} s, is not claimed here"
+                )
             return (
                 f"holds (Tabuada's condition certified with a P from the {g.get('P_source', 'search')}; "
                 f"inter-transmission times >= {g['tau_bound']:.4g} s)"

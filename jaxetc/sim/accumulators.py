@@ -593,7 +593,30 @@ class Energy(Accumulator):
             }
 
 
-def accumulators_for(first_events: int, histogram: bool, control: bool, nodes: int, env: bool = False) -> list:
+class Bursts(Accumulator):
+    """With a disturbance or noise (`jaxetc.environment`): `bursts`, the count of inter-transmission times below
+    `burst_below` seconds (`HybridSystem.burst_below`), per condition: where a relative rule without a dwell time
+    loses its positive minimum time between transmissions under noise (Borgers and Heemels, IEEE TAC 59(10), 2014)."""
+
+    name = "bursts"
+
+    def __init__(self, below: float):
+        self.below = float(below)
+
+    def init(self, N, dt, cfg):
+        return {"bursts": jnp.zeros((N,), jnp.int64)}
+
+    def on_transmission(self, st, pooled, c):
+        short = c.ev & (c.n_before >= 1) & (c.t_ev - c.t_last < self.below)
+        return {"bursts": st["bursts"] + short}, pooled
+
+    def rows(self, out, info):
+        return {"bursts": np.asarray(out["bursts"], np.int64)}
+
+
+def accumulators_for(
+    first_events: int, histogram: bool, control: bool, nodes: int, env: bool = False, burst_below: float = 0.0
+) -> list:
     """The accumulators of a run, in the kernel's order (`Transmissions` first: the others read its count;
     `Energy` before `Probes`, whose finish takes the last piece's state)."""
     accs = [Transmissions(), Diagnostics()]
@@ -601,6 +624,8 @@ def accumulators_for(first_events: int, histogram: bool, control: bool, nodes: i
         accs.append(PooledHistogram())
     if first_events:
         accs.append(FirstEvents(first_events, nodes))
+    if env:
+        accs.append(Bursts(burst_below))
     if control:
         accs += ([Energy()] if env else []) + [Probes(), Cost(), Decay()]
     return accs

@@ -473,6 +473,77 @@ def make_kernel(cfg: Cfg):
         )
         return c._replace(lanes=lanes, acc=acc, pooled=pooled), active, covered
 
+    def env_sampled_body(p, c: Carry, horizon):
+        """A sampled rule (periodic, PETC, a rule with `h`) under a disturbance or noise: one piece per iteration,
+        ending at the series' step `h`, at the next boundary of a held value or at the next sampling instant
+        `(k + 1) period` (formed as the sampled kernel forms it), whichever comes first. At a piece's end the held
+        values that change there change first (the signals are right-continuous); at a sampling instant the rule is
+        then checked on that state, as the sampled kernel checks it."""
+        L = c.lanes
+        N = L.t.shape[0]
+        h = p["h"]
+        keep = 1.0 - p["reset"]
+        active = ~L.done
+        z, t = L.z, L.t
+        tbs = {k: env_signal(p, L, k) for k in ("w", "v")}
+        k1 = L.k + 1
+        ts = k1.astype(dt) * p["period"]
+        te = jnp.minimum(t + h, ts)
+        for v in tbs.values():
+            if v is not None:
+                te = jnp.minimum(te, v)
+        s_len = jnp.maximum(te - t, 0.0)
+        z_end = parts.state_at(p["Wt"], p["R"], z, s_len, cfg.taylor)
+        covered = active
+        final = covered & (te >= horizon)
+        move = active & ~final if cfg.control else active  # a lane's last piece leaves its state at its start
+        # the held values that change at the piece's end, then the rule at a sampling instant within the horizon
+        zb, jupd = env_jumps(p, L, z_end, active, te, tbs)
+        sample = active & (te >= ts) & (ts <= horizon)
+        kmax_upd = {}
+        if cfg.always:
+            nodes = jnp.ones((1, N), bool)
+            fire = sample
+        else:
+            nodes = parts.phi_at(p["Q"], p["off"][:, None], zb) >= 0
+            fire = sample & jnp.any(nodes, axis=0)
+            if cfg.kmax:  # kmax periods without a transmission: one is forced, by every node
+                forced = sample & (k1 - L.k_tx >= cfg.kmax)
+                nodes = nodes | forced[None]
+                fire = fire | forced
+                kmax_upd["k_tx"] = jnp.where(move & fire, k1, L.k_tx)
+        sent, upd = delivered(p, c, fire, nodes)
+        upd.update(kmax_upd)
+        zero = jnp.zeros((N,), dt)
+        ctx = FlowStep(
+            covered=covered,
+            t0=t,
+            z0=z,
+            dwell=jnp.zeros((N,), bool),
+            ta=t,
+            za=z,
+            sig_hi=jnp.where(covered, s_len / h, 0.0),
+            t_end=te,
+            final=final,
+            scale=L.scale,
+            horizon=horizon,
+            unresolved=jnp.zeros((N,), jnp.int64),
+            loc_err=zero,
+            found=jnp.zeros((N,), bool),
+            params=p,
+        )
+        acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=ts, nodes=nodes, n_before=None, t_last=None))
+        z_next = jnp.where(fire[None], parts.jump(zb, sent, keep), zb)
+        upd.update({k: jnp.where(move, v, getattr(L, k)) for k, v in jupd.items()})
+        lanes = L._replace(
+            k=jnp.where(move & sample, k1, L.k),
+            t=jnp.where(move, te, t),
+            z=jnp.where(move[None], z_next, z),
+            done=L.done | (active & (te >= horizon)),
+            **upd,
+        )
+        return c._replace(lanes=lanes, acc=acc, pooled=pooled), active, covered
+
     def step(p, c: Carry, z0, valid, horizon, max_steps, it_end, k_last):
         TRACE_COUNT["n"] += 1
         Nq, N, refill = queue.sizes(z0)
@@ -489,6 +560,8 @@ def make_kernel(cfg: Cfg):
                 c = queue.take_next(c, z0, valid, fresh.lanes, fresh.acc)
             if cfg.sampled:
                 c, active, progressed = sampled_body(p, c, horizon, k_last)
+            elif cfg.env_sampled:
+                c, active, progressed = env_sampled_body(p, c, horizon)
             elif cfg.env:
                 c, active, progressed = env_body(p, c, horizon)
             else:

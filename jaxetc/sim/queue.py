@@ -62,6 +62,8 @@ class Cfg:
     env_v_idx: tuple = ()
     env_ey: tuple = ()
     env_j0: tuple = (0, 0)
+    env_sampled: bool = False  # a sampled rule under the environment: checked where a piece ends at a k period
+    burst_below: float = 0.0  # the environment's count of inter-transmission times below this (s; accumulators.Bursts)
 
     @property
     def keyed(self) -> bool:
@@ -69,7 +71,7 @@ class Cfg:
         return self.loss or self.env
 
     def accumulators(self):
-        return accumulators_for(self.max_events, self.histogram, self.control, self.n_nodes, self.env)
+        return accumulators_for(self.max_events, self.histogram, self.control, self.n_nodes, self.env, self.burst_below)
 
 
 class Lanes(NamedTuple):

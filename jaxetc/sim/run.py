@@ -44,7 +44,7 @@ def make_cfg(
         taylor=system.taylor,
         degree=system.degree,
         homogeneous=system.homogeneous,
-        sampled=system.sampled,
+        sampled=system.kernel_sampled,
         dwell=system.rule.uses_dwell,
         always=system.rule.always,
         memory=system.memory is not None,
@@ -68,7 +68,12 @@ def _env_cfg(system: HybridSystem) -> dict:
         return {}
     from .. import environment
 
-    out: dict = {"env": True, "env_ey": tuple(int(i) for i in system.aug.ey_idx)}
+    out: dict = {
+        "env": True,
+        "env_ey": tuple(int(i) for i in system.aug.ey_idx),
+        "env_sampled": system.sampled,
+        "burst_below": float(system.burst_below),
+    }
     j0 = [0, 0]
     for k, (name, sig, idx) in enumerate(
         (("w", system.env.disturbance, system.aug.w_idx), ("v", system.env.noise, system.aug.v_idx))
@@ -300,7 +305,7 @@ def run_batch(
     dt = cfg.dtype
     hz = jnp.asarray(horizon, dt)
     ms = jnp.asarray(max_steps, jnp.int64)
-    kl = jnp.asarray(sampling_instants(system.h, horizon) if system.sampled else 0, jnp.int64)
+    kl = jnp.asarray(sampling_instants(system.h, horizon) if system.kernel_sampled else 0, jnp.int64)
     carry = c_init(p, zj, vj)
     n_slice, it_end = 64, 0
     while True:

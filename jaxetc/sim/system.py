@@ -22,6 +22,7 @@ from .tables import N_SUB
 
 __all__ = ["HybridSystem", "cost_form", "MAX_SIGNAL_RATE"]
 
+MAX_FLOW_NORM = 1e100  # the largest norm of the flow matrix whose series' tables stay within float64
 MAX_SIGNAL_RATE = 1e9  # rad/s: the fastest sine or low-pass of a disturbance or noise (jaxetc.environment)
 
 
@@ -69,6 +70,8 @@ class HybridSystem:
     delay: float | None = None  # a constant delay between a transmission and the update of the held values (s)
     env: environment.Environment | None = None  # a disturbance and measurement noise (jaxetc.environment)
     aug: environment.Augmented | None = None  # the loop's flow with the environment's states (env only)
+    # env only: the figure `bursts` counts the inter-transmission times below this (s; sim.accumulators.Bursts)
+    burst_below: float = environment.BURST_BELOW
 
     @property
     def nz(self) -> int:
@@ -92,7 +95,14 @@ class HybridSystem:
 
     @property
     def sampled(self) -> bool:
+        """The rule is checked at sampling instants `k h` (`h` its period)."""
         return self.rule.sampled
+
+    @property
+    def kernel_sampled(self) -> bool:
+        """The kernel's body of the sampled rules (one period per iteration); under a disturbance or noise a sampled
+        rule runs in the environment's body instead, which checks it at the ends of its pieces."""
+        return self.rule.sampled and self.env is None
 
     @property
     def n_nodes(self) -> int:
@@ -133,7 +143,9 @@ class HybridSystem:
 
     def steps_for(self, horizon: float) -> float:
         """An upper estimate of the iterations one condition takes over `horizon` (float: may be huge)."""
-        base = horizon / self.h
+        base = horizon / float(self.params["h"])  # the tables' step (a sampled rule's period but under a signal)
+        if self.sampled and self.env is not None:  # pieces also end at the sampling instants
+            base += horizon / self.h
         if self.rule.uses_dwell:
             base += 2 * horizon / max(self.T, 1e-300)
         if self.env is not None:  # a piece ends at every boundary of a held value
@@ -261,11 +273,10 @@ class HybridSystem:
         mem = scheme.memory(design, cl, nz)
         aug = None
         if env is not None:
-            if scheme.sampled:
+            if scheme.sampled and scheme.uses_dwell:
                 raise InputError(
-                    f"--disturbance/--noise: the rule {kind} checked at sampling instants does not take a disturbance "
-                    "or noise yet (the rules checked continuously do: rule14, dynamic, decentralized, tabuada and "
-                    "quadratic without h)"
+                    f"--disturbance/--noise: the rule {kind} has both a sampling period and a dwell time, which a "
+                    "disturbance or noise does not take yet (one of them does)"
                 )
             if delay is not None:
                 raise InputError("--delay: a delay together with a disturbance or noise is not supported yet")
@@ -301,7 +312,17 @@ class HybridSystem:
                 "--disturbance/--noise: the signals' time scale (a sine's freq, a low-pass's cut-off) or the plant's E "
                 "is too large to simulate"
             ) from None
-        if not scheme.sampled and Mn * h > 1.0:
+        if not Mn <= MAX_FLOW_NORM:  # its series' tables (squares of its powers) would leave float64
+            raise InputError(
+                ("--disturbance/--noise: with the plant's E, " if aug is not None else "design: ")
+                + f"the loop's flow matrix has norm {Mn:.3g}, beyond what the simulator's tables hold in float64 "
+                f"(at most {MAX_FLOW_NORM:.0e})"
+            )
+        period = h  # a sampled rule's period; under a signal its pieces are the series' steps, at most h long
+        tabled = not scheme.sampled or aug is not None  # the flow's tables on a step h (the series' range)
+        if scheme.sampled and aug is not None and Mn * h > 1.0:
+            h = 1.0 / Mn
+        elif not scheme.sampled and Mn * h > 1.0:
             if user_h:
                 raise InputError(
                     f"--h: a step of {h:g} s is too long for the flow's time scale (at most {1.0 / Mn:.4g} s)"
@@ -311,7 +332,7 @@ class HybridSystem:
         R = np.vstack([np.eye(nx), G])  # z(s) = z(0) + R d(s)
         if aug is not None:
             AB, R = aug.AB, aug.R
-        if not scheme.sampled:
+        if tabled:
             # the trigger functions as polynomials in sigma = s / h on the step: the step is shortened
             # until the tail of their series past the largest degree is below 1e-15 of their size
             while True:
@@ -324,7 +345,7 @@ class HybridSystem:
                 if ok:
                     degree = ok[0]
                     break
-                if user_h:
+                if user_h and not scheme.sampled:
                     raise InputError(
                         f"--h: a step of {h:g} s is too long for the flow's time scale "
                         f"(the trigger's series needs more than {tables.DEGREE_CHOICES[-1]} terms)"
@@ -380,7 +401,7 @@ class HybridSystem:
             Qw[:n_p, :n_p] = cost_Q
             Qw[n_p : n_p + n_u, n_p : n_p + n_u] = cost_R
         c_rows, cost_tail, cost_degree_needed = tables.cost_rows(
-            Fw, Qw, h if not scheme.sampled else min(h, 1.0 / max(Mn, 1e-300)), degree
+            Fw, Qw, h if tabled else min(h, 1.0 / max(Mn, 1e-300)), degree
         )
         if scheme.uses_dwell:
             Einv = tables.expm(-Fw * Tdw)
@@ -403,7 +424,7 @@ class HybridSystem:
             "Phi_T": Phi_T,
             "Q": np.stack(Qs),
             "off": np.asarray(offsets, float),
-            "h": np.float64(h),
+            "h": np.float64(h),  # the step of the tables (a sampled rule's period, but under a signal)
             "T": np.float64(Tdw),
             "Wt": tables.state_series(M, AB, taylor),
             "R": R,
@@ -432,6 +453,8 @@ class HybridSystem:
             params.update(tables.delay_tables(F, Qc, G, scheme.reset_mask(nx, ny, nu)[0], nx, delay, span, Fw, Qw))
         if aug is not None:
             params.update(_env_params(env, aug, Wsym, B, iu.size, degree, mem, Cw, Fw, h, n_p))
+            if scheme.sampled:  # the sampling instants k period, checked at the ends of the pieces (loop.env_body)
+                params["period"] = np.float64(period)
         if mem is not None:
             exd = ex[: degree + 1]
             params.update(
@@ -456,7 +479,7 @@ class HybridSystem:
             ny=ny,
             nu=nu,
             T=T_design,
-            h=h,
+            h=period if scheme.sampled else h,  # a sampled rule's period (its tables' step is params["h"])
             params=params,
             taylor=taylor,
             degree=degree,

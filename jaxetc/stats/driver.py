@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import checks
+from ..environment import BURST_BELOW
 from ..errors import InputError
 from ..executors import as_executor
 from ..outputs import write_bytes
@@ -151,6 +152,8 @@ def _system_of(spec):
                 env=_env_of(spec),
             )
         )
+        if s is None and spec.get("burst_below") is not None:
+            _SYSTEMS[key] = dataclasses.replace(_SYSTEMS[key], burst_below=spec["burst_below"])
     return _SYSTEMS[key]
 
 
@@ -426,6 +429,8 @@ def run_key(spec: dict) -> str:
         blob["delay"] = spec["delay"]
     if spec.get("environment"):
         blob["environment"], blob["loss_seed"] = spec["environment"], spec["loss_seed"]
+        if spec.get("burst_below", BURST_BELOW) != BURST_BELOW:  # the default keeps the keys it had
+            blob["burst_below"] = spec["burst_below"]
     if spec.get("z0") is not None:
         blob["z0"] = hashlib.sha256(np.ascontiguousarray(spec["z0"], float).tobytes()).hexdigest()
     from ..outputs import dumps
@@ -466,6 +471,7 @@ def monte_carlo(
     delay=None,
     disturbance=None,
     noise=None,
+    burst_below=None,
 ):
     """Monte Carlo evaluation: `samples` initial conditions uniform in the ball of `radius` in `(x, e)`
     space with `tau(0) = 0` (Table I's protocol), or the given `z0` (array (N, nz)).
@@ -488,7 +494,8 @@ def monte_carlo(
     - `disturbance`, `noise`: a disturbance on the plant and noise on its output (`jaxetc.environment`: a spec such
       as `"gauss:std=0.1:hold=0.01"`, or a `jaxetc.Disturbance`, `jaxetc.Noise`); default the design document's
       `environment`, if any. Draws are keyed by (`seed`, condition, stream), as the losses. Adds the figures
-      `l2_x`, `l2_w`, `l2_gain`, `l2_gain_cost` and `ultimate_bound` (`sim.accumulators.Energy`).
+      `l2_x`, `l2_w`, `l2_gain`, `l2_gain_cost` and `ultimate_bound` (`sim.accumulators.Energy`), and `bursts`, the
+      inter-transmission times below `burst_below` seconds (default 1 ms, `sim.accumulators.Bursts`).
     - `store`: a folder (or `ChunkStore`) where finished chunks are kept; a rerun with the same arguments
       computes only the missing ones (without `chunk_size`, in the store's chunks); a store of another run is
       refused, or discarded with `force_store=True`. `executor` runs the chunks elsewhere: a
@@ -524,6 +531,13 @@ def monte_carlo(
         system = HybridSystem.from_design(
             design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss, delay=delay, env=env
         )
+    if burst_below is not None:
+        burst_below = checks.positive_number(burst_below, "burst_below", unit=" (seconds)")
+        if system.env is None:
+            raise InputError(
+                "burst_below: the count of short intervals is a figure of a disturbance or noise; give one"
+            )
+        system = dataclasses.replace(system, burst_below=burst_below)
     horizon = checks.positive_number(horizon, "horizon", unit=" (seconds)")
     if dtype not in ("float64", "float32"):
         raise InputError(f"dtype: expected 'float64' or 'float32', got {dtype!r}")
@@ -607,6 +621,7 @@ def monte_carlo(
         if system.env is not None:  # the keys of the environment's draws: the losses' seed
             spec["environment"] = system.env.to_dict()
             spec["loss_seed"] = int(checks.seed(seed))
+            spec["burst_below"] = float(system.burst_below)
         spec["key"] = run_key(spec)
         return spec
 

@@ -174,7 +174,13 @@ BUILTIN = tuple(
             horizon=True,
             control=True,
         ),
-        # with a disturbance or noise only (sim.accumulators.Energy writes them)
+        # with a disturbance or noise only (sim.accumulators.Bursts and Energy write them)
+        Figure(
+            "bursts",
+            "inter-transmission times below burst_below (default 1 ms; disturbance or noise)",
+            fmt="int",
+            summary=True,
+        ),
         Figure("l2_x", "int |xp|^2 dt over the horizon (disturbance or noise)", horizon=True, control=True),
         Figure("l2_w", "int |w|^2 dt over the horizon (disturbance)", horizon=True, control=True),
         Figure(

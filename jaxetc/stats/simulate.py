@@ -23,6 +23,8 @@ from .driver import monte_carlo
 __all__ = ["simulate", "SimulationResult", "TRAJECTORY_COLUMNS"]
 
 MAX_GRID_POINTS = 10_000_000
+# the figures of a disturbance or noise (sim.accumulators.Energy's and Bursts')
+ROBUSTNESS = ("l2_x", "l2_w", "l2_gain", "l2_gain_cost", "ultimate_bound", "bursts")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +45,8 @@ class SimulationResult:
     cost_ratio: float = math.nan  # cost / cost_continuous, formed scale free (see sim.accumulators.Cost)
     trajectory: dict | None = None
     guarantee: dict | None = None
+    # the figures of a disturbance or noise (jaxetc.environment): ROBUSTNESS
+    robustness: dict | None = None
 
     @property
     def inter_event_times(self) -> np.ndarray:
@@ -63,6 +67,8 @@ class SimulationResult:
             "cost_ratio": self.cost_ratio,
             "decay_rate": self.decay_rate,
         }
+        if self.robustness is not None:
+            d.update(self.robustness)
         if self.guarantee is not None:
             d["guarantee"] = self.guarantee
         if self.trajectory is not None:
@@ -353,6 +359,9 @@ def simulate(
         lost = lost_mask(system.loss, seed, 0, ev.size)
         traj = _sample(system, z[0], ev, None if nodes is None else nodes[0, : ev.size], horizon, dt, lost, seed)
     T = system.T if system.rule.uses_dwell else (system.h if system.rule.always else 0.0)
+    rob = None
+    if system.env is not None:
+        rob = {k: (int if k == "bursts" else float)(rows[k][0]) for k in ROBUSTNESS if k in rows}
     return SimulationResult(
         event_times=ev,
         status=STATUS[int(rows["status"][0])],
@@ -366,4 +375,5 @@ def simulate(
         cost_ratio=float(rows["cost_ratio"][0]),
         decay_rate=float(rows["decay_rate"][0]),
         trajectory=traj,
+        robustness=rob,
     )

@@ -21,7 +21,7 @@ from ..design.guarantee import guarantee
 from ..document import load_design
 from ..errors import InputError
 
-__all__ = ["compare", "parse_rule", "CompareResult", "COLUMNS"]
+__all__ = ["compare", "parse_rule", "CompareResult", "COLUMNS", "ENV_COLUMNS"]
 
 COLUMNS = [
     "rule",
@@ -39,6 +39,11 @@ COLUMNS = [
     "decay_rate",
     "samples",
 ]
+ENV_COLUMNS = [
+    "l2_gain",
+    "ultimate_bound",
+    "bursts",
+]  # after COLUMNS, under a disturbance or noise (jaxetc.environment)
 
 
 parse_rule = rules.parse_spec  # `kind[:key=value...]` -> `(kind, {key: number})`
@@ -53,9 +58,15 @@ class CompareResult:
     radius: float
     loss: dict | None = None  # lost packets (jaxetc.channel), the same draws for every rule; None: none
     delay: float | None = None  # a constant delay (s) of the held values' updates (jaxetc.channel); None: none
+    environment: dict | None = None  # the disturbance and noise (jaxetc.environment), the same draws; None: none
+
+    @property
+    def columns(self) -> list:
+        """The rows' columns: COLUMNS, and ENV_COLUMNS under a disturbance or noise."""
+        return COLUMNS + (ENV_COLUMNS if self.environment is not None else [])
 
     def to_dict(self) -> dict:
-        return {
+        out = {
             "rows": self.rows,
             "samples": self.samples,
             "horizon": self.horizon,
@@ -64,6 +75,9 @@ class CompareResult:
             "loss": self.loss,
             "delay": self.delay,
         }
+        if self.environment is not None:  # a nominal comparison keeps the record it always had
+            out["environment"] = self.environment
+        return out
 
     def plot(self, path=None):
         from ..plots import tradeoff
@@ -93,6 +107,7 @@ def compare(
     delay=None,
     disturbance=None,
     noise=None,
+    burst_below=None,
 ) -> CompareResult:
     """The design under each rule of `rule_specs` (strings `kind[:key=value...]`), on the same initial conditions.
 
@@ -106,7 +121,8 @@ def compare(
         delay: a constant delay (s) between a transmission and the update of the held values, for every rule (each
             must have a dwell time above it).
         disturbance, noise: the signals of `jaxetc.environment`, the same draws for every rule (common random
-            numbers); the rows then also hold the mean `l2_gain` and `ultimate_bound`.
+            numbers); the rows then also hold the mean `l2_gain`, `ultimate_bound` and `bursts` (inter-transmission
+            times below `burst_below` s, default 1 ms, per condition).
 
     Returns:
         A `CompareResult`, one row a rule in the order given.
@@ -127,13 +143,14 @@ def compare(
             )
     for spec, kind, params in parsed:  # every rule's parameters checked before any work
         rule = rules.rule_class(kind).from_trigger(design.for_rule(kind, params).trigger_dict(), "trigger", {})
-        if (disturbance is not None or noise is not None) and rule.sampled:
+        if (disturbance is not None or noise is not None) and rule.sampled and rule.uses_dwell:
             raise InputError(
-                f"--rules: {spec} is checked at sampling instants, which does not take a disturbance or noise yet; "
-                "leave it out (the rules checked continuously do: rule14, dynamic, decentralized, tabuada, quadratic)"
+                f"--rules: {spec} has both a sampling period and a dwell time, which a disturbance or noise does not "
+                "take yet; leave it out"
             )
     samples = checks.positive_int(samples, "--samples")
     rows = []
+    env = None
     for spec, kind, params in parsed:
         d = design.for_rule(kind, params)  # the rule reads its parameters from the trigger
         g = guarantee(d, kind, params.get("h"))
@@ -152,6 +169,7 @@ def compare(
             delay=delay,
             disturbance=disturbance,
             noise=noise,
+            burst_below=burst_below,
         )
         rule = r.system.rule  # the smallest time between transmissions by construction: the dwell time, the period
         T = r.T if rule.uses_dwell else (r.h if rule.sampled else 0.0)
@@ -175,7 +193,8 @@ def compare(
             }
         )
         if r.system.env is not None:
-            rows[-1].update({k: r.summary(k)["mean"] for k in ("l2_gain", "ultimate_bound")})
+            env = {**r.system.env.to_dict(), "burst_below": r.system.burst_below}
+            rows[-1].update({k: r.summary(k)["mean"] for k in ENV_COLUMNS})
     from ..channel import parse_delay, parse_loss
 
     lo = parse_loss(loss, "loss")
@@ -188,4 +207,5 @@ def compare(
         radius=float(radius),
         loss=lo.to_dict() if lo is not None and lo.active else None,
         delay=dl,
+        environment=env,
     )

@@ -276,6 +276,12 @@ def _environment_record(disturbance, noise) -> dict | None:
     return env.to_dict() if env is not None else None
 
 
+def _conditions_record(cfg) -> dict:
+    """The conditions a study evaluated its designs under, for the designs it writes: lost packets, a delay, a
+    disturbance and noise (each only when set, as in the study's record)."""
+    return {k: cfg[k] for k in ("loss", "delay", "environment") if cfg.get(k) is not None}
+
+
 def _environment_kw(cfg) -> dict:
     """The disturbance and noise of a study (its config's `environment`, jaxetc.environment), as monte_carlo takes
     them."""
@@ -1213,6 +1219,7 @@ def optimize(
                 "study": study,
                 "rebuilt_identical": same,
                 "cost": {"q": cost_q, "r": cost_r},
+                **_conditions_record(cfg),
             }
         )
         best = dataclasses.replace(best, info=info)
@@ -1245,6 +1252,7 @@ def optimize(
                     "fresh": fr,
                     "fresh_samples": fresh_samples,
                     "study": study,
+                    **_conditions_record(cfg),
                 }
             )
             front.append((t.number, dataclasses.replace(d, info=info)))
