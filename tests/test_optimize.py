@@ -553,3 +553,36 @@ def test_a_search_under_a_disturbance(tmp_path):
     assert r.tau_avg == res.fresh["tau_avg"]
     with pytest.raises(jaxetc.InputError, match="other arguments"):
         O.optimize("donkers2012", trials=2, seed=0, storage=url, disturbance="gauss:std=0.2:hold=0.01", **SMALL)
+
+
+def test_ctrl_c_while_another_process_locks_the_storage_stops_at_once(tmp_path):
+    """Issue 21: another process holds `BEGIN EXCLUSIVE` on the SQLite storage; optimize waits for it in Python
+    (saying so once), and Ctrl-C ends the wait at once (SQLite's busy timeout in C used to ignore it for 120 s)."""
+    import signal
+    import sqlite3
+    import time
+
+    db = tmp_path / "s.db"
+    lock = sqlite3.connect(db, isolation_level=None)
+    lock.execute("CREATE TABLE other (a)")
+    lock.execute("BEGIN EXCLUSIVE")
+    cmd = [sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--trials", "1", "--storage", _url(db), "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        deadline = time.monotonic() + 120
+        line = ""
+        while time.monotonic() < deadline and "waiting for" not in line:
+            line = proc.stderr.readline()
+            assert line or proc.poll() is None, "optimize ended before it waited"
+        assert "locked by another process" in line
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        assert time.monotonic() - t0 < 10
+        assert proc.returncode != 0 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        lock.execute("ROLLBACK")
+        lock.close()

@@ -338,9 +338,52 @@ def _optuna():
     return optuna
 
 
+SQLITE_BUSY_S = 120  # how long a SQLite storage locked by another process is waited for
+
+
+def _wait_for_sqlite(url: str, wait_s: float = SQLITE_BUSY_S, poll_s: float = 0.2) -> None:
+    """Wait, in Python, until no other process holds a lock on a SQLite storage (`BEGIN IMMEDIATE` succeeds), for at
+    most `wait_s`: SQLite's own busy timeout waits in C, where Ctrl-C is not seen until it ends; here each try waits
+    `poll_s` at most, so Ctrl-C stops the wait at once. Then the storage is opened (its own timeout covers the short
+    locks of a study's other workers)."""
+    import sqlite3
+
+    path = url.split(":///", 1)[-1]
+    if not Path(path).is_file():
+        return
+    t0 = time.monotonic()
+    said = False
+    while True:
+        try:
+            con = sqlite3.connect(path, timeout=poll_s, isolation_level=None)
+            try:
+                con.execute("BEGIN IMMEDIATE")
+                con.execute("ROLLBACK")
+                return
+            finally:
+                con.close()
+        except sqlite3.DatabaseError as exc:
+            if "locked" not in str(exc) and "busy" not in str(exc):
+                return  # not a lock: the storage's own opening reports it
+        waited = time.monotonic() - t0
+        if waited >= wait_s:
+            raise InputError(
+                f"--storage: {_public_url(url)} has been locked by another process for {wait_s:g} s; try again when "
+                "it is released"
+            )
+        if not said and waited >= 1.0:
+            from ..progress import note
+
+            note(f"waiting for {_public_url(url)}, locked by another process (at most {wait_s:g} s; Ctrl-C stops)")
+            said = True
+        time.sleep(poll_s)
+
+
 def _rdb(url: str):
     optuna = _optuna()
-    kw = {"connect_args": {"timeout": 120}} if _is_sqlite(url) else {"pool_pre_ping": True}
+    if _is_sqlite(url):
+        _wait_for_sqlite(url)
+    kw = {"connect_args": {"timeout": SQLITE_BUSY_S}} if _is_sqlite(url) else {"pool_pre_ping": True}
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # heartbeat_interval is "experimental" in Optuna
