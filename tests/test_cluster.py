@@ -297,6 +297,34 @@ def test_ctrl_c_on_a_local_cluster_run(tmp_path):
     assert not left.strip(), left
 
 
+def test_ctrl_c_while_a_local_cluster_starts(tmp_path):
+    """Issue 21: Ctrl-C to the process group while the workers of `--cluster local:2` are still starting (their
+    processes exist, importing): one line and exit 130, no worker traceback, no "leaked semaphore" warning, and no
+    process left (the workers start with SIGINT ignored, studies.cluster._IgnoringSigint)."""
+    cmd = _evaluate(tmp_path / "ev", samples=40 * CHUNK, chunks=False, extra=("--cluster", "local:2"))
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+
+    def group():  # -ww: the whole command line whatever the terminal's width
+        return subprocess.run(
+            ["ps", "-ww", "-o", "pid=,args=", "-g", str(p.pid)], capture_output=True, text=True
+        ).stdout
+
+    t0 = time.time()
+    while time.time() - t0 < 120 and p.poll() is None and "spawn_main" not in group():
+        time.sleep(0.02)
+    assert p.poll() is None, "the run ended before its workers started"
+    os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    text = err.decode()
+    lines = [ln for ln in text.strip().splitlines() if not ln.startswith("jaxetc: note: ")]
+    assert p.returncode == 130 and len(lines) == 1 and lines[0].startswith("jaxetc: interrupted"), text[-3000:]
+    t2 = time.time()
+    while time.time() - t2 < 15 and group().strip():  # the resource tracker takes a moment to notice
+        time.sleep(0.2)
+    time.sleep(0.5)  # what a process left behind would print as it ends
+    assert not group().strip()
+
+
 def test_a_resumed_run_keeps_its_stores_chunks(tmp_path):
     """A run killed after its first chunk, in chunks of an odd size on one device, resumed without a chunk
     size: it keeps the store's chunks, computes only the missing ones and equals an uninterrupted run (on

@@ -61,6 +61,46 @@ def _unblock_sigint(blocked: bool) -> None:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
+class _IgnoringSigint:
+    """`with _IgnoringSigint():` the processes multiprocessing spawns meanwhile (Dask's workers and nannies, the
+    resource tracker) start with SIGINT ignored: their interpreter is run through a two-line shell script that sets
+    the disposition before it execs Python (an ignored signal stays ignored across exec, and Python started so installs
+    no KeyboardInterrupt). Blocking SIGINT here was not enough: the workers are spawned from Dask's loop thread, with
+    its signal mask, and a Ctrl-C to the process group while they imported printed their tracebacks. This process's
+    own handling of Ctrl-C is unchanged."""
+
+    def __enter__(self):
+        import shlex
+        import tempfile
+        from multiprocessing import spawn
+
+        self.exe = spawn.get_executable()
+        self.dir = None
+        if os.name != "posix" or not os.path.exists("/bin/sh"):
+            return self
+        self.dir = tempfile.mkdtemp(prefix="jaxetc-worker-")
+        path = os.path.join(self.dir, "python")
+        with open(path, "w") as f:
+            # the resource tracker, interrupted with the workers still starting, cleans up their semaphores: its
+            # warning that it does so ("leaked semaphore objects") is noise after a Ctrl-C
+            f.write(
+                f"#!/bin/sh\ntrap '' INT\nexec {shlex.quote(os.fsdecode(self.exe))} "
+                f'-W ignore::UserWarning:multiprocessing.resource_tracker "$@"\n'
+            )
+        os.chmod(path, 0o700)
+        spawn.set_executable(path)
+        return self
+
+    def __exit__(self, *exc):
+        import shutil
+        from multiprocessing import spawn
+
+        spawn.set_executable(self.exe)
+        if self.dir is not None:
+            shutil.rmtree(self.dir, ignore_errors=True)
+        return False
+
+
 class _Local:
     """A LocalCluster and its client, closed together."""
 
@@ -78,14 +118,15 @@ class _Local:
         # delivered here when the block ends
         blocked = _block_sigint()
         try:
-            self.cluster = LocalCluster(
-                n_workers=n,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                env=_worker_env(n),
-                silence_logs=40,
-            )
+            with _IgnoringSigint():
+                self.cluster = LocalCluster(
+                    n_workers=n,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=None,
+                    env=_worker_env(n),
+                    silence_logs=40,
+                )
         finally:
             _unblock_sigint(blocked)
         try:
