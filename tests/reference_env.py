@@ -38,11 +38,12 @@ def _flow_matrix(design, E, omega):
 
 
 def reference_env_events(
-    design, z0, E, w_of, hold_w, v_of=None, hold_v=math.inf, n_events=40, horizon=2.0, scan=None, sine=None
+    design, z0, E, w_of, hold_w, v_of=None, hold_v=math.inf, n_events=40, horizon=2.0, scan=None, sine=None, delay=0.0
 ):
     """Rule (14)'s transmission times with a held disturbance `w_of(j)` (on `[j hold_w, (j + 1) hold_w)`) and a held
     noise `v_of(j)`; `z0 = (xp, xc, e_y, e_u)` with `e` the true error `y_hat - y` at t = 0. `sine = (amp, freq,
-    phase)` adds `amp sin(2 pi freq t + phase)` to every component of w."""
+    phase)` adds `amp sin(2 pi freq t + phase)` to every component of w. `delay = d > 0`: the held values take the
+    values sampled at a transmission `t_k` (`ym(t_k)`, `Cc xc(t_k)`) at `t_k + d`, within the dwell time."""
     P, K = design.plant, design.controller
     amp, freq, ph = sine or (0.0, 0.0, 0.0)
     F, off = _flow_matrix(design, E, 2 * math.pi * freq)
@@ -68,9 +69,15 @@ def reference_env_events(
     def flow(q, r):
         return scipy.linalg.expm(F * r) @ q
 
-    t, tk, events = 0.0, 0.0, []
+    t, tk, events, pend = 0.0, 0.0, [], None
     while t < horizon and len(events) < n_events:
         nb = min((jw + 1) * hold_w, (jv + 1) * hold_v)
+        if pend is not None and pend[0] <= min(nb, horizon):  # the delayed update, before any check (d < T)
+            s = flow(s, pend[0] - t)
+            t = pend[0]
+            s[yh], s[uh] = pend[1], pend[2]
+            pend = None
+            continue
         end = min(nb, horizon)
         start = max(t, tk + T)
         te = None
@@ -94,8 +101,11 @@ def reference_env_events(
                     a = b
         if te is not None and te <= horizon:
             s = flow(s, te - t)
-            s[yh] = P.C @ s[xp] + s[v]
-            s[uh] = K.C @ s[xc]
+            if delay > 0:
+                pend = (te + delay, P.C @ s[xp] + s[v], K.C @ s[xc])
+            else:
+                s[yh] = P.C @ s[xp] + s[v]
+                s[uh] = K.C @ s[xc]
             t = tk = te
             events.append(te)
             continue
@@ -113,12 +123,13 @@ def reference_env_events(
 
 
 def reference_env_sampled(
-    design, z0, E, w_of, hold_w, v_of=None, hold_v=math.inf, period=0.01, always=False, horizon=1.0
+    design, z0, E, w_of, hold_w, v_of=None, hold_v=math.inf, period=0.01, always=False, horizon=1.0, delay=0.0
 ):
     """A sampled rule's transmission times under a held disturbance and noise: at each `k period` (k >= 1, formed as
     the product `k * period`) within the horizon, after the held values that change at that instant have changed
     (right-continuous signals), a transmission when rule (14)'s `phi >= 0` (PETC) or always (`always`: periodic).
-    Exact flow by `scipy.linalg.expm` between the instants where something changes, in time order."""
+    Exact flow by `scipy.linalg.expm` between the instants where something changes, in time order. `delay = d`: the
+    held values take the sampled values at `k period + d` (d below the period)."""
     P, K = design.plant, design.controller
     F, off = _flow_matrix(design, E, 0.0)
     n, nc, p = P.n, K.A.shape[0], P.ny
@@ -137,14 +148,17 @@ def reference_env_sampled(
         ym = P.C @ q[xp] + q[v]
         return g2 * (np.sum((q[yh] - ym) ** 2) + np.sum((q[uh] - K.C @ q[xc]) ** 2)) - eps1 * np.sum(ym**2)
 
-    t, k, events = 0.0, 1, []
+    t, k, events, pend = 0.0, 1, [], None
     while True:
         ts = k * period
-        nxt = min(ts, (jw + 1) * hold_w, (jv + 1) * hold_v)
+        nxt = min(ts, (jw + 1) * hold_w, (jv + 1) * hold_v, math.inf if pend is None else pend[0])
         if nxt > horizon:
             break
         s = scipy.linalg.expm(F * (nxt - t)) @ s
         t = nxt
+        if pend is not None and t >= pend[0]:
+            s[yh], s[uh] = pend[1], pend[2]
+            pend = None
         if t >= (jw + 1) * hold_w:
             jw += 1
             s[w] = w_of(jw)
@@ -153,8 +167,11 @@ def reference_env_sampled(
             s[v] = v_of(jv)
         if t >= ts:
             if always or phi(s) >= 0:
-                s[yh] = P.C @ s[xp] + s[v]
-                s[uh] = K.C @ s[xc]
+                if delay > 0:
+                    pend = (ts + delay, P.C @ s[xp] + s[v], K.C @ s[xc])
+                else:
+                    s[yh] = P.C @ s[xp] + s[v]
+                    s[uh] = K.C @ s[xc]
                 events.append(ts)
             k += 1
     return np.array(events)

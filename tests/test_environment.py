@@ -397,3 +397,39 @@ def test_bursts_count_the_short_intervals(capsys):
     rc, text, _ = cli(capsys, "simulate", "paper-21a", "--z0", z0, "--noise", noise, "--burst-below", "0.5", "--json")
     d = __import__("json").loads(text)
     assert rc == 0 and d["burst_below"] == 0.5 and d["bursts"] == int(np.sum(np.diff(d["event_times"]) < 0.5))
+
+
+@pytest.mark.parametrize(
+    "mode, period, d", [("rule14", None, 0.002), ("rule14", None, 0.0045), ("petc", 0.0035, 0.001)]
+)
+def test_a_delay_under_a_disturbance_and_noise(mode, period, d):
+    """A constant delay together with held w and v: the held values take the values sampled at t_k (y + v, Cc xc) at
+    t_k + d. Transmission times against the independent references (within the bound of two localisations; exactly
+    for PETC's sampling instants); with a signal of 1e-16 the cost and decay rate are those of the nominal delay
+    kernel (its own tables, sim.tables.delay_tables) within the rounding of their sums over the pieces."""
+    dsg = design()
+    w, v = ("gauss:std=2:hold=0.01", "gauss:std=0.05:hold=0.007") if period is None else (
+        "gauss:std=2:hold=0.007", "gauss:std=0.05:hold=0.004")  # fmt: skip
+    r = simulate(dsg, Z0, horizon=H, mode=mode, h=period, disturbance=w, noise=v, delay=d)
+    w_of, hw = _held(w, env.STREAM_W)
+    v_of, hv = _held(v, env.STREAM_V)
+    assert r.status == "ok" and r.event_times.size > 40
+    if period is None:
+        ref = reference_env_events(
+            dsg, Z0, dsg.plant.B, w_of, hw, v_of=v_of, hold_v=hv, n_events=r.event_times.size + 1, horizon=H, delay=d
+        )
+        assert ref.size == r.event_times.size
+        assert np.all(np.abs(ref - r.event_times) <= event_time_bound(ref))
+        undelayed = simulate(dsg, Z0, horizon=H, disturbance=w, noise=v).event_times
+        assert undelayed.size != ref.size or np.max(np.abs(undelayed - ref)) > 1e-6
+    else:
+        ref = reference_env_sampled(dsg, Z0, dsg.plant.B, w_of, hw, v_of, hv, period=period, horizon=H, delay=d)
+        np.testing.assert_array_equal(r.event_times, ref)
+    a = simulate(dsg, Z0, horizon=H, mode=mode, h=period, delay=d)
+    b = simulate(dsg, Z0, horizon=H, mode=mode, h=period, delay=d, disturbance="gauss:std=1e-16:hold=0.007")
+    assert a.n_events == b.n_events and np.all(np.abs(a.event_times - b.event_times) <= event_time_bound(a.event_times))
+    # sums over the pieces, each rounded to a few eps (16 eps a transmission); the signal's own effect is ~1e-17
+    eps = 16 * a.n_events * np.finfo(float).eps
+    assert b.cost == pytest.approx(a.cost, rel=eps) and b.decay_rate == pytest.approx(a.decay_rate, rel=eps)
+    with pytest.raises(InputError, match="with a delay is not built yet"):
+        simulate(dsg, Z0, horizon=0.1, delay=d, disturbance=w, dt=0.01, mode=mode, h=period)

@@ -386,6 +386,8 @@ def make_kernel(cfg: Cfg):
         if cfg.dwell:
             in_dw = active & (t < L.t_dw)
             te = jnp.where(in_dw, jnp.minimum(te, L.t_dw), te)
+        if cfg.env_delay:  # the update of the held values, d after a transmission (within the dwell), ends a piece
+            te = jnp.minimum(te, L.t_up)
         s_len = jnp.maximum(te - t, 0.0)
         r = s_len / h
         prods, nrm2 = parts.packed_products(z)
@@ -423,7 +425,15 @@ def make_kernel(cfg: Cfg):
         z_end = parts.state_at(p["Wt"], p["R"], z, s_len, cfg.taylor)
         sent, upd = delivered(p, c, fire, nodes)
         in_h = fire_t <= horizon
-        z_next = jnp.where(fire[None], parts.jump(z_star, sent, keep), jnp.where(adv[None], z_end, z))
+        if cfg.env_delay:
+            # the update at t_k + d: e <- e - e(t_k) on the components sent (y_hat, u_hat take the values sampled at
+            # t_k; the trigger is not checked then, within the dwell time); nothing changes at the transmission
+            due = adv & (te >= L.t_up)
+            z_end = jnp.where(due[None], z_end + L.dz, z_end)
+            got = fire & parts.rows_any(sent, 0)
+            z_next = jnp.where(fire[None], z_star, jnp.where(adv[None], z_end, z))
+        else:
+            z_next = jnp.where(fire[None], parts.jump(z_star, sent, keep), jnp.where(adv[None], z_end, z))
         t_next = jnp.where(fire, fire_t, jnp.where(adv, te, t))
         eta_next = None
         if cfg.memory:
@@ -463,6 +473,10 @@ def make_kernel(cfg: Cfg):
         upd.update(jupd)
         if cfg.dwell:
             upd["t_dw"] = jnp.where(move & fire, fire_t + T, L.t_dw)
+        if cfg.env_delay:
+            t_up = jnp.where(due, jnp.inf, L.t_up)
+            upd["t_up"] = jnp.where(move, jnp.where(got, fire_t + p["delay_d"], t_up), L.t_up)
+            upd["dz"] = jnp.where((move & got)[None], parts.jump(z_star, sent, keep) - z_star, L.dz)
         if eta_next is not None:
             upd["eta"] = jnp.where(move[None], eta_next, L.eta)
         lanes = L._replace(
@@ -492,8 +506,14 @@ def make_kernel(cfg: Cfg):
         for v in tbs.values():
             if v is not None:
                 te = jnp.minimum(te, v)
+        if cfg.env_delay:  # the update of the held values, d after a transmission, ends a piece too
+            te = jnp.minimum(te, L.t_up)
         s_len = jnp.maximum(te - t, 0.0)
         z_end = parts.state_at(p["Wt"], p["R"], z, s_len, cfg.taylor)
+        dl_upd = {}
+        if cfg.env_delay:  # e <- e - e(t_k) on the components sent: y_hat, u_hat take the values sampled at t_k
+            due = active & (te >= L.t_up)
+            z_end = jnp.where(due[None], z_end + L.dz, z_end)
         covered = active
         final = covered & (te >= horizon)
         move = active & ~final if cfg.control else active  # a lane's last piece leaves its state at its start
@@ -533,7 +553,15 @@ def make_kernel(cfg: Cfg):
             params=p,
         )
         acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=ts, nodes=nodes, n_before=None, t_last=None))
-        z_next = jnp.where(fire[None], parts.jump(zb, sent, keep), zb)
+        if cfg.env_delay:  # nothing changes at the sample: the update comes d later, within the period
+            got = fire & parts.rows_any(sent, 0)
+            z_next = zb
+            t_up = jnp.where(due, jnp.inf, L.t_up)
+            dl_upd["t_up"] = jnp.where(move, jnp.where(got, ts + p["delay_d"], t_up), L.t_up)
+            dl_upd["dz"] = jnp.where((move & got)[None], parts.jump(zb, sent, keep) - zb, L.dz)
+        else:
+            z_next = jnp.where(fire[None], parts.jump(zb, sent, keep), zb)
+        upd.update(dl_upd)
         upd.update({k: jnp.where(move, v, getattr(L, k)) for k, v in jupd.items()})
         lanes = L._replace(
             k=jnp.where(move & sample, k1, L.k),

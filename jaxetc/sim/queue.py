@@ -63,6 +63,7 @@ class Cfg:
     env_ey: tuple = ()
     env_j0: tuple = (0, 0)
     env_sampled: bool = False  # a sampled rule under the environment: checked where a piece ends at a k period
+    env_delay: bool = False  # a constant delay under the environment: the update is a piece's end (loop.env_body)
     burst_below: float = 0.0  # the environment's count of inter-transmission times below this (s; accumulators.Bursts)
 
     @property
@@ -95,6 +96,8 @@ class Lanes(NamedTuple):
     jw: Any = None  # (N,) int64: the hold interval of the disturbance's held value (env with a held w only)
     jv: Any = None  # (N,) int64: the same for the noise (env with a held v only)
     t_dw: Any = None  # (N,): the end of the dwell time (env with a dwell time only: the dwell is split into pieces)
+    t_up: Any = None  # (N,): when the held values take the last transmission's values (inf: none; env_delay only)
+    dz: Any = None  # (nz, N): the change of z the update makes, -e(t_k) on the components sent (env_delay only)
 
 
 class Carry(NamedTuple):
@@ -137,6 +140,8 @@ class LaneQueue:
             jv=jnp.full((N,), self.cfg.env_j0[1], jnp.int64) if self.cfg.env_v else None,
             # tau(0) = 0: the dwell time holds from the start (as the flow kernel's first dwell)
             t_dw=zeros + p["T"] if self.cfg.env and self.cfg.dwell else None,
+            t_up=zeros + jnp.inf if self.cfg.env_delay else None,
+            dz=jnp.zeros((self.nz, N), self.dt) if self.cfg.env_delay else None,
             t=zeros,
             k=jnp.zeros((N,), jnp.int64),
             dwell=jnp.full((N,), self.cfg.dwell),
@@ -225,7 +230,21 @@ class LaneQueue:
         mask = jnp.zeros((N,), bool).at[ridx].set(True, mode="drop")
         upd = {
             f: jnp.where(mask, getattr(fresh_lanes, f), getattr(L, f))
-            for f in ("t", "k", "dwell", "status", "steps", "scale", "lost_run", "k_tx", "pend", "jw", "jv", "t_dw")
+            for f in (
+                "t",
+                "k",
+                "dwell",
+                "status",
+                "steps",
+                "scale",
+                "lost_run",
+                "k_tx",
+                "pend",
+                "jw",
+                "jv",
+                "t_dw",
+                "t_up",
+            )
             if getattr(L, f) is not None
         }
         lanes = L._replace(

@@ -49,7 +49,7 @@ def make_cfg(
         always=system.rule.always,
         memory=system.memory is not None,
         loss=system.loss is not None,
-        delay=system.delay is not None,
+        delay=system.delay is not None and system.env is None,  # under a signal: env_delay (run._env_cfg)
         kmax=system.rule.forced_after if system.sampled else 0,
         loss_max=system.loss.m if system.loss is not None else 0,
         capacity=int(capacity),
@@ -72,6 +72,7 @@ def _env_cfg(system: HybridSystem) -> dict:
         "env": True,
         "env_ey": tuple(int(i) for i in system.aug.ey_idx),
         "env_sampled": system.sampled,
+        "env_delay": system.delay is not None,
         "burst_below": float(system.burst_below),
     }
     j0 = [0, 0]

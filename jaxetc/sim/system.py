@@ -146,6 +146,8 @@ class HybridSystem:
         base = horizon / float(self.params["h"])  # the tables' step (a sampled rule's period but under a signal)
         if self.sampled and self.env is not None:  # pieces also end at the sampling instants
             base += horizon / self.h
+        if self.delay is not None and self.env is not None:  # and at the update after each transmission
+            base += horizon / (self.T if self.rule.uses_dwell else self.h)
         if self.rule.uses_dwell:
             base += 2 * horizon / max(self.T, 1e-300)
         if self.env is not None:  # a piece ends at every boundary of a held value
@@ -278,8 +280,6 @@ class HybridSystem:
                     f"--disturbance/--noise: the rule {kind} has both a sampling period and a dwell time, which a "
                     "disturbance or noise does not take yet (one of them does)"
                 )
-            if delay is not None:
-                raise InputError("--delay: a delay together with a disturbance or noise is not supported yet")
             E = design.plant.disturbance_input
             aug = environment.augment(cl, E, design.plant.n, env)
             rate = float(np.max(np.abs(aug.Sa), initial=0.0))
@@ -446,7 +446,9 @@ class HybridSystem:
         }
         if loss is not None and loss.active:
             params["loss_p"] = np.float64(loss.p)
-        if delay is not None:
+        if delay is not None and aug is not None:  # the update is a piece's end (loop.env_body), no tables
+            params["delay_d"] = np.float64(delay)
+        elif delay is not None:
             if len(Qs) != 1:
                 raise InputError(f"--delay: the rule {kind} has {len(Qs)} nodes; a delay is supported for one node")
             span = h if scheme.sampled else Tdw  # the update comes within the dwell time, or within the period

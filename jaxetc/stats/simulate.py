@@ -324,6 +324,11 @@ def simulate(
         raise InputError(f"z0: expected one initial condition, got {z.shape[0]}")
     checks.initial_size(float(np.max(np.abs(z))), system.homogeneous, system.kind, "z0", dtype)
     max_events = checks.positive_int(max_events, "max_events", maximum=checks.MAX_FIRST_EVENTS)
+    if dt is not None and system.env is not None and system.delay is not None:
+        raise InputError(
+            "dt: the sampled trajectory (--dt, --plot, --csv) with a delay is not built yet under a disturbance or "
+            "noise; its transmissions and figures are"
+        )
     if dt is not None and system.env is not None and system.memory is not None:
         raise InputError(
             "dt: the sampled trajectory (--dt, --plot, --csv) of a dynamic rule is not built yet under a disturbance "
