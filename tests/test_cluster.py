@@ -323,6 +323,7 @@ def test_ctrl_c_while_a_local_cluster_starts(tmp_path):
         time.sleep(0.2)
     time.sleep(0.5)  # what a process left behind would print as it ends
     assert not group().strip()
+    assert not list(tmp_path.glob(".*.jaxetc-lock"))  # the output's lock went with the process
 
 
 def test_a_resumed_run_keeps_its_stores_chunks(tmp_path):

@@ -567,7 +567,9 @@ def test_ctrl_c_while_another_process_locks_the_storage_stops_at_once(tmp_path):
     lock.execute("CREATE TABLE other (a)")
     lock.execute("BEGIN EXCLUSIVE")
     cmd = [sys.executable, "-m", "jaxetc", "optimize", "donkers2012", "--trials", "1", "--storage", _url(db), "--quiet"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run_dir = tmp_path / "run"  # optimize's default outputs (optimize.json, its plots) are written here
+    run_dir.mkdir()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=run_dir)
     try:
         assert proc.stderr is not None
         deadline = time.monotonic() + 120
@@ -581,6 +583,7 @@ def test_ctrl_c_while_another_process_locks_the_storage_stops_at_once(tmp_path):
         _, err = proc.communicate(timeout=30)
         assert time.monotonic() - t0 < 10
         assert proc.returncode != 0 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+        assert not list(run_dir.iterdir())  # nothing written, and the locks on the outputs released
     finally:
         if proc.poll() is None:
             proc.kill()

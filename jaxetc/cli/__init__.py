@@ -187,7 +187,12 @@ def shielded_import(*names: str) -> None:
 
 def _exit_now(code: int) -> None:
     """End this process at once after an interrupt: no interpreter finalisation while XLA's compiler threads
-    may still run (that crashes with a segmentation fault). Only where `main` is the process's command line."""
+    may still run (that crashes with a segmentation fault). Only where `main` is the process's command line. The
+    output locks go first (`os._exit` runs no `finally`: their `.NAME.jaxetc-lock` files were left behind)."""
+    try:
+        release_outputs()
+    except Exception:  # best effort: the process ends anyway, and the kernel drops its locks
+        pass
     for f in (sys.stdout, sys.stderr):
         try:
             f.flush()
