@@ -146,6 +146,7 @@ def test_sweep_on_a_cluster_equals_serial(client):
     assert strip(remote) == strip(serial)
 
 
+@pytest.mark.slow  # 35 s; the default run checks monte_carlo and sweep on a cluster against one machine
 def test_small_optimize_on_a_cluster_equals_one_machine(client, tmp_path):
     """Trials run as Dask tasks against the shared storage; every trial the workers finished has the
     design and the figures that this process computes for its parameters (the sampler's draws depend on

@@ -183,6 +183,7 @@ def test_written_design_certifies_and_records_the_search(small_study):
     assert w[0] == 1.0 and doc["lmi"]["weights"] == w and doc["lmi"]["time_scale"] == o["params"]["time_scale"]
 
 
+@pytest.mark.slow  # 43 s; the default run retries a trial interrupted by Ctrl-C (test_ctrl_c_fails_the_running_trial...)
 def test_resumed_after_a_kill_equals_an_uninterrupted_run(tmp_path):
     """SIGKILL in the middle of a trial (the 5th): the 4 finished trials are kept, the running one is failed
     and retried with its parameters, the budget counts finished trials, and with one worker and a seed the

@@ -394,6 +394,7 @@ def test_bernstein_and_shift_matrices():
         np.testing.assert_allclose(Pn.polyval(s, q), Pn.polyval(a + w * s, p), rtol=0, atol=1e-12 * np.abs(p).sum())
 
 
+@pytest.mark.slow  # 41 s; the default run re-exports a damaged cache entry and reuses it (tests/test_stores.py)
 def test_exported_kernel_is_kept_and_reused_with_the_same_results(tmp_path):
     """`sim.run.exported`: the first process keeps the step and the finish as exported modules in the cache
     folder; a second process deserialises them (no tracing) and gives bit-identical figures; a corrupted

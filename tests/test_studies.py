@@ -35,7 +35,7 @@ def _rows(out):
         return {r["row"]: r for r in csv.DictReader(f)}
 
 
-def test_reproduce_quick_writes_report_csv_figures(quick_report):
+def test_reproduce_quick_writes_its_report_with_the_papers_values(quick_report):
     out, stdout = quick_report
     report = (out / "report.md").read_text()
     assert "Table I" in report and "paper" in report
@@ -46,10 +46,12 @@ def test_reproduce_quick_writes_report_csv_figures(quick_report):
             png = out / f"{kind}_{slug}.png"
             assert png.stat().st_size > 15_000, png  # a real plot, not a placeholder
     assert "Table I" in stdout
+    _values_against_the_paper(out)
 
 
-def test_reproduce_values_against_the_paper(quick_report):
-    out, _ = quick_report
+def _values_against_the_paper(out):
+    """The reduced reproduce's values against the paper's (one test with the report's files: a module fixture used by
+    two tests ran once on each of the two test processes, 94 and 138 s)."""
     rows = _rows(out)
     f = lambda r, k: float(rows[r][k])  # noqa: E731
     for k in ("19", "21a", "21b"):
