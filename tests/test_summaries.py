@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from jaxetc import summaries as S
@@ -48,11 +48,14 @@ def merged(parts, merge, picks):
 def moment_bound(v, merges):
     """Rounding of the mean and the centred second moment of finite values `v`: NumPy's pairwise sums err by at most
     about log2(n) u sum|v| (we allow n u, coarser and simpler), and each of `merges` Chan updates adds a few
-    roundings of terms of the same size; the m2 terms are squares of values, so its bound scales with sum v^2."""
+    roundings of terms of the same size; the m2 terms are squares of values, so its bound scales with sum v^2. Below
+    the normal range a rounding errs by up to half the subnormal spacing whatever the size (an absolute 2.5e-324: a
+    mean of subnormal values differed by 5e-324 between two groupings), so each bound also has that many of it."""
     f = np.asarray([x for x in v if math.isfinite(x)], float)
     n = max(f.size, 1)
     big = float(np.max(np.abs(f))) if f.size else 0.0
-    return 8 * (n + merges) * U * big, 16 * (n + merges) * U * (float(np.sum(f * f)) + n * big * big)
+    tiny = 8 * (n + merges) * float(np.finfo(float).smallest_subnormal)
+    return 8 * (n + merges) * U * big + tiny, 16 * (n + merges) * U * (float(np.sum(f * f)) + n * big * big) + tiny
 
 
 @settings(max_examples=150, deadline=None)
@@ -84,8 +87,17 @@ def test_histograms_and_figure_summaries_merge_exactly(case):
 pairs = st.lists(st.tuples(st.floats(0, 1e3), st.integers(0, 50)), max_size=60)
 
 
+# subnormal values, found by Hypothesis on a clean clone (their means differ by 5e-324 between two groupings)
+_SUBNORMAL = (
+    [(0.0, 0), (2.225073858507e-311, 0), (5e-324, 0)],
+    [[(0.0, 0)], [(2.225073858507e-311, 0), (5e-324, 0)]],
+    [0, 0],
+)
+
+
 @settings(max_examples=150, deadline=None)
 @given(chunked(pairs))
+@example(_SUBNORMAL)
 def test_comoments_and_the_pooled_ratio_merge(case):
     v, chunks, picks = case
     arr = lambda c, j: np.array([x[j] for x in c], float)  # noqa: E731
