@@ -391,6 +391,12 @@ def test_bursts_count_the_short_intervals(capsys):
     assert r.rows["bursts"].tolist() == [0] * 8 and r.tau_min >= d.T * (1 - 1e-9)
     with pytest.raises(InputError, match="burst_below: the count"):
         monte_carlo(d, samples=4, horizon=0.5, burst_below=0.01)
+    # a system's own threshold survives the rebuild that other arguments (here the cost's weight) make
+    import dataclasses
+
+    s = dataclasses.replace(r.system, burst_below=1.0)
+    again = monte_carlo(s, samples=4, horizon=0.5, cost_q=2.0)
+    assert again.system.burst_below == 1.0 and again.rows["bursts"].tolist() == (again.rows["n_events"] - 1).tolist()
     z0 = ",".join(map(str, Z0))
     refused(capsys, "simulate", "paper-21a", "--z0", z0, "--burst-below", "0.01", match="--burst-below: the count")
     refused(capsys, "simulate", "paper-21a", "--z0", z0, "--burst-below", "-1", match="--burst-below")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -146,8 +147,6 @@ def design_and_system(a):
     if burst is not None:
         if system.env is None:
             raise InputError("--burst-below: the count of short intervals is a figure of --disturbance or --noise")
-        import dataclasses
-
         system = dataclasses.replace(system, burst_below=burst)
     notes = []
     if system.loss is not None:

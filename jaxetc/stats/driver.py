@@ -527,6 +527,7 @@ def monte_carlo(
                 delay=system.delay if delay is None else delay,
                 env=system.env if env is None else env,
             )
+            system = dataclasses.replace(system, burst_below=design.burst_below)  # a setting of the given system
     else:
         system = HybridSystem.from_design(
             design, mode, h, sigma, eps, cost_q=cost_q, cost_r=cost_r, loss=loss, delay=delay, env=env
