@@ -6,6 +6,8 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
+
 from jaxetc.cli import main
 from jaxetc.examples import paper_design
 
@@ -48,3 +50,14 @@ def design_doc(name="paper-21a", **trigger):
     d = paper_design(name)
     d["trigger"].update(trigger)
     return d
+
+
+LOC_TOL = 1e-12  # the kernel's convergence tolerance of one localisation (s; its contract is 1e-10 s)
+
+
+def event_time_bound(times, loc_tol=LOC_TOL):
+    """Bound on the difference of the k-th transmission time of two runs that each localise every
+    transmission to `loc_tol`: the errors of k intervals add up (2 k loc_tol), and so does the
+    rounding of the k additions that form t_k (k u t_k per run)."""
+    k = np.arange(1, len(times) + 1)
+    return 2 * k * (loc_tol + np.finfo(float).eps / 2 * np.abs(times))

@@ -8,9 +8,9 @@ import jaxetc
 from jaxetc.channel import Loss, lost_mask, parse_loss
 from jaxetc.errors import InputError
 
-from .helpers import cli, refused
+from .helpers import cli, event_time_bound, refused
 from .reference import reference_events
-from .test_sim import Z0S, event_time_bound
+from .test_sim import Z0S
 
 M64 = (1 << 64) - 1
 

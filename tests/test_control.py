@@ -83,7 +83,7 @@ def test_mimo_plant_with_input_weight():
     pytest.fail("no random MIMO plant gave a certified design")
 
 
-def test_closed_form_integrator_loop():
+def test_closed_form_integrator_loop_cost_and_decay():
     # xp' = u, y = xp; xc' = 0, u = xc = 1: uhat = 1 throughout, so xp(t) = 1 + t whatever the
     # transmissions: J = int_0^H (1 + t)^2 + r dt = ((1 + H)^3 - 1) / 3 + r H, the same with continuous
     # feedback, and |x(t)| = sqrt((1 + t)^2 + 1)

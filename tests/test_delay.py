@@ -11,10 +11,10 @@ import scipy.linalg
 import jaxetc
 from jaxetc.errors import InputError
 
-from .helpers import cli, refused
+from .helpers import cli, event_time_bound, refused
 from .reference_cost import delayed_update, reference_delay, reference_delay_sampled
 from .test_control import COST_RTOL, DECAY_ATOL
-from .test_sim import Z0S, event_time_bound
+from .test_sim import Z0S
 
 
 @pytest.mark.parametrize("frac", [0.3, 0.9])

@@ -15,9 +15,9 @@ from jaxetc.design.lmi import find_lyapunov
 from jaxetc.errors import InputError
 from jaxetc.model import closed_loop
 
-from .helpers import cli, refused
+from .helpers import cli, event_time_bound, refused
 from .reference import _slack_form, eta_along, reference_dynamic
-from .test_sim import Z0S, event_time_bound
+from .test_sim import Z0S
 
 PARAMS = [(0.1, 1.0, 0.0), (2.0, 0.2, 5.0)]
 

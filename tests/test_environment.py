@@ -10,9 +10,8 @@ from jaxetc import channel, monte_carlo, simulate
 from jaxetc import environment as env
 from jaxetc.errors import InputError
 
-from .helpers import cli, refused
+from .helpers import cli, event_time_bound, refused
 from .reference_env import reference_env_events, reference_env_sampled
-from .test_sim import event_time_bound
 
 Z0 = np.array([3.0, 1.0, -2.0, 5.0, 0.5, -1.0])
 H = 1.0

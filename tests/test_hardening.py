@@ -33,19 +33,10 @@ import jaxetc
 from jaxetc import checks
 from jaxetc.examples import paper_design
 
-from .helpers import PLANT, cli, design_doc, refused, strict_json, write
+from .helpers import PLANT, cli, design_doc, event_time_bound, refused, strict_json, write
 
 U = np.finfo(float).eps / 2  # unit roundoff of float64
-LOC_TOL = 1e-12  # the kernel's tolerance on the localisation of one transmission (s)
 Z0 = [3.0, 1.0, -2.0, 5.0, 0.5, -1.0]
-
-
-def event_time_bound(times, loc_tol=LOC_TOL):
-    """Bound on the difference of the k-th transmission time of two runs that each localise every
-    transmission to `loc_tol`: the errors of k intervals add up (2 k loc_tol), and so does the rounding of
-    the k additions that form t_k (k u t_k per run)."""
-    k = np.arange(1, len(times) + 1)
-    return 2 * k * (loc_tol + U * np.abs(times))
 
 
 UNSTABLE = {

@@ -15,20 +15,10 @@ from jaxetc.sim import loop, tables
 from jaxetc.sim.system import HybridSystem
 from jaxetc.status import STATUS
 
+from .helpers import event_time_bound
 from .reference import reference_decentralized, reference_events
 
 PAPER = ["paper-19", "paper-21a", "paper-21b"]
-LOC_TOL = 1e-12  # the kernel's convergence tolerance of one localisation (s)
-
-
-def event_time_bound(times, loc_tol=LOC_TOL):
-    """Bound on the difference of the k-th transmission time of two runs that each localise every
-    transmission to `loc_tol`: the errors of k intervals add up (2 k loc_tol), and so does the
-    rounding of the k additions that form t_k (k u t_k per run)."""
-    k = np.arange(1, len(times) + 1)
-    return 2 * k * (loc_tol + np.finfo(float).eps / 2 * np.abs(times))
-
-
 Z0S = [[10, -10, 0, 0, 0, 0], [3, 1, -2, 5, 0.5, -1], [-7, 2, 4, -1, 0, 3]]
 
 

@@ -16,9 +16,8 @@ from jaxetc.errors import InputError
 from jaxetc.model import Plant, StaticGain, closed_loop
 from jaxetc.rules.tabuada import min_interevent_bound
 
-from .helpers import cli, refused
+from .helpers import cli, event_time_bound, refused
 from .reference import reference_relative, reference_relative_sampled, state_feedback_flow
-from .test_sim import event_time_bound
 
 # Tabuada's (2007) example, the plant and gain of ETCetera's examples: A + B K = [[0, 1], [-1, -1]]
 A = [[0.0, 1.0], [-2.0, 3.0]]
