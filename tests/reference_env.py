@@ -37,6 +37,30 @@ def _flow_matrix(design, E, omega):
     return F, off
 
 
+def _start(design, E, z0, w_of, v_of, omega):
+    """The flow, the slices of `s = (xp, xc, y_hat, u_hat, w, v, o)`, the state at t = 0 from `z0 = (xp, xc, e_y,
+    e_u)` (`e` the true error) with the held values of interval 0, rule (14)'s `phi` on the measured output, and
+    `v_of` (zero without noise)."""
+    P, K = design.plant, design.controller
+    F, off = _flow_matrix(design, E, omega)
+    n, nc, p = P.n, K.A.shape[0], P.ny
+    xp, xc, yh, uh, w, v, o = (slice(off[i], off[i + 1]) for i in range(7))
+    g2, eps1 = design.gamma**2, design.eps1
+    v_of = v_of or (lambda j: np.zeros(p))
+    s = np.zeros(off[-1])
+    z0 = np.asarray(z0, float)
+    s[xp], s[xc] = z0[:n], z0[n : n + nc]
+    s[yh] = z0[n + nc : n + nc + p] + P.C @ s[xp]
+    s[uh] = z0[n + nc + p :] + K.C @ s[xc]
+    s[w], s[v] = w_of(0), v_of(0)
+
+    def phi(q):
+        ym = P.C @ q[xp] + q[v]
+        return g2 * (np.sum((q[yh] - ym) ** 2) + np.sum((q[uh] - K.C @ q[xc]) ** 2)) - eps1 * np.sum(ym**2)
+
+    return F, (xp, xc, yh, uh, w, v, o), s, phi, v_of
+
+
 def reference_env_events(
     design, z0, E, w_of, hold_w, v_of=None, hold_v=math.inf, n_events=40, horizon=2.0, scan=None, sine=None, delay=0.0
 ):
@@ -46,25 +70,11 @@ def reference_env_events(
     values sampled at a transmission `t_k` (`ym(t_k)`, `Cc xc(t_k)`) at `t_k + d`, within the dwell time."""
     P, K = design.plant, design.controller
     amp, freq, ph = sine or (0.0, 0.0, 0.0)
-    F, off = _flow_matrix(design, E, 2 * math.pi * freq)
-    n, nc, p = P.n, K.A.shape[0], P.ny
-    xp, xc, yh, uh, w, v, o = (slice(off[i], off[i + 1]) for i in range(7))
-    g2, eps1, T = design.gamma**2, design.eps1, design.T
+    F, (xp, xc, yh, uh, w, v, o), s, phi, v_of = _start(design, E, z0, w_of, v_of, 2 * math.pi * freq)
+    T = design.T
     scan = scan or T / 64
-    v_of = v_of or (lambda j: np.zeros(p))
-
-    s = np.zeros(off[-1])
-    z0 = np.asarray(z0, float)
-    s[xp], s[xc] = z0[:n], z0[n : n + nc]
-    s[yh] = z0[n + nc : n + nc + p] + P.C @ s[xp]
-    s[uh] = z0[n + nc + p :] + K.C @ s[xc]
     jw = jv = 0
-    s[w], s[v] = w_of(0), v_of(0)
     s[o] = np.tile([amp * math.sin(ph), amp * math.cos(ph)], E.shape[1])
-
-    def phi(q):
-        ym = P.C @ q[xp] + q[v]
-        return g2 * (np.sum((q[yh] - ym) ** 2) + np.sum((q[uh] - K.C @ q[xc]) ** 2)) - eps1 * np.sum(ym**2)
 
     def flow(q, r):
         return scipy.linalg.expm(F * r) @ q
@@ -131,22 +141,8 @@ def reference_env_sampled(
     Exact flow by `scipy.linalg.expm` between the instants where something changes, in time order. `delay = d`: the
     held values take the sampled values at `k period + d` (d below the period)."""
     P, K = design.plant, design.controller
-    F, off = _flow_matrix(design, E, 0.0)
-    n, nc, p = P.n, K.A.shape[0], P.ny
-    xp, xc, yh, uh, w, v, _o = (slice(off[i], off[i + 1]) for i in range(7))
-    g2, eps1 = design.gamma**2, design.eps1
-    v_of = v_of or (lambda j: np.zeros(p))
-    s = np.zeros(off[-1])
-    z0 = np.asarray(z0, float)
-    s[xp], s[xc] = z0[:n], z0[n : n + nc]
-    s[yh] = z0[n + nc : n + nc + p] + P.C @ s[xp]
-    s[uh] = z0[n + nc + p :] + K.C @ s[xc]
+    F, (xp, xc, yh, uh, w, v, _o), s, phi, v_of = _start(design, E, z0, w_of, v_of, 0.0)
     jw = jv = 0
-    s[w], s[v] = w_of(0), v_of(0)
-
-    def phi(q):
-        ym = P.C @ q[xp] + q[v]
-        return g2 * (np.sum((q[yh] - ym) ** 2) + np.sum((q[uh] - K.C @ q[xc]) ** 2)) - eps1 * np.sum(ym**2)
 
     t, k, events, pend = 0.0, 1, [], None
     while True:

@@ -152,11 +152,27 @@ def make_kernel(cfg: Cfg):
         e_node = jnp.where(use_sl, e_sl, jnp.where(cross, err_m, 0.0))
         return s_node, e_node, parts.rows_min(s_node, 0), slow & ~proc, nofound
 
+    def sample_rule(p, L: Lanes, z, sample, k1):
+        """A sampled rule at the sampling instant `k1` of the lanes `sample`, on their state `z` there: the nodes that
+        transmit, the lanes that do, and the kmax counter's update (a transmission forced, by every node, kmax periods
+        after the last)."""
+        N = z.shape[-1]
+        upd = {}
+        if cfg.always:
+            return jnp.ones((1, N), bool), sample, upd
+        nodes = parts.phi_at(p["Q"], p["off"][:, None], z) >= 0
+        fire = sample & jnp.any(nodes, axis=0)
+        if cfg.kmax:
+            forced = sample & (k1 - L.k_tx >= cfg.kmax)
+            nodes = nodes | forced[None]
+            fire = fire | forced
+            upd["k_tx"] = jnp.where(fire, k1, L.k_tx)
+        return nodes, fire, upd
+
     def sampled_body(p, c: Carry, horizon, k_last):
         """Periodic and PETC: one period per iteration; `t = k h` exactly, the last sampling instant within
         the horizon `k_last h` (computed on the host)."""
         L = c.lanes
-        N = L.t.shape[0]
         h = p["h"]
         keep = 1.0 - p["reset"]
         active = ~L.done
@@ -170,18 +186,7 @@ def make_kernel(cfg: Cfg):
         k1 = L.k + 1
         t1 = k1.astype(dt) * h
         inside = active & (k1 <= k_last)
-        kmax_upd = {}
-        if cfg.always:
-            nodes = jnp.ones((1, N), bool)
-            fire = inside
-        else:
-            nodes = parts.phi_at(p["Q"], p["off"][:, None], z1) >= 0
-            fire = inside & jnp.any(nodes, axis=0)
-            if cfg.kmax:  # kmax periods without a transmission: one is forced, by every node
-                forced = inside & (k1 - L.k_tx >= cfg.kmax)
-                nodes = nodes | forced[None]
-                fire = fire | forced
-                kmax_upd["k_tx"] = jnp.where(fire, k1, L.k_tx)
+        nodes, fire, kmax_upd = sample_rule(p, L, z1, inside, k1)
         # a lost transmission used the channel but changed no held value
         sent, upd = delivered(p, c, fire, nodes)
         upd.update(kmax_upd)
@@ -520,18 +525,7 @@ def make_kernel(cfg: Cfg):
         # the held values that change at the piece's end, then the rule at a sampling instant within the horizon
         zb, jupd = env_jumps(p, L, z_end, active, te, tbs)
         sample = active & (te >= ts) & (ts <= horizon)
-        kmax_upd = {}
-        if cfg.always:
-            nodes = jnp.ones((1, N), bool)
-            fire = sample
-        else:
-            nodes = parts.phi_at(p["Q"], p["off"][:, None], zb) >= 0
-            fire = sample & jnp.any(nodes, axis=0)
-            if cfg.kmax:  # kmax periods without a transmission: one is forced, by every node
-                forced = sample & (k1 - L.k_tx >= cfg.kmax)
-                nodes = nodes | forced[None]
-                fire = fire | forced
-                kmax_upd["k_tx"] = jnp.where(move & fire, k1, L.k_tx)
+        nodes, fire, kmax_upd = sample_rule(p, L, zb, sample, k1)
         sent, upd = delivered(p, c, fire, nodes)
         upd.update(kmax_upd)
         zero = jnp.zeros((N,), dt)
