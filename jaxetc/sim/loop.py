@@ -157,7 +157,7 @@ def make_kernel(cfg: Cfg):
         transmit, the lanes that do, and the kmax counter's update (a transmission forced, by every node, kmax periods
         after the last)."""
         N = z.shape[-1]
-        upd = {}
+        upd: dict = {}
         if cfg.always:
             return jnp.ones((1, N), bool), sample, upd
         nodes = parts.phi_at(p["Q"], p["off"][:, None], z) >= 0
