@@ -109,25 +109,12 @@ def add_channel_options(p, loss_help: str, delay_help: str, environment: bool = 
     if bursts:
         p.add_argument(
             "--burst-below",
-            type=_positive("--burst-below"),
+            type=typed(checks.positive_number, "seconds", what="value", unit=" (seconds)"),
             default=None,
             metavar="S",
             help="under --disturbance or --noise, the figure bursts counts the inter-transmission times below S "
             "seconds (default 0.001)",
         )
-
-
-def _positive(flag: str):
-    """A positive number of seconds, checked when the command line is parsed."""
-
-    def parse(value: str):
-        try:
-            return checks.positive_number(float(value), flag, unit=" (seconds)")
-        except (ValueError, InputError) as exc:
-            msg = str(exc) if isinstance(exc, InputError) else f"expected a positive number of seconds, got {value!r}"
-            raise argparse.ArgumentTypeError(_without_flag(msg, flag)) from None
-
-    return parse
 
 
 def _signal(flag: str):
