@@ -317,6 +317,8 @@ def test_the_records_of_a_run_under_a_signal(capsys, tmp_path):
     )  # fmt: skip
     line = next(s for s in text.splitlines() if "guarantee" in s)
     assert rc == 0 and "not claimed" in line and ">=" not in line
+    cost = next(s for s in text.splitlines() if s.strip().startswith("cost"))
+    assert "nan" not in cost and "no continuous-feedback baseline" in cost
     rc, text, _ = cli(capsys, "simulate", "tabuada2007-sf", "--z0", "1,1,0,0", "--horizon", 0.5)
     assert ">=" in next(s for s in text.splitlines() if "guarantee" in s)  # the nominal loop keeps its bound
 

@@ -229,10 +229,12 @@ def cmd_simulate(a):
             print(f"  first transmission at {res.event_times[0]:.6g} s")
         if iet.size:
             print(f"  inter-transmission times: min {iet.min():.6g}, mean {iet.mean():.6g}, max {iet.max():.6g} s")
-        print(
-            f"  cost {res.cost:.6g} (continuous feedback {res.cost_continuous:.6g}, ratio {res.cost_ratio:.4g}), "
-            f"decay rate {res.decay_rate:.4g} /s"
+        base = (
+            f"continuous feedback {res.cost_continuous:.6g}, ratio {res.cost_ratio:.4g}"
+            if np.isfinite(res.cost_continuous)
+            else "no continuous-feedback baseline under a disturbance or noise"
         )
+        print(f"  cost {res.cost:.6g} ({base}), decay rate {res.decay_rate:.4g} /s")
         for what, p in (("plot", plot), ("trajectory", csvp)):
             if p is not None:
                 print(f"  {what} written to {p}")
