@@ -3,6 +3,7 @@
     python experiments/bench_paired.py --base /path/to/other/checkout [--pairs 3] [--samples 50000]
     python experiments/bench_paired.py --base . --this-delay 0.005    # a delay's cost against the nominal kernel
     python experiments/bench_paired.py --base . --this-disturbance gauss:std=1:hold=0.01   # a disturbance's cost
+    python experiments/bench_paired.py --base /tmp/base --disturbance gauss:std=1:hold=0.01  # both trees under it
 
 Each pair runs the same Monte Carlo job (paper-21b, 20 s, seed 0; `--mode` another rule) once with the base
 tree's `jaxetc` and once with this one's, in that order then the other (a shared, noisy machine: ratios
@@ -77,6 +78,12 @@ def main() -> None:
         help="run this tree's job with a disturbance (jaxetc/environment.py): with --base this very tree, the ratio "
         "of the disturbed to the nominal throughput",
     )
+    p.add_argument(
+        "--disturbance",
+        default=None,
+        metavar="SPEC",
+        help="run both trees' jobs with this disturbance (a change to the kernel under a signal, paired)",
+    )
     a = p.parse_args()
     print(f"{'pair':>4} {'base IC-s/s':>12} {'this IC-s/s':>12} {'ratio':>6}  tau_avg base / this")
     ratios = []
@@ -85,7 +92,11 @@ def main() -> None:
         if i % 2:
             order.reverse()
         got = {
-            name: run(tree, a, *((a.this_delay, a.this_disturbance) if name == "this" else (None, None)))
+            name: run(
+                tree,
+                a,
+                *((a.this_delay, a.this_disturbance or a.disturbance) if name == "this" else (None, a.disturbance)),
+            )
             for tree, name in order
         }
         ratio = got["this"]["ics"] / got["base"]["ics"]

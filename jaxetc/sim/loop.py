@@ -426,8 +426,9 @@ def make_kernel(cfg: Cfg):
         fire_t = t + s_off
         nodes = jnp.where(at_a[None], pa >= 0, first_node)
         adv = active & ~deferred & ~fire  # the piece covered to its end (the dwell time's pieces too)
-        z_star = parts.state_at(p["Wt"], p["R"], z, s_off, cfg.taylor)
-        z_end = parts.state_at(p["Wt"], p["R"], z, s_len, cfg.taylor)
+        # one series per lane: to the transmission where it fires, else to the piece's end (z_star, z_end: the
+        # same array, read only where each applies)
+        z_star = z_end = parts.state_at(p["Wt"], p["R"], z, jnp.where(fire, s_off, s_len), cfg.taylor)
         sent, upd = delivered(p, c, fire, nodes)
         in_h = fire_t <= horizon
         if cfg.env_delay:
