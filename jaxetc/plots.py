@@ -231,7 +231,7 @@ def trajectory(res, path=None, title=None):
     for a in np.atleast_1d(fig.axes):
         a.grid(alpha=0.3)
     if title is None:
-        # the continuous-feedback baseline is not formed under a disturbance or noise (NaN): no "nan x continuous"
+        # no "nan x continuous" where the baseline's cost is 0 (the ratio is NaN then)
         ratio = f" ({res.cost_ratio:.3g} x continuous)" if np.isfinite(res.cost_ratio) else ""
         rob = getattr(res, "robustness", None) or {}
         gain = f", L2 gain {rob['l2_gain']:.3g}" if np.isfinite(rob.get("l2_gain", np.nan)) else ""

@@ -171,3 +171,62 @@ def reference_env_sampled(
                 events.append(ts)
             k += 1
     return np.array(events)
+
+
+def reference_continuous_cost(
+    design, E, x0, w_of, hold_w, horizon, v_of=None, hold_v=None, Q=None, R=0.0, sine=None, gl=12
+):
+    """The cost `int_0^H (xp' Q xp + u' R u) dt` of the same controller with continuous feedback (`y_hat = Cp xp + v`,
+    `u = Cc xc` at all times), in the state `q = (xp, xc, w, v, o)` with `w`, `v` held on their grids (`j hold`; none
+    where `hold_w` is None) and `o` an oscillator `(sin, cos)` per component of w for `sine = (amp, freq, phase)`
+    (added to w), from `x0 = (xp, xc)`: each segment between boundaries, at most `1 / |F|` long, flows by
+    `scipy.linalg.expm` from its start, and its cost is a `gl`-point Gauss-Legendre quadrature of the integrand at
+    states `expm(F r) q` (the integrand is analytic and a segment short against its time scale: the quadrature's
+    error is below the rounding). Returns the cost and the number of segments."""
+    P, K = design.plant, design.controller
+    n, nc, p = P.n, K.A.shape[0], P.ny
+    nw = E.shape[1]
+    off = np.cumsum([0, n, nc, nw, p, 2 * nw])
+    xp, xc, w, v, o = (slice(off[i], off[i + 1]) for i in range(5))
+    nq = off[-1]
+    amp, freq, phase = sine or (0.0, 0.0, 0.0)
+    om = 2.0 * math.pi * freq
+    F = np.zeros((nq, nq))
+    F[xp, xp] = P.A
+    F[xp, xc] = P.B @ K.C
+    F[xp, w] = E
+    F[xp, o] = np.kron(E, [[1.0, 0.0]])
+    F[xc, xp] = K.B @ P.C
+    F[xc, xc] = K.A
+    F[xc, v] = K.B
+    F[o, o] = np.kron(np.eye(nw), [[0.0, om], [-om, 0.0]])
+    Q = np.eye(n) if Q is None else np.asarray(Q, float)
+    R = np.asarray(R, float) * np.eye(P.nu)
+    v_of = v_of or (lambda j: np.zeros(p))
+    grids = [(hw, sl, of) for hw, sl, of in ((hold_w, w, w_of), (hold_v, v, v_of)) if hw is not None]
+    marks = sorted({(j + 1) * hw for hw, _, _ in grids for j in range(int(math.ceil(horizon / hw)) + 1)})
+    times = [0.0] + [b for b in marks if b < horizon] + [horizon]
+    q = np.zeros(nq)
+    q[: n + nc] = x0
+    if hold_w is not None:
+        q[w] = w_of(0)
+    q[v] = v_of(0)
+    q[o] = np.tile([amp * math.sin(phase), amp * math.cos(phase)], nw)
+    longest = 1.0 / np.linalg.norm(F, 2)
+    nodes, weights = np.polynomial.legendre.leggauss(gl)
+    cost, segments = 0.0, 0
+    for a, b in zip(times[:-1], times[1:]):
+        k = max(1, math.ceil((b - a) / longest))
+        segments += k
+        s = (b - a) / k
+        for _ in range(k):
+            for x_, wt in zip(nodes, weights):
+                qr = scipy.linalg.expm(F * (0.5 * s * (x_ + 1.0))) @ q
+                u = K.C @ qr[xc]
+                cost += 0.5 * s * wt * (qr[xp] @ Q @ qr[xp] + u @ R @ u)
+            q = scipy.linalg.expm(F * s) @ q
+        for hw, sl, of in grids:  # the held values of the interval that starts at b
+            j = int(round(b / hw))
+            if abs(j * hw - b) <= 1e-12 * b and j * hw < horizon:
+                q[sl] = of(j)
+    return cost, segments

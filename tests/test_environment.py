@@ -11,7 +11,7 @@ from jaxetc import environment as env
 from jaxetc.errors import InputError
 
 from .helpers import cli, event_time_bound, refused
-from .reference_env import reference_env_events, reference_env_sampled
+from .reference_env import reference_continuous_cost, reference_env_events, reference_env_sampled
 
 Z0 = np.array([3.0, 1.0, -2.0, 5.0, 0.5, -1.0])
 H = 1.0
@@ -73,6 +73,39 @@ def test_l2_of_a_held_disturbance_is_its_closed_form():
     assert np.all(r.rows["ultimate_bound"] > 0)
 
 
+@pytest.mark.parametrize(
+    "w, v, r_, sine",
+    [
+        ("gauss:std=2:hold=0.01", "uniform:std=0.05:hold=0.007", 0.5, None),
+        ("uniform:std=1:hold=0.02+sine:amp=3:freq=5:phase=0.3", None, 0.0, (3.0, 5.0, 0.3)),
+        ("sine:amp=2:freq=1.5", "gauss:std=0.1:hold=0.05", 0.2, (2.0, 1.5, 0.0)),
+    ],
+)
+def test_the_continuous_baseline_under_the_same_signals(w, v, r_, sine):
+    """`cost_continuous` under a disturbance and noise: the same controller fed back continuously, driven by each
+    condition's own draws, against the loop written afresh (`reference_continuous_cost`: expm per segment, Gauss-Legendre
+    quadrature of the cost). The two sum one term per segment, each exact to a few rounding errors of a state carried
+    from the last (a stable loop: they add up), so the bound is 64 eps per segment; and the ratio is the one formed."""
+    d = design()
+    Z = np.array([Z0, [1.0, -2.0, 0.3, 0.0, 0.0, 0.0], [0.0, 4.0, 1.0, -1.0, 2.0, 0.0]])
+    r = monte_carlo(d, z0=Z, horizon=H, disturbance=w, noise=v, seed=3, cost_r=r_)
+    held_w = env.parse_signal(w).held is not None
+    for i in range(Z.shape[0]):
+        w_of, hw = _held(w, env.STREAM_W, seed=3, gid=i) if held_w else (None, None)
+        kw = {}
+        if v is not None:
+            v_of, hv = _held(v, env.STREAM_V, seed=3, gid=i)
+            kw = dict(v_of=v_of, hold_v=hv)
+        ref, segments = reference_continuous_cost(d, d.plant.B, Z[i, :4], w_of, hw, H, R=r_, sine=sine, **kw)
+        got = r.rows["cost_continuous"][i]
+        assert abs(got - ref) <= 64 * segments * np.finfo(float).eps * ref, (got, ref)
+    np.testing.assert_array_equal(r.rows["cost_ratio"], r.rows["cost"] / r.rows["cost_continuous"])
+    # the signals move the baseline (it is not the nominal closed form), and it is not the event-triggered cost
+    nominal = monte_carlo(d, z0=Z, horizon=H, cost_r=r_)
+    assert np.all(r.rows["cost_continuous"] != nominal.rows["cost_continuous"])
+    assert np.all(r.rows["cost_continuous"] != r.rows["cost"])
+
+
 def test_zero_signals_are_the_nominal_kernel():
     """Zero disturbance and zero noise: today's kernel, bit-identical rows, no environment figures."""
     d = jaxetc.load_design("paper-21a")
@@ -98,7 +131,7 @@ def test_draws_do_not_depend_on_chunks_or_devices():
     )
     a = monte_carlo(d, **kw)
     b = monte_carlo(d, chunk_size=16, chunk=8, devices=1, **kw)  # (below 8 lanes XLA takes its scalar path)
-    for k in ("n_events", "t_last", "iet_min", "l2_x", "l2_w", "cost", "ultimate_bound", "status"):
+    for k in ("n_events", "t_last", "iet_min", "l2_x", "l2_w", "cost", "cost_continuous", "ultimate_bound", "status"):
         np.testing.assert_array_equal(a.rows[k], b.rows[k], err_msg=k)
     c = monte_carlo(d, **{**kw, "seed": 8})
     assert not np.array_equal(a.rows["l2_w"], c.rows["l2_w"])
@@ -284,7 +317,7 @@ def test_the_sampled_trajectory_under_a_disturbance_and_noise(capsys, tmp_path):
 def test_the_records_of_a_run_under_a_signal(capsys, tmp_path):
     """What the reports say under a disturbance or noise: compare's JSON names the environment and its CSV has the
     robustness columns (a nominal comparison keeps its columns), simulate --json has the L2 figures, the plot's title
-    does not read "nan x continuous", and Tabuada's nominal bound on the intervals is not claimed under noise."""
+    reads the ratio to the continuous baseline under the same signal, and Tabuada's nominal bound on the intervals is not claimed under noise."""
     import csv
     import json
 
@@ -307,10 +340,10 @@ def test_the_records_of_a_run_under_a_signal(capsys, tmp_path):
     d = json.loads(text)
     r = simulate("paper-21a", Z0, horizon=0.5, disturbance=w)
     assert rc == 0 and d["l2_gain"] == r.robustness["l2_gain"] > 0 and d["ultimate_bound"] > 0
-    assert math.isnan(r.cost_ratio)
+    assert r.cost_ratio > 0 and d["cost_ratio"] == r.cost_ratio  # the baseline under the same signal
     fig = jaxetc.plots.trajectory(simulate("paper-21a", Z0, horizon=0.5, disturbance=w, dt=0.01))
     title = fig._suptitle.get_text()
-    assert "nan" not in title and "L2 gain" in title
+    assert "nan" not in title and "L2 gain" in title and "x continuous" in title
 
     rc, text, _ = cli(
         capsys, "simulate", "tabuada2007-sf", "--z0", "1,1,0,0", "--horizon", 0.5, "--noise", "gauss:std=1e-3:hold=0.01",
@@ -318,7 +351,7 @@ def test_the_records_of_a_run_under_a_signal(capsys, tmp_path):
     line = next(s for s in text.splitlines() if "guarantee" in s)
     assert rc == 0 and "not claimed" in line and ">=" not in line
     cost = next(s for s in text.splitlines() if s.strip().startswith("cost"))
-    assert "nan" not in cost and "no continuous-feedback baseline" in cost
+    assert "nan" not in cost and "continuous feedback" in cost and "ratio" in cost
     rc, text, _ = cli(capsys, "simulate", "tabuada2007-sf", "--z0", "1,1,0,0", "--horizon", 0.5)
     assert ">=" in next(s for s in text.splitlines() if "guarantee" in s)  # the nominal loop keeps its bound
 
@@ -363,7 +396,7 @@ def test_sampled_rules_under_a_disturbance_and_noise(mode, period):
         assert nominal.event_times.size != ref.size or np.any(nominal.event_times != ref)
     else:
         np.testing.assert_array_equal(nominal.event_times, ref)  # every sample, with or without signals
-    assert r.robustness["l2_w"] > 0 and math.isnan(r.cost_ratio)
+    assert r.robustness["l2_w"] > 0 and r.cost_ratio > 0
 
 
 def test_compare_takes_sampled_rules_under_a_signal():

@@ -232,7 +232,7 @@ def cmd_simulate(a):
         base = (
             f"continuous feedback {res.cost_continuous:.6g}, ratio {res.cost_ratio:.4g}"
             if np.isfinite(res.cost_continuous)
-            else "no continuous-feedback baseline under a disturbance or noise"
+            else "no continuous-feedback baseline"
         )
         print(f"  cost {res.cost:.6g} ({base}), decay rate {res.decay_rate:.4g} /s")
         for what, p in (("plot", plot), ("trajectory", csvp)):

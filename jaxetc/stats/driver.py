@@ -186,6 +186,7 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     zn0, norm2 = normalise(zc) if system.homogeneous else (zc, np.ones(cnt))
     # a dynamic rule's eta(0), the conditions' keys for lost packets, as extra columns
     zn = system.queue_rows(zn0, norm2, start + np.arange(cnt), spec.get("loss_seed") or 0)
+    queue = zn  # the conditions' rows (the continuous baseline under a signal reads their first draws and keys)
     nq = zn.shape[1]
     launch = pl.per * ndev
     valid = np.arange(launch) < cnt
@@ -226,7 +227,7 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     per = {k: v[:cnt] for k, v in out["per"].items()}
     info = {"horizon": spec["horizon"], "z0_norm2": norm2}
     if spec["control"]:
-        info["cost_continuous_normalised"] = system.cost_continuous(zn0, spec["horizon"])
+        info["cost_continuous_normalised"] = system.cost_continuous(zn0, spec["horizon"], queue=queue)
     rows = {}
     for a in cfg.accumulators():
         rows.update(a.rows(per, info))

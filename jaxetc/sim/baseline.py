@@ -1,0 +1,127 @@
+"""The continuous-feedback baseline under a disturbance or noise (`HybridSystem.cost_continuous`).
+
+The same controller fed back continuously (`y_hat = y + v`, `u_hat = Cc xc` at all times: the kernel's
+`e = y_hat - (y + v)` is 0 throughout), driven by the same signals as the event-triggered run, drawn from the
+same counter-based keys (`jaxetc.environment`, common random numbers): the flowing part `f = (x, a)` of the
+augmented loop obeys `f' = Mc f` with `Mc` the columns `(x, a)` of `Augmented.AB`, and at each boundary of a
+held value (the same instants for every condition: `environment.boundary`) the held states take the next
+interval's values (`parts.held_values`, the kernel's draws). Over a piece of length `s` from `f`, the cost's
+integral is `f' K(s) f` and the state at its end `expm(Mc s) f` (Van Loan, `tables.van_loan`, exact for the linear
+flow: no step-size error), `K` for the cost form the kernel uses (`params["Qc"]`, `xp' Q xp + uhat' R uhat` of
+the true state) restricted to `e = 0`. One `lax.scan` over the pieces, vectorised over the conditions."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import channel, environment
+from . import jaxconf, parts, tables
+
+__all__ = ["continuous_cost", "pieces"]
+
+
+def pieces(env: environment.Environment, horizon: float, longest: float) -> tuple[np.ndarray, dict]:
+    """The pieces of `[0, horizon]` between the instants where a held value of `env` changes, a gap longer than
+    `longest` split into equal parts: their lengths (m,), and per signal (`"w"`, `"v"`) the interval index (m,) each
+    held value takes at the end of a piece, -1 where it does not change there."""
+    marks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name, sig in (("w", env.disturbance), ("v", env.noise)):
+        term = None if sig is None else sig.held
+        if term is None:
+            continue
+        j0 = environment.first_interval(term)
+        if term.random:  # boundary(j) = (j + 1) hold, as the kernel forms it
+            hold = term.get("hold")
+            j = np.arange(j0, int(np.ceil(horizon / hold)) + 1)
+            b = (j + 1).astype(float) * hold
+        else:
+            j = np.arange(j0, 2)
+            b = np.array([environment.boundary(term, int(k)) for k in j], float)
+        keep = b < horizon
+        marks[name] = (b[keep], j[keep] + 1)
+    times = np.unique(np.concatenate([[0.0, float(horizon)], *(b for b, _ in marks.values())]))
+    gaps = np.diff(times)
+    parts_ = np.maximum(1, np.ceil(gaps / longest)).astype(np.int64)  # sub-pieces per gap
+    lens = np.repeat(gaps / parts_, parts_)
+    last = np.cumsum(parts_) - 1  # the sub-piece that ends at times[1:]
+    new = {}
+    for name, (b, jn) in marks.items():
+        col = np.full(lens.size, -1, np.int64)
+        col[last[np.searchsorted(times, b) - 1]] = jn
+        new[name] = col
+    return lens, new
+
+
+def continuous_cost(system, queue: np.ndarray, horizon: float) -> np.ndarray:
+    """The continuous-feedback cost over `[0, horizon]` per condition, from the kernel's queue rows `queue`
+    (`HybridSystem.queue_rows`: the initial states `(x, e, a)` with the environment's first draws, and the
+    conditions' keys as the last `channel.KEY_PARTS` columns)."""
+    jaxconf.configure()  # once, before the first array (a no-op after that)
+    aug, env = system.aug, system.env
+    nx, nz, na = system.nx, system.nz, aug.na
+    cols = np.r_[0:nx, nz : nz + na]
+    Mc = aug.AB[:, cols]
+    Qf = np.asarray(system.params["Qc"], float)[np.ix_(cols, cols)]
+    # pieces at most 1 / |Mc| long: Van Loan's block exponential stays well conditioned (over a long piece of a
+    # stable loop, expm(-Mc' s) would overflow)
+    longest = 1.0 / max(float(np.linalg.norm(Mc, 2)), 1e-300)
+    lens, new = pieces(env, horizon, longest)
+    lens, which = np.unique(lens, return_inverse=True)
+    tabs = [tables.van_loan(Mc, Qf, float(s)) for s in lens]
+    Phi = np.stack([t[0] for t in tabs])
+    K = np.stack([t[1] for t in tabs])
+    queue = np.asarray(queue, float)
+    f0 = queue[:, cols].T
+    kparts = queue[:, -channel.KEY_PARTS :].T
+    held = []  # (name, stream, f-indices of the held states, model inputs)
+    for name, sig, idx, stream, nd in (
+        ("w", env.disturbance, aug.w_idx, environment.STREAM_W, aug.nw),
+        ("v", env.noise, aug.v_idx, environment.STREAM_V, aug.nv),
+    ):
+        if name not in new:
+            continue
+        term = sig.held
+        model = (
+            term.get("std") if term.random else term.get("amp"),
+            term.get("at"),
+            term.get("width"),
+        )
+        held.append((name, stream, tuple(int(i) - nz + nx for i in idx), nd, term.kind, model))
+    xs = (which.astype(np.int64),) + tuple(new[name] for name, *_ in held)
+    return np.asarray(_scan(held)(jnp.asarray(Phi), jnp.asarray(K), jnp.asarray(f0), jnp.asarray(kparts), xs))
+
+
+_SCANS: dict = {}
+
+
+def _scan(held):
+    """The jitted scan for one set of held signals (their kinds, indices and models are constants)."""
+    key_ = tuple(held)
+    if key_ in _SCANS:
+        return _SCANS[key_]
+
+    def run(Phi, K, f0, kparts, xs):
+        dt = f0.dtype
+        key = parts.lane_keys(kparts)
+        N = f0.shape[1]
+
+        def body(carry, x):
+            f, cost = carry
+            i = x[0]
+            cost = cost + jnp.sum(f * (K[i] @ f), axis=0)
+            f = Phi[i] @ f
+            for (_name, stream, fidx, nd, kind, (std, at, width)), jn in zip(held, x[1:]):
+                vals = parts.held_values(
+                    kind, parts.stream_key(key, stream), jnp.full((N,), jnp.maximum(jn, 0)), nd, std, at, width, dt
+                )
+                for q, r in enumerate(fidx):
+                    f = f.at[r].set(jnp.where(jn >= 0, vals[q], f[r]))
+            return (f, cost), None
+
+        (_, cost), _ = jax.lax.scan(body, (f0, jnp.zeros((N,), dt)), xs)
+        return cost
+
+    _SCANS[key_] = jax.jit(run)
+    return _SCANS[key_]
