@@ -457,6 +457,10 @@ def test_bench_keeps_its_figures_when_the_cluster_part_fails(monkeypatch):
     assert res["cluster"] == {"error": "RuntimeError: scheduler went away"}
     assert res["jaxetc"] and res["design_sweep"]["points"] > 0
     assert "cluster: failed (RuntimeError: scheduler went away)" in _bench.table(res)
+    # the row under a disturbance (issue 20): both runs on the same conditions, the ratio of their throughputs
+    dist = res["disturbance"]
+    assert dist["spec"] == _bench.DISTURBANCE and dist["ic_s_per_s"] > 0 and dist["ic_s_per_s_nominal"] > 0
+    assert 0 < dist["ratio_paired_median"] < 10 and "under a disturbance (gauss:std=1" in _bench.table(res)
 
 
 def test_a_small_run_uses_every_worker_and_says_a_cluster_is_slow_for_it(capsys):

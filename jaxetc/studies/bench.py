@@ -29,16 +29,24 @@ FLOOR_FILE = Path(__file__).resolve().parents[1] / "bench_floor.json"
 
 
 KEEP = 50  # transmission times kept per condition where jaxetc is compared with the peers
+DISTURBANCE = "gauss:std=1:hold=0.01"  # the disturbance of the bench's row under a signal
 
 
-def _jaxetc(design, z, horizon, devices=None, keep=KEEP, repeat=2, cost=True):
+def _jaxetc(design, z, horizon, devices=None, keep=KEEP, repeat=2, cost=True, disturbance=None):
     """Best of `repeat` runs (the first run after compilation also warms up the thread pools)."""
     from ..stats.driver import monte_carlo
 
     best = None
     for _ in range(repeat):
         r = monte_carlo(
-            design, z0=z, horizon=horizon, devices=devices, first_events=keep, cost=cost, keep_rows=keep > 0
+            design,
+            z0=z,
+            horizon=horizon,
+            devices=devices,
+            first_events=keep,
+            cost=cost,
+            keep_rows=keep > 0,
+            disturbance=disturbance,
         )
         if best is None or r.wall_s < best.wall_s:
             comp = best.compile_s if best is not None else r.compile_s
@@ -164,6 +172,25 @@ def bench(quick=False, peers=("scipy", "diffrax", "numpy"), progress=True, start
         "wall_off_s": min(off),
         "overhead": min(on) / min(off) - 1.0,
         "overhead_paired_median": float(np.median(np.array(on) / np.array(off)) - 1.0),
+    }
+    # a piecewise-constant disturbance held at 0.01 s (jaxetc.environment): its throughput against the nominal
+    # run's on the same conditions, alternating (the control figures on: under the signal they include the
+    # continuous-feedback baseline driven by the same draws)
+    nd = 2000 if quick else 100_000
+    zd = sample_ball(nd, 6, 25.0, seed=0)
+    say(f"  jaxetc: {nd} initial conditions with and without a disturbance ({DISTURBANCE}), alternating ...")
+    nom, dis = [], []
+    for _ in range(2):
+        nom.append(_jaxetc(design, zd, horizon, keep=0, repeat=1))
+        dis.append(_jaxetc(design, zd, horizon, keep=0, repeat=1, disturbance=DISTURBANCE))
+    res["disturbance"] = {
+        "samples": nd,
+        "spec": DISTURBANCE,
+        "ic_s_per_s_nominal": max(r.ic_seconds_per_s for r in nom),
+        "ic_s_per_s": max(r.ic_seconds_per_s for r in dis),
+        "ratio_paired_median": float(np.median([b.ic_seconds_per_s / a.ic_seconds_per_s for a, b in zip(nom, dis)])),
+        "events_per_ic": dis[0].events_per_ic,
+        "events_per_ic_nominal": nom[0].events_per_ic,
     }
     # and with the first KEEP transmission times of every condition kept, as the peers keep them: the
     # run compared with the peers (times, ratios)
@@ -340,6 +367,13 @@ def table(res) -> str:
         L.append(
             f"  control figures (cost, continuous baseline, decay rate), {c['samples']} conditions: "
             f"{100 * c['overhead']:+.0f}% wall time (best of each; paired median {100 * c['overhead_paired_median']:+.0f}%)"
+        )
+    if "disturbance" in res:
+        c = res["disturbance"]
+        L.append(
+            f"  under a disturbance ({c['spec']}), {c['samples']} conditions: {c['ic_s_per_s']:.0f} IC-s/s, "
+            f"{c['ratio_paired_median']:.2f} x the nominal run's (paired median; {c['events_per_ic']:.1f} against "
+            f"{c['events_per_ic_nominal']:.1f} transmissions per condition)"
         )
     if "startup" in res:
         st = res["startup"]
