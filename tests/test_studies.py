@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -77,6 +78,21 @@ def _values_against_the_paper(out):
     assert f("dynamic", "T") == f("ours_21b", "T")
     assert f("dynamic", "tau_min_100") >= f("dynamic", "T") * (1 - 1e-9)
     assert f("dynamic", "tau_avg_100") > f("ours_21b", "tau_avg_100")
+    # the decay rate over a window long against the slowest closed-loop mode (issue 21): 3 time constants and one
+    # period, 10 to 300 s; a row whose guarantee holds decays over it; a row needing more than 10 s has its own run
+    longer = 0
+    for slug, r in rows.items():
+        period = f(slug, "slowest_period_s")
+        want = min(max(10.0, 3 * f(slug, "slowest_mode_s"), period if math.isfinite(period) else 0.0), 300.0)
+        assert f(slug, "decay_window_s") == pytest.approx(want, rel=1e-12), slug
+        if r["guarantee"] == "holds":
+            assert f(slug, "decay_rate_window") < 0, slug
+        if want > 10.0:
+            longer += 1
+            assert f(slug, "decay_rate_window") != f(slug, "decay_rate"), slug
+        else:
+            assert f(slug, "decay_rate_window") == f(slug, "decay_rate"), slug
+    assert longer >= 1  # the rows the report marks with a dagger (a slow oscillating mode)
 
 
 def test_tune_on_paper_third_controller():

@@ -61,6 +61,8 @@ CSV_COLUMNS = [
     "periodic_in_effect",
     "slowest_mode_s",
     "slowest_period_s",
+    "decay_window_s",
+    "decay_rate_window",
     "paper_T",
     "paper_mu",
     "paper_eps",
@@ -187,6 +189,23 @@ def build_rows(quick: bool, quiet: bool, tune_samples: int, cost_q=None, cost_r=
     return rows
 
 
+DECAY_WINDOW = 10.0  # the decay rate's window in Table I's protocol: the second half of its 20 s
+DECAY_MODES = 3.0  # the window of `decay_rate_window`: at least 3 time constants and one period of the slowest mode
+DECAY_MAX_WINDOW = 300.0
+
+
+def decay_window(design: Design) -> float:
+    """The window (s) of `decay_rate_window`: `DECAY_MODES` time constants and one period (where it oscillates) of
+    the closed loop's slowest mode under continuous feedback (`_slowest_mode`), at least Table I's 10 s, at most
+    DECAY_MAX_WINDOW (and 10 s where A1 is not Hurwitz: the rate is positive whatever the window)."""
+    m = _slowest_mode(design)
+    tc, period = m["slowest_mode_s"], m["slowest_period_s"]
+    if not math.isfinite(tc):
+        return DECAY_WINDOW
+    need = max(DECAY_MODES * tc, period if math.isfinite(period) else 0.0)
+    return min(max(DECAY_WINDOW, need), DECAY_MAX_WINDOW)
+
+
 def _evaluate(row: Row, samples_large: int, quiet: bool, cost_q=None, cost_r=None, executor=None):
     from ..sim.system import HybridSystem
     from ..stats.driver import monte_carlo
@@ -209,7 +228,20 @@ def _evaluate(row: Row, samples_large: int, quiet: bool, cost_q=None, cost_r=Non
             executor=executor,
         )
     )
-    row.results = {"r100": r100, "rl": rl, "system": system, "guarantee": guarantee(row.design, row.mode, row.h)}
+    # the decay rate over a window long against the slowest closed-loop mode: 100 conditions (Table I's first
+    # sample) run for twice the window, the rate over its second half, where Table I's window is too short
+    w = decay_window(row.design)
+    rate = rl.summary("decay_rate")["mean"]
+    if w > DECAY_WINDOW:
+        rd = monte_carlo(system, samples=100, radius=25.0, horizon=2 * w, seed=0, keep_rows=False)
+        rate = rd.summary("decay_rate")["mean"]
+    row.results = {
+        "r100": r100,
+        "rl": rl,
+        "system": system,
+        "guarantee": guarantee(row.design, row.mode, row.h),
+        "decay_window": (w, rate),
+    }
     return row
 
 
@@ -271,6 +303,8 @@ def _row_values(row: Row) -> dict:
             T and math.isfinite(rl.tau_avg) and abs(rl.tau_min - T) <= 1e-9 * T and abs(rl.tau_avg - T) <= 1e-9 * T
         ),
         **_slowest_mode(d),
+        "decay_window_s": row.results["decay_window"][0],
+        "decay_rate_window": row.results["decay_window"][1],
     }
     p = row.paper or {}
     for k in ("T", "mu", "eps", "L", "tau_min", "tau_avg"):
@@ -309,17 +343,21 @@ def _report(values, rows, args_d, wall, out: Path) -> str:
         "Control performance beside the transmissions (large sample): `J` the mean cost int_0^20 |x_p|^2 dt "
         f"(Q = {args_d.get('cost_q', 1)} I, R = {args_d.get('cost_r', 0)} I), `J / J_cont` the mean ratio to the same controller "
         "with continuous feedback from the same x(0), and the decay rate (ln|x(20)| - ln|x(10)|) / 10 (negative: "
-        "converging). Fewer transmissions from a controller that barely moves the state is no progress.\n"
+        "converging); beside it the decay rate over a window W chosen from the closed loop's slowest mode under "
+        f"continuous feedback (at least {DECAY_MODES:g} of its time constants and one of its periods, {DECAY_WINDOW:g} to "
+        f"{DECAY_MAX_WINDOW:g} s): (ln|x(2W)| - ln|x(W)|) / W over 100 conditions run for 2W, the same rate where "
+        "W is 10 s. Fewer transmissions from a controller that barely moves the state is no progress.\n"
     )
     L.append("## Table I, ours beside the paper's\n")
     L.append(
-        "| row | guarantee | T | mu | eps | L | eps·mu | tau_min (100) | tau_avg (100) [95% CI] | tau_avg (large) [95% CI] | J | J / J_cont | decay rate | paper: T / mu / eps / L | paper: tau_min / tau_avg |"
+        "| row | guarantee | T | mu | eps | L | eps·mu | tau_min (100) | tau_avg (100) [95% CI] | tau_avg (large) [95% CI] | J | J / J_cont | decay rate | decay rate over W (W) | paper: T / mu / eps / L | paper: tau_min / tau_avg |"
     )
-    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    window = 10.0
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    window = DECAY_WINDOW
     for v in values:
         periodic = " (periodic in effect)" if v["periodic_in_effect"] else ""
-        slow = " †" if v["slowest_mode_s"] > window or v["slowest_period_s"] > window else ""
+        slow = " †" if v["decay_window_s"] > window else ""
+        longw = f"{_num(v['decay_rate_window'], '{:.3g}')} ({v['decay_window_s']:.3g} s)"
         paper_a = (
             " / ".join(_num(v[f"paper_{k}"]) for k in ("T", "mu", "eps", "L"))
             if any(v[f"paper_{k}"] is not None for k in ("T", "mu", "eps", "L"))
@@ -334,7 +372,7 @@ def _report(values, rows, args_d, wall, out: Path) -> str:
             f"| {v['description']} | {v['guarantee']} | {_num(v['T'])} | {_num(v['mu'])} | {_num(v['eps'])} | {_num(v['L'])} | {_num(v['eps_mu'])} | "
             f"{_num(v['tau_min_100'])} | {_num(v['tau_avg_100'])} [{_num(v['tau_avg_100_lo'])}, {_num(v['tau_avg_100_hi'])}] | "
             f"{_num(v['tau_avg_large'])} [{_num(v['tau_avg_large_lo'])}, {_num(v['tau_avg_large_hi'])}] (n = {v['samples_large']}){periodic} | "
-            f"{_num(v['cost'])} | {_num(v['cost_ratio'], '{:.3g}')} | {_num(v['decay_rate'], '{:.3g}')}{slow} | {paper_a} | {paper_b} |"
+            f"{_num(v['cost'])} | {_num(v['cost_ratio'], '{:.3g}')} | {_num(v['decay_rate'], '{:.3g}')}{slow} | {longw} | {paper_a} | {paper_b} |"
         )
     L.append("")
     L.append(
@@ -343,8 +381,9 @@ def _report(values, rows, args_d, wall, out: Path) -> str:
         "dynamic rule also lam > 0, theta >= 0, eta0 >= 0, docs/dynamic-rule.md); PETC and "
         'the decentralised rule are not covered by it. "periodic in effect": every interval of the large sample '
         "equals T, so the trigger never waits past the dwell time. † the decay rate's window (the second half, 10 s) "
-        "is shorter than the slowest closed-loop mode's time constant or period (`slowest_mode_s`, "
-        "`slowest_period_s` in table1.csv): that rate is of a transient, not of the asymptotic decay.\n"
+        "is shorter than 3 time constants or one period of the slowest closed-loop mode (`slowest_mode_s`, "
+        "`slowest_period_s` in table1.csv): that rate is of a transient, not of the asymptotic decay; the next "
+        "column's window is long enough (`decay_window_s`, `decay_rate_window`).\n"
     )
     cert = [v for v in values if v["mode"] == "rule14" and v["certified"]]
     best = max(cert, key=lambda v: v["tau_avg_large"])
