@@ -12,6 +12,8 @@ the true state) restricted to `e = 0`. One `lax.scan` over the pieces, vectorise
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -90,17 +92,12 @@ def continuous_cost(system, queue: np.ndarray, horizon: float) -> np.ndarray:
         )
         held.append((name, stream, tuple(int(i) - nz + nx for i in idx), nd, term.kind, model))
     xs = (which.astype(np.int64),) + tuple(new[name] for name, *_ in held)
-    return np.asarray(_scan(held)(jnp.asarray(Phi), jnp.asarray(K), jnp.asarray(f0), jnp.asarray(kparts), xs))
+    return np.asarray(_scan(tuple(held))(jnp.asarray(Phi), jnp.asarray(K), jnp.asarray(f0), jnp.asarray(kparts), xs))
 
 
-_SCANS: dict = {}
-
-
-def _scan(held):
+@functools.cache
+def _scan(held: tuple):
     """The jitted scan for one set of held signals (their kinds, indices and models are constants)."""
-    key_ = tuple(held)
-    if key_ in _SCANS:
-        return _SCANS[key_]
 
     def run(Phi, K, f0, kparts, xs):
         dt = f0.dtype
@@ -123,5 +120,4 @@ def _scan(held):
         (_, cost), _ = jax.lax.scan(body, (f0, jnp.zeros((N,), dt)), xs)
         return cost
 
-    _SCANS[key_] = jax.jit(run)
-    return _SCANS[key_]
+    return jax.jit(run)
