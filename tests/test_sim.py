@@ -384,6 +384,34 @@ def test_bernstein_and_shift_matrices():
         np.testing.assert_allclose(Pn.polyval(s, q), Pn.polyval(a + w * s, p), rtol=0, atol=1e-12 * np.abs(p).sum())
 
 
+def test_taylor_shift_against_exact_rationals():
+    """`parts.taylor_shift` (the kernel's check of a piece from the end of the dwell time on, `env_body`): the
+    coefficients of p(alpha + x) against the composition in exact rationals; each within the synthetic division's
+    bound, 2 D eps sum_k C(k, j) |c_k| alpha^(k - j) (D rounded multiply-adds on the way); alpha = 0 exact."""
+    from fractions import Fraction
+
+    import jax.numpy as jnp
+
+    from jaxetc.sim import jaxconf, parts
+
+    jaxconf.configure()
+    rng = np.random.default_rng(3)
+    deg, M = 12, 6
+    P = rng.normal(size=(2, deg + 1, M)) * 10.0 ** rng.integers(-3, 4, size=(2, deg + 1, M))
+    alpha = np.array([0.0, 1e-9, 0.05, 0.3, 0.7, 1.0])
+    out = np.asarray(parts.taylor_shift(jnp.asarray(P), jnp.asarray(alpha)))
+    eps = np.finfo(float).eps
+    for q in range(2):
+        for n in range(M):
+            a = Fraction(float(alpha[n]))
+            c = [Fraction(float(x)) for x in P[q, :, n]]
+            for j in range(deg + 1):
+                exact = sum(math.comb(k, j) * c[k] * a ** (k - j) for k in range(j, deg + 1))
+                size = sum(math.comb(k, j) * abs(float(c[k])) * float(alpha[n]) ** (k - j) for k in range(j, deg + 1))
+                assert abs(float(Fraction(float(out[q, j, n])) - exact)) <= 2 * deg * eps * size
+    assert np.array_equal(out[..., 0], P[..., 0])
+
+
 @pytest.mark.slow  # 41 s; the default run re-exports a damaged cache entry and reuses it (tests/test_stores.py)
 def test_exported_kernel_is_kept_and_reused_with_the_same_results(tmp_path):
     """`sim.run.exported`: the first process keeps the step and the finish as exported modules in the cache

@@ -366,8 +366,10 @@ def make_kernel(cfg: Cfg):
         return z, upd
 
     def env_body(p, c: Carry, horizon):
-        """With a disturbance or noise (`jaxetc.environment`): one piece per iteration, ending at the step's end `h`,
-        at the next boundary of a held value, or at the end of the dwell time, whichever comes first. The flow is
+        """With a disturbance or noise (`jaxetc.environment`): one piece per iteration, ending at the step's end `h`
+        or at the next boundary of a held value, whichever comes first (and, for a dynamic rule, at the end of the
+        dwell time); a piece that holds the end of the dwell time is checked from there on (the polynomial shifted
+        to it, `parts.taylor_shift`), so the dwell time costs no piece of its own. The flow is
         the series of the augmented loop (`parts.state_at`); outside the dwell time the trigger's polynomial on the
         piece is that of the step rescaled to it (`p(r sigma)`, `r` the piece over `h`), with its own Bernstein
         coefficients; the localisation is the flow kernel's (fast path, slow path)."""
@@ -388,25 +390,45 @@ def make_kernel(cfg: Cfg):
             if v is not None:
                 te = jnp.minimum(te, v)
         in_dw = jnp.zeros((N,), bool)
+        merged = cfg.dwell and not cfg.memory
         if cfg.dwell:
             in_dw = active & (t < L.t_dw)
-            te = jnp.where(in_dw, jnp.minimum(te, L.t_dw), te)
+            if not merged:  # a dynamic rule's memory flows otherwise inside the dwell time: a piece ends there
+                te = jnp.where(in_dw, jnp.minimum(te, L.t_dw), te)
         if cfg.env_delay:  # the update of the held values, d after a transmission (within the dwell), ends a piece
             te = jnp.minimum(te, L.t_up)
         s_len = jnp.maximum(te - t, 0.0)
         r = s_len / h
+        # the trigger is checked on [s0, s_len] of the piece: a piece that starts inside the dwell time runs on
+        # past its end (to the step's end or a boundary) and is checked from the dwell time's end on (s0 > 0)
+        s0 = jnp.zeros_like(t)
+        whole = in_dw
+        if merged:
+            whole = in_dw & (L.t_dw >= te)  # the piece lies inside the dwell time
+            s0 = jnp.where(in_dw & ~whole, L.t_dw - t, 0.0)
+        rc = (s_len - s0) / h  # the checked part over h
         prods, nrm2 = parts.packed_products(z)
         P = (p["WM"] @ jnp.stack(prods)).reshape(nn, D1, N) - off[:, :, None] * p["off_basis"][0][None, :, None]
         if cfg.memory:
             P = P - L.eta[:, None, :] * p["mem_ex"][None, :, None]
-        rp = [jnp.ones_like(r)]
+        if merged:
+            # |the shift's rounding| on the checked part (below): at most 4 D1 eps sum_k |c_k| r^k, with
+            # C(k, j) alpha^(k-j) beta^j summing to (alpha + beta)^k = r^k <= 1 over j
+            rp = [jnp.ones_like(r)]
+            for _ in range(deg):
+                rp.append(rp[-1] * r)
+            shift_err = jnp.where(
+                s0 > 0, 4 * D1 * jnp.finfo(dt).eps * parts.rows_sum(jnp.abs(P) * jnp.stack(rp)[None], 1), 0.0
+            )
+            P = parts.taylor_shift(P, s0 / h)  # p(alpha + x) in sigma = s / h, alpha = s0 / h (exact where s0 = 0)
+        rp = [jnp.ones_like(rc)]
         for _ in range(deg):
-            rp.append(rp[-1] * r)
-        P = P * jnp.stack(rp)[None]  # p(r sigma): the piece in its own sigma in [0, 1]
+            rp.append(rp[-1] * rc)
+        P = P * jnp.stack(rp)[None]  # p(rc sigma): the checked part in its own sigma in [0, 1]
         Bc = jnp.einsum("jm,qmn->qjn", p["Bmat"], P)
         pa = Bc[:, 0]
         pb = Bc[:, deg]
-        check = active & ~in_dw
+        check = active & ~whole
         at_a = check & parts.rows_any(pa >= 0, 0)
         stepl = check & ~at_a
         cross = pb >= 0
@@ -417,10 +439,12 @@ def make_kernel(cfg: Cfg):
         delta = delta + 4 * D1 * eps * parts.rows_sum(jnp.abs(P), 1)
         if cfg.memory:
             delta = delta + (p["mem_tail"] + D1 * rnd * p["mem_rsum"]) * jnp.abs(L.eta)
-        # the fast path's error in seconds of this piece (r h long)
-        s_node, e_node, s_ev, deferred, nofound = localise(p, P, Bc, pa, pb, delta, stepl, cross, h, tol, r)
+        if merged:
+            delta = delta + shift_err
+        # the fast path's error in seconds of the checked part (rc h long)
+        s_node, e_node, s_ev, deferred, nofound = localise(p, P, Bc, pa, pb, delta, stepl, cross, h, tol, rc)
         found = stepl & ~deferred & jnp.isfinite(s_ev)
-        s_off = jnp.where(found, s_ev, 0.0) * s_len  # seconds into the piece
+        s_off = s0 + jnp.where(found, s_ev, 0.0) * (s_len - s0)  # seconds into the piece
         first_node = s_node <= s_ev[None]
         fire = at_a | found
         fire_t = t + s_off

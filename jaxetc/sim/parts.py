@@ -37,6 +37,7 @@ __all__ = [
     "horner",
     "newton_step",
     "false_position",
+    "taylor_shift",
     "materialise",
     "bernstein_clear",
     "state_at",
@@ -115,6 +116,17 @@ def newton_step(P, sg, a, b):
     ok = (dv > 0) & (nxt >= a) & (nxt <= b)
     nxt = jnp.where(ok, nxt, 0.5 * (a + b))
     return nxt, a, b, jnp.where(ok, jnp.abs(nxt - sg), b - a)
+
+
+def taylor_shift(P, alpha):
+    """The coefficients of `p(alpha + x)` from those of `p(x)` (P (nn, D1, M), alpha (M,)): synthetic division,
+    `D (D + 1) / 2` multiply-adds per node and lane; exact where `alpha = 0`."""
+    c = [P[:, m] for m in range(P.shape[1])]
+    deg = len(c) - 1
+    for i in range(deg):
+        for j in range(deg - 1, i - 1, -1):
+            c[j] = c[j] + alpha * c[j + 1]
+    return jnp.stack(c, axis=1)
 
 
 def materialise(x, h):
