@@ -203,9 +203,6 @@ def test_other_rules_take_a_disturbance():
     for row in res.rows:
         assert np.isfinite(row["l2_gain"]) and row["l2_gain"] > 0 and np.isfinite(row["ultimate_bound"])
     assert dec["events_per_ic"] > 0
-    with pytest.raises(InputError, match="dynamic rule is not built yet"):
-        dm = d.for_rule("dynamic", {"lam": 1.0, "theta": 1.0})
-        simulate(dm, Z0, horizon=0.1, mode="dynamic", disturbance="sine:amp=1:freq=1", dt=0.01)
 
 
 @pytest.mark.parametrize(
@@ -471,5 +468,81 @@ def test_a_delay_under_a_disturbance_and_noise(mode, period, d):
     # sums over the pieces, each rounded to a few eps (16 eps a transmission); the signal's own effect is ~1e-17
     eps = 16 * a.n_events * np.finfo(float).eps
     assert b.cost == pytest.approx(a.cost, rel=eps) and b.decay_rate == pytest.approx(a.decay_rate, rel=eps)
-    with pytest.raises(InputError, match="with a delay is not built yet"):
-        simulate(dsg, Z0, horizon=0.1, delay=d, disturbance=w, dt=0.01, mode=mode, h=period)
+
+
+def _slack_at_transmissions(d, tr, delayed):
+    """Rule (14)'s `phi = gamma^2 |e|^2 - eps1 |y|^2` as the trigger reads it (`y + v`, `y_hat - (y + v)`) just
+    before each transmission of a sampled trajectory, from its columns alone: with a delay nothing changes at a
+    transmission (its row); without, the held values before it are those of the grid row before (`y_hat = y + e_y`,
+    `u_hat`, constant between transmissions). Returns the times, phi, `|z|^2` as the trigger reads it, whether the
+    transmission waited past T and whether it is at a boundary of the noise's hold (where phi may jump above 0)."""
+    from jaxetc.model import closed_loop
+
+    cl = closed_loop(d.plant, d.controller)
+    t = np.asarray(tr["t"])
+    ev = np.flatnonzero(tr["transmission"] == 1)
+    x = np.concatenate([tr["xp"], tr["xc"]], axis=1)
+    y, v, uh, e = (np.asarray(tr[k], float) for k in ("y", "v", "uhat", "e"))
+    ny = v.shape[1]
+    ym = x @ cl.Cbar.T
+    ym[:, :ny] += v
+    if delayed:
+        em = e[ev].copy()
+    else:  # the error before the reset: the held values of the row before against the state at the transmission
+        prev = ev - 1
+        em = np.concatenate([(y + e[:, :ny])[prev] - y[ev], uh[prev] - uh[ev]], axis=1)
+    em[:, :ny] -= v[ev]
+    phi = d.gamma**2 * np.sum(em**2, 1) - d.eps1 * np.sum(ym[ev] ** 2, 1)
+    size = np.sum(x[ev] ** 2, 1) + np.sum(em**2, 1) + np.sum(v[ev] ** 2, 1)
+    te = t[ev]
+    wait = np.diff(np.concatenate([[0.0], te])) > d.T * (1 + 1e-9)
+    hold = env.parse_signal("gauss:std=0.05:hold=0.007").held.get("hold")
+    on_b = np.abs(te / hold - np.round(te / hold)) <= 1e-9
+    return te, phi, size, wait, on_b
+
+
+@pytest.mark.parametrize("kind, delay", [("rule14", 0.002), ("dynamic", None), ("dynamic", 0.003)])
+def test_the_sampled_trajectory_of_a_delay_and_a_dynamic_rule_under_signals(kind, delay):
+    """`simulate --dt` with a delay or a dynamic rule under held w and v (the host walks the transmissions, the
+    boundaries and the delayed updates in time order; `eta` over the same breakpoints). Checked from the trajectory's
+    columns, against the kernel's transmission times: the rule is on its threshold at every transmission that waited
+    past T (rule (14): phi = 0; the dynamic rule: theta phi = eta), at or above it on a boundary of the noise; `eta
+    >= 0`; with a delay the held `y_hat` is the value sampled at t_k (y + v there) from t_k + d to the next update.
+    Bound: the kernel localises to 1e-10 s (the contract), which moves phi by at most 1e-10 |phi'|, |phi'| <=
+    2 |Q| |z| |z'| with |z'| <= (|F| |z| + |E w|), and the host's exact flow adds its rounding (64 eps |Q| |z|^2)."""
+    d = design() if kind == "rule14" else design().for_rule("dynamic", {"lam": 5.0, "theta": 0.5})
+    w, v = "gauss:std=2:hold=0.01", "gauss:std=0.05:hold=0.007"
+    r = simulate(d, Z0, horizon=0.3, disturbance=w, noise=v, delay=delay, dt=0.001)
+    tr = r.trajectory
+    np.testing.assert_array_equal(np.asarray(tr["t"])[tr["transmission"] == 1], r.event_times)
+    te, phi, size, wait, on_b = _slack_at_transmissions(d, tr, delay is not None)
+    assert wait.sum() >= 8 and r.n_events > 20
+    from jaxetc.model import closed_loop
+
+    cl = closed_loop(d.plant, d.controller)
+    qn = max(d.gamma**2, d.eps1 * np.linalg.norm(cl.Cbar, 2) ** 2)
+    wmax = np.max(np.abs(tr["w"])) * np.linalg.norm(d.plant.B, 2)  # E = B in these signals (the plant's default)
+    fn = np.linalg.norm(cl.flow_matrix, 2)
+    tol = 1e-10 * 2 * qn * np.sqrt(size) * (fn * np.sqrt(size) + wmax) + 64 * np.finfo(float).eps * qn * size
+    level = phi
+    if kind == "dynamic":
+        eta = np.asarray(tr["eta"])[:, 0]
+        assert np.all(eta >= 0)
+        eta_ev = eta[tr["transmission"] == 1]
+        level = 0.5 * phi - eta_ev  # psi = theta phi - eta
+        tol = 0.5 * tol + 64 * np.finfo(float).eps * np.abs(eta_ev)
+    off = wait & ~on_b
+    assert off.sum() >= 5
+    assert np.all(np.abs(level[off]) <= tol[off])
+    assert np.all(level[wait & on_b] >= -tol[wait & on_b])
+    if delay is not None:  # y_hat between t_k + d and the next update: the value sampled at t_k
+        t = np.asarray(tr["t"])
+        yhat = np.asarray(tr["y"]) + np.asarray(tr["e"])[:, :1]
+        sampled = (np.asarray(tr["y"]) + np.asarray(tr["v"]))[tr["transmission"] == 1]
+        k = np.searchsorted(te + delay, t, side="right") - 1  # the last update at or before each row
+        inside = (k >= 0) & (t > te[np.maximum(k, 0)] + delay + 1e-12)
+        inside &= (k + 1 >= te.size) | (t < np.append(te, np.inf)[k + 1] + delay - 1e-12)
+        scale = np.max(np.abs(np.concatenate([tr["xp"], tr["xc"], tr["e"]], axis=1)))
+        np.testing.assert_allclose(
+            yhat[inside, 0], sampled[k[inside], 0], rtol=0, atol=64 * np.finfo(float).eps * scale * te.size
+        )

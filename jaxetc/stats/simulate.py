@@ -169,25 +169,41 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None, see
     is_ev = np.concatenate([np.zeros(grid.size, bool), np.ones(events.size, bool)])
     order = np.lexsort((~is_ev, times))  # at a tie the transmission first (both rows: the state after it)
     times, is_ev = times[order], is_ev[order]
-    ev_index = np.searchsorted(events, times, side="right")  # transmissions at or before each point
     # the states after each transmission (with a delay: at it, not reset, and a breakpoint d later at the update)
     z0 = np.asarray(z0, float)
     if system.aug is not None:  # (x, e - v(0), a(0)), as the kernel starts
         z0 = system.queue_rows(z0[None], np.ones(1), np.array([0]), seed)[0, : system.nk]
     bnd = _boundaries(system, seed, horizon)
-    zk = [z0]
     tk = [0.0]
-    bz, bt = [zk[0]], [0.0]  # the breakpoints of the flow: transmissions and delayed updates
+    bz, bt = [z0], [0.0]  # the breakpoints of the flow: transmissions, boundaries, delayed updates
     d = system.delay
-    J = None if d is None else np.asarray(system.params["delay_J"], float)  # the delayed update (sim.tables)
-    z = zk[0]
+    # the delayed update: nominally a matrix from the state at the transmission (flow over d included,
+    # sim.tables); under a signal, whose held values may change within d, `e -= e(t_k)` on the sent components
+    # at t_k + d (as the kernel's env_body)
+    J = None if d is None or system.aug is not None else np.asarray(system.params["delay_J"], float)
+    pending: list = []  # under a signal: the update (t_k + d, its change of the state) still to come
+    z = z0
     ib = 0
 
     def held_changes(upto, inclusive):
-        """Apply the boundaries before `upto` (at it too when `inclusive`): a transmission at a boundary comes after
-        it, as the kernel's (a noise's change can make the trigger fire at once there)."""
+        """Apply the boundaries and a delayed update before `upto` (at it too when `inclusive`), in time order: a
+        transmission at a boundary comes after it, as the kernel's (a noise's change can make the trigger fire at
+        once there); an update at a boundary before the boundary's change (both add to the state)."""
         nonlocal z, ib
-        while ib < len(bnd) and (bnd[ib][0] < upto or (inclusive and bnd[ib][0] <= upto)):
+
+        def due(tn):
+            return tn < upto or (inclusive and tn <= upto)
+
+        while True:
+            tb = bnd[ib][0] if ib < len(bnd) else math.inf
+            if pending and pending[0][0] <= tb and due(pending[0][0]):
+                tu, dz = pending.pop()
+                z = scipy.linalg.expm(F * (tu - bt[-1])) @ z + dz
+                bz.append(z.copy())
+                bt.append(tu)
+                continue
+            if not due(tb):
+                return
             tb, idx, new, shift = bnd[ib]
             z = scipy.linalg.expm(F * (tb - bt[-1])) @ z
             z[idx] = new
@@ -200,13 +216,16 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None, see
         held_changes(te, True)
         z = scipy.linalg.expm(F * (te - bt[-1])) @ z
         bits = 0 if lost is not None and lost[i] else (int(nodes[i]) if nodes is not None else 1)
-        if J is None:  # the reset at the transmission
-            for q in range(mask.shape[0]):
-                if bits >> q & 1:
-                    z = z * (1 - mask[q])
+        zr = z
+        for q in range(mask.shape[0]):  # the reset of the transmitting nodes' error
+            if bits >> q & 1:
+                zr = zr * (1 - mask[q])
+        if d is None:
+            z = zr
+        elif J is None and bits:  # under a signal: nothing changes at the transmission, the update d later
+            pending.append((te + d, zr - z))
         bz.append(z)
         bt.append(te)
-        zk.append(z)
         tk.append(te)
         if J is not None and bits:  # d later the held values take the values sampled at te
             z = J @ z
@@ -242,18 +261,16 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None, see
         **({"v": wv["v"]} if system.env is not None and system.env.noise is not None else {}),
     }
     if system.memory is not None:
-        delivered = [False] + [not (lost is not None and lost[i]) for i in range(events.size)]
-        out["eta"] = _eta(system, F, zk, tk, times, ev_index, delivered)
+        out["eta"] = _eta(system, F, bz, bt, tk, times)
     return out
 
 
-def _eta(system: HybridSystem, F, zk, tk, times, ev_index, delivered) -> np.ndarray:
-    """A dynamic rule's `eta` (one column a node) at `times`, exactly on the host: from each transmission `eta`
-    decays through the dwell time, then `eta(t) = e^{-lam s} eta(t_k + T) + z' (filtered Gramian of S over s) z`
-    with `z = z(t_k + T)`, `s = t - t_k - T` (`sim.tables.filtered_gramian`, Van Loan); a transmission leaves it.
-    With a delay, `z(t_k + T) = exp(F (T - d)) J_d z(t_k)` after a delivered transmission (`delivered[k]`)."""
-    import math
-
+def _eta(system: HybridSystem, F, bz, bt, tk, times) -> np.ndarray:
+    """A dynamic rule's `eta` (one column a node) at `times`, exactly on the host, over the breakpoints of the flow
+    (`bt`, the states `bz` just after them: transmissions `tk`, delayed updates, a signal's boundaries): within
+    `T` of a transmission (and of t = 0) `eta` decays, `eta' = -lam eta`; past it `eta(b + s) = e^{-lam s} eta(b)
+    + z' (filtered Gramian of S over s) z`, `z` the state at `b` (`sim.tables.filtered_gramian`, Van Loan); a
+    transmission leaves it."""
     import scipy.linalg
 
     from ..sim.tables import filtered_gramian
@@ -261,22 +278,24 @@ def _eta(system: HybridSystem, F, zk, tk, times, ev_index, delivered) -> np.ndar
     mem = system.memory
     assert mem is not None
     T = system.T
+    tk = np.asarray(tk, float)
 
-    def at(k, eta_k, s):
-        if s <= T:
-            return eta_k * math.exp(-mem.lam * s)
-        if system.delay is not None and delivered[k]:
-            zT = np.asarray(system.params["delay_DT"], float) @ zk[k]
-        else:
-            zT = scipy.linalg.expm(F * T) @ zk[k]
-        r = s - T
-        quad = np.array([zT @ filtered_gramian(F, S, mem.lam, r) @ zT for S in mem.S])
-        return eta_k * math.exp(-mem.lam * (T + r)) + quad
+    def flow(b, zb, eta_b, s):
+        """eta at `b + s` from `eta_b` at the breakpoint `b` (state `zb`), no breakpoint in between."""
+        end = tk[np.searchsorted(tk, b, side="right") - 1] + T  # the dwell time's end after the last transmission
+        if b + s <= end:
+            return eta_b * math.exp(-mem.lam * s)
+        a = max(end - b, 0.0)  # the decay up to the dwell's end, then the slack filtered in
+        za = zb if a == 0 else scipy.linalg.expm(F * a) @ zb
+        r = s - a
+        quad = np.array([za @ filtered_gramian(F, S, mem.lam, r) @ za for S in mem.S])
+        return eta_b * math.exp(-mem.lam * s) + quad
 
     eta = [np.full(len(mem.S), mem.eta0, float)]
-    for k in range(1, len(tk)):
-        eta.append(at(k - 1, eta[k - 1], tk[k] - tk[k - 1]))
-    return np.array([at(k, eta[k], t - tk[k]) for t, k in zip(times, ev_index)])
+    for k in range(1, len(bt)):
+        eta.append(flow(bt[k - 1], bz[k - 1], eta[k - 1], bt[k] - bt[k - 1]))
+    b_index = np.searchsorted(np.asarray(bt), times, side="right") - 1
+    return np.array([flow(bt[k], bz[k], eta[k], t - bt[k]) for t, k in zip(times, b_index)])
 
 
 def simulate(
@@ -324,16 +343,6 @@ def simulate(
         raise InputError(f"z0: expected one initial condition, got {z.shape[0]}")
     checks.initial_size(float(np.max(np.abs(z))), system.homogeneous, system.kind, "z0", dtype)
     max_events = checks.positive_int(max_events, "max_events", maximum=checks.MAX_FIRST_EVENTS)
-    if dt is not None and system.env is not None and system.delay is not None:
-        raise InputError(
-            "dt: the sampled trajectory (--dt, --plot, --csv) with a delay is not built yet under a disturbance or "
-            "noise; its transmissions and figures are"
-        )
-    if dt is not None and system.env is not None and system.memory is not None:
-        raise InputError(
-            "dt: the sampled trajectory (--dt, --plot, --csv) of a dynamic rule is not built yet under a disturbance "
-            "or noise; its transmissions and figures are"
-        )
     if dt is not None:
         dt = checks.positive_number(dt, "dt", unit=" (seconds)")
         if horizon / dt > MAX_GRID_POINTS:
