@@ -64,6 +64,28 @@ def user_rule():
     rules.unregister(RelativeOutput.kind)
 
 
+def test_a_rule_both_sampled_and_with_a_dwell_time_is_refused():
+    """A plug-in that is sampled and has a dwell time (the built-in rules refuse T with h): the sampled kernel has
+    no dwell time, so the simulator refuses it in one line rather than ignore its T (nominal and under a signal)."""
+
+    @dataclasses.dataclass(frozen=True)
+    class SampledWithDwell(RelativeOutput):
+        kind = "sampled_with_dwell"
+
+        @property
+        def sampled(self):
+            return True
+
+    rules.register(SampledWithDwell)
+    try:
+        d = jaxetc.load_design("paper-21b").with_trigger(kind="sampled_with_dwell", sigma=0.5)
+        for kw in ({}, {"disturbance": "gauss:std=1:hold=0.01"}):
+            with pytest.raises(jaxetc.InputError, match="both sampled .* and has a dwell time"):
+                jaxetc.simulate(d, [1, 0, 0, 0, 0, 0], horizon=0.1, **kw)
+    finally:
+        rules.unregister("sampled_with_dwell")
+
+
 def _same_rows(a, b):
     for k in ("n_events", "t_first", "t_last", "iet_min", "iet_max", "status"):
         np.testing.assert_array_equal(a.rows[k], b.rows[k], err_msg=k)

@@ -242,6 +242,11 @@ class HybridSystem:
         if mode is not None and rules.canonical(tr.get("kind", rules.DEFAULT), "trigger.kind") != kind:
             tr = {}  # another rule than the document's: its parameters are not this one's
         scheme = rules.rule_for(kind, tr, sigma=sigma, eps=eps, h=h)
+        if scheme.sampled and scheme.uses_dwell:  # a plug-in's (the built-in rules refuse T with h)
+            raise InputError(
+                f"trigger.kind: the rule {kind} is both sampled (a period h) and has a dwell time T; the simulator "
+                "takes one of them (its sampled kernel has no dwell time)"
+            )
         if design.lacks_gain_for(kind):
             raise InputError(
                 f"--mode: the rule {kind} reads rule (14)'s gamma and eps1 from the design, and this design's trigger "
@@ -280,11 +285,6 @@ class HybridSystem:
         mem = scheme.memory(design, cl, nz)
         aug = None
         if env is not None:
-            if scheme.sampled and scheme.uses_dwell:
-                raise InputError(
-                    f"--disturbance/--noise: the rule {kind} has both a sampling period and a dwell time, which a "
-                    "disturbance or noise does not take yet (one of them does)"
-                )
             E = design.plant.disturbance_input
             aug = environment.augment(cl, E, design.plant.n, env)
             rate = float(np.max(np.abs(aug.Sa), initial=0.0))
