@@ -122,7 +122,7 @@ def test_optimize_worker_pins_itself(monkeypatch):
 
     monkeypatch.delenv("JAXETC_NO_PIN", raising=False)
     code = (
-        "import os, threading; from jaxetc.studies.optimize import _worker_env; _worker_env(1, 2); "
+        "import os, threading; from jaxetc.studies.optimize.runners import _worker_env; _worker_env(1, 2); "
         "t = threading.Thread(target=lambda: print(sorted(os.sched_getaffinity(0)))); t.start(); t.join(); "
         "print(os.environ['XLA_FLAGS'])"
     )
@@ -165,7 +165,9 @@ def test_small_optimize_on_a_cluster_equals_one_machine(client, tmp_path):
     )
     import optuna
 
-    done = [t for t in optuna.load_study(study_name="optimize", storage=res.storage).get_trials() if O._counted(t)]
+    done = [
+        t for t in optuna.load_study(study_name="optimize", storage=res.storage).get_trials() if O.storage._counted(t)
+    ]
     assert len(done) == 6 and res.best is not None and res.best.certified
     assert not any(t.user_attrs["worker"].endswith(f":{os.getpid()}") for t in done)  # all ran on the workers
     plant = jaxetc.donkers2012()
@@ -174,7 +176,7 @@ def test_small_optimize_on_a_cluster_equals_one_machine(client, tmp_path):
     for t in complete:
         d = O.candidate(plant, t.params)
         assert d.T == pytest.approx(t.user_attrs["design"]["T"], rel=1e-12)
-        here = O._evaluate(d, res.config, 0, 20, devices=1)
+        here = O.objective._evaluate(d, res.config, 0, 20, devices=1)
         for k in O.FIGURES:
             assert here[k] == pytest.approx(t.user_attrs["figures"][k], rel=1e-12), k
 

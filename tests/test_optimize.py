@@ -36,7 +36,7 @@ def _study(url, name="optimize"):
 
 
 def _counted(study):
-    return sorted((t for t in study.get_trials() if O._counted(t)), key=lambda t: t.number)
+    return sorted((t for t in study.get_trials() if O.storage._counted(t)), key=lambda t: t.number)
 
 
 def _signature(t):
@@ -194,14 +194,14 @@ def test_resumed_after_a_kill_equals_an_uninterrupted_run(tmp_path):
     script = textwrap.dedent(f"""
         import time
         from jaxetc.studies import optimize as O
-        real, calls = O.candidate, [0]
+        real, calls = O.objective.candidate, [0]
         def candidate(*a, **k):
             calls[0] += 1
             if calls[0] == {stop_at}:
                 open({str(marker)!r}, "w").close()
                 time.sleep(600)
             return real(*a, **k)
-        O.candidate = candidate
+        O.objective.candidate = candidate  # the trial's (studies/optimize/objective.py)
         O.optimize("donkers2012", constraints=["decay_rate<=-0.15"], trials={budget}, seed=5,
                    storage={_url(killed)!r}, samples={SMALL["samples"]}, horizon={SMALL["horizon"]})
     """)
@@ -251,7 +251,7 @@ def test_resumed_after_a_kill_equals_an_uninterrupted_run(tmp_path):
 
 def test_ctrl_c_fails_the_running_trial_which_is_retried(tmp_path, monkeypatch):
     url = _url(tmp_path / "s.db")
-    real, calls = O.candidate, [0]
+    real, calls = O.objective.candidate, [0]
 
     def interrupted(*a, **k):
         calls[0] += 1
@@ -259,12 +259,12 @@ def test_ctrl_c_fails_the_running_trial_which_is_retried(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(O, "candidate", interrupted)
+    monkeypatch.setattr(O.objective, "candidate", interrupted)  # the trial's
     with pytest.raises(KeyboardInterrupt):
         O.optimize("donkers2012", trials=4, seed=2, storage=url, **SMALL)
     st = _study(url)
     assert [t.state.name for t in st.get_trials()][-1] == "FAIL" and len(_counted(st)) == 2
-    monkeypatch.setattr(O, "candidate", real)
+    monkeypatch.setattr(O.objective, "candidate", real)
     res = O.optimize("donkers2012", trials=4, seed=2, storage=url, **SMALL)
     st = _study(url)
     done = _counted(st)

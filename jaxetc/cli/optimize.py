@@ -29,7 +29,7 @@ def _own_outputs(out: Path, storage: str, study: str) -> bool:
         o = docs[0]["info"]["optimize"]
     except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError):
         return False
-    return o.get("storage") == O._public_url(storage) and o.get("study") == study
+    return o.get("storage") == O.storage._public_url(storage) and o.get("study") == study
 
 
 def _paths(a, storage=None):
@@ -80,7 +80,7 @@ def cmd_optimize(a):
     from ..outputs import dumps
     from ..studies import optimize as O
 
-    O._optuna()  # the optional extra, before any work
+    O.storage._optuna()  # the optional extra, before any work
     constraints = [O.parse_constraint(c) for c in (a.constraint or [])]
     pareto = O.parse_pareto(a.pareto) if a.pareto is not None else None
     if pareto is not None and a.maximize is not None:
@@ -91,7 +91,7 @@ def cmd_optimize(a):
     out = Path(a.out if a.out is not None else "optimize.json")
     storage = a.storage if a.storage is not None else O.default_storage(out)
     out, files = _paths(a, storage)
-    if a.cluster and O._is_sqlite(storage) and not a.cluster.startswith("local:"):
+    if a.cluster and O.storage._is_sqlite(storage) and not a.cluster.startswith("local:"):
         host = a.cluster.split("://", 1)[-1].split(":", 1)[0]
         if host not in ("localhost", "127.0.0.1", "::1"):
             raise InputError(
@@ -160,7 +160,7 @@ def cmd_optimize(a):
         f"{c['feasible']} feasible, {c['not_certified']} without a certified design, {c['not_simulated']} with T "
         f"below a bound, {c['failed']} failed; {c['retried']} retried; {res.wall_s:.0f} s"
     )
-    print(f"  study {res.study!r} in {O._public_url(res.storage)}")
+    print(f"  study {res.study!r} in {O.storage._public_url(res.storage)}")
     hdr = f"  {'':<16} {'T':>9} {'tau_avg':>9} {'tau_min':>9} {'cost':>10} {'cost/cont':>8} {'decay':>8}"
     if pareto is None:
         b, o = res.best, res.best.info["optimize"]
