@@ -137,6 +137,27 @@ def test_draws_do_not_depend_on_chunks_or_devices():
     assert not np.array_equal(a.rows["l2_w"], c.rows["l2_w"])
 
 
+def test_the_continuous_baseline_does_not_depend_on_its_blocks_or_devices():
+    """`sim.baseline` runs the conditions in blocks of `BLOCK` over the devices: a condition's baseline is the same
+    bits whichever block, companions and device count it has (more conditions than a block, against a few alone)."""
+    from jaxetc.environment import parse_environment
+    from jaxetc.sim import baseline
+    from jaxetc.sim.system import HybridSystem
+
+    sysm = HybridSystem.from_design(
+        design(), env=parse_environment("gauss:std=1:hold=0.01", "uniform:std=0.01:hold=0.02", explicit=True)
+    )
+    n = baseline.BLOCK + 7
+    z = jaxetc.sample_ball(n, sysm.nz, 5.0, seed=3)
+    q = sysm.queue_rows(z, np.ones(n), np.arange(n), 0)
+    every = sysm.cost_continuous(z, 0.5, queue=q, devices=2)
+    some = [0, baseline.BLOCK - 1, baseline.BLOCK, n - 1]
+    alone = sysm.cost_continuous(z[some], 0.5, queue=q[some], devices=1)
+    np.testing.assert_array_equal(every[some], alone)
+    np.testing.assert_array_equal(every, sysm.cost_continuous(z, 0.5, queue=q, devices=1))
+    assert np.all(np.isfinite(every)) and np.all(every > 0)
+
+
 def test_kernel_draws_are_the_documented_ones():
     """The kernel's held values after a boundary are `environment.held_value`'s: with a constant input (no feedback
     effect on w), l2_w over two intervals is w_0^2 h + w_1^2 h for the documented draws of both models."""

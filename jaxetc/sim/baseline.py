@@ -56,10 +56,10 @@ def pieces(env: environment.Environment, horizon: float, longest: float) -> tupl
     return lens, new
 
 
-def continuous_cost(system, queue: np.ndarray, horizon: float) -> np.ndarray:
+def continuous_cost(system, queue: np.ndarray, horizon: float, devices: int = 1) -> np.ndarray:
     """The continuous-feedback cost over `[0, horizon]` per condition, from the kernel's queue rows `queue`
     (`HybridSystem.queue_rows`: the initial states `(x, e, a)` with the environment's first draws, and the
-    conditions' keys as the last `channel.KEY_PARTS` columns)."""
+    conditions' keys as the last `channel.KEY_PARTS` columns), on `devices` devices."""
     jaxconf.configure()  # once, before the first array (a no-op after that)
     aug, env = system.aug, system.env
     nx, nz, na = system.nx, system.nz, aug.na
@@ -92,12 +92,29 @@ def continuous_cost(system, queue: np.ndarray, horizon: float) -> np.ndarray:
         )
         held.append((name, stream, tuple(int(i) - nz + nx for i in idx), nd, term.kind, model))
     xs = (which.astype(np.int64),) + tuple(new[name] for name, *_ in held)
-    return np.asarray(_scan(tuple(held))(jnp.asarray(Phi), jnp.asarray(K), jnp.asarray(f0), jnp.asarray(kparts), xs))
+    # blocks of BLOCK conditions (the scan's state stays in cache; every condition is computed in a block of the
+    # same shape, so its cost does not depend on the chunk or the devices), spread over the devices
+    ndev = max(1, int(devices))
+    N = f0.shape[1]
+    nblk = -(-N // BLOCK)
+    per = -(-nblk // ndev)  # blocks per device
+    tot = per * ndev * BLOCK
+
+    def blocks(a):  # (r, N) -> (ndev, per, r, BLOCK), padded with zeros (finished with the padding)
+        a = np.concatenate([a, np.zeros((a.shape[0], tot - N), a.dtype)], axis=1)
+        return a.reshape(a.shape[0], ndev, per, BLOCK).transpose(1, 2, 0, 3)
+
+    out = _scan(tuple(held), ndev)(jnp.asarray(Phi), jnp.asarray(K), blocks(f0), blocks(kparts), xs)
+    return np.asarray(out).reshape(-1)[:N]
+
+
+BLOCK = 1024  # conditions per block of the baseline's scan
 
 
 @functools.cache
-def _scan(held: tuple):
-    """The jitted scan for one set of held signals (their kinds, indices and models are constants)."""
+def _scan(held: tuple, ndev: int):
+    """The jitted scan for one set of held signals (their kinds, indices and models are constants), over the blocks
+    of conditions of each device (`lax.map`), on `ndev` devices (`jax.pmap`, as the kernel)."""
 
     def run(Phi, K, f0, kparts, xs):
         dt = f0.dtype
@@ -120,4 +137,7 @@ def _scan(held: tuple):
         (_, cost), _ = jax.lax.scan(body, (f0, jnp.zeros((N,), dt)), xs)
         return cost
 
-    return jax.jit(run)
+    def per_device(Phi, K, f0b, kb, xs):
+        return jax.lax.map(lambda fk: run(Phi, K, fk[0], fk[1], xs), (f0b, kb))
+
+    return jax.pmap(per_device, in_axes=(None, None, 0, 0, None))

@@ -227,7 +227,7 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     per = {k: v[:cnt] for k, v in out["per"].items()}
     info = {"horizon": spec["horizon"], "z0_norm2": norm2}
     if spec["control"]:
-        info["cost_continuous_normalised"] = system.cost_continuous(zn0, spec["horizon"], queue=queue)
+        info["cost_continuous_normalised"] = system.cost_continuous(zn0, spec["horizon"], queue=queue, devices=ndev)
     rows = {}
     for a in cfg.accumulators():
         rows.update(a.rows(per, info))
