@@ -13,6 +13,7 @@ the true state) restricted to `e = 0`. One `lax.scan` over the pieces, vectorise
 from __future__ import annotations
 
 import functools
+import time
 
 import jax
 import jax.numpy as jnp
@@ -56,10 +57,13 @@ def pieces(env: environment.Environment, horizon: float, longest: float) -> tupl
     return lens, new
 
 
-def continuous_cost(system, queue: np.ndarray, horizon: float, devices: int = 1) -> np.ndarray:
+def continuous_cost(
+    system, queue: np.ndarray, horizon: float, devices: int = 1, timing: dict | None = None
+) -> np.ndarray:
     """The continuous-feedback cost over `[0, horizon]` per condition, from the kernel's queue rows `queue`
     (`HybridSystem.queue_rows`: the initial states `(x, e, a)` with the environment's first draws, and the
-    conditions' keys as the last `channel.KEY_PARTS` columns), on `devices` devices."""
+    conditions' keys as the last `channel.KEY_PARTS` columns), on `devices` devices. `timing`: a dict to which
+    the seconds spent compiling are added (`"compile_s"`: the run's throughput leaves them out, as the kernel's)."""
     jaxconf.configure()  # once, before the first array (a no-op after that)
     aug, env = system.aug, system.env
     nx, nz, na = system.nx, system.nz, aug.na
@@ -104,8 +108,18 @@ def continuous_cost(system, queue: np.ndarray, horizon: float, devices: int = 1)
         a = np.concatenate([a, np.zeros((a.shape[0], tot - N), a.dtype)], axis=1)
         return a.reshape(a.shape[0], ndev, per, BLOCK).transpose(1, 2, 0, 3)
 
-    out = _scan(tuple(held), ndev)(jnp.asarray(Phi), jnp.asarray(K), blocks(f0), blocks(kparts), xs)
-    return np.asarray(out).reshape(-1)[:N]
+    args = (jnp.asarray(Phi), jnp.asarray(K), blocks(f0), blocks(kparts), xs)
+    key = (tuple(held), ndev, tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(args)))
+    fn = _COMPILED.get(key)
+    if fn is None:  # compiled ahead of time, so that its time is known
+        t0 = time.perf_counter()
+        fn = _COMPILED[key] = _scan(tuple(held), ndev).lower(*args).compile()
+        if timing is not None:
+            timing["compile_s"] = timing.get("compile_s", 0.0) + time.perf_counter() - t0
+    return np.asarray(fn(*args)).reshape(-1)[:N]
+
+
+_COMPILED: dict = {}  # (signals, devices, shapes) -> the compiled scan
 
 
 BLOCK = 1024  # conditions per block of the baseline's scan

@@ -160,19 +160,24 @@ class HybridSystem:
         return base
 
     def cost_continuous(
-        self, z0: np.ndarray, horizon: float, queue: np.ndarray | None = None, devices: int = 1
+        self,
+        z0: np.ndarray,
+        horizon: float,
+        queue: np.ndarray | None = None,
+        devices: int = 1,
+        timing: dict | None = None,
     ) -> np.ndarray:
         """The cost of the same controller from the same `x(0) = (xp, xc)(0)` with continuous feedback
         (`e = 0` throughout): `x(0)' W(H) x(0)`, `W` the finite-horizon Gramian of `A1` for
         `diag(Q, Cc' R Cc)` (`tables.finite_horizon_gramian`). With a disturbance or noise, the same loop driven by
         the same signals (the conditions' own draws: `queue`, the kernel's queue rows `queue_rows`, is needed then),
-        `sim.baseline.continuous_cost`, on `devices` devices."""
+        `sim.baseline.continuous_cost`, on `devices` devices (its compile time added to `timing["compile_s"]`)."""
         if self.env is not None:
             if queue is None:
                 raise ValueError("cost_continuous: a run under a disturbance or noise needs the queue rows")
             from . import baseline  # JAX, imported only here: this module stays NumPy
 
-            return baseline.continuous_cost(self, queue, horizon, devices)
+            return baseline.continuous_cost(self, queue, horizon, devices, timing)
         cl = closed_loop(self.design.plant, self.design.controller)
         n = self.design.plant.n
         Qx = np.zeros((self.nx, self.nx))

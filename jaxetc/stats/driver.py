@@ -227,7 +227,11 @@ def run_chunk(spec: dict, index: int, on_progress=None) -> dict:
     per = {k: v[:cnt] for k, v in out["per"].items()}
     info = {"horizon": spec["horizon"], "z0_norm2": norm2}
     if spec["control"]:
-        info["cost_continuous_normalised"] = system.cost_continuous(zn0, spec["horizon"], queue=queue, devices=ndev)
+        timing: dict = {}
+        info["cost_continuous_normalised"] = system.cost_continuous(
+            zn0, spec["horizon"], queue=queue, devices=ndev, timing=timing
+        )
+        compile_s += timing.get("compile_s", 0.0)  # the baseline's own (a run under a signal)
     rows = {}
     for a in cfg.accumulators():
         rows.update(a.rows(per, info))
@@ -716,9 +720,12 @@ def monte_carlo(
         if ex is None:
             for i in todo:
                 bar.status("compiling the kernel" if i == todo[0] else "")
+                t_call = time.perf_counter()
                 res = run_chunk(spec, i, on_progress=bar.update_to)
                 if i == todo[0]:
-                    t_start = time.perf_counter() - res["wall_s"]  # wall time excludes compilation
+                    # the wall time excludes the compilation (the kernel's and the baseline's), nothing else: the
+                    # first chunk's host work (its baseline, its rows) counts as every other chunk's
+                    t_start = t_call + res["compile_s"]
                 if store is not None:
                     store.save(res)
                 arrive(res)
