@@ -8,7 +8,8 @@ held value (the same instants for every condition: `environment.boundary`) the h
 interval's values (`parts.held_values`, the kernel's draws). Over a piece of length `s` from `f`, the cost's
 integral is `f' K(s) f` and the state at its end `expm(Mc s) f` (Van Loan, `tables.van_loan`, exact for the linear
 flow: no step-size error), `K` for the cost form the kernel uses (`params["Qc"]`, `xp' Q xp + uhat' R uhat` of
-the true state) restricted to `e = 0`. One `lax.scan` over the pieces, vectorised over the conditions."""
+the true state) restricted to `e = 0`. One `lax.scan` over the pieces, vectorised over a block of `BLOCK`
+conditions; the blocks run one after the other on each device (`lax.map`), the devices side by side (`pmap`)."""
 
 from __future__ import annotations
 
