@@ -158,6 +158,27 @@ def test_the_continuous_baseline_does_not_depend_on_its_blocks_or_devices():
     assert np.all(np.isfinite(every)) and np.all(every > 0)
 
 
+def test_the_step_under_a_held_signal_is_its_shortest_hold():
+    """A continuously checked rule under a held random signal steps at most the shortest hold (a hair longer: a
+    piece ends at each boundary anyway), so its series and polynomial take a lower degree; a given `h`, a sampled
+    rule's period, a sine alone and a zero signal (the nominal kernel) keep theirs."""
+    from jaxetc.environment import parse_environment
+    from jaxetc.sim.system import HybridSystem
+
+    d = jaxetc.load_design("paper-21b")
+    nominal = HybridSystem.from_design(d)
+
+    def hsys(w, v=None, **kw):
+        return HybridSystem.from_design(d, env=parse_environment(w, v, explicit=True), **kw)
+
+    a = hsys("gauss:std=1:hold=0.01", "uniform:std=0.1:hold=0.007")
+    assert 0.007 < a.h <= 0.007 * (1 + 1e-8) and a.degree < nominal.degree
+    assert hsys("gauss:std=1:hold=0.01", h=0.02).h == 0.02
+    assert hsys("sine:amp=1:freq=2").h == nominal.h
+    assert hsys("gauss:std=0:hold=0.01").h == nominal.h
+    assert hsys("gauss:std=1:hold=0.001", mode="petc", h=0.005).params["period"] == 0.005
+
+
 def test_kernel_draws_are_the_documented_ones():
     """The kernel's held values after a boundary are `environment.held_value`'s: with a constant input (no feedback
     effect on w), l2_w over two intervals is w_0^2 h + w_1^2 h for the documented draws of both models."""

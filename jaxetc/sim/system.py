@@ -300,6 +300,16 @@ class HybridSystem:
                     f"--disturbance/--noise: a signal's rate ({rate:.3g} rad/s: a sine's 2 pi freq, a low-pass's "
                     f"2 pi cut-off) is beyond what the simulator follows (at most {MAX_SIGNAL_RATE:.0e} rad/s)"
                 )
+            holds = [
+                float(sig.held.get("hold"))
+                for sig in (env.disturbance, env.noise)
+                if sig is not None and sig.held is not None and sig.held.random
+            ]
+            if holds and not user_h and not scheme.sampled:
+                # a piece ends at every boundary of a held value anyway: a step no longer than the shortest hold
+                # (and a hair longer, so that t + h never ends a piece just short of a boundary) costs no piece
+                # more, and the series and the trigger's polynomial need a lower degree over it
+                h = min(h, min(holds) * (1.0 + 1e-9))
             # the trigger reads (x + Xv v, e) (jaxetc.environment.augment), the cost the true state
             Qs = [aug.Tm.T @ Q @ aug.Tm for Q in Qs]
             if mem is not None:
