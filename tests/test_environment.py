@@ -512,12 +512,12 @@ def test_a_delay_under_a_disturbance_and_noise(mode, period, d):
     assert b.cost == pytest.approx(a.cost, rel=eps) and b.decay_rate == pytest.approx(a.decay_rate, rel=eps)
 
 
-def _slack_at_transmissions(d, tr, delayed):
+def _slack_at_transmissions(d, tr, delayed, noise):
     """Rule (14)'s `phi = gamma^2 |e|^2 - eps1 |y|^2` as the trigger reads it (`y + v`, `y_hat - (y + v)`) just
     before each transmission of a sampled trajectory, from its columns alone: with a delay nothing changes at a
     transmission (its row); without, the held values before it are those of the grid row before (`y_hat = y + e_y`,
     `u_hat`, constant between transmissions). Returns the times, phi, `|z|^2` as the trigger reads it, whether the
-    transmission waited past T and whether it is at a boundary of the noise's hold (where phi may jump above 0)."""
+    transmission waited past T and whether it is at a boundary of the hold of `noise` (where phi may jump above 0)."""
     from jaxetc.model import closed_loop
 
     cl = closed_loop(d.plant, d.controller)
@@ -538,7 +538,7 @@ def _slack_at_transmissions(d, tr, delayed):
     size = np.sum(x[ev] ** 2, 1) + np.sum(em**2, 1) + np.sum(v[ev] ** 2, 1)
     te = t[ev]
     wait = np.diff(np.concatenate([[0.0], te])) > d.T * (1 + 1e-9)
-    hold = env.parse_signal("gauss:std=0.05:hold=0.007").held.get("hold")
+    hold = env.parse_signal(noise).held.get("hold")
     on_b = np.abs(te / hold - np.round(te / hold)) <= 1e-9
     return te, phi, size, wait, on_b
 
@@ -557,7 +557,7 @@ def test_the_sampled_trajectory_of_a_delay_and_a_dynamic_rule_under_signals(kind
     r = simulate(d, Z0, horizon=0.3, disturbance=w, noise=v, delay=delay, dt=0.001)
     tr = r.trajectory
     np.testing.assert_array_equal(np.asarray(tr["t"])[tr["transmission"] == 1], r.event_times)
-    te, phi, size, wait, on_b = _slack_at_transmissions(d, tr, delay is not None)
+    te, phi, size, wait, on_b = _slack_at_transmissions(d, tr, delay is not None, v)
     assert wait.sum() >= 8 and r.n_events > 20
     from jaxetc.model import closed_loop
 

@@ -13,7 +13,6 @@ conditions; the blocks run one after the other on each device (`lax.map`), the d
 
 from __future__ import annotations
 
-import functools
 import time
 
 import jax
@@ -126,10 +125,10 @@ _COMPILED: dict = {}  # (signals, devices, shapes) -> the compiled scan
 BLOCK = 1024  # conditions per block of the baseline's scan
 
 
-@functools.cache
 def _scan(held: tuple, ndev: int):
-    """The jitted scan for one set of held signals (their kinds, indices and models are constants), over the blocks
-    of conditions of each device (`lax.map`), on `ndev` devices (`jax.pmap`, as the kernel)."""
+    """The scan for one set of held signals (their kinds, indices and models are constants), over the blocks of
+    conditions of each device (`lax.map`), on `ndev` devices (`jax.pmap`, as the kernel); compiled once per set of
+    signals, devices and shapes by `continuous_cost` (`_COMPILED`)."""
 
     def run(Phi, K, f0, kparts, xs):
         dt = f0.dtype

@@ -411,20 +411,19 @@ def make_kernel(cfg: Cfg):
         P = (p["WM"] @ jnp.stack(prods)).reshape(nn, D1, N) - off[:, :, None] * p["off_basis"][0][None, :, None]
         if cfg.memory:
             P = P - L.eta[:, None, :] * p["mem_ex"][None, :, None]
+
+        def powers(x):  # (D1, N): x^0 .. x^deg, for the coefficients of p(x sigma)
+            xp = [jnp.ones_like(x)]
+            for _ in range(deg):
+                xp.append(xp[-1] * x)
+            return jnp.stack(xp)[None]
+
         if merged:
             # |the shift's rounding| on the checked part (below): at most 4 D1 eps sum_k |c_k| r^k, with
             # C(k, j) alpha^(k-j) beta^j summing to (alpha + beta)^k = r^k <= 1 over j
-            rp = [jnp.ones_like(r)]
-            for _ in range(deg):
-                rp.append(rp[-1] * r)
-            shift_err = jnp.where(
-                s0 > 0, 4 * D1 * jnp.finfo(dt).eps * parts.rows_sum(jnp.abs(P) * jnp.stack(rp)[None], 1), 0.0
-            )
+            shift_err = jnp.where(s0 > 0, 4 * D1 * jnp.finfo(dt).eps * parts.rows_sum(jnp.abs(P) * powers(r), 1), 0.0)
             P = parts.taylor_shift(P, s0 / h)  # p(alpha + x) in sigma = s / h, alpha = s0 / h (exact where s0 = 0)
-        rp = [jnp.ones_like(rc)]
-        for _ in range(deg):
-            rp.append(rp[-1] * rc)
-        P = P * jnp.stack(rp)[None]  # p(rc sigma): the checked part in its own sigma in [0, 1]
+        P = P * powers(rc)  # p(rc sigma): the checked part in its own sigma in [0, 1]
         Bc = jnp.einsum("jm,qmn->qjn", p["Bmat"], P)
         pa = Bc[:, 0]
         pb = Bc[:, deg]
