@@ -6,6 +6,8 @@ maps a function over work items (results as they finish, in any order) and cance
 
 - `InProcess`: this process, one item after another (what runs when no executor is given);
 - `Futures`: a `concurrent.futures.Executor` (a process pool, `Client.get_executor()` of Dask);
+- `Processes`: `workers` processes of this machine, spawned (each its own Python and JAX), each first running
+  `initializer(index, workers)` (its devices, its cores); an interrupted map ends them at once;
 - `Dask`: a `dask.distributed.Client` (the optional extra `jaxetc[cluster]`): the shared argument is sent to
   every worker once (`scatter`), a chunk of a worker that dies is recomputed (`retries`).
 
@@ -23,7 +25,7 @@ from typing import Any
 
 from .errors import InputError
 
-__all__ = ["Executor", "InProcess", "Futures", "Dask", "as_executor"]
+__all__ = ["Executor", "InProcess", "Futures", "Processes", "Dask", "as_executor"]
 
 
 class Executor(abc.ABC):
@@ -80,6 +82,94 @@ class Futures(Executor):
     def cancel(self) -> None:
         for f in self._futures:
             f.cancel()
+
+
+def _process_init(counter, workers, initializer):
+    """The first thing a `Processes` worker runs: Ctrl-C is the parent's to handle (it ends the workers), then
+    the caller's initializer with this worker's index."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    with counter.get_lock():
+        index = counter.value
+        counter.value += 1
+    if initializer is not None:
+        initializer(index, workers)
+
+
+class Processes(Executor):
+    """`workers` spawned processes of this machine. `initializer(index, workers)` (a module-level function) runs
+    first in each, before anything imports JAX there: it sets the worker's XLA devices and its cores. Closing a map
+    early (an exception, Ctrl-C in the parent) cancels what has not started and ends the workers (terminated, not
+    waited for); `close()` ends them after a complete run."""
+
+    def __init__(self, workers: int, initializer: Callable[[int, int], None] | None = None, devices_per_worker=1):
+        import multiprocessing as mp
+        import sys
+        from multiprocessing import resource_tracker
+
+        self.workers = max(1, int(workers))
+        self.devices_per_worker = devices_per_worker
+        # the pool's queues are semaphores, which the resource tracker (a process of its own) cleans up after a
+        # run cut short by Ctrl-C, with a warning on stderr: it is started with warnings off
+        sys.warnoptions.append("ignore")
+        try:
+            resource_tracker.ensure_running()
+        finally:
+            sys.warnoptions.remove("ignore")
+        ctx = mp.get_context("spawn")
+        self.pool = cf.ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=ctx,
+            initializer=_process_init,
+            initargs=(ctx.Value("i", 0), self.workers, initializer),
+        )
+        self._futures: list[cf.Future] = []
+
+    def map_unordered(self, fn, shared, items):
+        futs = self._futures = [self.pool.submit(fn, shared, item) for item in items]
+        try:
+            for f in cf.as_completed(futs):
+                yield f.result()
+        except BaseException:
+            self.stop()
+            raise
+        finally:
+            self.cancel()
+
+    def cancel(self) -> None:
+        for f in self._futures:
+            f.cancel()
+
+    def stop(self) -> None:
+        """Cancel what has not started and end the worker processes now (Ctrl-C must not leave them running, nor
+        make the exit wait for the work they are doing). The processes are taken before `shutdown`, which forgets
+        them."""
+        procs = list((getattr(self.pool, "_processes", None) or {}).values())
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            try:
+                p.terminate()
+            except Exception:  # already gone
+                pass
+        for p in procs:
+            try:
+                p.join(timeout=2.0)
+                if p.is_alive():
+                    p.kill()
+                    p.join(timeout=1.0)
+            except Exception:  # already gone
+                pass
+
+    def close(self) -> None:
+        """End the workers once their work is done."""
+        self.pool.shutdown()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, *_):
+        self.stop() if kind is not None else self.close()
 
 
 class Dask(Executor):

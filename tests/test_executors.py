@@ -91,3 +91,53 @@ def test_as_executor_passes_executors_through():
         assert isinstance(f, Futures) and f.workers == 2
     finally:
         pool.shutdown()
+
+
+def _index_and_pid(_shared, item):
+    import os
+
+    return item, int(os.environ["JAXETC_TEST_WORKER"]), os.getpid()
+
+
+def _set_index(index, workers):
+    import os
+
+    os.environ["JAXETC_TEST_WORKER"] = f"{index}"
+
+
+def _sleep_then_pid(_shared, item):
+    import os
+    import time
+
+    if item:
+        time.sleep(60)
+    return os.getpid()
+
+
+def test_processes_run_their_initializer_once_each_with_its_index():
+    from jaxetc.executors import Processes
+
+    with Processes(2, _set_index) as ex:
+        got = sorted(ex.map_unordered(_index_and_pid, None, range(6)))
+    assert [g[0] for g in got] == list(range(6))
+    assert {g[1] for g in got} <= {0, 1}  # an index of its own per process, 0 and 1
+    by_pid = {}
+    for _, index, pid in got:
+        by_pid.setdefault(pid, set()).add(index)
+    assert all(len(v) == 1 for v in by_pid.values()) and len({min(v) for v in by_pid.values()}) == len(by_pid)
+
+
+def test_processes_are_ended_at_once_when_the_consumer_stops():
+    import os
+    import time
+
+    from jaxetc.executors import Processes
+
+    ex = Processes(2)
+    it = ex.map_unordered(_sleep_then_pid, None, [0, 1, 1])
+    pid = next(it)  # one task finished; two sleep for a minute
+    procs = list(ex.pool._processes.values())
+    t0 = time.perf_counter()
+    it.close()  # as an exception or Ctrl-C in the consumer does
+    assert time.perf_counter() - t0 < 20
+    assert all(not p.is_alive() for p in procs) and pid != os.getpid()

@@ -2,8 +2,8 @@
 
 Each point: co-design (certified), then Monte Carlo with the same initial conditions for every point
 (common random numbers: differences between points are not sampling noise), with the control figures
-(cost, cost ratio, decay rate) beside the transmissions. Points run through an executor interface
-(`concurrent.futures`): a local process pool (`workers`) or a Dask cluster's (`executor`), one code path.
+(cost, cost ratio, decay rate) beside the transmissions. Points run through an executor (`jaxetc.executors`):
+spawned local processes (`workers`, `Processes`) or the given one (`executor`: a Dask cluster), one code path.
 Rows are appended to `DIR/sweep.csv` as they finish (one `write` of a whole line, flushed and fsynced); a
 rerun with the same arguments skips the points already there, and a partial last line left by a kill is
 dropped. When the sweep completes, the file is rewritten (atomically) sorted by point, so the result does
@@ -27,7 +27,7 @@ import numpy as np
 from .. import checks
 from ..document import load_plant
 from ..errors import InputError
-from ..executors import Futures, as_executor
+from ..executors import Processes, as_executor
 from ..outputs import MARK, dumps, write_text
 
 __all__ = ["sweep", "parse_weights", "COLUMNS", "read_rows"]
@@ -197,46 +197,9 @@ def _run_point(_shared, args):
     return _point(args)
 
 
-def _worker_init():
+def _worker_init(index: int, workers: int) -> None:
+    """A sweep's worker process: one XLA device (the parent's device count is not inherited)."""
     os.environ.setdefault("JAXETC_NO_HOST_DEVICES", "1")
-
-
-def local_executor(workers: int):
-    """A pool of `workers` processes (spawned: each its own JAX, on one XLA device)."""
-    import multiprocessing as mp
-    import sys
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import resource_tracker
-
-    # the pool's queues are semaphores, which the resource tracker (a process of its own) cleans up after a
-    # run cut short by Ctrl-C, with a warning on stderr: it is started with warnings off
-    sys.warnoptions.append("ignore")
-    try:
-        resource_tracker.ensure_running()
-    finally:
-        sys.warnoptions.remove("ignore")
-    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init)
-
-
-def _stop(executor):
-    """Cancel what has not started and end the worker processes (Ctrl-C must not leave them running, nor
-    make the exit wait for the points they are solving). The processes are taken before `shutdown`, which
-    forgets them."""
-    procs = list((getattr(executor, "_processes", None) or {}).values())
-    executor.shutdown(wait=False, cancel_futures=True)
-    for p in procs:
-        try:
-            p.terminate()
-        except Exception:  # already gone
-            pass
-    for p in procs:
-        try:
-            p.join(timeout=2.0)
-            if p.is_alive():
-                p.kill()
-                p.join(timeout=1.0)
-        except Exception:  # already gone
-            pass
 
 
 def sweep(
@@ -358,20 +321,12 @@ def sweep(
             for a in todo:
                 emit(_point(a))
         else:
-            pool = local_executor(workers) if ex is None else None
-            runner = ex if ex is not None else Futures(pool, workers)
-            try:
-                for row in runner.map_unordered(
-                    _run_point, None, [(a[0], a[1], a[2], {**a[3], "devices": 1}, a[4], a[5]) for a in todo]
-                ):
-                    emit(row)
-            except BaseException:
-                if pool is not None:
-                    _stop(pool)
-                raise
-            else:
-                if pool is not None:
-                    pool.shutdown()
+            runner = ex if ex is not None else Processes(workers, _worker_init)
+            items = [(a[0], a[1], a[2], {**a[3], "devices": 1}, a[4], a[5]) for a in todo]
+            for row in runner.map_unordered(_run_point, None, items):
+                emit(row)
+            if isinstance(runner, Processes):
+                runner.close()
     finally:
         bar.close()
     rows = list(done.values()) + [{c: _fmt(r[c]) for c in COLUMNS} for r in results]

@@ -54,10 +54,11 @@ import numpy as np
 
 from ... import checks
 from ...errors import InputError, JaxetcError
+from ...executors import Processes, as_executor
 from .constraints import Constraint, _feasible, parse_constraint, parse_pareto
 from .objective import _conditions_record, _environment_record, _evaluate
 from .result import OptimizeResult, _closest, _largest_T, _summary, front_document, pareto_csv, pareto_plot, study_plots
-from .runners import _open_study, _run_cluster, _run_local, _run_trials
+from .runners import _open_study, _run_trials, _worker_env, run_on
 from .space import DYNAMIC_SPACE, FIGURES, LAM_RANGE, MAXIMIZABLE, RULES, SPACE, THETA_RANGE, _params_doc, candidate
 from .storage import (
     MAX_RETRIES,
@@ -279,11 +280,20 @@ def optimize(
         while _n_counted(st) < trials and rounds < 1 + MAX_RETRIES:
             rounds += 1
             if client is not None:
-                _run_cluster(url, study, trials, cfg, client, bar, st, workers if workers > 1 else None)
+                # as many tasks a round as `workers` asks, else one a worker of the cluster
+                run_on(
+                    as_executor(client, "client"),
+                    url,
+                    study,
+                    trials,
+                    cfg,
+                    bar,
+                    st,
+                    tasks=workers if workers > 1 else None,
+                )
             elif workers > 1:
-                codes = _run_local(url, study, trials, cfg, workers, bar, st)
-                if _n_counted(st) < trials and all(c not in (0, None) for c in codes):
-                    raise InputError(f"--workers: every worker process stopped with an error (exit codes {codes})")
+                with Processes(workers, _worker_env) as pool:
+                    run_on(pool, url, study, trials, cfg, bar, st, what="--workers")
             else:
                 _run_trials(url, study, trials, cfg, on_trial=on_trial)
             if _n_counted(st) < trials:

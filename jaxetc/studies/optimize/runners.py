@@ -1,10 +1,10 @@
-"""The study opened (or resumed) and its trials run: in this process, in spawned worker processes (one XLA
-device each) or as Dask tasks, all against the same storage."""
+"""The study opened (or resumed) and its trials run: in this process, or as tasks of an executor
+(`jaxetc.executors`: spawned local processes of one XLA device each, or a Dask cluster's workers), all against
+the same storage."""
 
 from __future__ import annotations
 
 import os
-import time
 import warnings
 
 from ...errors import InputError
@@ -106,95 +106,66 @@ def _worker_env(index: int, workers: int):
     jaxconf.pin_process(jaxconf.worker_cores(index, workers))
 
 
-def _worker_main(url, name, budget, cfg, index=0, workers=1):
-    _worker_env(index, workers)
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the workers (SIGTERM)
+def _task(shared, batch):
+    """One executor task: trials against the shared storage, `batch` of them (None: until the budget is reached).
+    Returns how many ran here, or the reason it failed (one line), so that the caller sees every task's end."""
+    url, name, budget, cfg = shared
     try:
-        _run_trials(url, name, budget, cfg, devices=1)
-    except BaseException as exc:  # one line, as the command line's errors; the parent reports the exit code
-        import sys
-
-        sys.stderr.write(
-            f"jaxetc: optimize worker {os.getpid()}: {type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}\n"
-        )
-        sys.exit(1)
+        return {"ran": _run_trials(url, name, budget, cfg, devices=1, max_trials=batch)}
+    except Exception as exc:
+        return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"}
 
 
-def _task(url, name, budget, cfg, batch):
-    """One Dask task: a batch of trials against the shared storage."""
-    return _run_trials(url, name, budget, cfg, devices=1, max_trials=batch)
+def _polled(study, bar, period=0.5):
+    """Start updating `bar` with the study's counted trials every `period` seconds (the trials run elsewhere);
+    returns the function that stops it."""
+    import threading
 
+    done = threading.Event()
 
-def _poll(study, bar, procs_alive, period=0.5):
-    while procs_alive():
+    def poll():
+        while not done.wait(period):
+            try:
+                bar.update_to(_n_counted(study))
+            except Exception:  # the storage busy for a moment: the next poll
+                pass
+
+    t = threading.Thread(target=poll, daemon=True, name="jaxetc-optimize-progress")
+    t.start()
+
+    def stop():
+        done.set()
+        t.join(timeout=5)
         bar.update_to(_n_counted(study))
-        time.sleep(period)
-    bar.update_to(_n_counted(study))
+
+    return stop
 
 
-def _run_local(url, name, budget, cfg, workers, bar, study):
-    import multiprocessing as mp
+def run_on(executor, url, name, budget, cfg, bar, study, what="--cluster", tasks=None) -> None:
+    """Trials on `executor`'s workers (a `jaxetc.executors.Executor`: spawned local processes, a Dask cluster)
+    until the study holds `budget` counted ones: each round `tasks` tasks (default one a worker), each task a batch of trials (a
+    quarter of what is left over the workers, so that a worker that is lost costs little; None, until the
+    budget, where the executor is `Processes`, whose workers are this machine's and do not come and go). A round
+    in which every task failed is an error naming the first reason; a round cut short by a lost worker
+    process ends, and the caller recovers its trial and runs the next."""
+    from concurrent.futures.process import BrokenProcessPool
 
-    ctx = mp.get_context("spawn")
-    procs = [
-        ctx.Process(target=_worker_main, args=(url, name, budget, cfg, i, workers), daemon=True) for i in range(workers)
-    ]
+    from ...executors import Processes
+
+    stop = _polled(study, bar)
     try:
-        for p in procs:
-            p.start()
-        _poll(study, bar, lambda: any(p.is_alive() for p in procs))
+        while _n_counted(study) < budget:
+            n = tasks or max(1, executor.workers)
+            left = budget - _n_counted(study)
+            batch = None if isinstance(executor, Processes) else max(1, -(-left // (4 * n)))
+            try:
+                ends = list(executor.map_unordered(_task, (url, name, budget, cfg), [batch] * n))
+            except BrokenProcessPool:  # a worker killed: its trial is retried by the caller's recovery
+                return
+            errors = [e["error"] for e in ends if "error" in e]
+            if len(errors) == len(ends) and _n_counted(study) < budget:
+                raise InputError(f"{what}: every worker's trials failed ({errors[0]})")
+            if batch is None or sum(e.get("ran", 0) for e in ends) == 0:
+                return  # to the budget already, or no task could run a trial (all over budget)
     finally:
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-        for p in procs:
-            p.join(timeout=10)
-    codes = [p.exitcode for p in procs]
-    return codes
-
-
-def _run_cluster(url, name, budget, cfg, client, bar, study, workers):
-    n = workers or max(1, len(client.scheduler_info().get("workers", {})))
-    left = budget - _n_counted(study)
-    batch = max(1, -(-left // (4 * n)))
-    futs = [
-        client.submit(
-            _task, url, name, budget, cfg, batch, pure=False, key=f"jaxetc-optimize-{name}-{i}-{time.time_ns()}"
-        )
-        for i in range(n)
-    ]
-    try:
-        while True:
-            pending = [f for f in futs if not f.done()]
-            bar.update_to(_n_counted(study))
-            if not pending:
-                if _n_counted(study) >= budget:
-                    break
-                if all(f.status == "finished" and f.result() == 0 for f in futs):
-                    break  # no task could run a trial (all over budget)
-                failed = [f for f in futs if f.status == "error"]
-                if failed and len(failed) == len(futs):
-                    exc = failed[0].exception()
-                    raise InputError(
-                        f"--cluster: every task failed ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})"
-                    )
-                futs = [
-                    client.submit(
-                        _task,
-                        url,
-                        name,
-                        budget,
-                        cfg,
-                        batch,
-                        pure=False,
-                        key=f"jaxetc-optimize-{name}-{i}-{time.time_ns()}",
-                    )
-                    for i in range(n)
-                ]
-            time.sleep(0.5)
-    finally:
-        for f in futs:
-            f.cancel()
-    bar.update_to(_n_counted(study))
+        stop()
