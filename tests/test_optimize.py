@@ -590,3 +590,24 @@ def test_ctrl_c_while_another_process_locks_the_storage_stops_at_once(tmp_path):
             proc.kill()
         lock.execute("ROLLBACK")
         lock.close()
+
+
+def test_a_round_whose_every_task_failed_is_one_error_naming_the_reason(monkeypatch):
+    from jaxetc.executors import Executor
+    from jaxetc.progress import Progress
+    from jaxetc.studies.optimize import runners
+
+    monkeypatch.setattr(runners, "_n_counted", lambda study: 0)
+    rounds = []
+
+    class Failing(Executor):
+        workers = 2
+
+        def map_unordered(self, fn, shared, items):
+            rounds.append(list(items))
+            for _ in rounds[-1]:
+                yield {"error": "ValueError: boom"}
+
+    with pytest.raises(jaxetc.InputError, match=r"^--workers: every worker's trials failed \(ValueError: boom\)$"):
+        runners.run_on(Failing(), "u", "s", 8, {}, Progress(8, "", enabled=False), None, what="--workers")
+    assert rounds == [[1, 1]]  # a batch of a quarter of what is left a worker: 8 / (4 * 2)
