@@ -194,7 +194,7 @@ def test_lanes_refilled_from_a_queue_give_the_same_results():
     z = sample_ball(40, 6, 25.0, seed=11)
     a = monte_carlo(d, z0=z, horizon=4.0, chunk=3, devices=1, first_events=30)  # 3 lanes, a queue of 40
     b = monte_carlo(d, z0=z, horizon=4.0, chunk=64, devices=1, first_events=30)  # one lane per condition
-    assert a.meta["chunk"] == 3 and a.meta["queue"] == 40 and b.meta["chunk"] == 40
+    assert a.meta["chunk"] == 3 and a.meta["queue"] == 40 and b.meta["chunk"] == b.meta["queue"] >= 40
     np.testing.assert_array_equal(a.n_events, b.n_events)
     np.testing.assert_array_equal(a.status, b.status)
     for f in ("t_first", "t_last", "iet_min", "iet_max"):

@@ -53,6 +53,7 @@ __all__ = [
 
 DEFAULT_LANES = 1024  # lanes per device (the kernel's working set is O(lanes): 1024 keeps it in cache)
 MIN_LANES = 256  # fewer lanes than this per device do not amortise the cost of an iteration
+MIN_WIDTH = 16  # the narrowest launch a device (`launch_width`)
 QUEUE_ROUNDS = 32  # a launch runs up to this many conditions per lane (memory O(lanes * QUEUE_ROUNDS))
 # default conditions per chunk where chunks run on other processes or machines: two chunks a worker (a
 # balanced load, and a long queue per lane: with 8 conditions a lane the idle tail of every chunk's queue
@@ -83,6 +84,13 @@ class Plan:
     @property
     def chunks(self) -> int:
         return -(-self.n // self.chunk)
+
+
+def launch_width(n: int) -> int:
+    """Lanes a device for `n` conditions without a queue: the next power of two, at least `MIN_WIDTH`. Runs of
+    nearby sizes then share one compiled kernel (a kernel is compiled for its shapes: 6-10 s under a signal);
+    the padding lanes start finished and cost an iteration nothing but their share of the vector work."""
+    return max(MIN_WIDTH, 1 << (int(n) - 1).bit_length())
 
 
 def plan(n: int, ndev: int, lanes: int | None = None, chunk_size: int | None = None) -> Plan:
@@ -177,6 +185,8 @@ def run_chunk(spec: RunSpec, index: int, on_progress=None) -> dict:
     per_dev = -(-x.chunk // ndev)
     lanes = int(x.lanes) if x.lanes else min(DEFAULT_LANES, max(MIN_LANES, -(-per_dev // 6)))
     lanes = min(lanes, per_dev)
+    if lanes == per_dev:  # no queue: a lane a condition, in a launch of a width that nearby sizes share
+        per_dev = lanes = min(launch_width(per_dev), int(x.lanes) if x.lanes else DEFAULT_LANES)
     pl = Plan(n=s.n, chunk=x.chunk, per=per_dev, lanes=lanes, ndev=ndev)
     start = index * pl.chunk
     cnt = min(pl.chunk, s.n - start)
@@ -191,9 +201,16 @@ def run_chunk(spec: RunSpec, index: int, on_progress=None) -> dict:
     queue = zn  # the conditions' rows (the continuous baseline under a signal reads their first draws and keys)
     nq = zn.shape[1]
     launch = pl.per * ndev
-    valid = np.arange(launch) < cnt
-    if cnt < launch:  # padding lanes start finished: they contribute nothing
-        zn = np.concatenate([zn, np.zeros((launch - cnt, nq))])
+    # the conditions spread evenly over the devices, each device's padding lanes after its own (they start
+    # finished and contribute nothing): condition i at launch position pos[i]
+    q = -(-cnt // ndev)
+    pos = np.arange(cnt) // q * pl.per + np.arange(cnt) % q
+    valid = np.zeros(launch, bool)
+    valid[pos] = True
+    if cnt < launch:
+        full = np.zeros((launch, nq))
+        full[pos] = zn
+        zn = full
     if ndev > 1:
         zn = zn.reshape(ndev, pl.per, nq)
         valid = valid.reshape(ndev, pl.per)
@@ -218,7 +235,7 @@ def run_chunk(spec: RunSpec, index: int, on_progress=None) -> dict:
         system, cfg, zn, valid, s.horizon, x.max_steps, ndev, prog, p=kernel_params(system, cfg, s.horizon)
     )
     wall = time.perf_counter() - t0 - compile_s
-    per = {k: v[:cnt] for k, v in out["per"].items()}
+    per = {k: v[pos] for k, v in out["per"].items()}
     info = {"horizon": s.horizon, "z0_norm2": norm2}
     if r.control:
         timing: dict = {}
