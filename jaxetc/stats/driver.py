@@ -205,7 +205,7 @@ def run_chunk(spec: RunSpec, index: int, on_progress=None) -> dict:
     # finished and contribute nothing): condition i at launch position pos[i]
     q = -(-cnt // ndev)
     pos = np.arange(cnt) // q * pl.per + np.arange(cnt) % q
-    valid = np.zeros(launch, bool)
+    valid: np.ndarray = np.zeros(launch, bool)
     valid[pos] = True
     if cnt < launch:
         full = np.zeros((launch, nq))
