@@ -1,14 +1,32 @@
-"""Bad input gets a clear one-line error, through the API and the CLI."""
+"""Bad input gets a clear one-line error, through the API and the CLI; no answer is silently wrong (feedthrough,
+discrete time, booleans, extreme initial sizes, uncertified designs, NaN in JSON, weights that differ by a factor,
+sweep rows); sizes are checked before anything is allocated or solved."""
 
 import json
+import math
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 
 import jaxetc
+from jaxetc import checks
 from jaxetc.cli import main
+from jaxetc.examples import paper_design
+
+from .helpers import PLANT, cli, design_doc, event_time_bound, refused, strict_json, write
+
+U = np.finfo(float).eps / 2  # unit roundoff of float64
+Z0 = [3.0, 1.0, -2.0, 5.0, 0.5, -1.0]
+
+UNSTABLE = {
+    "plant": PLANT,
+    "controller": {"A": [[-1, 0], [0, -1]], "B": [[0], [0]], "C": [[0, 0]]},
+    "trigger": {"gamma": 10, "eps1": 0.1, "T": 0.001},
+}
+
 
 GOOD = dict(A=[[0, 1], [-2, 3]], B=[[0], [1]], C=[[-1, 4]])
 
@@ -108,6 +126,7 @@ def test_cli_not_json_and_missing(tmp_path):
         assert len(r.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_cli_design_json_and_out_is_not_overwritten(tmp_path):
     out = tmp_path / "d.json"
     r = run_cli(["design", "donkers2012", "--weights", "1,0,0,1e4", "--json", "--out", str(out)], tmp_path)
@@ -145,3 +164,469 @@ def test_main_in_process_returns_nonzero(capsys):
     assert main(["design"]) != 0
     err = capsys.readouterr().err
     assert "Traceback" not in err
+
+
+# ------------------------------------------------------------------------------------------------
+# What answers could be silently wrong, and which sizes are refused before anything is built (issue 9)
+
+
+BAD_PLANT_FIELDS = [
+    ({"D": [[1]]}, r"\.D: a nonzero feedthrough"),
+    ({"D": 0.5}, r"\.D: a nonzero feedthrough"),
+    ({"D": float("nan")}, r"\.D: expected a finite number"),
+    ({"D": [[0, 0]]}, r"\.D: expected a 1 x 1 matrix"),
+    ({"D": [[False]]}, r"\.D: .*booleans"),
+    ({"D": False}, r"\.D: "),
+    ({"dt": 0.1}, r"\.dt: a discrete-time system"),
+    ({"dt": True}, r"\.dt: a discrete-time system"),
+    ({"dt": False}, r"\.dt: a discrete-time system"),
+    ({"dt": "0"}, r"\.dt: a discrete-time system"),
+    ({"A": [[0, True], [-2, 3]]}, r"\.A: .*booleans"),
+    ({"B": [[False], [True]]}, r"\.B: .*booleans"),
+    ({"C": [[-1, 4]] * (checks.MAX_IO + 1)}, r"outputs, above the supported maximum"),
+]
+
+
+@pytest.mark.parametrize("fields,match", BAD_PLANT_FIELDS)
+def test_plant_feedthrough_discrete_time_and_booleans_are_refused_everywhere(tmp_path, capsys, fields, match):
+    plant = {**PLANT, **fields}
+    f = write(tmp_path / "p.json", json.dumps(plant).replace("NaN", "NaN"))
+    refused(capsys, "design", f, match=match)  # a plant file
+    doc = write(tmp_path / "d.json", {**design_doc(), "plant": plant})
+    refused(capsys, "simulate", doc, "--z0", "1,0,0,0,0,0", match=match)  # a design document's plant
+    with pytest.raises(jaxetc.InputError, match=match):  # the API
+        jaxetc.load_plant(plant)
+    if "C" not in fields:  # the controller section of a document, and --controller
+        ctrl = {**paper_design("paper-21a")["controller"], **fields}
+        refused(
+            capsys,
+            "simulate",
+            write(tmp_path / "c.json", {**design_doc(), "controller": ctrl}),
+            "--z0",
+            "1,0,0,0,0,0",
+            match=match,
+        )
+        refused(capsys, "emulate", "donkers2012", "--controller", write(tmp_path / "k.json", ctrl), match=match)
+
+
+@pytest.mark.parametrize("fields", [{"D": 0}, {"D": [[0]]}, {"D": [[0.0]], "dt": 0}, {"dt": None}, {"dt": 0.0}])
+def test_zero_feedthrough_in_continuous_time_is_accepted(fields):
+    p = jaxetc.load_plant({**PLANT, **fields})
+    np.testing.assert_array_equal(p.A, jaxetc.donkers2012().A)
+
+
+class StateSpace:
+    """What python-control's StateSpace looks like to jaxetc: A, B, C, D and dt attributes."""
+
+    def __init__(self, **kw):
+        p = jaxetc.donkers2012()
+        self.A, self.B, self.C, self.D, self.dt = p.A.copy(), p.B.copy(), p.C.copy(), np.zeros((1, 1)), 0
+        for k, v in kw.items():
+            setattr(self, k, v)
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(D=np.ones((1, 1))), "nonzero D"),
+        (dict(D=np.array([[np.nan]])), r"\.D: expected finite"),
+        (dict(D=np.zeros((2, 3))), r"\.D: expected a 1 x 1"),
+        (dict(D=np.array([[False]])), r"\.D: .*booleans"),
+        (dict(dt=0.1), r"\.dt: a discrete-time"),
+        (dict(dt=True), r"\.dt: a discrete-time"),
+        (dict(dt=False), r"\.dt: a discrete-time"),
+        (dict(dt=float("nan")), r"\.dt: a discrete-time"),
+        (dict(A=np.array([[True, False], [False, True]])), r"\.A: .*booleans"),
+    ],
+)
+def test_state_space_objects_are_refused_unless_continuous_without_feedthrough(kw, match):
+    bad = StateSpace(**kw)
+    for call in (
+        lambda: jaxetc.codesign(bad),
+        lambda: jaxetc.Plant(bad),
+        lambda: jaxetc.load_plant(bad),
+        lambda: jaxetc.emulate(jaxetc.donkers2012(), StateSpace(**{**kw, "B": np.ones((2, 1))})),
+    ):
+        with pytest.raises(jaxetc.InputError, match=match) as e:
+            call()
+        assert len(str(e.value).splitlines()) == 1
+
+
+def test_state_space_object_codesigns_like_the_plant():
+    for dt in (0, None, 0.0):
+        d = jaxetc.codesign(StateSpace(dt=dt, D=0 if dt is None else np.zeros((1, 1))))
+        assert d.certified
+    ref = jaxetc.codesign(jaxetc.donkers2012())
+    assert d.mu == ref.mu and d.T == ref.T  # the same matrices: the same problem, the same solution
+
+
+def test_extreme_initial_sizes_give_the_same_transmissions():
+    """The loop is homogeneous and the simulator renormalises by powers of two: a power-of-two size gives the
+    same normalised state bit for bit, hence the same event times exactly; 1e-300 and 1e300 (rounded entries)
+    within the bound of two runs' localisation errors. What overflows is said by the status."""
+    d = jaxetc.load_design("paper-21b")
+    z = np.array(Z0)
+    ref = jaxetc.simulate(d, z, horizon=2.0)
+    assert ref.status == "ok" and ref.n_events > 50
+    for s in (2.0**-996, 2.0**996):
+        r = jaxetc.simulate(d, s * z, horizon=2.0)
+        np.testing.assert_array_equal(r.event_times, ref.event_times)
+        # the decay rate is a difference of logarithms, each with its log-scale (k ln 2) added: rounding only
+        assert abs(r.decay_rate - ref.decay_rate) <= 8 * U * (996 * math.log(2) + 50) / 1.0
+    big = jaxetc.simulate(d, 2.0**996 * z, horizon=2.0)
+    assert big.status.startswith("cost beyond float64") and big.cost == math.inf
+    assert strict_json(jaxetc.outputs.dumps(big.to_dict()))["cost"] is None
+    for s in (1e-300, 1e300):
+        r = jaxetc.simulate(d, s * z, horizon=2.0)
+        assert r.n_events == ref.n_events
+        assert np.all(np.abs(r.event_times - ref.event_times) <= event_time_bound(ref.event_times))
+    # a Monte Carlo run: the ball scaled by a power of two gives the same points scaled exactly
+    a = jaxetc.monte_carlo(d, samples=64, radius=1.0, horizon=1.0, seed=3)
+    for radius in (2.0**-990, 2.0**990):
+        b = jaxetc.monte_carlo(d, samples=64, radius=radius, horizon=1.0, seed=3)
+        np.testing.assert_array_equal(b.n_events, a.n_events)
+        np.testing.assert_array_equal(b.t_last, a.t_last)
+        assert b.tau_avg == a.tau_avg and b.tau_min == a.tau_min
+    assert set(b.status_counts) == {
+        "cost beyond float64 at this initial size (reported as inf); transmissions unaffected"
+    }
+
+
+def test_cli_extreme_sizes_say_what_overflows(capsys):
+    z = ",".join(repr(1e300 * v) for v in Z0)
+    rc, out, err = cli(capsys, "simulate", "paper-21b", "--z0", z, "--horizon", "1", "--json")
+    assert rc == 1 and err == ""  # not "ok": the status says what overflowed
+    d = strict_json(out)
+    assert d["status"].startswith("cost beyond float64") and d["cost"] is None and d["n_events"] > 0
+    rc, out, err = cli(
+        capsys, "evaluate", "paper-21b", "--samples", "16", "--radius", "1e300", "--horizon", "1", "--json", "--quiet"
+    )
+    s = strict_json(out)
+    assert rc == 0 and "ok" not in s["status_counts"] and math.isfinite(s["tau_avg"])
+
+
+def test_cost_of_a_tiny_initial_condition_does_not_underflow_silently():
+    d = jaxetc.load_design("paper-21b")
+    ref = jaxetc.simulate(d, Z0, horizon=1.0)
+    r = jaxetc.simulate(d, 2.0**-996 * np.array(Z0), horizon=1.0)
+    assert r.status != "ok" or abs(r.cost_ratio - ref.cost_ratio) <= 1e-12 * ref.cost_ratio
+
+
+def test_decentralized_rule_refuses_sizes_its_squares_overflow(capsys):
+    z = ",".join(repr(1e155 * v) for v in Z0)
+    refused(
+        capsys,
+        "simulate",
+        "paper-21a",
+        "--mode",
+        "decentralized",
+        "--z0",
+        z,
+        match=r"--z0: initial size .* above 1e\+150",
+    )
+    refused(
+        capsys, "evaluate", "paper-21a", "--mode", "decentralized", "--radius", "1e200", match="--radius: initial size"
+    )
+    refused(
+        capsys,
+        "simulate",
+        "paper-21a",
+        "--mode",
+        "decentralized",
+        "--dtype",
+        "float32",
+        "--z0",
+        "1e19,0,0,0,0,0",
+        match="overflows float32",
+    )
+    # homogeneous schemes take any finite size
+    rc, out, _ = cli(
+        capsys, "simulate", "paper-21a", "--mode", "petc", "--h", "0.005", "--z0", z, "--horizon", "0.5", "--json"
+    )
+    assert strict_json(out)["n_events"] > 0
+
+
+def test_api_decentralized_huge_state_is_refused():
+    with pytest.raises(jaxetc.InputError):
+        jaxetc.simulate(jaxetc.load_design("paper-21a"), 1e200 * np.array(Z0), mode="decentralized", horizon=0.5)
+    # in a batch, the condition that overflows is flagged, the others are simulated
+    from jaxetc.status import STATUS
+
+    r = jaxetc.monte_carlo("paper-21a", z0=np.array([Z0, 1e200 * np.array(Z0)]), mode="decentralized", horizon=0.5)
+    assert STATUS[int(r.status[0])] == "ok" and STATUS[int(r.status[1])] == "non-finite state"
+    assert r.n_events[0] > 0
+
+
+@pytest.mark.parametrize(
+    "cmd",
+    [
+        ["simulate", "--z0", "1,0,0,0,0,0", "--horizon", "0.5"],
+        ["evaluate", "--samples", "8", "--horizon", "0.5", "--quiet"],
+        ["tune", "--samples", "8", "--horizon", "0.5", "--eps1-grid", "rel:1:1:1", "--quiet"],
+    ],
+)
+def test_uncertified_designs_are_refused_unless_allowed(tmp_path, capsys, cmd):
+    unstable = write(tmp_path / "u.json", UNSTABLE)
+    for doc, why in (("paper-19", r"T = 0\.0114 is not in \(0, MASP"), (unstable, "closed loop is not stable")):
+        line = refused(capsys, cmd[0], doc, *cmd[1:], match=why)
+        assert "--allow-uncertified" in line
+    if cmd[0] == "tune":  # tune re-certifies every trigger of (8): the unstable loop has none
+        refused(capsys, *cmd[:1], unstable, *cmd[1:], "--allow-uncertified", match="not stable")
+        return
+    rc, out, err = cli(capsys, cmd[0], "paper-19", *cmd[1:], "--allow-uncertified", "--json")
+    g = strict_json(out)["guarantee"]
+    assert rc == 0 and g["holds"] is False and any("MASP" in r for r in g["reasons"])
+
+
+def test_json_outputs_hold_null_not_nan(capsys):
+    # a horizon shorter than two transmissions: no inter-transmission time
+    rc, out, _ = cli(capsys, "evaluate", "paper-21a", "--samples", "16", "--horizon", "0.015", "--json", "--quiet")
+    s = strict_json(out)
+    assert rc == 0 and s["tau_avg"] is None and s["tau_min"] is None and s["tau_avg_ci"] == [None, None]
+    assert isinstance(s["cost"], dict) and math.isfinite(s["cost"]["mean"])  # the figure, not a flag
+    rc, out, _ = cli(capsys, "simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", "0.005", "--json")
+    d = strict_json(out)
+    assert d["n_events"] == 0 and d["inter_event_times"] == []
+    rc, out, _ = cli(
+        capsys,
+        "tune",
+        "paper-21a",
+        "--samples",
+        "8",
+        "--horizon",
+        "0.015",
+        "--eps1-grid",
+        "rel:1:1:1",
+        "--criterion",
+        "T",
+        "--json",
+        "--quiet",
+    )
+    assert rc == 0 and strict_json(out)["rows"][0]["tau_avg"] is None
+    # ranking by tau_avg needs an average: refused rather than an arbitrary choice
+    refused(
+        capsys,
+        "tune",
+        "paper-21a",
+        "--samples",
+        "8",
+        "--horizon",
+        "0.015",
+        "--eps1-grid",
+        "rel:0.1:10:3",
+        "--quiet",
+        match="tau_avg is undefined",
+    )
+
+
+def test_sweep_row_is_never_certified_beside_an_error(monkeypatch):
+    from jaxetc.stats import driver
+    from jaxetc.studies import sweep as S
+
+    opts = {"samples": 8, "radius": 25.0, "horizon": 0.5, "seed": 0, "polish": False, "cost_q": None, "cost_r": None}
+    args = (jaxetc.donkers2012().to_dict(), (1.0, 1.0, 1.0, 1.0), 1.0, opts, 0, "k")
+    for exc in (RuntimeError("boom"), jaxetc.InputError("bad")):
+
+        def fail(*a, exc=exc, **k):
+            raise exc
+
+        monkeypatch.setattr(driver, "monte_carlo", fail)
+        row = S._point(args)
+        assert row["certified"] is False and row["tau_avg"] == "" and row["reason"]
+    monkeypatch.undo()
+    row = S._point(({**args[0]}, args[1], 1.0, {**opts, "horizon": 0.015}, 0, "k"))
+    assert row["certified"] is True and math.isnan(row["tau_avg"]) and "fewer than two transmissions" in row["reason"]
+
+
+def test_weights_that_differ_by_a_factor_give_the_same_design():
+    p = jaxetc.donkers2012()
+    ref = jaxetc.codesign(p, (1, 1, 1, 1))
+    for k in (1e-6, 1e6):  # the same problem: identical data for the solver, identical solution
+        d = jaxetc.codesign(p, (k, k, k, k))
+        assert d.lmi["mu"] == ref.lmi["mu"] and d.T == ref.T and d.lmi["status"] == "optimal"
+    d = jaxetc.codesign(p, (1e9, 1, 1, 1))  # a large ratio still solves (it said "infeasible")
+    assert d.certified and d.lmi["status"] == "optimal"
+
+
+def test_infeasibility_at_unequal_weights_is_checked_with_equal_ones(monkeypatch):
+    import cvxpy as cp
+
+    from jaxetc.design import lmi
+
+    p = jaxetc.donkers2012()
+    calls = []
+    real = lmi._solve
+
+    def flaky(prob, what):  # "infeasible" at the first weights, the truth at equal ones
+        calls.append(what)
+        return cp.INFEASIBLE if len(calls) == 1 else real(prob, what)
+
+    monkeypatch.setattr(lmi, "_solve", flaky)
+    with pytest.raises(jaxetc.SolverError, match="numerical failure at these weights"):
+        jaxetc.codesign(p, (1, 0, 0, 1e4))
+    monkeypatch.setattr(lmi, "_solve", lambda prob, what: cp.INFEASIBLE)  # infeasible at every weight: the truth
+    with pytest.raises(jaxetc.InfeasibleError, match="infeasible"):
+        jaxetc.codesign(p, (1, 0, 0, 1e4))
+
+
+BAD_DOCS = [
+    (dict(trigger={"gamma": 1e300, "eps1": 0.03, "T": 1e-5}), r"trigger\.gamma: expected a number of at most 1e\+150"),
+    (dict(trigger={"mu": 1.7e308, "eps1": 0.03}), r"trigger\.mu: expected a number of at most"),
+    (dict(trigger={"gamma": 135.8, "mu": 1.0, "eps1": 0.03, "T": 0.0113}), r"mu = 1\.0 is not gamma\^2"),
+    (dict(trigger={"gamma": True, "eps1": 0.03, "T": 0.0113}), r"trigger\.gamma: expected a number"),
+    (dict(trigger={"gamma": 135.8, "eps1": 0.03, "T": "0.0113"}), r"trigger\.T: expected a number"),
+    (dict(trigger={"gamma": 135.8, "eps1": 0.03, "T": 0.0113, "kind": "periodic", "h": True}), r"trigger\.h: expected"),
+    (dict(trigger={"gamma": 135.8, "eps1": 0.03, "T": 0.0113, "kind": "petc", "h": "0.01"}), r"trigger\.h: expected"),
+    (dict(trigger={"kind": "decentralized", "sigma": "0.1,0.2"}), r"trigger\.sigma: expected"),
+    (dict(trigger={"kind": "decentralized", "eps": [True]}), r"trigger\.eps: expected"),
+    (dict(trigger={"kind": "decentralized", "sigma": [-1, 0.1]}), r"trigger\.sigma: expected"),
+    (dict(certificate="yes"), r"\.certificate: expected an object"),
+    (dict(certificate={"certified": "yes"}), r"certificate\.certified: expected true or false"),
+    (dict(lmi=5), r"\.lmi: expected an object"),
+    (dict(info=[1]), r"\.info: expected an object"),
+    (dict(method=5), r"\.method: expected a string"),
+    (dict(cost={"Q": [[True, 0], [0, 1]]}), r"cost\.Q: .*booleans"),
+]
+
+
+@pytest.mark.parametrize("fields,match", BAD_DOCS)
+def test_design_document_fields_are_checked_where_they_are_read(tmp_path, capsys, fields, match):
+    doc = {**paper_design("paper-21a"), **fields}
+    with pytest.raises(jaxetc.InputError, match=match):
+        jaxetc.load_design(doc)
+    refused(
+        capsys, "simulate", write(tmp_path / "d.json", doc), "--z0", "1,0,0,0,0,0", "--allow-uncertified", match=match
+    )
+
+
+def test_shipped_design_names_work_as_controller(capsys):
+    rc, out, err = cli(capsys, "emulate", "donkers2012", "--controller", "paper-21a", "--eps1", "1e-3", "--json")
+    assert rc == 0 and strict_json(out)["certificate"]["certified"] is True
+    # and the infeasibility names the user's eps1, not the working frame's
+    refused(capsys, "emulate", "donkers2012", "--controller", "paper-21a", "--eps1", "1e300", match=r"eps1 = 1e\+300")
+
+
+# ------------------------------------------------------------------------------------------------
+# 2. bounded resources
+
+
+def test_plant_order_is_refused_before_anything_is_built(tmp_path, capsys):
+    n = 200
+    big = {"A": np.zeros((n, n)).tolist(), "B": np.ones((n, 1)).tolist(), "C": np.ones((1, n)).tolist()}
+    t0 = time.perf_counter()
+    with pytest.raises(jaxetc.InputError, match=f"order {n} is above .* {checks.MAX_ORDER}"):
+        jaxetc.codesign(big)
+    assert time.perf_counter() - t0 < 2.0  # nothing was solved (the LMIs of 200 states took minutes and 12 GB)
+    f = write(tmp_path / "big.json", big)
+    refused(capsys, "design", f, match="order 200")
+    wide = {**PLANT, "B": [[0] * 100_000, [1] * 100_000]}
+    refused(capsys, "design", write(tmp_path / "wide.json", wide), match="100000 inputs, above the supported maximum")
+
+
+def test_plant_order_is_refused_within_a_small_memory_limit(tmp_path):
+    """In a process limited to 1 GiB of address space, and quickly: the refusal comes before any import of the
+    solver or the simulator."""
+    n = 200
+    f = write(
+        tmp_path / "big.json", {"A": np.eye(n).tolist(), "B": np.ones((n, 1)).tolist(), "C": np.ones((1, n)).tolist()}
+    )
+
+    code = (
+        "import resource, runpy, sys; resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30)); "
+        "sys.argv = ['jaxetc', 'design', sys.argv[1]]; runpy.run_module('jaxetc', run_name='__main__')"
+    )
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-c", code, f], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "order 200 is above" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert time.perf_counter() - t0 < 20
+
+
+@pytest.mark.parametrize(
+    "argv,match",
+    [
+        (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--max-events", "1e12"], "--max-events.*at most 1,000,000"),
+        (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--max-events", "1e9"], "--max-events.*at most"),
+        (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--max-steps", "1e12"], "--max-steps.*at most"),
+        (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--dt", "1e-300"], "--dt: .* points on the grid"),
+        (["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--dt", "1e-4"], r"--dt: 2e\+05 points .* at most 100,000"),
+        (["evaluate", "paper-21a", "--first-events", "-1"], "--first-events.*>= 0"),
+        (["evaluate", "paper-21a", "--first-events", "1e8"], "--first-events.*at most"),
+        (["evaluate", "paper-21a", "--samples", "1e300"], "--samples.*at most"),
+        (["evaluate", "paper-21a", "--chunk-size", "1e30"], "--chunk-size.*at most"),
+        (
+            ["evaluate", "paper-21a", "--samples", "1e5", "--first-events", "1e6", "--out", "ev", "--quiet"],
+            "first_events: .* GiB",
+        ),
+        (["evaluate", "paper-21a", "--horizon", "1e9", "--out", "ev", "--quiet"], "steps of the simulator"),
+        (["tune", "paper-21a", "--eps1-grid", "log:1e-3:1:1e8"], "--eps1-grid N.*at most 100,000"),
+        (["tune", "paper-21a", "--eps1-grid", "rel:1:1:1e8"], "--eps1-grid N.*at most"),
+        (["tune", "paper-21a", "--samples", "1e300"], "--samples.*at most"),
+        (["sweep", "donkers2012", "--grid", "1,0,0,{1e-2..1e4:1e8}"], "--grid N.*at most"),
+        (["sweep", "donkers2012", "--weights", "1,1,1,1", "--workers", "1e9"], "--workers.*at most"),
+    ],
+)
+def test_sizes_are_validated_before_anything_is_allocated(tmp_path, monkeypatch, capsys, argv, match):
+    monkeypatch.chdir(tmp_path)
+    t0 = time.perf_counter()
+    refused(capsys, *argv, match=match)
+    assert time.perf_counter() - t0 < 10.0
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_samples_beyond_memory_are_refused_with_an_estimate(capsys):
+    t0 = time.perf_counter()
+    refused(
+        capsys,
+        "evaluate",
+        "paper-21a",
+        "--samples",
+        "1e9",
+        "--horizon",
+        "1",
+        "--quiet",
+        match=r"1,000,000,000 conditions need about [\d.]+ GiB .*evaluate --out DIR",
+    )
+    with pytest.raises(jaxetc.InputError, match="GiB"):
+        jaxetc.monte_carlo("paper-21a", samples=10**9, horizon=1.0)
+    with pytest.raises(jaxetc.InputError, match="first_events"):
+        jaxetc.monte_carlo("paper-21a", samples=10**5, horizon=1.0, first_events=10**6, keep_rows=False)
+    assert time.perf_counter() - t0 < 30.0  # refused, not run
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(horizon=1e300),
+        dict(horizon=1e9),
+        dict(horizon=20.0, h=1e-300),
+        dict(horizon=1e300, mode="periodic"),
+        dict(horizon=20.0, mode="petc", h=1e-12),
+    ],
+)
+def test_step_counts_are_bounded(kw, capsys):
+    d = jaxetc.load_design("paper-21a")
+    t0 = time.perf_counter()
+    with pytest.raises(jaxetc.InputError, match=r"steps of the simulator per condition.*at most 1e\+09"):
+        jaxetc.simulate(d, [1, 0, 0, 0, 0, 0], **kw)
+    with pytest.raises(jaxetc.InputError, match="steps of the simulator"):
+        jaxetc.monte_carlo(d, samples=4, **kw)
+    argv = ["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", repr(kw["horizon"])]
+    argv += ["--mode", kw["mode"]] if "mode" in kw else []
+    argv += ["--h", repr(kw["h"])] if "h" in kw else []
+    refused(capsys, *argv, match="steps of the simulator")
+    assert time.perf_counter() - t0 < 10.0
+
+
+def test_sweep_api_checks_its_points_before_running(monkeypatch):
+    from jaxetc.studies import sweep as S
+
+    monkeypatch.setattr(S, "_point", lambda a: pytest.fail("a point ran"))
+    p = jaxetc.donkers2012()
+    with pytest.raises(jaxetc.InputError, match="at most 100,000 points"):
+        S.sweep(p, [(1, 1, 1, 1)] * (checks.MAX_GRID + 1))
+    with pytest.raises(jaxetc.InputError, match=r"weights_list\[1\]"):
+        S.sweep(p, [(1, 1, 1, 1), (-1, 1, 1, 1)])
+    with pytest.raises(jaxetc.InputError, match="weights_list"):
+        S.sweep(p, "1,1,1,1")
+    with pytest.raises(jaxetc.InputError, match="at most"):
+        S.parse_weights(grid="1,0,0,{1e-2..1e4:1e8}")

@@ -1,5 +1,7 @@
-"""Outputs against races: what another program puts at an output path while a run is under way is never
-removed or overwritten, a second jaxetc process is refused at once, and long names are handled before work.
+"""Outputs: atomic files and folders, devices, FIFOs, directories and links, --force, the umask (issue 9);
+and races: what another program puts at an output path while a run is under
+way is never removed or overwritten, a second jaxetc process is refused at once, and long names are handled before
+work.
 
 The races are made deterministic by doing the other program's step just before jaxetc's last step (a
 wrapper around the commit or the save), and the second process is a real one holding the lock.
@@ -7,7 +9,10 @@ wrapper around the commit or the save), and the second process is a real one hol
 
 from __future__ import annotations
 
+import hashlib
 import os
+import signal
+import stat
 import subprocess
 import sys
 import textwrap
@@ -19,7 +24,7 @@ import pytest
 from jaxetc import outputs
 from jaxetc.document import Design
 
-from .helpers import cli, refused
+from .helpers import cli, refused, strict_json
 
 EVAL = ["--samples", "8", "--horizon", "0.5", "--quiet"]
 
@@ -222,3 +227,293 @@ def test_an_interrupted_evaluate_says_how_to_resume_and_the_rerun_says_what_it_k
     assert rc == 0 and "resumed: 1 of 3 chunks kept" in out
     rc, out, _ = cli(capsys, *argv[:-2], "--json")
     assert '"computed_samples": 48' in out
+
+
+# ------------------------------------------------------------------------------------------------
+# 4. outputs
+
+
+def _tree(root):
+    """Every path under `root` with its kind, mode, size and content hash (links as their target)."""
+    out = {}
+    for p in sorted(Path(root).rglob("*")):
+        st = os.lstat(p)
+        if stat.S_ISLNK(st.st_mode):
+            out[str(p)] = ("link", os.readlink(p))
+        elif stat.S_ISREG(st.st_mode):
+            out[str(p)] = ("file", st.st_mode, hashlib.sha256(p.read_bytes()).hexdigest())
+        else:
+            out[str(p)] = (stat.S_IFMT(st.st_mode), st.st_mode)
+    return out
+
+
+def _targets(tmp):
+    os.mkfifo(tmp / "fifo")
+    (tmp / "dir").mkdir()
+    (tmp / "file.txt").write_text("keep me")
+    os.symlink("/dev/null", tmp / "to_null")
+    return tmp
+
+
+FILE_OPTIONS = [
+    ["design", "donkers2012", "--out"],
+    ["emulate", "donkers2012", "--controller", "paper-21a", "--out"],
+    ["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", "0.1", "--plot"],
+    ["simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", "0.1", "--csv"],
+    ["tune", "paper-21a", "--samples", "4", "--eps1-grid", "rel:1:1:1", "--out"],
+    ["tune", "paper-21a", "--samples", "4", "--eps1-grid", "rel:1:1:1", "--plot"],
+]
+
+
+@pytest.mark.parametrize("argv", FILE_OPTIONS)
+def test_only_regular_files_are_replaced(tmp_path, monkeypatch, capsys, argv):
+    monkeypatch.chdir(_targets(tmp_path))
+    before = _tree(tmp_path)
+    for target, match in (
+        ("/dev/null", "where jaxetc creates or replaces nothing"),
+        ("fifo", "not a regular file"),
+        ("dir", "is a directory"),
+        ("dir/", "a directory path"),
+        ("", "empty string"),
+        ("nodir/x", "does not exist"),
+        ("to_null", "/dev"),
+        ("file.txt", "exists already"),
+    ):
+        for force in ([], ["--force"]):
+            if target == "file.txt" and force:
+                continue
+            refused(capsys, *argv, target, *force, match=match)
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["evaluate", "paper-21a", "--samples", "4", "--horizon", "0.1", "--quiet", "--out"],
+        ["sweep", "donkers2012", "--weights", "1,1,1,1", "--samples", "4", "--horizon", "0.1", "--quiet", "--out"],
+    ],
+)
+def test_output_folders_refuse_what_is_not_theirs(tmp_path, monkeypatch, capsys, argv):
+    monkeypatch.chdir(_targets(tmp_path))
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    before = _tree(tmp_path)
+    for target, match in (
+        ("/dev/null", r"/dev"),
+        ("fifo", "not a directory"),
+        ("file.txt", "not a directory"),
+        ("", "empty string"),
+        ("nodir/x", "does not exist"),
+        ("foreign", "did not write"),
+    ):
+        refused(capsys, *argv, target, "--force", match=match)
+    assert _tree(tmp_path) == before
+
+
+def test_an_output_folder_of_another_command_is_not_replaced_without_force(tmp_path, capsys):
+    """`evaluate --out` commits its set by swapping the folder whole: a sweep's folder (jaxetc's, but holding
+    none of evaluate's names) was replaced, its results deleted, without --force."""
+    d = tmp_path / "S"
+    d.mkdir()
+    (d / ".jaxetc.json").write_text('{"jaxetc": "output folder", "command": "sweep"}\n')
+    (d / "sweep.csv").write_text("point\n")
+    before = _tree(tmp_path)
+    refused(
+        capsys,
+        "evaluate",
+        "paper-21a",
+        "--samples",
+        "4",
+        "--horizon",
+        "0.1",
+        "--quiet",
+        "--out",
+        d,
+        match=r"already holds sweep\.csv; pass --force",
+    )
+    assert _tree(tmp_path) == before
+
+
+def test_the_current_folder_is_not_an_output_folder(tmp_path, monkeypatch, capsys):
+    """`evaluate --out .` ran the whole evaluation, then failed to swap the folder it was in ("Device or resource
+    busy") and left `..jaxetc-partial` behind."""
+    (tmp_path / "here").mkdir()
+    monkeypatch.chdir(tmp_path / "here")
+    for target in (".", "./", "..", tmp_path / "here"):
+        refused(
+            capsys,
+            "evaluate",
+            "paper-21a",
+            "--samples",
+            "4",
+            "--horizon",
+            "0.1",
+            "--quiet",
+            "--out",
+            target,
+            match="is the current folder or one above it",
+        )
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["here"]
+
+
+@pytest.mark.slow
+def test_a_link_is_written_through_not_replaced(tmp_path, capsys):
+    """A rename onto a symbolic link replaces the link: `--csv /dev/stdout --force` turned /dev/stdout into a
+    regular file. The file a link names is written, and the link stays."""
+    target = tmp_path / "real.csv"
+    target.write_text("old")
+    os.symlink(target, tmp_path / "link.csv")
+    refused(
+        capsys,
+        "simulate",
+        "paper-21a",
+        "--z0",
+        "1,0,0,0,0,0",
+        "--horizon",
+        "0.1",
+        "--csv",
+        tmp_path / "link.csv",
+        match="real.csv exists already",
+    )
+    rc, out, err = cli(
+        capsys,
+        "simulate",
+        "paper-21a",
+        "--z0",
+        "1,0,0,0,0,0",
+        "--horizon",
+        "0.1",
+        "--csv",
+        tmp_path / "link.csv",
+        "--force",
+    )
+    assert rc == 0, err
+    assert os.path.islink(tmp_path / "link.csv") and target.read_text().startswith("t,transmission")
+    # a linked output folder: the link stays, the set lands in its target
+    (tmp_path / "realdir").mkdir()
+    os.symlink(tmp_path / "realdir", tmp_path / "linkdir")
+    for force in ([], ["--force"]):
+        rc, out, err = cli(
+            capsys,
+            "evaluate",
+            "paper-21a",
+            "--samples",
+            "4",
+            "--horizon",
+            "0.1",
+            "--quiet",
+            "--out",
+            tmp_path / "linkdir",
+            *force,
+        )
+        assert rc == 0, err
+        assert os.path.islink(tmp_path / "linkdir") and (tmp_path / "realdir" / "summary.json").is_file()
+    assert not list(tmp_path.glob(".*jaxetc*"))
+
+
+def test_force_checks_the_path_actually_written(tmp_path, capsys):
+    (tmp_path / "t_tune.png").write_text("old plot")
+    refused(
+        capsys,
+        "tune",
+        "paper-21a",
+        "--samples",
+        "4",
+        "--eps1-grid",
+        "rel:1:1:1",
+        "--out",
+        tmp_path / "t.json",
+        match=r"--plot: .*t_tune\.png exists already",
+    )
+    assert not (tmp_path / "t.json").exists()
+    rc, out, err = cli(
+        capsys, "simulate", "paper-21a", "--z0", "1,0,0,0,0,0", "--horizon", "0.1", "--plot", tmp_path / "fig"
+    )
+    assert rc == 0, err
+    assert (tmp_path / "fig").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # exactly the path given, a PNG
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fig", "t_tune.png"]
+
+
+def test_outputs_keep_the_umask_mode(tmp_path, capsys):
+    old = os.umask(0o027)
+    try:
+        assert (
+            cli(
+                capsys,
+                "simulate",
+                "paper-21a",
+                "--z0",
+                "1,0,0,0,0,0",
+                "--horizon",
+                "0.1",
+                "--csv",
+                tmp_path / "c.csv",
+                "--plot",
+                tmp_path / "p.png",
+            )[0]
+            == 0
+        )
+        assert (
+            cli(
+                capsys,
+                "evaluate",
+                "paper-21a",
+                "--samples",
+                "4",
+                "--horizon",
+                "0.1",
+                "--quiet",
+                "--out",
+                tmp_path / "ev",
+            )[0]
+            == 0
+        )
+    finally:
+        os.umask(old)
+    for p in [tmp_path / "c.csv", tmp_path / "p.png", *(tmp_path / "ev").iterdir()]:
+        assert stat.S_IMODE(p.stat().st_mode) == 0o640, p
+
+
+def test_an_interrupted_write_leaves_the_old_file(tmp_path):
+    from jaxetc import outputs
+
+    f = tmp_path / "x.json"
+    f.write_text("old")
+
+    def half(fh):
+        fh.write(b"new, half of it")
+        raise KeyboardInterrupt
+
+    for path in (f, tmp_path / "new.json"):
+        with pytest.raises(KeyboardInterrupt):
+            outputs._atomic(path, half)
+    assert f.read_text() == "old" and not (tmp_path / "new.json").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.json"]  # no temporary file left
+
+
+@pytest.mark.slow
+def test_a_killed_evaluate_keeps_the_old_set_and_resumes(tmp_path, monkeypatch, capsys):
+    args = ["evaluate", "paper-21a", "--horizon", "2", "--out", "ev", "--quiet"]
+    monkeypatch.chdir(tmp_path)
+    if True:
+        assert cli(capsys, *args[:-3], "--samples", "8", "--out", "ev", "--quiet")[0] == 0
+        old = _tree(tmp_path / "ev")
+        big = args + ["--samples", "3000", "--chunk-size", "500", "--force"]
+        p = subprocess.Popen(
+            [sys.executable, "-m", "jaxetc", *big], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        chunks = tmp_path / ".ev.jaxetc-partial" / "chunks"
+        t0 = time.time()
+        while time.time() - t0 < 120 and not list(chunks.glob("chunk_*.npz")) and p.poll() is None:
+            time.sleep(0.05)
+        p.kill()
+        p.wait()
+        assert p.returncode == -signal.SIGKILL
+        assert _tree(tmp_path / "ev") == old  # the old set, whole
+        done = len(list(chunks.glob("chunk_*.npz")))
+        assert done >= 1
+        rc, out, err = cli(capsys, *big, "--json")
+        s = strict_json(out)
+        assert rc == 0 and s["samples"] == 3000 and s["resumed_chunks"] >= done
+        assert not (tmp_path / ".ev.jaxetc-partial").exists()
+        assert len((tmp_path / "ev" / "per_ic.csv").read_text().splitlines()) == 3001
