@@ -41,6 +41,7 @@ def _lost(p, m, seed, gid):
     return lost
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("p,m", [(0.3, 0), (0.6, 2)])
 def test_transmission_times_agree_with_reference(p, m):
     d = jaxetc.load_design("paper-21b")
@@ -64,6 +65,7 @@ def test_transmission_times_agree_with_reference(p, m):
             assert runs.max() == m
 
 
+@pytest.mark.slow
 def test_no_loss_is_bit_identical_and_loss_changes_the_figures():
     d = jaxetc.load_design("paper-21b")
     kw = dict(samples=300, seed=2, horizon=10.0)
@@ -76,6 +78,7 @@ def test_no_loss_is_bit_identical_and_loss_changes_the_figures():
     assert c.tau_avg < a.tau_avg and c.tau_min == pytest.approx(d.T, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_draws_do_not_depend_on_chunks_devices_or_other_conditions():
     d = jaxetc.load_design("paper-21b")
     kw = dict(samples=200, seed=4, horizon=5.0, loss="0.4:3")
@@ -109,6 +112,7 @@ def test_parse_and_refusals(capsys):
     assert "nominal" in out + err  # the guarantee is Theorem 1's for a loop without losses, and says so
 
 
+@pytest.mark.slow
 def test_compare_with_losses_records_them(capsys):
     rc, out, err = cli(
         capsys, "compare", "paper-21b", "--rules", "rule14,periodic", "--samples", "16", "--horizon", "2",

@@ -49,6 +49,7 @@ def _same(a, b):
         assert a.summary(k)["quantiles"] == b.summary(k)["quantiles"]
 
 
+@pytest.mark.slow
 def test_monte_carlo_on_a_cluster_equals_one_machine(client, local):
     r = jaxetc.monte_carlo("paper-21b", samples=4 * CHUNK, horizon=HORIZON, client=client, chunk_size=CHUNK)
     assert r.meta["chunks"] == 4
@@ -59,6 +60,7 @@ def test_monte_carlo_on_a_cluster_equals_one_machine(client, local):
     assert other.tau_avg == pytest.approx(local.tau_avg, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_run_loses_nothing(client, local):
     pids = client.run(os.getpid)
     killed = []
@@ -135,6 +137,7 @@ def test_optimize_worker_pins_itself(monkeypatch):
     assert "device_count" not in flags
 
 
+@pytest.mark.slow
 def test_sweep_on_a_cluster_equals_serial(client):
     from jaxetc.studies.sweep import parse_weights, sweep
 
@@ -202,7 +205,7 @@ def _evaluate(out, samples=4 * CHUNK, extra=(), chunks=True):
     ]
 
 
-@pytest.mark.slow  # 54 s; the default run resumes a killed evaluate in one process (test_hardening) and runs clusters
+@pytest.mark.slow  # 54 s; the default run resumes a killed evaluate in one process (test_outputs) and runs clusters
 def test_evaluate_killed_and_resumed(tmp_path):
     out = tmp_path / "ev"
     staging = tmp_path / ".ev.jaxetc-partial" / "chunks"
@@ -270,6 +273,7 @@ def test_evaluate_killed_and_resumed(tmp_path):
     assert (out / "per_ic.csv").read_text() == (tmp_path / "whole" / "per_ic.csv").read_text()
 
 
+@pytest.mark.slow
 def test_ctrl_c_on_a_local_cluster_run(tmp_path):
     """Ctrl-C in a terminal goes to the whole process group, workers included: one line, exit 130 within
     seconds, no worker or nanny process left (they printed their tracebacks beside ours)."""
@@ -329,6 +333,7 @@ def test_ctrl_c_while_a_local_cluster_starts(tmp_path):
     assert not list(tmp_path.glob(".*.jaxetc-lock"))  # the output's lock went with the process
 
 
+@pytest.mark.slow
 def test_a_resumed_run_keeps_its_stores_chunks(tmp_path):
     """A run killed after its first chunk, in chunks of an odd size on one device, resumed without a chunk
     size: it keeps the store's chunks, computes only the missing ones and equals an uninterrupted run (on
@@ -448,6 +453,7 @@ def test_bench_cluster_measures_both_sides():
     assert bench_cluster("local:0", None)["error"].startswith("--cluster local:N")
 
 
+@pytest.mark.slow
 def test_bench_keeps_its_figures_when_the_cluster_part_fails(monkeypatch):
     from jaxetc.studies import bench as _bench
 
@@ -465,6 +471,7 @@ def test_bench_keeps_its_figures_when_the_cluster_part_fails(monkeypatch):
     assert 0 < dist["ratio_paired_median"] < 10 and "under a disturbance (gauss:std=1" in _bench.table(res)
 
 
+@pytest.mark.slow
 def test_a_small_run_uses_every_worker_and_says_a_cluster_is_slow_for_it(capsys):
     from jaxetc.cli import main
 
@@ -475,6 +482,7 @@ def test_a_small_run_uses_every_worker_and_says_a_cluster_is_slow_for_it(capsys)
     assert "jaxetc: note: 400 conditions on a cluster" in err
 
 
+@pytest.mark.slow
 def test_a_users_rule_and_lost_packets_run_on_the_cluster(client):
     """A rule defined and registered only here (a local class: Dask pickles it by value) runs on workers that never
     imported it, and lost packets are drawn there as here (counter-based keys): the same figures as one machine."""
@@ -521,6 +529,7 @@ def test_a_users_rule_and_lost_packets_run_on_the_cluster(client):
         rules.unregister("cluster_relative")
 
 
+@pytest.mark.slow
 def test_a_disturbance_and_noise_on_the_cluster(client):
     """The environment's draws (counter-based keys per condition and stream, jaxetc/environment.py) are made on the
     workers as here: the same figures as one machine, the L2 gain included."""

@@ -16,6 +16,7 @@ from .helpers import cli, refused
 KW = dict(samples=48, horizon=4.0, seed=3, radius=25.0)
 
 
+@pytest.mark.slow
 def test_each_row_is_its_rule_alone():
     specs = ["rule14", "petc:h=0.01", "periodic", "decentralized:sigma=1e-3:eps=1e-3", "dynamic:lam=0.1:theta=1"]
     res = compare("paper-21b", specs, **KW)

@@ -35,6 +35,7 @@ def design(name):
     return jaxetc.load_design(paper_design(name))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,R", [("paper-21b", 0.0), ("paper-21a", 0.5)])
 def test_cost_and_decay_against_the_reference(name, R):
     d = design(name)
@@ -113,6 +114,7 @@ def test_sampled_schemes_against_the_reference(mode, h):
     assert abs(r.decay_rate - decay) <= DECAY_ATOL
 
 
+@pytest.mark.slow
 def test_decentralized_against_the_reference():
     from .reference import reference_decentralized
 
@@ -130,6 +132,7 @@ def test_decentralized_against_the_reference():
     assert abs(r.decay_rate - decay) <= 1e-6  # a short horizon: the logs of |x| differ by little
 
 
+@pytest.mark.slow
 def test_chunks_devices_and_the_queue_change_no_figure():
     d = design("paper-21b")
     z = jaxetc.sample_ball(37, 6, 25.0, seed=4)
@@ -186,6 +189,7 @@ def test_bad_cost_weights_are_one_line_errors(cost, match, tmp_path):
         monte_carlo("paper-21b", samples=4, horizon=0.1, cost_q=-1.0)
 
 
+@pytest.mark.slow
 def test_cli_figures_and_trajectory(tmp_path):
     run = lambda *a: subprocess.run([sys.executable, "-m", "jaxetc", *a], capture_output=True, text=True, cwd=tmp_path)  # noqa: E731
     r = run(

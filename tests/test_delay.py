@@ -33,6 +33,7 @@ def test_events_cost_and_decay_agree_with_reference(frac):
     assert plain.size != ev.size or np.max(np.abs(plain - ev)) > 1e-6
 
 
+@pytest.mark.slow
 def test_zero_delay_is_bit_identical_and_chunks_change_nothing():
     d = jaxetc.load_design("paper-21a")
     a = jaxetc.monte_carlo(d, samples=300, horizon=5.0, seed=2)
@@ -72,6 +73,7 @@ def test_trajectory_holds_the_update_until_d_later():
         np.testing.assert_allclose(z[j], ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
 
 
+@pytest.mark.slow
 def test_dynamic_rule_with_a_delay():
     d = jaxetc.load_design("paper-21b").with_trigger(kind="dynamic", lam=0.1, theta=1.0)
     r = jaxetc.simulate(d, Z0S[0], horizon=1.0, delay=0.5 * d.T, dt=d.T / 4)
@@ -79,6 +81,7 @@ def test_dynamic_rule_with_a_delay():
     assert np.all(r.trajectory["eta"] >= -1e-12 * np.max(np.abs(r.trajectory["eta"])))
 
 
+@pytest.mark.slow
 def test_refusals(capsys, tmp_path):
     d = jaxetc.load_design("paper-21b")
     for v, pat in (

@@ -26,6 +26,7 @@ def dyn(lam, theta, eta0=0.0, name="paper-21b"):
     return jaxetc.load_design(name).with_trigger(kind="dynamic", lam=lam, theta=theta, eta0=eta0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lam,theta,eta0", PARAMS)
 def test_event_times_agree_with_reference(lam, theta, eta0):
     d = dyn(lam, theta, eta0)
@@ -43,6 +44,7 @@ def test_event_times_agree_with_reference(lam, theta, eta0):
         np.testing.assert_array_less(np.abs(ours - ref), 2 * event_time_bound(ref))
 
 
+@pytest.mark.slow
 def test_large_theta_tends_to_rule14():
     # theta -> inf is rule (14): psi / theta = phi - eta / theta, and |eta| / theta -> 0
     d = jaxetc.load_design("paper-21b")
@@ -54,6 +56,7 @@ def test_large_theta_tends_to_rule14():
     assert c.size < a.size  # and a finite theta transmits less
 
 
+@pytest.mark.slow
 def test_theta_zero_with_eta0_zero_is_periodic_at_T():
     d = dyn(0.5, 0.0, 0.0)
     ev = jaxetc.simulate(d, Z0S[1], horizon=1).event_times
@@ -75,6 +78,7 @@ def _lyapunov(d):
     return cl, P
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lam,theta,eta0", PARAMS)
 def test_eta_nonnegative_and_storage_decreases_along_solutions(lam, theta, eta0):
     """Along the kernel's solutions, rebuilt independently (expm, eta by quadrature): eta >= 0 everywhere, V + eta

@@ -32,8 +32,10 @@ def _held(spec, stream, seed=0, gid=0, nd=1):
 @pytest.mark.parametrize(
     "w, v, sine",
     [
-        ("gauss:std=2:hold=0.01", "gauss:std=0.05:hold=0.007", None),
-        ("uniform:std=2:hold=0.013+sine:amp=3:freq=5:phase=0.3", None, (3.0, 5.0, 0.3)),
+        ("gauss:std=2:hold=0.01", "gauss:std=0.05:hold=0.007", None),  # the default run's check of a signal
+        pytest.param(
+            "uniform:std=2:hold=0.013+sine:amp=3:freq=5:phase=0.3", None, (3.0, 5.0, 0.3), marks=pytest.mark.slow
+        ),
     ],
 )
 def test_events_agree_with_an_independent_reference(w, v, sine):
@@ -57,6 +59,7 @@ def test_events_agree_with_an_independent_reference(w, v, sine):
     assert nominal.size != r.event_times.size or np.max(np.abs(nominal - r.event_times)) > 1e-6
 
 
+@pytest.mark.slow
 def test_l2_of_a_held_disturbance_is_its_closed_form():
     """`l2_w = sum_j w_j^2 |[j h, (j + 1) h] within [0, H]|`, the draws of condition i; and the L2 gain is the
     ratio it is defined as."""
@@ -73,6 +76,7 @@ def test_l2_of_a_held_disturbance_is_its_closed_form():
     assert np.all(r.rows["ultimate_bound"] > 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "w, v, r_, sine",
     [
@@ -117,6 +121,7 @@ def test_zero_signals_are_the_nominal_kernel():
         np.testing.assert_array_equal(a.rows[k], b.rows[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_draws_do_not_depend_on_chunks_or_devices():
     """Counter-based keys: a condition's signals, hence its figures, are the same whatever the chunk size, the lanes
     and the device count."""
@@ -179,6 +184,7 @@ def test_the_step_under_a_held_signal_is_its_shortest_hold():
     assert hsys("gauss:std=1:hold=0.001", mode="petc", h=0.005).params["period"] == 0.005
 
 
+@pytest.mark.slow
 def test_kernel_draws_are_the_documented_ones():
     """The kernel's held values after a boundary are `environment.held_value`'s: with a constant input (no feedback
     effect on w), l2_w over two intervals is w_0^2 h + w_1^2 h for the documented draws of both models."""
@@ -191,6 +197,7 @@ def test_kernel_draws_are_the_documented_ones():
             assert abs(r.rows["l2_w"][i] - want) <= 1e-13 * want
 
 
+@pytest.mark.slow
 def test_step_and_pulse_and_the_plants_E():
     """Deterministic signals: a step's l2_w is amp^2 (H - at); a pulse's amp^2 width; `E` from the plant document."""
     d = design()
@@ -207,6 +214,7 @@ def test_step_and_pulse_and_the_plants_E():
     assert jaxetc.load_design(d2.to_dict()).plant.E.tolist() == doc["plant"]["E"]
 
 
+@pytest.mark.slow
 def test_the_design_documents_environment():
     d = design()
     doc = d.to_dict()
@@ -226,6 +234,7 @@ def test_the_design_documents_environment():
     np.testing.assert_array_equal(c.rows["t_last"], n.rows["t_last"])
 
 
+@pytest.mark.slow
 def test_other_rules_take_a_disturbance():
     """`compare` under a disturbance: the dynamic rule and the decentralised one run on the same draws (no dwell time
     violated, figures finite, the rows hold the L2 gain and the ultimate bound)."""
@@ -313,6 +322,7 @@ def test_cli_evaluate_reports_the_environment(capsys):
     assert d["l2_gain"]["mean"] > 0 and "no disturbance" in d["guarantee"]["channel"]
 
 
+@pytest.mark.slow
 def test_the_sampled_trajectory_under_a_disturbance_and_noise(capsys, tmp_path):
     """`simulate --plot/--csv`: the host's reconstruction (exact flow between transmissions and boundaries): the signals
     on the grid are the documented draws of their hold intervals, and after each transmission the error the trigger
@@ -353,6 +363,7 @@ def test_the_sampled_trajectory_under_a_disturbance_and_noise(capsys, tmp_path):
     assert "w_0" in csvp.read_text().splitlines()[0] and "v_0" in csvp.read_text().splitlines()[0]
 
 
+@pytest.mark.slow
 def test_the_records_of_a_run_under_a_signal(capsys, tmp_path):
     """What the reports say under a disturbance or noise: compare's JSON names the environment and its CSV has the
     robustness columns (a nominal comparison keeps its columns), simulate --json has the L2 figures, the plot's title
@@ -411,6 +422,7 @@ def test_signals_and_inputs_beyond_float64_are_refused(capsys, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode, period", [("petc", 0.002), ("petc", 0.0035), ("periodic", 0.003)])
 def test_sampled_rules_under_a_disturbance_and_noise(mode, period):
     """PETC and periodic sampling under held w and v against the independent reference: the transmissions sit on the
@@ -438,6 +450,7 @@ def test_sampled_rules_under_a_disturbance_and_noise(mode, period):
     assert r.robustness["l2_w"] > 0 and r.cost_ratio > 0
 
 
+@pytest.mark.slow
 def test_compare_takes_sampled_rules_under_a_signal():
     """compare's rules, the sampled ones included, on the same draws of a disturbance."""
     res = jaxetc.compare(
@@ -449,6 +462,7 @@ def test_compare_takes_sampled_rules_under_a_signal():
     assert per["tau_min"] == pytest.approx(per["T"], rel=1e-12) and per["tau_avg"] == pytest.approx(per["T"], rel=1e-9)
 
 
+@pytest.mark.slow
 def test_bursts_count_the_short_intervals(capsys):
     """`bursts`: per condition, the inter-transmission times below `burst_below`, against the count from the kept
     transmission times; Tabuada's rule without a dwell time under noise has them (Borgers and Heemels), rule (14)'s
@@ -478,6 +492,7 @@ def test_bursts_count_the_short_intervals(capsys):
     assert rc == 0 and d["burst_below"] == 0.5 and d["bursts"] == int(np.sum(np.diff(d["event_times"]) < 0.5))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "mode, period, d", [("rule14", None, 0.002), ("rule14", None, 0.0045), ("petc", 0.0035, 0.001)]
 )
@@ -543,6 +558,7 @@ def _slack_at_transmissions(d, tr, delayed, noise):
     return te, phi, size, wait, on_b
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind, delay", [("rule14", 0.002), ("dynamic", None), ("dynamic", 0.003)])
 def test_the_sampled_trajectory_of_a_delay_and_a_dynamic_rule_under_signals(kind, delay):
     """`simulate --dt` with a delay or a dynamic rule under held w and v (the host walks the transmissions, the

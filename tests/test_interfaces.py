@@ -111,6 +111,7 @@ def test_bad_inputs_are_refused_before_the_heavy_imports(tmp_path, argv):
     assert len(p.stderr.strip().splitlines()) == 1 and p.stderr.startswith("jaxetc: error: ")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "flags, match",
     [
@@ -246,6 +247,7 @@ def test_a_removed_current_folder_is_one_line(tmp_path):
     assert p.returncode == 2 and "the current folder no longer exists" in p.stderr, p.stderr[-800:]
 
 
+@pytest.mark.slow
 def test_a_read_only_home_gets_no_matplotlib_warning(tmp_path):
     # a home that cannot be written, even by root (CI's user): under /proc nothing can be created
     home = "/proc/jaxetc-no-such-home"

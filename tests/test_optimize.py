@@ -140,6 +140,7 @@ def small_study(tmp_path_factory):
     return res, d
 
 
+@pytest.mark.slow
 def test_small_study_beats_the_papers_best_design_on_fresh_conditions(small_study):
     res, _ = small_study
     c = O.parse_constraint("decay_rate<=-0.15")
@@ -165,6 +166,7 @@ def test_small_study_beats_the_papers_best_design_on_fresh_conditions(small_stud
             assert t.user_attrs.get("reason")
 
 
+@pytest.mark.slow
 def test_written_design_certifies_and_records_the_search(small_study):
     res, d = small_study
     path = d / "best.json"
@@ -249,6 +251,7 @@ def test_resumed_after_a_kill_equals_an_uninterrupted_run(tmp_path):
     assert res.fresh["tau_avg"] == pytest.approx(plain.fresh["tau_avg"], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_ctrl_c_fails_the_running_trial_which_is_retried(tmp_path, monkeypatch):
     url = _url(tmp_path / "s.db")
     real, calls = O.objective.candidate, [0]
@@ -276,6 +279,7 @@ def test_ctrl_c_fails_the_running_trial_which_is_retried(tmp_path, monkeypatch):
     assert again.trials["run_here"] == 0 and len(_study(url).get_trials()) == len(st.get_trials())
 
 
+@pytest.mark.slow
 def test_a_study_with_other_arguments_is_refused_unless_forced(tmp_path):
     url = _url(tmp_path / "s.db")
     O.optimize("donkers2012", trials=1, seed=0, storage=url, **SMALL)
@@ -285,6 +289,7 @@ def test_a_study_with_other_arguments_is_refused_unless_forced(tmp_path):
     assert res.trials["finished"] == 1 and res.trials["run_here"] == 1
 
 
+@pytest.mark.slow
 def test_pareto_returns_only_non_dominated_feasible_points(tmp_path):
     res = O.optimize(
         "donkers2012",
@@ -333,6 +338,7 @@ def test_pareto_returns_only_non_dominated_feasible_points(tmp_path):
         jaxetc.load_design(f"{tmp_path / 'other.json'}#1")
 
 
+@pytest.mark.slow
 def test_cli_writes_design_storage_and_figures(tmp_path):
     out = tmp_path / "best.json"
     cmd = [
@@ -497,6 +503,7 @@ def test_target_study_of_the_issue(tmp_path):
         assert r.returncode == 2 and "largest certified T" in r.stderr
 
 
+@pytest.mark.slow
 def test_dynamic_rule_study_searches_lam_and_theta_with_the_design(tmp_path):
     """`optimize(rule="dynamic")`: lam and theta are parameters of every trial, the winner is a dynamic-rule design
     whose guarantee holds (Theorem 1's checks and the rule's own) and whose figures are those of that rule."""
@@ -523,6 +530,7 @@ def test_dynamic_rule_study_searches_lam_and_theta_with_the_design(tmp_path):
         O.optimize("donkers2012", rule="petc", trials=1, storage=_url(tmp_path / "e.db"), **SMALL)
 
 
+@pytest.mark.slow
 def test_a_search_with_a_lossy_late_channel(tmp_path):
     """--loss and --delay reach every evaluation of the search and are part of the study's record (a study of
     another channel is refused); the paper's printed designs, whose T is below the delay, are reported as not
@@ -539,6 +547,7 @@ def test_a_search_with_a_lossy_late_channel(tmp_path):
         O.optimize("donkers2012", trials=6, seed=0, storage=url, loss="0.1", delay=0.03, **SMALL)
 
 
+@pytest.mark.slow
 def test_a_search_under_a_disturbance(tmp_path):
     """--disturbance and --noise reach every evaluation of the search (the fresh figures are those of the winner under
     the same signals) and are part of the study's record (a study under other signals is refused)."""

@@ -49,6 +49,7 @@ def test_figure_two_with_every_interval_equal_to_T():
     assert lo < traj.T < hi and hi - lo > 0.1 * traj.T
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("design, mode", [("paper-21b", None), ("paper-19", None), ("paper-21b", "decentralized")])
 def test_histograms(design, mode):
     r = jaxetc.monte_carlo(design, samples=64, horizon=5.0, histogram=True, mode=mode)

@@ -36,6 +36,7 @@ def test_first_50_transmissions_agree_with_scipy_reference(name):
         np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_whole_trajectory_agrees_with_reference():
     d = design("paper-21b")
     ref = reference_events(d, Z0S[0], 100_000, horizon=20)
@@ -76,6 +77,7 @@ def test_closed_form_integrator_loop():
     assert r.event_times[1] == pytest.approx(4.0, abs=1e-10)
 
 
+@pytest.mark.slow
 def test_batch_equals_python_loop():
     d = design("paper-21a")
     z = sample_ball(12, 6, 25.0, seed=3)
@@ -87,6 +89,7 @@ def test_batch_equals_python_loop():
         assert mc.n_events[i] == one.n_events
 
 
+@pytest.mark.slow
 def test_chunks_and_devices_do_not_change_results():
     d = design("paper-21b")
     a = monte_carlo(d, samples=37, horizon=3.0, seed=5, chunk=8, histogram=True)
@@ -136,6 +139,7 @@ def test_decentralized_against_reference():
     np.testing.assert_allclose(r.event_times[:12], ref, rtol=0, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_decentralized_monte_carlo_against_reference():
     # condition 53 of this sample: near-simultaneous transmissions of the two nodes (intervals down
     # to 3e-8 s); the engine before the trigger polynomial was off by 1e-9 s from its 79th event
@@ -158,6 +162,7 @@ def test_no_recompilation_across_designs_of_one_size():
     assert loop.TRACE_COUNT["n"] == n
 
 
+@pytest.mark.slow
 def test_status_per_lane_never_kills_the_batch():
     d = design("paper-21b")
     # the rule (14) is homogeneous: a huge initial condition is renormalised exactly (by a power of two) and
@@ -189,6 +194,7 @@ def test_status_per_lane_never_kills_the_batch():
 STATUS_STEPS = STATUS[2]
 
 
+@pytest.mark.slow
 def test_lanes_refilled_from_a_queue_give_the_same_results():
     d = design("paper-21b")
     z = sample_ball(40, 6, 25.0, seed=11)
@@ -235,6 +241,7 @@ def run_cli(args, cwd):
     return subprocess.run([sys.executable, "-m", "jaxetc", *args], capture_output=True, text=True, cwd=cwd)
 
 
+@pytest.mark.slow
 def test_cli_simulate_and_evaluate(tmp_path):
     r = run_cli(
         ["simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--json", "--plot", str(tmp_path / "f.png")], tmp_path

@@ -55,6 +55,7 @@ def test_continuous_event_times_agree_with_reference(sigma):
         np.testing.assert_array_less(np.abs(ours - ref), 2 * event_time_bound(ref))
 
 
+@pytest.mark.slow
 def test_dwell_time_and_memory_agree_with_reference():
     sigma, T = 0.3, 0.15  # T above the shortest intervals of the rule without it: the dwell binds
     d = jaxetc.load_design(doc(sigma, T=T))
@@ -96,6 +97,7 @@ def _cholesky_certifies(cl, P, sigma):
     np.linalg.cholesky(0.5 * (P + P.T))
 
 
+@pytest.mark.slow
 def test_guarantee_holds_and_bounds_the_intervals():
     sigma = 0.1
     d = jaxetc.load_design(doc(sigma))

@@ -36,6 +36,7 @@ def _rows(out):
         return {r["row"]: r for r in csv.DictReader(f)}
 
 
+@pytest.mark.slow
 def test_reproduce_quick_writes_its_report_with_the_papers_values(quick_report):
     out, stdout = quick_report
     report = (out / "report.md").read_text()
@@ -179,6 +180,7 @@ def _strip(rows):
 SWEEP_ARGS = dict(time_scales=(1.0, 0.3), samples=15, horizon=2.0, seed=3)
 
 
+@pytest.mark.slow
 def test_sweep_resume_after_interruption_gives_the_same_csv(tmp_path, monkeypatch):
     w = _sweep.parse_weights(weights="1,1,1,0;1,0,0,1e4")
     full = _sweep.sweep("donkers2012", w, out=tmp_path / "full", **SWEEP_ARGS)
@@ -215,6 +217,7 @@ def test_sweep_resume_after_interruption_gives_the_same_csv(tmp_path, monkeypatc
     assert calls["n"] == 0 and _strip(again) == _strip(full)
 
 
+@pytest.mark.slow
 def test_sweep_parallel_equals_serial(tmp_path):
     w = _sweep.parse_weights(grid="1,0,0,{1e-1..1e3:3}")
     serial = _sweep.sweep("donkers2012", w, workers=1, **SWEEP_ARGS)
@@ -274,6 +277,7 @@ def test_bench_check_fails_below_the_floor(monkeypatch, capsys):
     assert _cli.cmd_bench(A()) == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "script", ["table1.py", "figure2.py", "lambda_sweep.py", "bench_design.py", "bench_sim.py", "profile_sim.py"]
 )
@@ -289,6 +293,7 @@ def test_experiments_run_in_reduced_size(script, tmp_path):
     assert r.stdout.strip()
 
 
+@pytest.mark.slow
 def test_bench_sees_one_device_per_core():
     # the bench names its devices before it runs anything: JAX must not be loaded before jaxetc configures
     # one XLA host device per core (it ran on one device when it was)
