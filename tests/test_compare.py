@@ -38,6 +38,7 @@ def test_each_row_is_its_rule_alone():
     assert res.rows[4]["tau_avg"] > res.rows[0]["tau_avg"]  # the dynamic rule transmits less than rule (14)
 
 
+@pytest.mark.slow
 def test_the_command_writes_its_table(tmp_path, capsys):
     out = tmp_path / "cmp"
     rc, text, err = cli(

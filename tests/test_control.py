@@ -151,6 +151,7 @@ def test_chunks_devices_and_the_queue_change_no_figure():
     assert a.summary("cost")["mean"] == pytest.approx(b.summary("cost")["mean"], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_float32_accuracy():
     # float32 localises transmissions to ~64 u h (u = 6e-8) and accumulates ~700 of them: measured
     # relative cost differences below 1e-3 on these conditions (README)

@@ -109,6 +109,7 @@ def test_tune_on_paper_third_controller():
     assert 4.2e3 < d.mu < 5.5e3 and 0.020 < d.T < 0.023
 
 
+@pytest.mark.slow
 def test_tune_dynamic_rule_searches_lam_and_theta(tmp_path, capsys):
     """`tune --rule dynamic`: every certified point of the eps1 family under each (lam, theta); the chosen design is
     a dynamic-rule design whose figures are those of a run of it alone, and whose guarantee holds."""
@@ -131,6 +132,7 @@ def test_tune_dynamic_rule_searches_lam_and_theta(tmp_path, capsys):
     assert "--lam-grid: only with --rule dynamic" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_tune_cli_writes_a_design_that_evaluate_reads(tmp_path):
     out = tmp_path / "t.json"
     r = subprocess.run(
