@@ -191,7 +191,10 @@ class Dask(Executor):
         items = list(items)
         if not items:
             return
-        remote = self.client.scatter(shared, broadcast=True)
+        # hash=False: a key of its own each map. Data scattered again under the key of data just released (the
+        # same shared argument, one map after another: optimize's rounds) races with its release in the scheduler
+        # and can hang the scatter for good (dask/distributed#8576; seen here: 47 min in a test until killed)
+        remote = self.client.scatter(shared, broadcast=True, hash=False)
         self._futures = self.client.map(fn, [remote] * len(items), items, pure=False, retries=self.retries)
         try:
             for f in as_completed(self._futures):
