@@ -97,7 +97,7 @@ def _process_init(counter, workers, initializer):
         initializer(index, workers)
 
 
-class Processes(Executor):
+class Processes(Futures):
     """`workers` spawned processes of this machine. `initializer(index, workers)` (a module-level function) runs
     first in each, before anything imports JAX there: it sets the worker's XLA devices and its cores. Closing a map
     early (an exception, Ctrl-C in the parent) cancels what has not started and ends the workers (terminated, not
@@ -109,7 +109,6 @@ class Processes(Executor):
         from multiprocessing import resource_tracker
 
         self.workers = max(1, int(workers))
-        self.devices_per_worker = devices_per_worker
         # the pool's queues are semaphores, which the resource tracker (a process of its own) cleans up after a
         # run cut short by Ctrl-C, with a warning on stderr: it is started with warnings off
         sys.warnoptions.append("ignore")
@@ -118,28 +117,20 @@ class Processes(Executor):
         finally:
             sys.warnoptions.remove("ignore")
         ctx = mp.get_context("spawn")
-        self.pool = cf.ProcessPoolExecutor(
+        pool = cf.ProcessPoolExecutor(
             max_workers=self.workers,
             mp_context=ctx,
             initializer=_process_init,
             initargs=(ctx.Value("i", 0), self.workers, initializer),
         )
-        self._futures: list[cf.Future] = []
+        super().__init__(pool, self.workers, devices_per_worker)
 
     def map_unordered(self, fn, shared, items):
-        futs = self._futures = [self.pool.submit(fn, shared, item) for item in items]
         try:
-            for f in cf.as_completed(futs):
-                yield f.result()
-        except BaseException:
+            yield from super().map_unordered(fn, shared, items)
+        except BaseException:  # GeneratorExit included: a map closed early
             self.stop()
             raise
-        finally:
-            self.cancel()
-
-    def cancel(self) -> None:
-        for f in self._futures:
-            f.cancel()
 
     def stop(self) -> None:
         """Cancel what has not started and end the worker processes now (Ctrl-C must not leave them running, nor
