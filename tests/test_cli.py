@@ -1,6 +1,7 @@
 """The command line as a process: Ctrl-C and SIGTERM stop a run within seconds with one line, progress from the
 start, and no traceback nor panic reaches the user (solver panics, overflow, malformed files, the last resort of
-`main`, warnings, a closed pipe). (Issue 9.)
+`main`, warnings, a closed pipe). (Issue 9.) Its options: negative numbers are values, and --lanes is the option
+(--chunk its former name, still accepted with a deprecation line).
 
 The CLI runs in this process (`jaxetc.cli.main(argv)`, captured by capsys) except where a process is the point
 (signals, a kill, memory limits, a closed pipe).
@@ -382,6 +383,15 @@ def test_negative_numbers_are_values_not_options(capsys):
     rc, out, err = cli(capsys, "simulate", "paper-21a", "--z0", "-1,0.5e-3,-.5,0,0,0", "--horizon", "0.1", "--json")
     assert rc == 0 and strict_json(out)["n_events"] > 0
     refused(capsys, "simulate", "paper-21a", "--z0", "-x", match="--z0: expected one argument")
+
+
+def test_lanes_is_the_option_and_chunk_its_former_name(capsys):
+    from .helpers import cli
+
+    rc, _, err = cli(capsys, "evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2", "--quiet", "--chunk", "4")
+    assert rc == 0 and "--chunk is deprecated, use --lanes" in err
+    rc, _, err = cli(capsys, "evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2", "--quiet", "--lanes", "4")
+    assert rc == 0 and err == ""
 
 
 @pytest.mark.parametrize("bar", [False, True])

@@ -1,4 +1,5 @@
-"""Design front end: Theorem 1, problems (19)/(21), time scale, polishing, emulation, certificates."""
+"""Design front end: Theorem 1, problems (19)/(21), time scale, polishing, emulation, certificates; the design's
+summary (matrices aligned, the time scale rounded)."""
 
 import json
 import math
@@ -220,6 +221,17 @@ def test_hand_written_document_is_accepted():
     del doc["trigger"]["T"]
     e = jaxetc.load_design(doc)
     assert e.T < e.masp
+
+
+def test_design_summary_aligns_matrices_and_rounds_the_time_scale(paper_designs):
+    import dataclasses
+
+    d = paper_designs[(1.0, 0.0, 0.0, 1e4)]
+    d = dataclasses.replace(d, lmi={**d.lmi, "time_scale": 0.6601764074433829})
+    lines = d.summary().splitlines()
+    i = next(k for k, line in enumerate(lines) if "controller Ac = [[" in line)
+    assert lines[i + 1].index("[") == lines[i].index("[[") + 1  # the second row under the first
+    assert "time scale = 0.6602," in d.summary()
 
 
 def test_similarity_invariance_of_L_and_spectrum(paper_designs):

@@ -1,7 +1,7 @@
 """Outputs: atomic files and folders, devices, FIFOs, directories and links, --force, the umask (issue 9);
 and races: what another program puts at an output path while a run is under
 way is never removed or overwritten, a second jaxetc process is refused at once, and long names are handled before
-work.
+work; a sweep does not write into another command's output folder.
 
 The races are made deterministic by doing the other program's step just before jaxetc's last step (a
 wrapper around the commit or the save), and the second process is a real one holding the lock.
@@ -332,6 +332,30 @@ def test_an_output_folder_of_another_command_is_not_replaced_without_force(tmp_p
         match=r"already holds sweep\.csv; pass --force",
     )
     assert _tree(tmp_path) == before
+
+
+def test_sweep_does_not_write_into_another_commands_folder(tmp_path, capsys):
+    from .helpers import cli
+
+    out = tmp_path / "ev"
+    rc, _, _ = cli(capsys, "evaluate", "paper-21b", "--samples", "8", "--horizon", "0.2", "--quiet", "--out", out)
+    assert rc == 0
+    import os
+
+    before = sorted(os.listdir(out))
+    refused(
+        capsys,
+        "sweep",
+        "donkers2012",
+        "--weights",
+        "1,0,0,1e4",
+        "--samples",
+        "8",
+        "--out",
+        out,
+        match=r"holds another command's results .*--force",
+    )
+    assert sorted(os.listdir(out)) == before
 
 
 def test_the_current_folder_is_not_an_output_folder(tmp_path, monkeypatch, capsys):

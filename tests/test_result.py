@@ -1,5 +1,5 @@
 """MonteCarloResult is immutable and comparable: equal data compare equal (timings aside), nothing of it can be
-changed in place, and its JSON never lets the run's settings replace a figure."""
+changed in place, and its JSON never lets the run's settings replace a figure; its quantiles have float keys."""
 
 from __future__ import annotations
 
@@ -52,3 +52,13 @@ def test_the_json_is_plain_and_meta_never_replaces_a_figure(runs):
     json.dumps(d, allow_nan=True)  # plain dicts and lists
     assert isinstance(d["tau_avg_ci"], list) and isinstance(d["cost"], dict)
     assert np.isfinite(d["cost"]["mean"])
+
+
+def test_quantiles_have_float_keys():
+    import jaxetc
+
+    r = jaxetc.monte_carlo(jaxetc.load_design("paper-21b"), samples=16, horizon=0.5, seed=0)
+    q = r.quantiles()
+    assert set(q) == {"iet_mean", "iet_min", "events", "t_first"}
+    assert all(isinstance(k, float) for d in q.values() for k in d) and 0.5 in q["iet_mean"]
+    assert q["iet_mean"][0.5] == r.figures["quantiles"]["iet_mean"]["0.5"]

@@ -1,4 +1,5 @@
-"""reproduce, tune, sweep, bench, experiments (issues: reproduction and sweeps; performance)."""
+"""reproduce, tune, sweep, bench, experiments (issues: reproduction and sweeps; performance); sweep and optimize
+have the same workers default."""
 
 import csv
 import json
@@ -239,6 +240,15 @@ def test_sweep_refuses_other_arguments_in_the_same_dir(tmp_path):
     _sweep.sweep("donkers2012", w, samples=5, horizon=1.0, out=tmp_path / "s")
     with pytest.raises(jaxetc.InputError, match="other arguments"):
         _sweep.sweep("donkers2012", w, samples=6, horizon=1.0, out=tmp_path / "s")
+
+
+def test_sweep_and_optimize_have_the_same_workers_default():
+    from jaxetc.cli import build_parser
+
+    p = build_parser()
+    sweep = p.parse_args(["sweep", "donkers2012", "--grid", "1,0,0,{1e-2..1e4:3}"])
+    opt = p.parse_args(["optimize", "donkers2012"])
+    assert sweep.workers == opt.workers == 1
 
 
 def test_bench_check_fails_below_the_floor(monkeypatch, capsys):
