@@ -119,6 +119,9 @@ def _slack_form(design, cl):
     return S
 
 
+ETA_QUAD_RTOL = 1e-13  # eta_along's relative tolerance of its quadrature
+
+
 def eta_along(F, S, lam, z, eta, a, b):
     """eta(b) from eta(a) along the flow from z = z(a): e^{-lam (b - a)} eta(a) + int_a^b e^{-lam (b - r)}
     s(z(r)) dr, the integral by adaptive quadrature (scipy.integrate.quad) of the exact flow."""
@@ -133,7 +136,7 @@ def eta_along(F, S, lam, z, eta, a, b):
 
     with warnings.catch_warnings():  # "roundoff error is detected" near the requested 1e-13: still within 1e-12
         warnings.simplefilter("ignore", scipy.integrate.IntegrationWarning)
-        val, _ = scipy.integrate.quad(f, a, b, epsabs=0.0, epsrel=1e-13, limit=200)
+        val, _ = scipy.integrate.quad(f, a, b, epsabs=0.0, epsrel=ETA_QUAD_RTOL, limit=200)
     return math.exp(-lam * (b - a)) * eta + val
 
 

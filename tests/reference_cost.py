@@ -70,10 +70,13 @@ def replay(design, z0, events, horizon, Q=1.0, R=0.0, nodes=None):
     return cost, decay
 
 
+QUAD_RTOL = 1e-13  # the relative tolerance of every quadrature here
+
+
 def _quad_cost(F, Qc, z, s):
     """`int_0^s z(r)' Qc z(r) dr` along the flow from `z` by adaptive quadrature (relative 1e-13)."""
     val, _ = scipy.integrate.quad(
-        lambda r: float((v := scipy.linalg.expm(F * r) @ z) @ Qc @ v), 0.0, s, epsabs=0.0, epsrel=1e-13, limit=200
+        lambda r: float((v := scipy.linalg.expm(F * r) @ z) @ Qc @ v), 0.0, s, epsabs=0.0, epsrel=QUAD_RTOL, limit=200
     )
     return val
 
@@ -125,7 +128,9 @@ def continuous_cost(design, z0, horizon, Q=1.0, R=0.0):
     Qx = Qc[:nx, :nx]
     f = lambda r: float((v := scipy.linalg.expm(cl.A1 * r) @ x0) @ Qx @ v)  # noqa: E731
     pts = np.linspace(0.0, horizon, 41)
-    return sum(scipy.integrate.quad(f, a, b, epsabs=0.0, epsrel=1e-13, limit=200)[0] for a, b in zip(pts[:-1], pts[1:]))
+    return sum(
+        scipy.integrate.quad(f, a, b, epsabs=0.0, epsrel=QUAD_RTOL, limit=200)[0] for a, b in zip(pts[:-1], pts[1:])
+    )
 
 
 def delayed_update(design, z_k, z_d):

@@ -8,7 +8,7 @@ import jaxetc
 from jaxetc.channel import Loss, lost_mask, parse_loss
 from jaxetc.errors import InputError
 
-from .helpers import cli, event_time_bound, refused
+from .helpers import cli, dwell_bound, event_time_bound, refused
 from .reference import reference_events
 from .test_sim import Z0S
 
@@ -58,7 +58,7 @@ def test_transmission_times_agree_with_reference(p, m):
         f = _lost(p, m, seed, 0)
         assert mask.any() and mask.tolist() == [f(k) for k in range(120)]
         iet = np.diff(ours)
-        assert np.allclose(iet[mask[:-1]], d.T, rtol=1e-9)
+        np.testing.assert_array_less(np.abs(iet[mask[:-1]] - d.T), dwell_bound(ours[1:][mask[:-1]], d.T))
         if m:
             edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))  # starts and ends of the runs of losses
             runs = edges[1::2] - edges[::2]
@@ -75,7 +75,7 @@ def test_no_loss_is_bit_identical_and_loss_changes_the_figures():
         np.testing.assert_array_equal(a.rows[k], b.rows[k])
     assert a.tau_avg == b.tau_avg
     c = jaxetc.monte_carlo(d, loss="0.3", **kw)
-    assert c.tau_avg < a.tau_avg and c.tau_min == pytest.approx(d.T, rel=1e-9)
+    assert c.tau_avg < a.tau_avg and abs(c.tau_min - d.T) <= dwell_bound(10.0, d.T)
 
 
 @pytest.mark.slow

@@ -13,6 +13,8 @@ import pytest
 
 import jaxetc
 
+from .helpers import CONT_RTOL, COST_RTOL, DECAY_ATOL, LOC_TOL, U, sum_bound
+
 distributed = pytest.importorskip("distributed")
 
 CHUNK = 500
@@ -35,18 +37,32 @@ def local():
 
 
 def _same(a, b):
-    """Integer figures identical, floating ones to 1e-12 relative (the chunks merge in the same order, so in
-    practice to the last bit)."""
+    """Integer figures identical; floating ones within the bounds of two runs of the same per-lane arithmetic, which
+    XLA may order otherwise on other processes (in practice they agree to the last bit: the chunks merge in the
+    same order): transmission times within event_time_bound (a localisation may end on another iterate), the cost
+    and the decay rate each within their contract against the reference (twice: one for each run), and the means
+    over the conditions adding the rounding of their sums."""
     np.testing.assert_array_equal(a.n_events, b.n_events)
     np.testing.assert_array_equal(a.status, b.status)
-    for k in ("t_first", "t_last", "iet_min", "cost", "decay_rate"):
-        np.testing.assert_allclose(a.row(k), b.row(k), rtol=1e-12, atol=1e-300)
-    for k in ("tau_avg", "tau_min", "events_per_ic"):
-        assert getattr(a, k) == pytest.approx(getattr(b, k), rel=1e-12)
-    assert a.tau_avg_ci == pytest.approx(b.tau_avg_ci, rel=1e-12)
-    for k in ("cost", "cost_ratio", "decay_rate"):
-        assert a.summary(k)["mean"] == pytest.approx(b.summary(k)["mean"], rel=1e-12, abs=1e-15)
-        assert a.summary(k)["quantiles"] == b.summary(k)["quantiles"]
+    tb = 2 * b.n_events * (LOC_TOL + U * np.abs(b.t_last)) + 1e-300  # event_time_bound's last term, per condition
+    for k in ("t_first", "t_last", "iet_min"):
+        np.testing.assert_array_less(np.abs(a.row(k) - b.row(k)), tb, err_msg=k)
+    np.testing.assert_array_less(np.abs(a.row("cost") - b.row("cost")), 2 * COST_RTOL * np.abs(b.row("cost")) + 1e-300)
+    np.testing.assert_array_less(np.abs(a.row("decay_rate") - b.row("decay_rate")), 2 * DECAY_ATOL)
+    n = b.n_events.size
+    spans = b.t_last - b.t_first
+    rel = sum_bound(n) + 2 * tb.max() / spans[spans > 0].min()  # tau_avg: the intervals' sum over their count
+    assert a.events_per_ic == b.events_per_ic
+    assert a.tau_min == pytest.approx(b.tau_min, abs=tb.max())
+    for x, y in ((a.tau_avg, b.tau_avg), *zip(a.tau_avg_ci, b.tau_avg_ci)):
+        assert x == pytest.approx(y, rel=rel)
+    for k, rtol in (("cost", 2 * COST_RTOL), ("cost_ratio", 2 * (COST_RTOL + CONT_RTOL))):
+        assert a.summary(k)["mean"] == pytest.approx(b.summary(k)["mean"], rel=rtol + sum_bound(n))
+        for q, v in b.summary(k)["quantiles"].items():
+            assert a.summary(k)["quantiles"][q] == pytest.approx(v, rel=rtol)
+    assert a.summary("decay_rate")["mean"] == pytest.approx(b.summary("decay_rate")["mean"], abs=2 * DECAY_ATOL)
+    for q, v in b.summary("decay_rate")["quantiles"].items():
+        assert a.summary("decay_rate")["quantiles"][q] == pytest.approx(v, abs=2 * DECAY_ATOL)
 
 
 @pytest.mark.slow
@@ -56,8 +72,7 @@ def test_monte_carlo_on_a_cluster_equals_one_machine(client, local):
     _same(r, local)
     # and a different chunking on one machine: the same figures (chunks merge exactly)
     other = jaxetc.monte_carlo("paper-21b", samples=4 * CHUNK, horizon=HORIZON)
-    np.testing.assert_array_equal(other.n_events, local.n_events)
-    assert other.tau_avg == pytest.approx(local.tau_avg, rel=1e-12)
+    _same(other, local)
 
 
 @pytest.mark.slow
@@ -176,12 +191,20 @@ def test_small_optimize_on_a_cluster_equals_one_machine(client, tmp_path):
     plant = jaxetc.donkers2012()
     complete = [t for t in done if t.state.name == "COMPLETE"]
     assert complete
+    # the same parameters give the same design here (one deterministic solve and certificate), and its figures
+    # those of two runs of one program: the times within event_time_bound over the run's transmissions (20 s, at
+    # most 20 / T of them a condition), the cost within its contract twice (and its baseline's), the decay rate
+    tol = {"cost": lambda v: 2 * COST_RTOL * abs(v), "cost_ratio": lambda v: 2 * (COST_RTOL + CONT_RTOL) * abs(v)}
+    tol["decay_rate"] = lambda v: 2 * DECAY_ATOL
     for t in complete:
         d = O.candidate(plant, t.params)
-        assert d.T == pytest.approx(t.user_attrs["design"]["T"], rel=1e-12)
+        assert d.T == t.user_attrs["design"]["T"]
+        tb = 2 * (20.0 / d.T) * (LOC_TOL + U * 20.0)  # any transmission time's (event_time_bound's last term)
+        times = lambda v, tb=tb: 2 * tb  # noqa: E731 (tau_min, tau_avg: differences of two times, over counts >= 1)
         here = O.objective._evaluate(d, res.config, 0, 20, devices=1)
         for k in O.FIGURES:
-            assert here[k] == pytest.approx(t.user_attrs["figures"][k], rel=1e-12), k
+            want = t.user_attrs["figures"][k]
+            assert abs(here[k] - want) <= tol.get(k, times)(want), k
 
 
 def _evaluate(out, samples=4 * CHUNK, extra=(), chunks=True):
@@ -358,10 +381,8 @@ def test_a_resumed_run_keeps_its_stores_chunks(tmp_path):
     _same(r, whole)
     a = jaxetc.monte_carlo("paper-21b", store=killed(tmp_path / "all"), **kw)
     assert a.meta["resumed_chunks"] == 1 and a.meta["chunk_size"] == odd and a.meta["chunks"] == 4
-    # other batch widths: the same arithmetic per lane up to the order XLA picks (the bounds of
-    # tests/test_sim.py::test_chunks_and_devices_do_not_change_results)
-    np.testing.assert_array_equal(a.n_events, whole.n_events)
-    np.testing.assert_allclose(a.t_last, whole.t_last, rtol=0, atol=1e-11)
+    # other batch widths: the same arithmetic per lane up to the order XLA picks (the same bounds)
+    _same(a, whole)
     with pytest.raises(jaxetc.InputError, match="other arguments"):
         jaxetc.monte_carlo("paper-21b", store=store, chunk_size=2 * CHUNK, **kw)
     f = jaxetc.monte_carlo("paper-21b", store=store, chunk_size=2 * CHUNK, force_store=True, **kw)
@@ -449,7 +470,7 @@ def test_bench_cluster_measures_both_sides():
 
     r = bench_cluster("local:2", jaxetc.load_design("paper-21b"), quick=True, say=lambda *a: None)
     assert r["workers"] == 2 and r["rounds"] == 1 and len(r["pairs_s"]) == 1 and r["same_tau_avg"]
-    assert r["wall_s"] > 0 and r["local_wall_s"] > 0 and r["ratio"] == pytest.approx(r["wall_s"] / r["local_wall_s"])
+    assert r["wall_s"] > 0 and r["local_wall_s"] > 0 and r["ratio"] == r["wall_s"] / r["local_wall_s"]  # one pair
     assert bench_cluster("local:0", None)["error"].startswith("--cluster local:N")
 
 
@@ -546,6 +567,7 @@ def test_a_disturbance_and_noise_on_the_cluster(client):
     assert there.meta["chunks"] == 2 and there.system.env is not None
     np.testing.assert_array_equal(there.n_events, here.n_events)
     np.testing.assert_array_equal(there.status, here.status)
+    # the same program on the same shapes (one device a chunk here as on the workers, the same chunks): bit for bit
     for k in ("t_last", "iet_min", "cost", "l2_x", "l2_w", "l2_gain", "ultimate_bound"):  # cost_ratio: NaN here
-        np.testing.assert_allclose(there.row(k), here.row(k), rtol=1e-12, atol=1e-300, err_msg=k)
-    assert there.tau_avg == pytest.approx(here.tau_avg, rel=1e-12)
+        np.testing.assert_array_equal(there.row(k), here.row(k), err_msg=k)
+    assert there.tau_avg == here.tau_avg

@@ -16,19 +16,15 @@ import pytest
 import jaxetc
 from jaxetc import monte_carlo, simulate
 from jaxetc.examples import paper_design
+from jaxetc.model import closed_loop
 from jaxetc.sim.system import HybridSystem
 
 from .conftest import random_plant
+from .helpers import CONT_RTOL, COST_RTOL, DECAY_ATOL, U, event_time_bound, sum_bound
 from .reference import reference_events
-from .reference_cost import continuous_cost, dense_cost, replay
+from .reference_cost import QUAD_RTOL, continuous_cost, dense_cost, replay
 
 Z0S = [[10, -10, 0, 0, 0, 0], [3, 1, -2, 5, 0.5, -1], [-7, 2, 4, -1, 0, 3]]
-# The reference localises each transmission to ~1e-14 s and the kernel to 1e-12 s (its convergence
-# tolerance); a time error dt moves the cost by at most |integrand| dt at each of the n transmissions, a
-# relative error of about n dt / H (n ~ 700, H = 20: ~4e-11). The issue's contract is 1e-8.
-COST_RTOL = 1e-8
-CONT_RTOL = 1e-10
-DECAY_ATOL = 1e-8
 
 
 def design(name):
@@ -55,7 +51,9 @@ def test_the_reference_itself_by_quadrature():
     ev = reference_events(d, z0, 40, horizon=1.0)
     a, _ = replay(d, z0, ev, 1.0)
     b = dense_cost(d, z0, ev, 1.0)
-    assert abs(a - b) <= 1e-11 * b
+    # the quadrature's relative tolerance on each of the 41 intervals, and the two sums of 41 positive terms; the
+    # factor 100 allows for quad's error estimate being an estimate (Van Loan's expm is accurate to a few u)
+    assert abs(a - b) <= 100 * (QUAD_RTOL + sum_bound(ev.size + 1)) * b
 
 
 def test_mimo_plant_with_input_weight():
@@ -95,12 +93,19 @@ def test_closed_form_integrator_loop_cost_and_decay():
     }
     H, rr = 40.0, 0.25
     r = simulate(doc, [1.0, 1.0, 0.0, 0.0], horizon=H, cost_r=rr)
-    np.testing.assert_allclose(r.event_times, [1, 3, 7, 15, 31], rtol=0, atol=1e-10)
+    exact = np.array([1.0, 3, 7, 15, 31])
+    np.testing.assert_array_less(np.abs(r.event_times - exact), event_time_bound(exact))
+    # the cost is a sum of one exact polynomial piece per step: the sum's rounding over the steps, and each
+    # piece's own (its Horner evaluation, degree + 1 roundings); the state after n steps carries n roundings
+    # per component, which the logarithms of the decay rate take over H / 2
+    sysm = HybridSystem.from_design(jaxetc.load_design(doc))
+    n = sysm.steps_for(H)
+    rel = sum_bound(n) + 2 * (sysm.degree + 1) * U
     J = ((1 + H) ** 3 - 1) / 3 + rr * H
-    assert r.cost == pytest.approx(J, rel=1e-12)
-    assert r.cost_continuous == pytest.approx(J, rel=1e-12)
+    assert abs(r.cost - J) <= rel * J
+    assert abs(r.cost_continuous - J) <= rel * J
     x = lambda t: math.sqrt((1 + t) ** 2 + 1)  # noqa: E731
-    assert r.decay_rate == pytest.approx((math.log(x(H)) - math.log(x(H / 2))) / (H / 2), abs=1e-12)
+    assert abs(r.decay_rate - (math.log(x(H)) - math.log(x(H / 2))) / (H / 2)) <= 2 * n * 4 * U / (H / 2)
 
 
 @pytest.mark.parametrize("mode,h", [("periodic", 0.01), ("petc", 2e-3)])
@@ -126,10 +131,13 @@ def test_decentralized_against_the_reference():
     sysm = HybridSystem.from_design(d, mode="decentralized")
     rows = monte_carlo(sysm, z0=np.array([z0]), horizon=horizon, first_events=100).rows
     nodes = rows["first_nodes"][0, : r.n_events]
-    np.testing.assert_allclose(r.event_times[:30], ev, rtol=0, atol=1e-8)
+    np.testing.assert_array_less(np.abs(r.event_times[:30] - ev), event_time_bound(ev))
     cost, decay = replay(d, z0, r.event_times, horizon, nodes=nodes)
     assert abs(r.cost - cost) <= COST_RTOL * cost
-    assert abs(r.decay_rate - decay) <= 1e-6  # a short horizon: the logs of |x| differ by little
+    # a short horizon (18 ms): a transmission moved by dt moves log |x| by up to |F| dt, which the decay rate
+    # divides by H / 2, for each of the 30 transmissions
+    F = np.linalg.norm(closed_loop(d.plant, d.controller).flow_matrix, 2)
+    assert abs(r.decay_rate - decay) <= DECAY_ATOL + 2 * F * event_time_bound(ev)[-1] / (horizon / 2)
 
 
 @pytest.mark.slow
@@ -140,21 +148,22 @@ def test_chunks_devices_and_the_queue_change_no_figure():
     b = monte_carlo(d, z0=z, horizon=3.0, chunk=64, devices=1)  # one lane per condition
     c = monte_carlo(d, z0=z, horizon=3.0, chunk_size=8)  # chunks of 8 on all devices
     assert a.meta["queue"] > a.meta["chunk"] and c.meta["chunks"] == 5
-    # the same arithmetic per lane, up to the order XLA picks for a batch of another width: a few units of
-    # rounding (u = 1.1e-16) in the cost, and in the logarithms of |x| that the decay rate divides by H / 2
-    for k in ("cost", "cost_continuous"):
-        np.testing.assert_allclose(a.row(k), b.row(k), rtol=1e-12, atol=0)
-        np.testing.assert_allclose(c.row(k), b.row(k), rtol=1e-12, atol=0)
-    ln = np.abs(np.log(np.linalg.norm(z[:, :4], axis=1))) + 10
+    # the same arithmetic per lane, up to the order XLA picks for a batch of another width, which may end a
+    # localisation on another iterate: each run within the contracts against the reference (COST_RTOL,
+    # CONT_RTOL, DECAY_ATOL), so the two within twice them; the mean over 37 conditions adds its sum's rounding
     for x in (a, c):
-        assert np.all(np.abs(x.row("decay_rate") - b.row("decay_rate")) <= 1e-13 * ln / 1.5)
-    assert a.summary("cost")["mean"] == pytest.approx(b.summary("cost")["mean"], rel=1e-12)
+        np.testing.assert_array_less(np.abs(x.row("cost") - b.row("cost")), 2 * COST_RTOL * b.row("cost"))
+        np.testing.assert_array_less(
+            np.abs(x.row("cost_continuous") - b.row("cost_continuous")), 2 * CONT_RTOL * b.row("cost_continuous")
+        )
+        np.testing.assert_array_less(np.abs(x.row("decay_rate") - b.row("decay_rate")), 2 * DECAY_ATOL)
+    assert a.summary("cost")["mean"] == pytest.approx(b.summary("cost")["mean"], rel=2 * COST_RTOL + sum_bound(37))
 
 
 @pytest.mark.slow
 def test_float32_accuracy():
-    # float32 localises transmissions to ~64 u h (u = 6e-8) and accumulates ~700 of them: measured
-    # relative cost differences below 1e-3 on these conditions (README)
+    # float32 localises transmissions to ~64 u h (u = 6e-8) and accumulates ~700 of them; the contract is
+    # the README's ("Guarantees and their limits": float32's cost within 1e-3 relative of float64, the decay rate within 1e-2)
     d = design("paper-21b")
     for z0 in Z0S:
         a = simulate(d, z0, horizon=5.0)
@@ -220,9 +229,9 @@ def test_cli_figures_and_trajectory(tmp_path):
     assert sum(tr["transmission"]) == len(d["event_times"])
     # at a transmission the error is reset and the held input is the controller's output
     i = tr["transmission"].index(1)
-    assert tr["e"][i] == [0.0, 0.0] and tr["uhat"][i][0] == pytest.approx(
-        float(np.dot(jaxetc.load_design("paper-21b").controller.C[0], tr["xc"][i])), abs=1e-12
-    )
+    Cc, xc = jaxetc.load_design("paper-21b").controller.C[0], np.asarray(tr["xc"][i])
+    # a dot product of 2 terms here and in the kernel: each within 2 u of the sum of the terms' sizes
+    assert tr["e"][i] == [0.0, 0.0] and abs(tr["uhat"][i][0] - float(Cc @ xc)) <= 4 * U * float(np.abs(Cc) @ np.abs(xc))
     lines = (tmp_path / "traj.csv").read_text().splitlines()
     assert (
         lines[0].startswith("t,transmission,xp_0,xp_1,xc_0,xc_1,y_0,uhat_0,e_0,e_1,norm_z")

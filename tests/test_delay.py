@@ -10,10 +10,11 @@ import scipy.linalg
 
 import jaxetc
 from jaxetc.errors import InputError
+from jaxetc.sim.system import HybridSystem
 
-from .helpers import cli, event_time_bound, refused
+from .helpers import COST_RTOL, DECAY_ATOL, cli, dwell_bound, event_time_bound, flow_bound, refused
+from .reference import _slack_form
 from .reference_cost import delayed_update, reference_delay, reference_delay_sampled
-from .test_control import COST_RTOL, DECAY_ATOL
 from .test_sim import Z0S
 
 
@@ -30,7 +31,7 @@ def test_events_cost_and_decay_agree_with_reference(frac):
         assert abs(r.decay_rate - decay) <= DECAY_ATOL
     # the delay matters: other times than without it
     plain = jaxetc.simulate(d, Z0S[0], horizon=2.0).event_times
-    assert plain.size != ev.size or np.max(np.abs(plain - ev)) > 1e-6
+    assert plain.size != ev.size or np.any(np.abs(plain - ev) > 2 * event_time_bound(ev))
 
 
 @pytest.mark.slow
@@ -46,7 +47,7 @@ def test_zero_delay_is_bit_identical_and_chunks_change_nothing():
     for k in ("n_events", "t_first", "t_last", "iet_min", "iet_mean", "cost", "decay_rate"):
         np.testing.assert_array_equal(c.row(k), e.row(k), err_msg=k)
     assert not np.array_equal(a.row("n_events"), c.row("n_events"))
-    assert c.tau_min >= d.T * (1 - 1e-12)
+    assert c.tau_min >= d.T - dwell_bound(5.0, d.T)
 
 
 def test_trajectory_holds_the_update_until_d_later():
@@ -62,7 +63,8 @@ def test_trajectory_holds_the_update_until_d_later():
     te, tn = ev[0], ev[1]
     z_te = scipy.linalg.expm(F * te) @ z0
     row = np.nonzero((t == te) & (tr["transmission"] == 1))[0][0]
-    np.testing.assert_allclose(z[row], z_te, rtol=1e-10, atol=1e-10 * np.abs(z_te).max())
+    steps = HybridSystem.from_design(d).steps_for  # an upper estimate of the kernel's pieces over a time
+    np.testing.assert_array_less(np.abs(z[row] - z_te), flow_bound(F, te, steps(te) + 2) * np.abs(z_te).max())
     z_up = delayed_update(d, z_te, scipy.linalg.expm(F * dd) @ z_te)
     for j in np.nonzero((t > te) & (t < tn) & (tr["transmission"] == 0))[0]:
         ref = (
@@ -70,15 +72,22 @@ def test_trajectory_holds_the_update_until_d_later():
             if t[j] < te + dd
             else scipy.linalg.expm(F * (t[j] - te - dd)) @ z_up
         )
-        np.testing.assert_allclose(z[j], ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+        tol = flow_bound(F, t[j], steps(t[j]) + 4)  # the update's pieces included
+        np.testing.assert_array_less(np.abs(z[j] - ref), tol * np.abs(ref).max())
 
 
 @pytest.mark.slow
 def test_dynamic_rule_with_a_delay():
     d = jaxetc.load_design("paper-21b").with_trigger(kind="dynamic", lam=0.1, theta=1.0)
     r = jaxetc.simulate(d, Z0S[0], horizon=1.0, delay=0.5 * d.T, dt=d.T / 4)
-    assert np.min(np.diff(r.event_times)) >= d.T * (1 - 1e-12)
-    assert np.all(r.trajectory["eta"] >= -1e-12 * np.max(np.abs(r.trajectory["eta"])))
+    assert np.min(np.diff(r.event_times)) >= d.T - dwell_bound(1.0, d.T)
+    # eta rebuilt on the host (Van Loan over the pieces and the grid): the flow's rounding on the form s of z
+    tr = r.trajectory
+    F = d.closed_loop.flow_matrix
+    S = _slack_form(d, d.closed_loop)
+    pieces = HybridSystem.from_design(d).steps_for(1.0) + tr["t"].size
+    tol = flow_bound(F, 1.0, pieces) * np.linalg.norm(S, 2) * np.max(np.asarray(tr["norm_z"])) ** 2
+    assert np.all(tr["eta"] >= -tol)
 
 
 @pytest.mark.slow

@@ -14,9 +14,8 @@ from jaxetc.examples import PAPER_ROWS, paper_design
 from jaxetc.model import closed_loop, masp
 
 from .conftest import random_plant
-
-# The paper used SeDuMi; values near the boundary of a strict LMI set differ by solver.
-REL = 0.05
+from .helpers import LMI_GAP, PAPER_L_REL, U, printed
+from .helpers import PAPER_REL as REL
 
 
 def rel(a, b):
@@ -30,7 +29,7 @@ def test_paper_example_reproduces(paper_designs, name):
     assert d.certified, d.certificate.reasons
     lmi = d.lmi
     assert rel(lmi["mu"], row["mu"]) < REL
-    assert rel(d.L, row["L"]) < 0.01
+    assert rel(d.L, row["L"]) < PAPER_L_REL
     assert rel(d.T, row["T"]) < REL
     assert d.T < d.masp
     if name != "paper-19":  # (19) has eps out of its objective: its value is arbitrary (the paper, section VI)
@@ -89,8 +88,8 @@ def test_time_scale_auto_beats_fixed_scales(paper_plant):
     fixed = [jaxetc.codesign(paper_plant, (1, 1, 1, 1), time_scale=s).T for s in (1.0, 0.3, 0.1)]
     auto = jaxetc.codesign(paper_plant, (1, 1, 1, 1), time_scale="auto")
     assert auto.certified
-    assert auto.T >= max(fixed) * (1 - 1e-6)
-    assert auto.info["time_scale_search"]["best_time_scale"] == pytest.approx(auto.lmi["time_scale"])
+    assert auto.T >= max(fixed) * (1 - LMI_GAP)  # the search's grid holds 1 and 0.1; 0.3 it must beat
+    assert auto.info["time_scale_search"]["best_time_scale"] == auto.lmi["time_scale"]
 
 
 def test_polish_on_paper_third_controller(paper_plant):
@@ -106,7 +105,7 @@ def test_polish_on_paper_third_controller(paper_plant):
 def test_polish_keeps_eps1_and_lowers_mu(paper_designs, paper_plant):
     d = jaxetc.polish(paper_designs[(1.0, 0.0, 0.0, 1e4)])
     assert d.certified
-    assert d.eps1 == pytest.approx(paper_designs[(1.0, 0.0, 0.0, 1e4)].eps1)
+    assert d.eps1 == paper_designs[(1.0, 0.0, 0.0, 1e4)].eps1
     assert d.mu < 0.3 * d.trigger_codesign["mu"]
     assert d.T > 1.8 * d.trigger_codesign["T"]
     assert d.trigger_codesign["T"] < d.T < d.masp
@@ -151,7 +150,7 @@ def test_badly_scaled_plant(paper_plant):
     p = jaxetc.Plant(A, B, C)
     # the time scale is relative to the plant's own (10^round(log10(1 / rho(A))) = 1e-3 here)
     d = jaxetc.codesign(p, (1, 1, 1, 1))
-    assert d.certified and d.lmi["time_scale_abs"] == pytest.approx(1e-3)
+    assert d.certified and d.lmi["time_scale_abs"] == 10.0**-3
     ref = jaxetc.codesign(paper_plant, (1, 1, 1, 1))
     # T scales with the time factor; the LMIs are not invariant under the state scaling, so the
     # balanced coordinates give another (certified) design of the same order
@@ -181,20 +180,24 @@ def test_problem_is_dpp_and_reused(paper_plant):
 
 def test_masp_branches_and_continuity():
     L = 4.0
-    assert masp(L, L) == pytest.approx(1 / L)
+    assert masp(L, L) == 1 / L
+    # continuity at gamma = L: with d = gamma / L - 1, r^2 = 2 d + d^2 and atan(r) / r = 1 - r^2 / 3 + ..., so
+    # |masp L - 1| = 2 |d| / 3 to first order (atanh's branch likewise): within |d|, and the rounding
     for g in (L * (1 + 1e-9), L * (1 - 1e-9), L * (1 + 1e-3), L * (1 - 1e-3)):
-        assert masp(g, L) == pytest.approx(1 / L, rel=2e-3)
+        assert masp(g, L) == pytest.approx(1 / L, rel=abs(g / L - 1) + 16 * U)
+    # the closed forms, each side within a few roundings (sqrt, atan or atanh, a product, a quotient: 8 u)
     g = 10.0
     r = math.sqrt((g / L) ** 2 - 1)
-    assert masp(g, L) == pytest.approx(math.atan(r) / (L * r), rel=1e-14)
+    assert masp(g, L) == pytest.approx(math.atan(r) / (L * r), rel=16 * U)
     g = 2.0
     r = math.sqrt(1 - (g / L) ** 2)
-    assert masp(g, L) == pytest.approx(math.atanh(r) / (L * r), rel=1e-14)
+    assert masp(g, L) == pytest.approx(math.atanh(r) / (L * r), rel=16 * U)
     # monotone decreasing in gamma
     gs = np.linspace(0.5, 50, 200)
     vals = [masp(x, L) for x in gs]
     assert all(a > b for a, b in zip(vals, vals[1:]))
-    assert masp(math.sqrt(18433), 4.0586) == pytest.approx(0.011355, rel=1e-3)
+    # the MASP of Table I's (19) row: 0.011355 to the 6 decimals it is known to (the paper prints T = 0.0114)
+    assert masp(math.sqrt(18433), 4.0586) == pytest.approx(0.011355, abs=printed(6))
 
 
 def test_document_round_trip(paper_designs, tmp_path):
@@ -202,7 +205,7 @@ def test_document_round_trip(paper_designs, tmp_path):
     f = tmp_path / "d.json"
     d.save(f)
     e = jaxetc.load_design(str(f))
-    np.testing.assert_allclose(e.controller.A, d.controller.A)
+    np.testing.assert_array_equal(e.controller.A, d.controller.A)  # JSON keeps a float64 exactly (repr)
     assert e.gamma == d.gamma and e.eps1 == d.eps1 and e.T == d.T
     assert e.certified
     doc = json.loads(f.read_text())
@@ -216,7 +219,7 @@ def test_document_round_trip(paper_designs, tmp_path):
 
 def test_hand_written_document_is_accepted():
     e = jaxetc.load_design(paper_design("paper-21b"))
-    assert e.T == 0.0109 and e.mu == pytest.approx(19856)
+    assert e.T == 0.0109 and e.mu == pytest.approx(19856, rel=4 * U)  # gamma = sqrt(19856) rounded, squared
     doc = paper_design("paper-21b")
     del doc["trigger"]["T"]
     e = jaxetc.load_design(doc)
@@ -239,8 +242,8 @@ def test_similarity_invariance_of_L_and_spectrum(paper_designs):
     paper = jaxetc.load_design(paper_design("paper-19"))
     # compare invariants, not entries: Cc Bc, L, closed-loop eigenvalues
     assert float(np.abs(d.controller.C @ d.controller.B).item()) == pytest.approx(
-        float(np.abs(paper.controller.C @ paper.controller.B).item()), rel=0.01
+        float(np.abs(paper.controller.C @ paper.controller.B).item()), rel=PAPER_L_REL
     )
     ev = np.sort_complex(np.linalg.eigvals(d.closed_loop.A1))
     evp = np.sort_complex(np.linalg.eigvals(paper.closed_loop.A1))
-    np.testing.assert_allclose(ev, evp, rtol=0.05, atol=0.02)
+    np.testing.assert_array_less(np.abs(ev - evp), REL * np.abs(evp))  # a design's values against the paper's

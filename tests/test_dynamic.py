@@ -14,9 +14,10 @@ import jaxetc
 from jaxetc.design.lmi import find_lyapunov
 from jaxetc.errors import InputError
 from jaxetc.model import closed_loop
+from jaxetc.sim.system import HybridSystem
 
-from .helpers import cli, event_time_bound, refused
-from .reference import _slack_form, eta_along, reference_dynamic
+from .helpers import LOC_TOL, cli, dwell_bound, event_time_bound, flow_bound, refused
+from .reference import ETA_QUAD_RTOL, _slack_form, eta_along, reference_dynamic
 from .test_sim import Z0S
 
 PARAMS = [(0.1, 1.0, 0.0), (2.0, 0.2, 5.0)]
@@ -24,6 +25,22 @@ PARAMS = [(0.1, 1.0, 0.0), (2.0, 0.2, 5.0)]
 
 def dyn(lam, theta, eta0=0.0, name="paper-21b"):
     return jaxetc.load_design(name).with_trigger(kind="dynamic", lam=lam, theta=theta, eta0=eta0)
+
+
+def _rebuilt_tol(F, forms, z, eta, t, pieces):
+    """Bound on the rounding of a form of z and of eta rebuilt along the kernel's transmissions (fresh expm, eta
+    by quadrature) at time `t`: the quadrature's relative tolerance on eta, and the flow's (`flow_bound` over
+    `pieces` products) on the forms `forms` (the sum of their norms) of z."""
+    # quad is asked for 1e-13 (ETA_QUAD_RTOL); where it warns of round-off near that, it is within 10 times it
+    return 10 * ETA_QUAD_RTOL * abs(eta) + flow_bound(F, t, pieces) * forms * (z @ z)
+
+
+def _crossing_tol(F, S, lam, theta, z, eta, tol):
+    """Bound on |eta + theta s| at a crossing the kernel located to LOC_TOL: the residual's slope there,
+    d/dt (eta + theta s) = -lam eta + s + theta z' (F' S + S F) z, over LOC_TOL, and `tol`, the rounding of the
+    rebuilt values (theta times that of s, and that of eta)."""
+    slope = -lam * eta + float(z @ S @ z) + theta * float(z @ (F.T @ S + S @ F) @ z)
+    return abs(slope) * LOC_TOL + (1 + theta) * tol
 
 
 @pytest.mark.slow
@@ -37,7 +54,7 @@ def test_event_times_agree_with_reference(lam, theta, eta0):
         ours = jaxetc.simulate(d, z0, horizon=20).event_times[:120]
         assert ours.size == ref.size == 120
         # the test means something only if crossings were localised inside steps (not all at tau = T)
-        assert np.sum(np.diff(ref) > d.T * (1 + 1e-9)) >= 20
+        assert np.sum(np.diff(ref) > d.T + dwell_bound(ref[1:], d.T)) >= 20
         # the kernel localises each transmission to 1e-12 s (event_time_bound adds them up over k events); the
         # reference's brentq to 1e-14 s and its quadrature of eta (relative 1e-13) move a crossing by less than
         # that again: twice the bound covers both
@@ -52,7 +69,9 @@ def test_large_theta_tends_to_rule14():
     b = jaxetc.simulate(dyn(0.1, 1e12), Z0S[0], horizon=5).event_times
     c = jaxetc.simulate(dyn(0.1, 1.0), Z0S[0], horizon=5).event_times
     assert a.size == b.size
-    assert np.max(np.abs(a - b)) < 1e-6
+    # theta = 1e12 moves psi / theta from phi by |eta| / theta, about 1e-12 of phi's size: a crossing moves by
+    # far less than a localisation; both runs localise theirs (event_time_bound), a factor 2 for that shift
+    np.testing.assert_array_less(np.abs(a - b), 2 * event_time_bound(a))
     assert c.size < a.size  # and a finite theta transmits less
 
 
@@ -60,7 +79,7 @@ def test_large_theta_tends_to_rule14():
 def test_theta_zero_with_eta0_zero_is_periodic_at_T():
     d = dyn(0.5, 0.0, 0.0)
     ev = jaxetc.simulate(d, Z0S[1], horizon=1).event_times
-    np.testing.assert_allclose(np.diff(ev), d.T, rtol=1e-12)
+    np.testing.assert_array_less(np.abs(np.diff(ev) - d.T), dwell_bound(ev[1:], d.T))
 
 
 def _lyapunov(d):
@@ -88,6 +107,8 @@ def test_eta_nonnegative_and_storage_decreases_along_solutions(lam, theta, eta0)
     F = cl.flow_matrix
     S = _slack_form(d, cl)
     nx = cl.A1.shape[0]
+    forms = np.linalg.norm(P, 2) + np.linalg.norm(S, 2)
+    steps = HybridSystem.from_design(d).steps_for
     rng = np.random.default_rng(7)
     crossings = 0
     for _ in range(4):
@@ -106,15 +127,14 @@ def test_eta_nonnegative_and_storage_decreases_along_solutions(lam, theta, eta0)
                 etas.append(eta_along(F, S, lam, zs[-1], etas[-1], a, b))
                 zs.append(scipy.linalg.expm(F * (b - a)) @ zs[-1])
             W = np.array([zz[:nx] @ P @ zz[:nx] + e for zz, e in zip(zs, etas)])
-            size = W[0] + np.dot(zs[0], zs[0])
-            # quadrature (relative 1e-13) and expm (a few ulps of |z|^2 |P|): far below 1e-10 of the size
-            tol = 1e-10 * size
+            # the kernel's pieces to te (steps_for, an upper estimate) and the 7 of the rebuilding
+            tol = _rebuilt_tol(F, forms, zs[0], max(etas), te, steps(te) + 7)
             assert min(etas) >= -tol
-            assert np.all(np.diff(W) <= tol)
+            assert np.all(np.diff(W) <= 2 * tol)
             zm = zs[-1]
-            if te - t > d.T * (1 + 1e-9):  # a crossing inside a step: eta + theta s = 0 there
+            if te - t > d.T + dwell_bound(te, d.T):  # a crossing inside a step: eta + theta s = 0 there
                 crossings += 1
-                assert abs(etas[-1] + theta * float(zm @ S @ zm)) <= 1e-8 * size
+                assert abs(etas[-1] + theta * float(zm @ S @ zm)) <= _crossing_tol(F, S, lam, theta, zm, etas[-1], tol)
             z = zm.copy()
             z[nx:] = 0.0
             eta, t = etas[-1], te
@@ -194,17 +214,22 @@ def test_trajectory_has_eta_nonnegative_and_zero_slack_at_crossings():
     tr = r.trajectory
     eta = np.asarray(tr["eta"])[:, 0]
     scale = np.max(np.asarray(tr["norm_z"])) ** 2
-    assert np.min(eta) >= -1e-12 * scale
+    # eta rebuilt on the host (Van Loan from each transmission, its pieces and the grid's 301 points): the flow's
+    # rounding on the form s of z, at most |S| scale
+    F = cl.flow_matrix
+    pieces = HybridSystem.from_design(d).steps_for(3.0) + 301
+    tol = flow_bound(F, 3.0, pieces) * np.linalg.norm(S, 2) * scale
+    assert np.min(eta) >= -tol
     ev = np.flatnonzero(np.asarray(tr["transmission"]) == 1)
     t = np.asarray(tr["t"])
     n = 0
     for j, i in enumerate(ev[1:], 1):
-        if t[i] - t[ev[j - 1]] > d.T * (1 + 1e-9):
+        if t[i] - t[ev[j - 1]] > d.T + dwell_bound(t[i], d.T):
             # a row holds the state after its transmission (e reset): the state just before it is the previous
             # row's, flowed to the transmission
             zprev = np.r_[tr["xp"][i - 1], tr["xc"][i - 1], tr["e"][i - 1]]
-            zm = scipy.linalg.expm(cl.flow_matrix * (t[i] - t[i - 1])) @ zprev
-            assert abs(eta[i] + theta * float(zm @ S @ zm)) <= 1e-8 * scale
+            zm = scipy.linalg.expm(F * (t[i] - t[i - 1])) @ zprev
+            assert abs(eta[i] + theta * float(zm @ S @ zm)) <= _crossing_tol(F, S, lam, theta, zm, eta[i], tol)
             n += 1
     assert n >= 5
 

@@ -10,7 +10,7 @@ from jaxetc import channel, monte_carlo, simulate
 from jaxetc import environment as env
 from jaxetc.errors import InputError
 
-from .helpers import cli, event_time_bound, refused
+from .helpers import LOC_CONTRACT, U, cli, dwell_bound, event_time_bound, refused, sum_bound
 from .reference_env import reference_continuous_cost, reference_env_events, reference_env_sampled
 
 Z0 = np.array([3.0, 1.0, -2.0, 5.0, 0.5, -1.0])
@@ -54,9 +54,9 @@ def test_events_agree_with_an_independent_reference(w, v, sine):
     assert np.all(np.abs(ref - r.event_times) <= event_time_bound(ref))
     # a discriminating case: many transmissions wait past the dwell time, and the signals move them
     iet = np.diff(r.event_times)
-    assert np.mean(iet > d.T * (1 + 1e-9)) > 0.1
+    assert np.mean(iet > d.T + dwell_bound(r.event_times[1:], d.T)) > 0.1
     nominal = simulate(d, Z0, horizon=H).event_times
-    assert nominal.size != r.event_times.size or np.max(np.abs(nominal - r.event_times)) > 1e-6
+    assert nominal.size != r.event_times.size or np.any(np.abs(nominal - r.event_times) > 2 * event_time_bound(ref))
 
 
 @pytest.mark.slow
@@ -71,8 +71,11 @@ def test_l2_of_a_held_disturbance_is_its_closed_form():
         n = math.ceil(H / hold)
         want = sum(float(w_of(j)[0] ** 2) * (min((j + 1) * hold, H) - j * hold) for j in range(n))
         got = r.rows["l2_w"][i]
-        assert abs(got - want) <= 1e-12 * n * want, (got, want)
-    assert np.allclose(r.rows["l2_gain"], np.sqrt(r.rows["l2_x"] / r.rows["l2_w"]), rtol=4e-16, atol=0)
+        # sums of positive pieces (the kernel's: at most steps_for's; here n), each a product of two roundings
+        assert abs(got - want) <= (sum_bound(r.system.steps_for(H) + n) + 4 * U) * want, (got, want)
+    # a quotient and a square root on each side: 2 roundings each
+    ratio = np.sqrt(r.rows["l2_x"] / r.rows["l2_w"])
+    np.testing.assert_array_less(np.abs(r.rows["l2_gain"] - ratio), 4 * U * ratio)
     assert np.all(r.rows["ultimate_bound"] > 0)
 
 
@@ -177,7 +180,7 @@ def test_the_step_under_a_held_signal_is_its_shortest_hold():
         return HybridSystem.from_design(d, env=parse_environment(w, v, explicit=True), **kw)
 
     a = hsys("gauss:std=1:hold=0.01", "uniform:std=0.1:hold=0.007")
-    assert 0.007 < a.h <= 0.007 * (1 + 1e-8) and a.degree < nominal.degree
+    assert a.h == 0.007 * (1.0 + 1e-9) and a.degree < nominal.degree  # the shortest hold and a hair (system.py)
     assert hsys("gauss:std=1:hold=0.01", h=0.02).h == 0.02
     assert hsys("sine:amp=1:freq=2").h == nominal.h
     assert hsys("gauss:std=0:hold=0.01").h == nominal.h
@@ -194,7 +197,7 @@ def test_kernel_draws_are_the_documented_ones():
         for i in range(3):
             w_of, h = _held(spec, env.STREAM_W, seed=11, gid=i)
             want = h * (w_of(0)[0] ** 2 + w_of(1)[0] ** 2)
-            assert abs(r.rows["l2_w"][i] - want) <= 1e-13 * want
+            assert abs(r.rows["l2_w"][i] - want) <= (sum_bound(r.system.steps_for(0.5)) + 4 * U) * want
 
 
 @pytest.mark.slow
@@ -202,15 +205,16 @@ def test_step_and_pulse_and_the_plants_E():
     """Deterministic signals: a step's l2_w is amp^2 (H - at); a pulse's amp^2 width; `E` from the plant document."""
     d = design()
     r = monte_carlo(d, samples=2, radius=1.0, horizon=H, disturbance="step:amp=2:at=0.25")
-    np.testing.assert_allclose(r.rows["l2_w"], 4 * 0.75, rtol=1e-12)
+    rel = sum_bound(r.system.steps_for(H)) + 4 * U  # a sum of positive pieces, each a product of two roundings
+    np.testing.assert_allclose(r.rows["l2_w"], 4 * 0.75, rtol=rel)
     r = monte_carlo(d, samples=2, radius=1.0, horizon=H, disturbance="pulse:amp=2:at=0.25:width=0.1")
-    np.testing.assert_allclose(r.rows["l2_w"], 4 * 0.1, rtol=1e-12)
+    np.testing.assert_allclose(r.rows["l2_w"], 4 * 0.1, rtol=rel)
     doc = d.to_dict()
     doc["plant"]["E"] = [[1.0, 0.0], [0.0, 0.5]]
     d2 = jaxetc.load_design(doc)
     assert d2.plant.E.shape == (2, 2)
     r2 = monte_carlo(d2, samples=2, radius=1.0, horizon=H, disturbance="step:amp=2:at=0.25")
-    np.testing.assert_allclose(r2.rows["l2_w"], 2 * 4 * 0.75, rtol=1e-12)  # two components
+    np.testing.assert_allclose(r2.rows["l2_w"], 2 * 4 * 0.75, rtol=rel)  # two components
     assert jaxetc.load_design(d2.to_dict()).plant.E.tolist() == doc["plant"]["E"]
 
 
@@ -250,7 +254,7 @@ def test_other_rules_take_a_disturbance():
         disturbance="gauss:std=1:hold=0.01",
     )
     dyn, dec = res.rows
-    assert dyn["tau_min"] >= d.T * (1 - 1e-12)
+    assert dyn["tau_min"] >= d.T - dwell_bound(0.5, d.T)
     for row in res.rows:
         assert np.isfinite(row["l2_gain"]) and row["l2_gain"] > 0 and np.isfinite(row["ultimate_bound"])
     assert dec["events_per_ic"] > 0
@@ -335,12 +339,19 @@ def test_the_sampled_trajectory_under_a_disturbance_and_noise(capsys, tmp_path):
     v_of, hv = _held(v, env.STREAM_V)
     t = np.asarray(tr["t"])
     grid = tr["transmission"] == 0
-    np.testing.assert_array_equal(tr["w"][grid, 0], [w_of(int(math.floor(s / hw + 1e-12)))[0] for s in t[grid]])
-    np.testing.assert_array_equal(tr["v"][grid, 0], [v_of(int(math.floor(s / hv + 1e-12)))[0] for s in t[grid]])
+    # the hold interval of a grid time: s / h up to its two roundings (a grid point on a boundary belongs to the next)
+    np.testing.assert_array_equal(tr["w"][grid, 0], [w_of(int(math.floor(s / hw * (1 + 4 * U))))[0] for s in t[grid]])
+    np.testing.assert_array_equal(tr["v"][grid, 0], [v_of(int(math.floor(s / hv * (1 + 4 * U))))[0] for s in t[grid]])
     e_meas = np.asarray(tr["e"]).copy()  # the true e = y_hat - y; the trigger reads y_hat - (y + v)
     e_meas[:, 0] -= np.asarray(tr["v"])[:, 0]
     after = tr["transmission"] == 1
-    np.testing.assert_allclose(e_meas[after], 0.0, atol=1e-12)  # a transmission sets y_hat = y + v
+    # a transmission sets y_hat = y + v: e = y_hat - y and e - v, two roundings of numbers of |y| + |v|'s size;
+    # and u_hat = Cc xc: e_u = u_hat - Cc xc, a dot product (2 roundings of |Cc| |xc|) and a difference
+    size = np.abs(np.asarray(tr["y"])[after]) + np.abs(np.asarray(tr["v"])[after])
+    np.testing.assert_array_less(np.abs(e_meas[after, :1]), 4 * U * size + 1e-300)
+    Cc = np.abs(np.asarray(d.controller.C))
+    size_u = np.abs(np.asarray(tr["xc"])[after]) @ Cc.T
+    np.testing.assert_array_less(np.abs(e_meas[after, 1:]), 6 * U * size_u + 1e-300)
     plot, csvp = tmp_path / "t.png", tmp_path / "t.csv"
     rc, text, _ = cli(
         capsys,
@@ -381,7 +392,7 @@ def test_the_records_of_a_run_under_a_signal(capsys, tmp_path):
     rec = json.loads((out / "compare.json").read_text())
     assert rec["environment"] == {"disturbance": "gauss:hold=0.01:std=1", "burst_below": 1e-3}
     rows = list(csv.DictReader((out / "compare.csv").open()))
-    assert float(rows[0]["l2_gain"]) == pytest.approx(rec["rows"][0]["l2_gain"], rel=1e-15) and rows[0]["l2_gain"]
+    assert float(rows[0]["l2_gain"]) == rec["rows"][0]["l2_gain"] and rows[0]["l2_gain"]  # both repr: exact
     nominal = jaxetc.compare("paper-21a", ["rule14"], samples=4, horizon=0.2)
     assert "environment" not in nominal.to_dict() and "l2_gain" not in nominal.columns
 
@@ -434,7 +445,10 @@ def test_sampled_rules_under_a_disturbance_and_noise(mode, period):
     tr = r.trajectory  # the host's reconstruction: a transmission sets y_hat = y + v
     after = tr["transmission"] == 1
     assert after.sum() == r.n_events
-    np.testing.assert_allclose(np.asarray(tr["e"])[after, 0] - np.asarray(tr["v"])[after, 0], 0.0, atol=1e-12)
+    size = np.abs(np.asarray(tr["y"])[after, 0]) + np.abs(np.asarray(tr["v"])[after, 0])  # as the test above
+    np.testing.assert_array_less(
+        np.abs(np.asarray(tr["e"])[after, 0] - np.asarray(tr["v"])[after, 0]), 4 * U * size + 1e-300
+    )
     w_of, hw = _held(w, env.STREAM_W)
     v_of, hv = _held(v, env.STREAM_V)
     ref = reference_env_sampled(
@@ -459,7 +473,11 @@ def test_compare_takes_sampled_rules_under_a_signal():
     assert [r["rule"] for r in res.rows] == ["rule14", "periodic", "petc:h=0.01"]
     assert all(r["l2_gain"] > 0 for r in res.rows)
     per = res.rows[1]
-    assert per["tau_min"] == pytest.approx(per["T"], rel=1e-12) and per["tau_avg"] == pytest.approx(per["T"], rel=1e-9)
+    # the periodic rule's times are k T (one rounding each, jaxetc/sim/loop.py), their differences one more; the
+    # mean of 16 * 0.5 / T intervals adds its sum's rounding
+    tol = 4 * U * 0.5
+    assert abs(per["tau_min"] - per["T"]) <= tol
+    assert abs(per["tau_avg"] - per["T"]) <= tol + sum_bound(16 * 0.5 / per["T"]) * per["T"]
 
 
 @pytest.mark.slow
@@ -474,8 +492,9 @@ def test_bursts_count_the_short_intervals(capsys):
     counts = [int(np.sum(np.diff(ev[i, : n[i]]) < 0.01)) for i in range(n.size)]
     assert counts == m.rows["bursts"].tolist() and min(counts) > 0
     d = design()
-    r = monte_carlo(d, samples=8, horizon=0.5, noise=noise, burst_below=d.T * (1 - 1e-9))
-    assert r.rows["bursts"].tolist() == [0] * 8 and r.tau_min >= d.T * (1 - 1e-9)
+    below = d.T - dwell_bound(0.5, d.T)  # below T by the rounding of an interval that the dwell time ends
+    r = monte_carlo(d, samples=8, horizon=0.5, noise=noise, burst_below=below)
+    assert r.rows["bursts"].tolist() == [0] * 8 and r.tau_min >= below
     with pytest.raises(InputError, match="burst_below: the count"):
         monte_carlo(d, samples=4, horizon=0.5, burst_below=0.01)
     # a system's own threshold survives the rebuild that other arguments (here the cost's weight) make
@@ -515,15 +534,16 @@ def test_a_delay_under_a_disturbance_and_noise(mode, period, d):
         assert ref.size == r.event_times.size
         assert np.all(np.abs(ref - r.event_times) <= event_time_bound(ref))
         undelayed = simulate(dsg, Z0, horizon=H, disturbance=w, noise=v).event_times
-        assert undelayed.size != ref.size or np.max(np.abs(undelayed - ref)) > 1e-6
+        assert undelayed.size != ref.size or np.any(np.abs(undelayed - ref) > 2 * event_time_bound(ref))
     else:
         ref = reference_env_sampled(dsg, Z0, dsg.plant.B, w_of, hw, v_of, hv, period=period, horizon=H, delay=d)
         np.testing.assert_array_equal(r.event_times, ref)
     a = simulate(dsg, Z0, horizon=H, mode=mode, h=period, delay=d)
     b = simulate(dsg, Z0, horizon=H, mode=mode, h=period, delay=d, disturbance="gauss:std=1e-16:hold=0.007")
     assert a.n_events == b.n_events and np.all(np.abs(a.event_times - b.event_times) <= event_time_bound(a.event_times))
-    # sums over the pieces, each rounded to a few eps (16 eps a transmission); the signal's own effect is ~1e-17
-    eps = 16 * a.n_events * np.finfo(float).eps
+    # sums over the pieces, each within 8 roundings (a piece's polynomial, its sum), over the two runs (16 u a
+    # piece) and at most 2 pieces a transmission; the signal's own effect is ~1e-17
+    eps = 2 * 16 * a.n_events * U
     assert b.cost == pytest.approx(a.cost, rel=eps) and b.decay_rate == pytest.approx(a.decay_rate, rel=eps)
 
 
@@ -552,9 +572,10 @@ def _slack_at_transmissions(d, tr, delayed, noise):
     phi = d.gamma**2 * np.sum(em**2, 1) - d.eps1 * np.sum(ym[ev] ** 2, 1)
     size = np.sum(x[ev] ** 2, 1) + np.sum(em**2, 1) + np.sum(v[ev] ** 2, 1)
     te = t[ev]
-    wait = np.diff(np.concatenate([[0.0], te])) > d.T * (1 + 1e-9)
+    wait = np.diff(np.concatenate([[0.0], te])) > d.T + dwell_bound(te, d.T)
     hold = env.parse_signal(noise).held.get("hold")
-    on_b = np.abs(te / hold - np.round(te / hold)) <= 1e-9
+    # a boundary is (j + 1) hold, one rounding (jaxetc/sim/parts.held_boundary), and the quotient one more
+    on_b = np.abs(te / hold - np.round(te / hold)) <= 4 * U * np.abs(te / hold)
     return te, phi, size, wait, on_b
 
 
@@ -581,7 +602,7 @@ def test_the_sampled_trajectory_of_a_delay_and_a_dynamic_rule_under_signals(kind
     qn = max(d.gamma**2, d.eps1 * np.linalg.norm(cl.Cbar, 2) ** 2)
     wmax = np.max(np.abs(tr["w"])) * np.linalg.norm(d.plant.B, 2)  # E = B in these signals (the plant's default)
     fn = np.linalg.norm(cl.flow_matrix, 2)
-    tol = 1e-10 * 2 * qn * np.sqrt(size) * (fn * np.sqrt(size) + wmax) + 64 * np.finfo(float).eps * qn * size
+    tol = LOC_CONTRACT * 2 * qn * np.sqrt(size) * (fn * np.sqrt(size) + wmax) + 64 * np.finfo(float).eps * qn * size
     level = phi
     if kind == "dynamic":
         eta = np.asarray(tr["eta"])[:, 0]
@@ -598,8 +619,9 @@ def test_the_sampled_trajectory_of_a_delay_and_a_dynamic_rule_under_signals(kind
         yhat = np.asarray(tr["y"]) + np.asarray(tr["e"])[:, :1]
         sampled = (np.asarray(tr["y"]) + np.asarray(tr["v"]))[tr["transmission"] == 1]
         k = np.searchsorted(te + delay, t, side="right") - 1  # the last update at or before each row
-        inside = (k >= 0) & (t > te[np.maximum(k, 0)] + delay + 1e-12)
-        inside &= (k + 1 >= te.size) | (t < np.append(te, np.inf)[k + 1] + delay - 1e-12)
+        edge = 4 * U * np.abs(t)  # rows off the update instants t_k + d by more than their rounding
+        inside = (k >= 0) & (t > te[np.maximum(k, 0)] + delay + edge)
+        inside &= (k + 1 >= te.size) | (t < np.append(te, np.inf)[k + 1] + delay - edge)
         scale = np.max(np.abs(np.concatenate([tr["xp"], tr["xc"], tr["e"]], axis=1)))
         np.testing.assert_allclose(
             yhat[inside, 0], sampled[k[inside], 0], rtol=0, atol=64 * np.finfo(float).eps * scale * te.size

@@ -28,6 +28,8 @@ import scipy.linalg
 
 import jaxetc
 
+from .helpers import U
+
 A = np.array([[0.0, 1.0], [-2.0, 3.0]])
 B = np.array([[0.0], [1.0]])
 K = np.array([[1.0, -4.0]])
@@ -77,7 +79,8 @@ def test_long_run_averages_at_or_above_etcetera_saist(case):
     n_int = r.row("n_events") - 1
     avg = r.row("iet_mean") / H  # in samples
     floor = saist - V * (saist - kmin) / n_int
-    assert np.all(avg >= floor - 1e-9), (name, float(np.min(avg - floor)))
+    # the times are k H (one rounding each): an interval's length in samples within 4 u of the 4000 samples
+    assert np.all(avg >= floor - 4 * U * 4000), (name, float(np.min(avg - floor)))
     # what the long runs settle on, for the record (the test above is the claim)
     print(f"{name}: SAIST {saist:.4f} samples; long-run averages {avg.min():.4f} .. {avg.max():.4f}")
 

@@ -13,7 +13,7 @@ import jaxetc
 from jaxetc.stats import figures as F
 from jaxetc.status import Status
 
-from .helpers import cli
+from .helpers import U, cli, sum_bound
 
 RATE = F.Figure(
     "transmission_rate",
@@ -72,7 +72,8 @@ def test_a_registered_figure_is_in_the_result_the_json_and_the_csv(extra_figures
     r = jaxetc.monte_carlo("paper-21b", samples=40, horizon=H, seed=1, chunk_size=16)
     np.testing.assert_array_equal(r.row("transmission_rate"), r.n_events / H)
     s = r.summary("transmission_rate")
-    assert s["n"] == 40 and s["mean"] == pytest.approx(np.mean(r.n_events) / H, rel=40 * np.finfo(float).eps)
+    # two sums of the same 40 terms in other orders (chunks of 16 merged, numpy's pairwise), and the quotients
+    assert s["n"] == 40 and s["mean"] == pytest.approx(np.mean(r.n_events) / H, rel=sum_bound(40) + 4 * U)
     assert r.to_dict()["transmission_rate"]["mean"] == s["mean"]
     np.testing.assert_array_equal(r.row("event_span"), r.t_last - r.t_first)
     out = tmp_path / "ev"
@@ -85,7 +86,7 @@ def test_a_registered_figure_is_in_the_result_the_json_and_the_csv(extra_figures
     assert [float(x["transmission_rate"]) for x in table] == list(r.row("transmission_rate"))
     assert "event_span" in table[0]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["transmission_rate"]["mean"] == pytest.approx(s["mean"], rel=1e-15)
+    assert summary["transmission_rate"]["mean"] == s["mean"]  # JSON writes a float exactly (repr)
 
 
 def test_a_horizon_figure_is_nan_where_the_trajectory_was_cut(extra_figures):

@@ -21,7 +21,7 @@ from jaxetc import checks
 from jaxetc.cli import main
 from jaxetc.examples import paper_design
 
-from .helpers import PLANT, cli, design_doc, event_time_bound, refused, strict_json, write
+from .helpers import CONT_RTOL, COST_RTOL, PLANT, cli, design_doc, event_time_bound, refused, strict_json, write
 
 U = np.finfo(float).eps / 2  # unit roundoff of float64
 Z0 = [3.0, 1.0, -2.0, 5.0, 0.5, -1.0]
@@ -362,7 +362,8 @@ def test_cost_of_a_tiny_initial_condition_does_not_underflow_silently():
     d = jaxetc.load_design("paper-21b")
     ref = jaxetc.simulate(d, Z0, horizon=1.0)
     r = jaxetc.simulate(d, 2.0**-996 * np.array(Z0), horizon=1.0)
-    assert r.status != "ok" or abs(r.cost_ratio - ref.cost_ratio) <= 1e-12 * ref.cost_ratio
+    # each within the cost's contract against the reference (COST_RTOL), and their continuous baselines within theirs
+    assert r.status != "ok" or abs(r.cost_ratio - ref.cost_ratio) <= 2 * (COST_RTOL + CONT_RTOL) * ref.cost_ratio
 
 
 def test_decentralized_rule_refuses_sizes_its_squares_overflow(capsys):

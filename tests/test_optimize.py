@@ -19,7 +19,10 @@ import pytest
 import jaxetc
 from jaxetc.cli import main
 from jaxetc.design.guarantee import guarantee
+from jaxetc.design.trigger import BACKOFF
 from jaxetc.studies import optimize as O
+
+from .helpers import LMI_GAP, U
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = dict(samples=40, horizon=20.0)  # one kernel shape for all the studies of this file
@@ -58,9 +61,10 @@ def test_parse_constraint_and_violation():
     c = O.parse_constraint("T>=0.07")
     assert (c.name, c.op, c.bound) == ("T", ">=", 0.07)
     assert c.holds(0.07) and not c.holds(0.069)
-    assert c.violation(0.08) < 0 and c.violation(0.035) == pytest.approx(0.5)  # slack <= 0: met
+    # violation = (bound - value) / |bound|: a difference and a quotient, 2 roundings
+    assert c.violation(0.08) < 0 and c.violation(0.035) == pytest.approx(0.5, rel=4 * U)  # slack <= 0: met
     c = O.parse_constraint(" decay_rate <= -0.2 ")
-    assert c.holds(-0.3) and not c.holds(-0.1) and c.violation(-0.1) == pytest.approx(0.5)
+    assert c.holds(-0.3) and not c.holds(-0.1) and c.violation(-0.1) == pytest.approx(0.5, rel=4 * U)
     c = O.parse_constraint("cost<3700")
     assert not c.holds(3700.0) and c.violation(3700.0) > 0  # strict: equality is a violation
     assert str(O.parse_constraint("cost_ratio<=1.5")) == "cost_ratio<=1.5"
@@ -248,7 +252,7 @@ def test_resumed_after_a_kill_equals_an_uninterrupted_run(tmp_path):
     )
     assert [_signature(t) for t in _counted(_study(plain.storage))] == [_signature(t) for t in done]
     assert res.best.info["optimize"]["params"] == plain.best.info["optimize"]["params"]
-    assert res.fresh["tau_avg"] == pytest.approx(plain.fresh["tau_avg"], rel=1e-12)
+    assert res.fresh["tau_avg"] == plain.fresh["tau_avg"]  # the same design's run on the same conditions
 
 
 @pytest.mark.slow
@@ -406,6 +410,12 @@ def _fast(p, k=100.0):
     return jaxetc.Plant(k * p.A, k * p.B, p.C)
 
 
+# the two plants' LMIs are the same problem up to rounding; each design's mu is backed off by at most BACKOFF[-1]
+# from its solver's optimum (jaxetc/design/trigger.py), solved to a relative gap of at most 1e-6 (the looser of
+# jaxetc/design/lmi.py's two settings); T (through the MASP of sqrt(mu)) and eps1 follow within the same
+EQUIV_REL = BACKOFF[-1] + LMI_GAP
+
+
 @pytest.mark.parametrize("time_scale", [1.0, "auto"])
 def test_plant_sped_up_100x_gets_the_same_design_in_its_own_time(time_scale):
     p = jaxetc.donkers2012()
@@ -413,10 +423,10 @@ def test_plant_sped_up_100x_gets_the_same_design_in_its_own_time(time_scale):
         a = jaxetc.codesign(p, w, time_scale=time_scale)
         b = jaxetc.codesign(_fast(p), w, time_scale=time_scale)
         assert b.certified
-        assert b.T * 100 == pytest.approx(a.T, rel=1e-2)
-        assert b.mu / 1e4 == pytest.approx(a.mu, rel=1e-2)
+        assert b.T * 100 == pytest.approx(a.T, rel=EQUIV_REL)
+        assert b.mu / 1e4 == pytest.approx(a.mu, rel=EQUIV_REL)
         if w[3] > 0:  # in problem (19) eps is not in the objective: its value is whatever the solver returned
-            assert b.eps1 / 1e4 == pytest.approx(a.eps1, rel=1e-2)
+            assert b.eps1 / 1e4 == pytest.approx(a.eps1, rel=EQUIV_REL)
 
 
 def test_search_candidates_are_equivariant_under_a_100x_speed_up():
@@ -428,9 +438,9 @@ def test_search_candidates_are_equivariant_under_a_100x_speed_up():
         a = O.candidate(p, params)
         b = O.candidate(_fast(p), params)
         assert a.certified and b.certified
-        assert b.T * 100 == pytest.approx(a.T, rel=1e-2)
-        assert b.mu / 1e4 == pytest.approx(a.mu, rel=1e-2)
-        assert b.eps1 / 1e4 == pytest.approx(a.eps1, rel=1e-2)
+        assert b.T * 100 == pytest.approx(a.T, rel=EQUIV_REL)
+        assert b.mu / 1e4 == pytest.approx(a.mu, rel=EQUIV_REL)
+        assert b.eps1 / 1e4 == pytest.approx(a.eps1, rel=EQUIV_REL)
 
 
 # --------------------------------------------------------------------------------------------------

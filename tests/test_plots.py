@@ -28,6 +28,8 @@ def assert_readable(fig):
             labels = [
                 t
                 for t, v in zip(axis.get_majorticklabels(), axis.get_majorticklocs())
+                # a tick on the axis' limit, up to the rounding of matplotlib's tick steps (a tick is lo + k step,
+                # k < 100 here: 2 k u of |hi|, which 1e-12 exceeds tenfold for any k)
                 if t.get_visible() and t.get_text() and lo - 1e-12 * abs(hi) <= v <= hi + 1e-12 * abs(hi)
             ]
             labels += [t for t in axis.get_minorticklabels() if t.get_visible() and t.get_text()]

@@ -15,7 +15,7 @@ from jaxetc.sim import loop, tables
 from jaxetc.sim.system import HybridSystem
 from jaxetc.status import STATUS
 
-from .helpers import event_time_bound
+from .helpers import COST_RTOL, LOC_TOL, U32, U, dwell_bound, event_time_bound, loc_tol, sum_bound
 from .reference import reference_decentralized, reference_events
 
 PAPER = ["paper-19", "paper-21a", "paper-21b"]
@@ -33,7 +33,8 @@ def test_first_50_transmissions_agree_with_scipy_reference(name):
         ref = reference_events(d, z0, 50)
         ours = simulate(d, z0, horizon=20).event_times[:50]
         assert ours.size == 50
-        np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-8)
+        # both localise each transmission (the kernel to LOC_TOL, the reference to REF_XTOL < LOC_TOL)
+        np.testing.assert_array_less(np.abs(ours - ref), event_time_bound(ref) + 1e-300)
 
 
 @pytest.mark.slow
@@ -42,7 +43,7 @@ def test_whole_trajectory_agrees_with_reference():
     ref = reference_events(d, Z0S[0], 100_000, horizon=20)
     r = simulate(d, Z0S[0], horizon=20)
     assert r.n_events == ref.size
-    np.testing.assert_allclose(r.event_times, ref, rtol=0, atol=1e-8)
+    np.testing.assert_array_less(np.abs(r.event_times - ref), event_time_bound(ref))
 
 
 @pytest.mark.parametrize("name", PAPER)
@@ -51,7 +52,7 @@ def test_table_one_from_published_controllers(name):
     d = design(name)
     r = monte_carlo(d, samples=100, radius=25, horizon=20, seed=0)
     assert r.status_counts == {"ok": 100}
-    assert r.tau_min == pytest.approx(d.T, abs=1e-12)  # tau_min = T
+    assert abs(r.tau_min - d.T) <= dwell_bound(20.0, d.T)  # tau_min = T
     # the paper's 100 conditions are not ours: its tau_avg and ours are two independent estimates of the same mean,
     # whose difference has about sqrt(2) times our standard error (read off our 95% interval: a 95% test of the
     # difference), plus half a unit of the 4th digit the paper prints
@@ -68,13 +69,14 @@ def test_closed_form_integrator_loop():
         "trigger": {"gamma": 2.0, "eps1": 1.0, "T": 0.01},
     }
     r = simulate(doc, [1.0, 1.0, 0.0, 0.0], horizon=40)
-    np.testing.assert_allclose(r.event_times, [1, 3, 7, 15, 31], rtol=0, atol=1e-10)
+    exact = np.array([1.0, 3, 7, 15, 31])
+    np.testing.assert_array_less(np.abs(r.event_times - exact), event_time_bound(exact))
     # with a dwell time longer than the first interval, the first transmission is at T exactly
     doc["trigger"]["T"] = 1.5
     r = simulate(doc, [1.0, 1.0, 0.0, 0.0], horizon=10)
-    assert r.event_times[0] == pytest.approx(1.5, abs=1e-15)
+    assert r.event_times[0] == 1.5  # 0 + 1.5, exact
     # after t = 1.5, xp = 2.5: tau = sqrt(1) * 2.5 / (1 * (2 - 1)) = 2.5
-    assert r.event_times[1] == pytest.approx(4.0, abs=1e-10)
+    assert abs(r.event_times[1] - 4.0) <= event_time_bound([1.5, 4.0])[1]
 
 
 @pytest.mark.slow
@@ -85,7 +87,10 @@ def test_batch_equals_python_loop():
     for i in range(z.shape[0]):
         one = simulate(d, z[i], horizon=5.0)
         n = min(40, one.n_events)
-        np.testing.assert_allclose(mc.first_events[i, :n], one.event_times[:n], rtol=0, atol=1e-11)
+        # the same arithmetic in a batch: the localisations may end on other iterates within LOC_TOL of the root
+        np.testing.assert_array_less(
+            np.abs(mc.first_events[i, :n] - one.event_times[:n]), event_time_bound(one.event_times[:n])
+        )
         assert mc.n_events[i] == one.n_events
 
 
@@ -96,7 +101,8 @@ def test_chunks_and_devices_do_not_change_results():
     b = monte_carlo(d, samples=37, horizon=3.0, seed=5, chunk=64, devices=1, histogram=True)
     assert a.hist.sum() > 0
     np.testing.assert_array_equal(a.n_events, b.n_events)
-    np.testing.assert_allclose(a.t_last, b.t_last, rtol=0, atol=1e-11)
+    # t_last after n transmissions whose localisations may end on other iterates (event_time_bound's k-th term)
+    np.testing.assert_array_less(np.abs(a.t_last - b.t_last), 2 * a.n_events * (LOC_TOL + U * b.t_last) + 1e-300)
     np.testing.assert_array_equal(a.hist, b.hist)
 
 
@@ -104,7 +110,10 @@ def test_float32_close_to_float64():
     d = design("paper-21b")
     r64 = simulate(d, Z0S[1], horizon=5)
     r32 = simulate(d, Z0S[1], horizon=5, dtype="float32")
-    np.testing.assert_allclose(r32.event_times[:30], r64.event_times[:30], rtol=0, atol=1e-5)
+    # float32 localises each transmission to loc_tol(h, float32) and rounds its times to float32's u
+    h = float(HybridSystem.from_design(d).params["h"])
+    bound = event_time_bound(r64.event_times[:30], loc_tol(h, "float32"), U32)
+    np.testing.assert_array_less(np.abs(r32.event_times[:30] - r64.event_times[:30]), bound)
 
 
 def test_renormalisation_changes_no_event_time():
@@ -121,14 +130,16 @@ def test_renormalisation_changes_no_event_time():
 def test_periodic_and_petc():
     d = design("paper-21b")
     r = simulate(d, Z0S[0], horizon=1.0, mode="periodic", h=0.01)
-    np.testing.assert_allclose(r.event_times, 0.01 * np.arange(1, 101), rtol=0, atol=1e-14)
+    # the kernel's sampled times are k h, one rounding each, as here (2 u t)
+    grid = 0.01 * np.arange(1, 101)
+    np.testing.assert_array_less(np.abs(r.event_times - grid), 2 * U * grid)
     h = 1e-3
     r = simulate(d, Z0S[0], horizon=1.0, mode="petc", h=h)
-    k = r.event_times / h
-    np.testing.assert_allclose(k, np.round(k), rtol=0, atol=1e-9)
+    k = r.event_times / h  # k h rounded, then divided by h: two roundings
+    np.testing.assert_array_less(np.abs(k - np.round(k)), 4 * U * k)
     assert r.n_events < 1000  # not every sample
     iet = np.diff(r.event_times)
-    assert iet.min() >= h * (1 - 1e-9)
+    assert iet.min() >= h - 4 * U * r.event_times[-1]
 
 
 def test_decentralized_against_reference():
@@ -136,7 +147,7 @@ def test_decentralized_against_reference():
     z0 = [1, -1, 0.5, 0.2, 0, 0]
     ref = reference_decentralized(d, z0, n_events=12)
     r = simulate(d, z0, horizon=ref[-1] + 1e-9, mode="decentralized", sigma=[1e-3, 1e-3], eps=[1e-3, 1e-3])
-    np.testing.assert_allclose(r.event_times[:12], ref, rtol=0, atol=1e-8)
+    np.testing.assert_array_less(np.abs(r.event_times[:12] - ref), event_time_bound(ref))
 
 
 @pytest.mark.slow
@@ -203,9 +214,15 @@ def test_lanes_refilled_from_a_queue_give_the_same_results():
     assert a.meta["chunk"] == 3 and a.meta["queue"] == 40 and b.meta["chunk"] == b.meta["queue"] >= 40
     np.testing.assert_array_equal(a.n_events, b.n_events)
     np.testing.assert_array_equal(a.status, b.status)
+    # the same arithmetic per lane in batches of other widths: localisations within LOC_TOL of the same roots
+    # (event_time_bound over the transmissions; an interval within two of them)
+    tb = 2 * a.n_events * (LOC_TOL + U * b.t_last) + 1e-300
     for f in ("t_first", "t_last", "iet_min", "iet_max"):
-        np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=0, atol=1e-11)
-    np.testing.assert_allclose(a.first_events, b.first_events, rtol=0, atol=1e-11)
+        np.testing.assert_array_less(np.abs(getattr(a, f) - getattr(b, f)), tb)
+    for i in range(40):
+        n = min(30, int(a.n_events[i]))
+        ev = b.first_events[i, :n]
+        np.testing.assert_array_less(np.abs(a.first_events[i, :n] - ev), event_time_bound(ev) + 1e-300)
 
 
 def test_statistics_definitions():
@@ -219,9 +236,12 @@ def test_statistics_definitions():
         iets.append(np.diff(ev))
         means.append(np.diff(ev).mean())
     pooled = np.concatenate(iets)
-    assert r.tau_avg == pytest.approx(pooled.mean(), rel=1e-12)
-    assert r.tau_avg_per_ic == pytest.approx(np.mean(means), rel=1e-12)
-    assert r.tau_min == pytest.approx(pooled.min(), rel=1e-12)
+    # sums of positive intervals in other orders (the kernel's running sums, numpy's pairwise ones), and each
+    # interval formed from two times (2 u t_last relative to the shortest)
+    rel = sum_bound(pooled.size) + 4 * U * 2.0 / pooled.min()
+    assert r.tau_avg == pytest.approx(pooled.mean(), rel=rel)
+    assert r.tau_avg_per_ic == pytest.approx(np.mean(means), rel=rel)
+    assert r.tau_min == pytest.approx(pooled.min(), rel=4 * U * 2.0 / pooled.min())
     assert r.hist.sum() == pooled.size
     lo, hi = r.tau_avg_ci
     assert lo < r.tau_avg < hi
@@ -231,8 +251,9 @@ def test_sample_ball_is_uniform_and_reproducible():
     z = sample_ball(20000, 6, 25.0, seed=7)
     r = np.linalg.norm(z, axis=1)
     assert r.max() <= 25.0
-    # P(|z| <= r) = (r/25)^6 in the 6-ball
-    assert np.mean(r <= 25.0 * 0.5 ** (1 / 6)) == pytest.approx(0.5, abs=0.02)
+    # P(|z| <= r) = (r/25)^6 in the 6-ball: the fraction inside the median radius is binomial (20000, 1/2),
+    # within 5 of its standard deviations (a false alarm once in 1.7 million seeds)
+    assert np.mean(r <= 25.0 * 0.5 ** (1 / 6)) == pytest.approx(0.5, abs=5 * math.sqrt(0.25 / 20000))
     np.testing.assert_array_equal(z[5000:6000], sample_ball(1000, 6, 25.0, seed=7, start=5000))
     assert not np.array_equal(z[:10], sample_ball(10, 6, 25.0, seed=8))
 
@@ -340,7 +361,19 @@ def test_short_excursion_inside_a_step_is_found(w, dc):
     assert 2 * np.sqrt(2 * dc) / w < sysm.h  # the excursion is shorter than a step
     r = simulate(doc, z0, horizon=s_e + 0.05)
     assert r.n_events >= 1 and r.unresolved_scans == 0
-    assert abs(r.event_times[0] - s_e) <= 1e-9
+    # near a tangency float64 limits the root: phi's rounding (its degree + 1 terms of nz-term forms, each within
+    # u of |Q| |z|^2) over phi's slope at the crossing, from the exact flow (expm); and the convergence tolerance
+    import scipy.linalg
+
+    from jaxetc.model import closed_loop
+
+    d = jaxetc.load_design(doc)
+    F = closed_loop(d.plant, d.controller).flow_matrix
+    Q = sysm.params["Q"][0]
+    z = scipy.linalg.expm(F * s_e) @ np.asarray(z0, float)
+    slope = abs(z @ (F.T @ Q + Q @ F) @ z)
+    bound = LOC_TOL + 2 * (sysm.degree + 1) * sysm.nz * U * np.linalg.norm(Q, 2) * (z @ z) / slope
+    assert abs(r.event_times[0] - s_e) <= bound
 
 
 def test_trigger_polynomial_matches_the_exact_flow():
@@ -364,8 +397,17 @@ def test_trigger_polynomial_matches_the_exact_flow():
             zs = scipy.linalg.expm(F * sg * sysm.h) @ z
             exact = zs @ Q @ zs
             poly = np.polynomial.polynomial.polyval(sg, P)
-            assert abs(poly - exact) <= 1e-13 * scale + sysm.params["tail"][0] * (z @ z)
-    assert sysm.params["tail"][0] <= 1e-15 * np.linalg.norm(Q, 2) * 10
+            # the series' tail bound, and the rounding of both sides (degree + 1 terms of nz-term forms)
+            assert abs(poly - exact) <= 2 * (deg + 1) * nz * U * scale + sysm.params["tail"][0] * (z @ z)
+    # jaxetc/sim/system.py keeps the tail below 1e-15 of the largest coefficient's norm; the m-th coefficient of
+    # z(s h)' Q z(s h) is sum over i + j = m of (F^i)' Q F^j h^m / (i! j!) (formed here afresh)
+    Fh = [np.linalg.matrix_power(F * sysm.h, i) for i in range(deg + 1)]
+    W = [
+        sum(Fh[i].T @ Q @ Fh[m - i] / (math.factorial(i) * math.factorial(m - i)) for i in range(m + 1))
+        for m in range(deg + 1)
+    ]
+    size = max(np.linalg.norm(Wm, 2) for Wm in W)
+    assert sysm.params["tail"][0] <= 1e-15 * size * (1 + 2 * (deg + 1) * nz * U)
 
 
 def test_bernstein_and_shift_matrices():
@@ -381,14 +423,22 @@ def test_bernstein_and_shift_matrices():
         back = sum(
             b[j] * math.comb(n, j) * Pn.polymul(Pn.polypow([0, 1], j), Pn.polypow([1, -1], n - j)) for j in range(n + 1)
         )
-        np.testing.assert_allclose(back, p, rtol=0, atol=1e-9 * np.abs(p).max())
+        # the expansion's terms: C(n, j) s^j (1 - s)^(n - j) has coefficients summing to at most C(n, j) 2^(n - j)
+        # in size, each formed and summed in at most n + 1 roundings (twice: a factor 2)
+        size = sum(abs(b[j]) * math.comb(n, j) * 2 ** (n - j) for j in range(n + 1))
+        np.testing.assert_array_less(np.abs(back - p), 2 * (n + 1) * U * size)
         s = np.linspace(0, 1, 2001)
         v = Pn.polyval(s, p)
-        assert b.min() - 1e-12 <= v.min() and v.max() <= b.max() + 1e-12
-        assert b[0] == pytest.approx(p[0]) and b[-1] == pytest.approx(p.sum())
+        # Horner's rounding on [0, 1] (within 2 n u of the sum of |p|), and the same for forming b = B p
+        tol = 4 * (n + 1) * U * np.abs(p).sum()
+        assert b.min() - tol <= v.min() and v.max() <= b.max() + tol
+        assert b[0] == p[0] and abs(b[-1] - p.sum()) <= tol  # B's first row is e_0; its last sums p
         a, w = 0.3125, 0.0625
         q = tables.shift_matrix(n, a, w) @ p
-        np.testing.assert_allclose(Pn.polyval(s, q), Pn.polyval(a + w * s, p), rtol=0, atol=1e-12 * np.abs(p).sum())
+        # q's coefficients are within (n + 1) u of sums bounded by sum |p| (a + w <= 1), and both sides evaluated
+        np.testing.assert_array_less(
+            np.abs(Pn.polyval(s, q) - Pn.polyval(a + w * s, p)), 8 * (n + 1) * U * np.abs(p).sum()
+        )
 
 
 def test_taylor_shift_against_exact_rationals():
@@ -475,4 +525,8 @@ def test_a_queue_with_many_slow_path_waits_cuts_no_condition():
     np.testing.assert_array_equal(small.status, 0)
     np.testing.assert_array_equal(big.status, small.status)
     np.testing.assert_array_equal(big.n_events, small.n_events)
-    assert big.summary("cost")["mean"] == pytest.approx(small.summary("cost")["mean"], rel=1e-8)
+    # other batch widths: each run's costs within the contract of the reference (COST_RTOL; the lanes may end
+    # their localisations on other iterates), and the mean of 500 positive costs summed in another grouping
+    assert big.summary("cost")["mean"] == pytest.approx(
+        small.summary("cost")["mean"], rel=2 * COST_RTOL + sum_bound(500)
+    )

@@ -16,7 +16,7 @@ from jaxetc.errors import InputError
 from jaxetc.model import Plant, StaticGain, closed_loop
 from jaxetc.rules.tabuada import min_interevent_bound
 
-from .helpers import cli, event_time_bound, refused
+from .helpers import U, cli, dwell_bound, event_time_bound, refused, sum_bound
 from .reference import reference_relative, reference_relative_sampled, state_feedback_flow
 
 # Tabuada's (2007) example, the plant and gain of ETCetera's examples: A + B K = [[0, 1], [-1, -1]]
@@ -61,7 +61,7 @@ def test_dwell_time_and_memory_agree_with_reference():
     d = jaxetc.load_design(doc(sigma, T=T))
     ref = reference_relative(A, B, K, sigma, Z0S[0], n_events=40, horizon=30.0, T=T, scan=1e-3)
     ours = jaxetc.simulate(d, Z0S[0], horizon=30.0).event_times[:40]
-    assert np.sum(np.abs(np.diff(ref) - T) < 1e-12) >= 5  # some intervals end at T exactly
+    assert np.sum(np.abs(np.diff(ref) - T) <= dwell_bound(ref[1:], T)) >= 5  # some intervals end at T exactly
     np.testing.assert_array_less(np.abs(ours - ref), 2 * event_time_bound(ref))
     lam, theta = 1.0, 2.0  # Girard's rule: eta by quadrature in the reference (relative 1e-13)
     d = jaxetc.load_design(doc(sigma, lam=lam, theta=theta))
@@ -82,7 +82,7 @@ def test_sampled_indices_agree_with_reference(kmax):
         ref = reference_relative_sampled(A, B, K, sigma, h, z0, n_samples=399, kmax=kmax)  # samples 1 .. 399
         ev = jaxetc.simulate(d, z0, horizon=400 * h * (1 - 1e-9)).event_times
         idx = np.rint(ev / h).astype(int)
-        np.testing.assert_allclose(ev, idx * h, rtol=1e-12)  # on the grid
+        np.testing.assert_array_less(np.abs(ev - idx * h), 2 * U * ev)  # on the grid: k h, one rounding each
         np.testing.assert_array_equal(idx, ref)
         if kmax:
             assert np.max(np.diff(np.concatenate([[0], idx]))) <= kmax
@@ -110,9 +110,14 @@ def test_guarantee_holds_and_bounds_the_intervals():
     a, b = np.linalg.norm(cl.A1, 2), np.linalg.norm(cl.B1, 2)
     rr = np.linspace(0.0, sigma, 20001)
     f = 1.0 / ((1 + rr) * (a + b * rr))
-    quad = float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(rr)))  # trapezoid, error ~ sigma^3 max|f''| / (12 n^2)
-    assert g["tau_bound"] == pytest.approx(quad, rel=1e-6)
-    assert g["tau_bound"] == pytest.approx(min_interevent_bound(cl.A1, cl.B1, sigma), rel=1e-15)
+    quad = float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(rr)))
+    # the trapezoid rule's error, sigma^3 max|f''| / (12 n^2) (f'' by second differences on the grid, which
+    # converge to it), twice for the estimate, and the sum's rounding
+    n = rr.size - 1
+    f2 = np.max(np.abs(np.diff(f, 2))) / (sigma / n) ** 2
+    assert g["tau_bound"] == pytest.approx(quad, rel=2 * sigma**3 * f2 / (12 * n**2) / quad + sum_bound(n))
+    # the same closed form evaluated twice (a logarithm, products, quotients: 8 roundings a side)
+    assert g["tau_bound"] == pytest.approx(min_interevent_bound(cl.A1, cl.B1, sigma), rel=16 * U)
     # the bound holds on every simulated interval (e(0) = 0), and the loop converges
     for z0 in Z0S:
         res = jaxetc.simulate(d, z0, horizon=20.0)
@@ -164,7 +169,12 @@ def test_round_trip_and_trajectory(tmp_path):
     assert back.trigger_dict() == d.trigger_dict()
     assert back.to_dict()["controller"] == {"K": K}
     tr = jaxetc.simulate(d, Z0S[0], horizon=2.0, dt=0.1).trajectory
-    np.testing.assert_allclose(tr["uhat"], (tr["xp"] + tr["e"]) @ np.array(K).T, rtol=1e-12, atol=1e-15)
+    # u = K (xp + e): a sum and a dot product of n terms here and in the kernel, each within (n + 1) u of the terms
+    Km = np.array(K)
+    terms = (np.abs(tr["xp"]) + np.abs(tr["e"])) @ np.abs(Km).T
+    np.testing.assert_array_less(
+        np.abs(tr["uhat"] - (tr["xp"] + tr["e"]) @ Km.T), 2 * (Km.shape[1] + 1) * U * terms + 1e-300
+    )
     assert tr["xc"].shape[1] == 0
 
 

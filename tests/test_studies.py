@@ -16,6 +16,8 @@ from jaxetc.examples import paper_design
 from jaxetc.studies import sweep as _sweep
 from jaxetc.studies.tune import parse_grid, tune
 
+from .helpers import PAPER_REL, U, dwell_bound, printed, sum_bound
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -60,25 +62,30 @@ def _values_against_the_paper(out):
     for k in ("19", "21a", "21b"):
         for slug in (f"ours_{k}", f"ours_{k}_polish", f"ours_{k}_tuned", f"ours_{k}_auto"):
             assert rows[slug]["certified"] == "True"
-            # tau_min = T: the dwell time is attained (Lemma 1)
-            assert f(slug, "tau_min_100") == pytest.approx(f(slug, "T"), rel=1e-9)
-        assert f(f"ours_{k}", "T") == pytest.approx(f(f"ours_{k}", "paper_T"), rel=0.05)
-        assert f(f"ours_{k}", "mu") == pytest.approx(f(f"ours_{k}", "paper_mu"), rel=0.05)
+            # tau_min = T: the dwell time is attained (Lemma 1); table1.csv writes floats exactly (repr)
+            assert abs(f(slug, "tau_min_100") - f(slug, "T")) <= dwell_bound(20.0, f(slug, "T"))
+        assert f(f"ours_{k}", "T") == pytest.approx(f(f"ours_{k}", "paper_T"), rel=PAPER_REL)
+        assert f(f"ours_{k}", "mu") == pytest.approx(f(f"ours_{k}", "paper_mu"), rel=PAPER_REL)
     t = [f(f"ours_{k}", "tau_avg_100") for k in ("19", "21a", "21b")]
     assert t[0] <= t[1] < t[2]
     assert t[2] >= 2 * t[0]
-    # the paper's printed third design, evaluated by the same engine: Table I's 0.0261
-    assert f("paper_21b", "tau_avg_100") == pytest.approx(0.0261, rel=0.05)
+    # the paper's printed third design, evaluated by the same engine: Table I's 0.0261, from 100 other conditions:
+    # two estimates of one mean, whose difference has about sqrt(2) times our standard error (our 95% interval's
+    # half width), plus half a unit of the 4th decimal the paper prints (as tests/test_sim.py's Table I test)
+    lo, hi = f("paper_21b", "tau_avg_100_lo"), f("paper_21b", "tau_avg_100_hi")
+    assert abs(f("paper_21b", "tau_avg_100") - 0.0261) <= math.sqrt(2) * (hi - lo) / 2 + printed(4)
     # the knobs the paper leaves unused buy transmissions with the same guarantee
     assert f("ours_21b_auto", "tau_avg_100") > 2.5 * f("paper_21b", "tau_avg_100")
     # the alternatives the paper compares with
-    assert f("time_triggered", "tau_avg_100") == pytest.approx(f("time_triggered", "T"), rel=1e-9)
-    assert f("petc_1e-4", "tau_min_100") >= 1e-4 * (1 - 1e-9)
+    # every interval is T (dwell_bound), and the mean of the 100 * 20 / T of them adds its sum's rounding
+    T_tt = f("time_triggered", "T")
+    assert abs(f("time_triggered", "tau_avg_100") - T_tt) <= dwell_bound(20.0, T_tt) + sum_bound(100 * 20 / T_tt) * T_tt
+    assert f("petc_1e-4", "tau_min_100") >= 1e-4 - 4 * U * 20.0  # sampled times k h, each one rounding
     assert f("donkers_heemels", "tau_min_100") < f("ours_21b", "T")
     # the dynamic rule on ours (21b): the same certificate and T, fewer transmissions than rule (14) on that design
     assert rows["dynamic"]["certified"] == "True" and rows["dynamic"]["guarantee"] == "holds"
     assert f("dynamic", "T") == f("ours_21b", "T")
-    assert f("dynamic", "tau_min_100") >= f("dynamic", "T") * (1 - 1e-9)
+    assert f("dynamic", "tau_min_100") >= f("dynamic", "T") - dwell_bound(20.0, f("dynamic", "T"))
     assert f("dynamic", "tau_avg_100") > f("ours_21b", "tau_avg_100")
     # the decay rate over a window long against the slowest closed-loop mode (issue 21): 3 time constants and one
     # period, 10 to 300 s; a row whose guarantee holds decays over it; a row needing more than 10 s has its own run
@@ -86,7 +93,7 @@ def _values_against_the_paper(out):
     for slug, r in rows.items():
         period = f(slug, "slowest_period_s")
         want = min(max(10.0, 3 * f(slug, "slowest_mode_s"), period if math.isfinite(period) else 0.0), 300.0)
-        assert f(slug, "decay_window_s") == pytest.approx(want, rel=1e-12), slug
+        assert f(slug, "decay_window_s") == want, slug  # the same operations as reproduce.decay_window, in repr
         if r["guarantee"] == "holds":
             assert f(slug, "decay_rate_window") < 0, slug
         if want > 10.0:
