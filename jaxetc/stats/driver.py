@@ -591,6 +591,15 @@ class _Clock:
 
     start: float
     computed: list
+    end: float | None = None  # set by `stop`, when the last chunk is merged
+
+    def stop(self) -> None:
+        self.end = time.perf_counter()
+
+    @property
+    def wall(self) -> float:
+        """Seconds from `start` to `stop` (to now, before it)."""
+        return (time.perf_counter() if self.end is None else self.end) - self.start
 
 
 def run_chunks(spec: RunSpec, pl: Plan, store, ex, bar, clock: _Clock):
@@ -679,7 +688,7 @@ def merge_chunks(spec: RunSpec, results, keep_rows: bool, rows_sink=None) -> _Me
     return m
 
 
-def _result(spec: RunSpec, system, pl: Plan, merged: _Merged, clock: _Clock, wall: float, ex, store, keep_rows):
+def _result(spec: RunSpec, system, pl: Plan, merged: _Merged, clock: _Clock, ex, store, keep_rows):
     from .result import MonteCarloResult
 
     assert merged.partial is not None  # a run has at least one chunk
@@ -695,7 +704,7 @@ def _result(spec: RunSpec, system, pl: Plan, merged: _Merged, clock: _Clock, wal
         mode=system.kind,
         T=system.T if system.rule.uses_dwell else 0.0,
         h=system.h,
-        wall_s=wall,
+        wall_s=clock.wall,
         compile_s=merged.compile_s,
         devices=m0.get("devices", pl.ndev),
         hist=merged.partial.get("pooled_histogram", {}).get("hist") if r.histogram else None,
@@ -824,5 +833,5 @@ def monte_carlo(
         merged = merge_chunks(spec, run_chunks(spec, pl, store, ex, bar, clock), keep_rows, rows_sink)
     finally:
         bar.close()
-    wall = time.perf_counter() - clock.start
-    return _result(spec, system, pl, merged, clock, wall, ex, store, keep_rows)
+    clock.stop()
+    return _result(spec, system, pl, merged, clock, ex, store, keep_rows)
