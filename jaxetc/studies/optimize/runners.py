@@ -14,6 +14,12 @@ from .space import FIGURES
 from .storage import _counted, _n_counted, _optuna, _public_url, _rdb
 
 
+def _one_line(exc: BaseException, limit: int = 300) -> str:
+    """An exception as one line: its type and the first line of its message, cut at `limit` characters."""
+    text = str(exc).splitlines()
+    return f"{type(exc).__name__}: {text[0][:limit] if text else ''}"
+
+
 def _run_trials(url: str, name: str, budget: int, cfg: dict, devices=None, max_trials=None, on_trial=None) -> int:
     """Run trials of the study until it holds `budget` finished ones (or `max_trials` were run here). Returns
     the number of trials run here. The same code runs in this process, in a
@@ -46,9 +52,7 @@ def _run_trials(url: str, name: str, budget: int, cfg: dict, devices=None, max_t
         except _Repeated:
             return nan
         except Exception as exc:  # a failed candidate with its reason (counted); the study goes on
-            trial.set_user_attr(
-                "reason", f"unexpected {type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}"
-            )
+            trial.set_user_attr("reason", f"unexpected {_one_line(exc)}")
             trial.set_user_attr("stage", "error")
             return nan
 
@@ -113,7 +117,7 @@ def _task(shared, batch):
     try:
         return {"ran": _run_trials(url, name, budget, cfg, devices=1, max_trials=batch)}
     except Exception as exc:
-        return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"}
+        return {"error": _one_line(exc)}
 
 
 def _polled(study, bar, period=0.5):
