@@ -1,4 +1,4 @@
-"""Where independent pieces of work run: one protocol, three implementations.
+"""Where independent pieces of work run: one protocol, four implementations.
 
 The driver (`stats.driver`), the sweep and the tune hand their chunks or points to an `Executor`; they never
 ask what is behind it. An executor says how many workers it has and how many XLA devices each of them uses,
@@ -11,7 +11,8 @@ maps a function over work items (results as they finish, in any order) and cance
 - `Dask`: a `dask.distributed.Client` (the optional extra `jaxetc[cluster]`): the shared argument is sent to
   every worker once (`scatter`), a chunk of a worker that dies is recomputed (`retries`).
 
-A new implementation is one class with `workers`, `devices_per_worker`, `map_unordered` and `cancel`.
+A new implementation is one class with `workers`, `devices_per_worker`, `map_unordered` and `cancel` (and
+`persistent_workers` where its workers are this machine's and stay).
 `as_executor(x)` accepts an `Executor`, a `concurrent.futures.Executor` or a Dask client, and refuses anything
 else with a one-line error naming the argument. This module imports nothing of jaxetc but its errors.
 """
@@ -35,6 +36,9 @@ class Executor(abc.ABC):
     workers: int = 1
     #: XLA devices each worker uses for a chunk (None: all of the worker's own)
     devices_per_worker: int | None = None
+    #: whether the workers stay for the whole map (this machine's processes, which do not come and go): a task may
+    #: then run long (optimize runs each worker's trials to the budget), else it is cut into batches
+    persistent_workers: bool = False
 
     @abc.abstractmethod
     def map_unordered(self, fn: Callable[[Any, Any], Any], shared: Any, items: Iterable[Any]) -> Iterator[Any]:
@@ -56,6 +60,8 @@ class Executor(abc.ABC):
 
 class InProcess(Executor):
     """This process, one item after another."""
+
+    persistent_workers = True
 
     def map_unordered(self, fn, shared, items):
         for item in items:
@@ -102,6 +108,8 @@ class Processes(Futures):
     first in each, before anything imports JAX there: it sets the worker's XLA devices and its cores. Closing a map
     early (an exception, Ctrl-C in the parent) cancels what has not started and ends the workers (terminated, not
     waited for); `close()` ends them after a complete run."""
+
+    persistent_workers = True
 
     def __init__(self, workers: int, initializer: Callable[[int, int], None] | None = None, devices_per_worker=1):
         import multiprocessing as mp

@@ -141,3 +141,26 @@ def test_processes_are_ended_at_once_when_the_consumer_stops():
     it.close()  # as an exception or Ctrl-C in the consumer does
     assert time.perf_counter() - t0 < 20
     assert all(not p.is_alive() for p in procs) and pid != os.getpid()
+
+
+def _echo(shared, item):
+    return item
+
+
+@pytest.mark.slow  # a spawned worker imports jaxetc and solves two designs
+def test_a_sweep_leaves_the_callers_executor_open():
+    """A study given an executor leaves it open (the caller's to close): a `Processes` of the caller runs more
+    work after the sweep (closed, it would refuse new work)."""
+    from jaxetc.executors import Processes
+    from jaxetc.studies import sweep as S
+
+    with Processes(1) as ex:
+        rows = S.sweep("donkers2012", [(1.0, 1.0, 1.0, 0.0), (1.0, 0.0, 0.0, 1e4)], samples=8, horizon=0.5, executor=ex)
+        assert len(rows) == 2
+        assert list(ex.map_unordered(_echo, None, [7])) == [7]
+
+
+def test_persistent_workers_is_what_the_executor_says():
+    # optimize runs a task to the budget on workers that stay, in batches elsewhere (studies/optimize/runners.py)
+    assert InProcess().persistent_workers and not Reversed().persistent_workers
+    assert not Futures(ThreadPoolExecutor(1)).persistent_workers

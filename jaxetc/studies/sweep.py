@@ -325,7 +325,7 @@ def sweep(
             items = [(a[0], a[1], a[2], {**a[3], "devices": 1}, a[4], a[5]) for a in todo]
             for row in runner.map_unordered(_run_point, None, items):
                 emit(row)
-            if isinstance(runner, Processes):
+            if ex is None:  # its own pool, done with (a map cut short ends it already); a caller's stays open
                 runner.close()
     finally:
         bar.close()

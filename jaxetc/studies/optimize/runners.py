@@ -149,19 +149,17 @@ def run_on(executor, url, name, budget, cfg, bar, study, what="--cluster", tasks
     """Trials on `executor`'s workers (a `jaxetc.executors.Executor`: spawned local processes, a Dask cluster)
     until the study holds `budget` counted ones: each round `tasks` tasks (default one a worker), each task a batch of trials (a
     quarter of what is left over the workers, so that a worker that is lost costs little; None, until the
-    budget, where the executor is `Processes`, whose workers are this machine's and do not come and go). A round
+    budget, where the executor's workers stay, `persistent_workers`: this machine's processes). A round
     in which every task failed is an error naming the first reason; a round cut short by a lost worker
     process ends, and the caller recovers its trial and runs the next."""
     from concurrent.futures.process import BrokenProcessPool
-
-    from ...executors import Processes
 
     stop = _polled(study, bar)
     try:
         while _n_counted(study) < budget:
             n = tasks or max(1, executor.workers)
             left = budget - _n_counted(study)
-            batch = None if isinstance(executor, Processes) else max(1, -(-left // (4 * n)))
+            batch = None if executor.persistent_workers else max(1, -(-left // (4 * n)))
             try:
                 ends = list(executor.map_unordered(_task, (url, name, budget, cfg), [batch] * n))
             except BrokenProcessPool:  # a worker killed: its trial is retried by the caller's recovery
