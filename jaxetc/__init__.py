@@ -5,11 +5,12 @@ event-triggering conditions for linear systems", IEEE CDC 2014.
 The pipeline, one subpackage a stage (README, "Architecture"), each importing only the layers below it
 (the import-linter contract in pyproject.toml):
 plant -> `design` (LMIs, certificate, guarantee) -> `sim` (hybrid system, lanes, accumulators) -> `stats`
-(Monte Carlo driver, result, one trajectory) -> `studies` (tune, sweep, optimize, reproduce, bench) -> `cli`,
-over leaf modules: `errors`, `checks`, `outputs`, `executors`, `progress`, `status`, `summaries`, `plots`.
+(Monte Carlo driver, result, one trajectory) -> `studies` (tune, sweep, compare, optimize, reproduce, bench) ->
+`cli`, over `document`, `examples`, `rules`, `environment`, `channel`, `model`, `plots` and the leaf modules:
+`checks`, `executors`, `imports`, `outputs`, `progress`, `status`, `summaries`, `errors`.
 
 Everything is imported lazily: importing `jaxetc` imports neither cvxpy nor JAX, the simulator never
-imports cvxpy and the design front end never imports JAX.
+imports cvxpy and the design front end imports no JAX of its own (cvxpy imports it).
 """
 
 from .environment import Disturbance as Disturbance

@@ -126,3 +126,6 @@ LMI_GAP = 1e-6
 COST_RTOL = 1e-8
 DECAY_ATOL = 1e-8
 CONT_RTOL = 1e-10
+# float32 against float64 (the same README section): the cost within 1e-3 relative, the decay rate within 1e-2
+F32_COST_RTOL = 1e-3
+F32_DECAY_ATOL = 1e-2

@@ -20,7 +20,7 @@ from jaxetc.model import closed_loop
 from jaxetc.sim.system import HybridSystem
 
 from .conftest import random_plant
-from .helpers import CONT_RTOL, COST_RTOL, DECAY_ATOL, U, event_time_bound, sum_bound
+from .helpers import CONT_RTOL, COST_RTOL, DECAY_ATOL, F32_COST_RTOL, F32_DECAY_ATOL, U, event_time_bound, sum_bound
 from .reference import reference_events
 from .reference_cost import QUAD_RTOL, continuous_cost, dense_cost, replay
 
@@ -168,8 +168,8 @@ def test_float32_accuracy():
     for z0 in Z0S:
         a = simulate(d, z0, horizon=5.0)
         b = simulate(d, z0, horizon=5.0, dtype="float32")
-        assert abs(b.cost - a.cost) <= 1e-3 * a.cost
-        assert abs(b.decay_rate - a.decay_rate) <= 1e-2
+        assert abs(b.cost - a.cost) <= F32_COST_RTOL * a.cost
+        assert abs(b.decay_rate - a.decay_rate) <= F32_DECAY_ATOL
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,4 @@
-"""`jaxetc tune`, `sweep`, `optimize`, `reproduce`, `bench`."""
+"""`jaxetc tune`, `sweep`, `compare`, `reproduce`, `bench` (`optimize` is `jaxetc.cli.optimize`)."""
 
 from __future__ import annotations
 
