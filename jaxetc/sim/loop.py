@@ -355,13 +355,12 @@ def make_kernel(cfg: Cfg):
                 p[f"env_{name}_width"],
                 dt,
             )
-            rows = [z[i] for i in range(nz)]
+            # only the rows that change are written (in place), not the whole state rebuilt row by row
             for q, i in enumerate(idx):
                 if name == "v":  # e_y = y_hat - (y + v)
                     ey = cfg.env_ey[q]
-                    rows[ey] = jnp.where(hit, rows[ey] - p["env_v_cvh"][q] * (new[q] - rows[i]), rows[ey])
-                rows[i] = jnp.where(hit, new[q], rows[i])
-            z = jnp.stack(rows)
+                    z = z.at[ey].set(jnp.where(hit, z[ey] - p["env_v_cvh"][q] * (new[q] - z[i]), z[ey]))
+                z = z.at[i].set(jnp.where(hit, new[q], z[i]))
             upd[f"j{name}"] = jnp.where(hit, j + 1, j)
         return z, upd
 
