@@ -1,8 +1,8 @@
 """The JAX hybrid simulator (never imports cvxpy).
 
-- the rules (rule (14), periodic, PETC, decentralised, quadratic, dynamic, Tabuada's) are `jaxetc.rules`, each owning its
-  trigger's quadratic forms, reset mask, default step, homogeneity and memory; the channel (lost packets) is
-  `jaxetc.channel`;
+- the rules (rule (14), periodic, PETC, decentralised, quadratic, dynamic, Tabuada's) are `jaxetc.rules`, each
+  owning its trigger's quadratic forms, reset mask, default step, homogeneity and memory; the channel (lost
+  packets) is `jaxetc.channel`;
 - `tables`: host-side tables (the series of the flow, the trigger's polynomial, Bernstein and shift
   matrices, Van Loan integrals);
 - `system`: `HybridSystem`, the one NumPy -> JAX crossing;
