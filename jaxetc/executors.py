@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import abc
 import concurrent.futures as cf
+import os
+import time
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
@@ -90,6 +92,21 @@ class Futures(Executor):
             f.cancel()
 
 
+def _gone(p) -> bool:
+    """Whether the worker process `p` has ended. Its exit code may stay unknown here: the pool's own thread may
+    reap it first (`Process.is_alive` then says True until that thread records the code), so a process whose pid
+    no longer exists has ended too."""
+    if p.exitcode is not None:
+        return True
+    try:
+        os.kill(p.pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # it exists (not ours to signal)
+        return False
+    return False
+
+
 def _process_init(counter, workers, initializer):
     """The first thing a `Processes` worker runs: Ctrl-C is the parent's to handle (it ends the workers), then
     the caller's initializer with this worker's index."""
@@ -151,14 +168,18 @@ class Processes(Futures):
                 p.terminate()
             except Exception:  # already gone
                 pass
-        for p in procs:
-            try:
-                p.join(timeout=2.0)
-                if p.is_alive():
-                    p.kill()
-                    p.join(timeout=1.0)
-            except Exception:  # already gone
-                pass
+        # SIGTERM first; what is left after 3 s is killed; then each is waited for until it is gone
+        for wait, end in ((3.0, lambda p: p.kill()), (10.0, None)):
+            deadline = time.monotonic() + wait
+            for p in procs:
+                try:
+                    p.join(timeout=max(0.0, deadline - time.monotonic()))
+                    if end is not None and not _gone(p):
+                        end(p)
+                except Exception:  # already gone
+                    pass
+            while not all(_gone(p) for p in procs) and time.monotonic() < deadline:
+                time.sleep(0.01)
 
     def close(self) -> None:
         """End the workers once their work is done."""

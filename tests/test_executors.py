@@ -140,7 +140,17 @@ def test_processes_are_ended_at_once_when_the_consumer_stops():
     t0 = time.perf_counter()
     it.close()  # as an exception or Ctrl-C in the consumer does
     assert time.perf_counter() - t0 < 20
-    assert all(not p.is_alive() for p in procs) and pid != os.getpid()
+
+    def gone(p):  # its exit code known, or its pid gone (the pool's thread may have reaped it first)
+        if p.exitcode is not None:
+            return True
+        try:
+            os.kill(p.pid, 0)
+        except ProcessLookupError:
+            return True
+        return False
+
+    assert all(gone(p) for p in procs) and pid != os.getpid()
 
 
 def _echo(shared, item):
