@@ -95,7 +95,7 @@ class Futures(Executor):
 def _gone(p) -> bool:
     """Whether the worker process `p` has ended. Its exit code may stay unknown here: the pool's own thread may
     reap it first (`Process.is_alive` then says True until that thread records the code), so a process whose pid
-    no longer exists has ended too."""
+    no longer exists has ended too. Reading `exitcode` reaps a child that has exited."""
     if p.exitcode is not None:
         return True
     try:
@@ -105,6 +105,13 @@ def _gone(p) -> bool:
     except OSError:  # it exists (not ours to signal)
         return False
     return False
+
+
+def _wait_gone(procs, seconds: float) -> None:
+    """Wait up to `seconds` until every process of `procs` has ended (`_gone` reaps those that are ours)."""
+    deadline = time.monotonic() + seconds
+    while not all(_gone(p) for p in procs) and time.monotonic() < deadline:
+        time.sleep(0.01)
 
 
 def _process_init(counter, workers, initializer):
@@ -168,18 +175,15 @@ class Processes(Futures):
                 p.terminate()
             except Exception:  # already gone
                 pass
-        # SIGTERM first; what is left after 3 s is killed; then each is waited for until it is gone
-        for wait, end in ((3.0, lambda p: p.kill()), (10.0, None)):
-            deadline = time.monotonic() + wait
-            for p in procs:
+        # SIGTERM first; what is left after 3 s is killed, and waited for until it is gone
+        _wait_gone(procs, 3.0)
+        for p in procs:
+            if not _gone(p):
                 try:
-                    p.join(timeout=max(0.0, deadline - time.monotonic()))
-                    if end is not None and not _gone(p):
-                        end(p)
+                    p.kill()
                 except Exception:  # already gone
                     pass
-            while not all(_gone(p) for p in procs) and time.monotonic() < deadline:
-                time.sleep(0.01)
+        _wait_gone(procs, 10.0)
 
     def close(self) -> None:
         """End the workers once their work is done."""
