@@ -69,12 +69,12 @@ def loc_tol(h, dtype="float64"):
     return max(1e-12, 64 * float(np.finfo(dtype).eps) * h)
 
 
-def event_time_bound(times, loc_tol=LOC_TOL, u=U):
+def event_time_bound(times, tol=LOC_TOL, u=U):
     """Bound on the difference of the k-th transmission time of two runs that each localise every
-    transmission to `loc_tol`: the errors of k intervals add up (2 k loc_tol), and so does the
+    transmission to `tol` (s): the errors of k intervals add up (2 k tol), and so does the
     rounding of the k additions that form t_k (k u t_k per run, `u` the unit round-off of the times)."""
     k = np.arange(1, len(times) + 1)
-    return 2 * k * (loc_tol + u * np.abs(times))
+    return 2 * k * (tol + u * np.abs(times))
 
 
 def dwell_bound(t, T):
