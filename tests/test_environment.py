@@ -187,6 +187,31 @@ def test_the_step_under_a_held_signal_is_its_shortest_hold():
     assert hsys("gauss:std=1:hold=0.001", mode="petc", h=0.005).params["period"] == 0.005
 
 
+def test_a_boundary_inside_the_dwell_time_takes_no_iteration_of_its_own():
+    """Under a held signal a piece ends at every boundary of a held value, but a boundary inside the dwell time,
+    where the trigger is not checked, is passed in the iteration that goes on from it (`loop.dwell_boundary`). So
+    one condition's iterations are its transmissions, the boundaries outside the dwell times and the second
+    boundary of a dwell time that holds two (within the first piece and the last), not its transmissions plus
+    every boundary (341 of them here when each boundary took an iteration, against 201 allowed)."""
+    from jaxetc.stats import driver
+
+    hold, H = 0.01, 2.0
+    system = driver.run_system("paper-21b", *[None] * 8, f"gauss:std=1:hold={hold}", None, None)
+    kw = dict(samples=1, radius=25.0, horizon=H, seed=3, z0=None, chunk=None, devices=1, dtype="float64")
+    kw.update(first_events=400, max_steps=None, capacity_fraction=1 / 32, histogram=False, cost=False)
+    spec, _ = driver.plan_run(system, None, **kw, keep_rows=True, chunk_size=None, store=None)
+    res = driver.run_chunk(spec, 0)  # one condition: the launch's iterations are its own
+    n = int(res["rows"]["n_events"][0])
+    assert 0 < n < 400
+    T = float(system.params["T"])
+    starts = np.r_[0.0, res["rows"]["first_events"][0][:n]]  # the dwell times start at 0 and at each transmission
+    b = np.arange(1, round(H / hold)) * hold  # boundary(j) = (j + 1) hold, as the kernel forms it
+    per = ((starts[:, None] < b[None]) & (b[None] <= starts[:, None] + T)).sum(axis=1)
+    outside = int(b.size - per.sum())
+    assert per.max() >= 1 and n + b.size > n + outside + 100  # the case this is about: most boundaries inside
+    assert res["iterations"] <= n + outside + int(np.maximum(per - 1, 0).sum()) + 2
+
+
 @pytest.mark.slow
 def test_kernel_draws_are_the_documented_ones():
     """The kernel's held values after a boundary are `environment.held_value`'s: with a constant input (no feedback

@@ -364,6 +364,60 @@ def make_kernel(cfg: Cfg):
             upd[f"j{name}"] = jnp.where(hit, j + 1, j)
         return z, upd
 
+    def dwell_boundary(p, c: Carry, horizon):
+        """The first piece of an iteration under a held signal with a dwell time: a lane inside the dwell time whose
+        next boundary of a held value (or delayed update) comes before the dwell time ends flows to it, its held
+        values change there, and the iteration goes on from there (`env_body`). The trigger is not checked inside
+        the dwell time, so such a piece needs no polynomial: it is the piece `env_body` would make of it, computed as
+        that one is (the same series, the same jumps, the same accumulators), in the same iteration as the next."""
+        L = c.lanes
+        N = L.t.shape[0]
+        h = p["h"]
+        active = ~L.done
+        z, t = L.z, L.t
+        tbs = {k: env_signal(p, L, k) for k in ("w", "v")}
+        tp = t + h
+        for v in tbs.values():
+            if v is not None:
+                tp = jnp.minimum(tp, v)
+        if cfg.env_delay:
+            tp = jnp.minimum(tp, L.t_up)
+        # the piece env_body would make, wholly inside the dwell time and before the horizon
+        pre = active & (t < L.t_dw) & (tp <= L.t_dw) & (tp < horizon)
+        s_len = jnp.maximum(tp - t, 0.0)
+        z_end = parts.state_at(p["Wt"], p["R"], z, s_len, cfg.taylor)
+        upd = {}
+        if cfg.env_delay:
+            due = pre & (tp >= L.t_up)
+            z_end = jnp.where(due[None], z_end + L.dz, z_end)
+            upd["t_up"] = jnp.where(due, jnp.inf, L.t_up)
+        if cfg.memory:  # eta' = -lam eta inside the dwell time
+            upd["eta"] = jnp.where(pre[None], L.eta * jnp.exp(-p["mem_lam"] * s_len)[None], L.eta)
+        no = jnp.zeros((N,), bool)
+        ctx = FlowStep(
+            covered=pre,
+            t0=t,
+            z0=z,
+            dwell=no,
+            ta=t,
+            za=z,
+            sig_hi=jnp.where(pre, s_len / h, 0.0),
+            t_end=tp,
+            final=no,
+            scale=L.scale,
+            horizon=horizon,
+            unresolved=jnp.zeros((N,), jnp.int64),
+            loc_err=jnp.zeros((N,), dt),
+            found=no,
+            params=p,
+        )
+        acc, pooled = list(c.acc), list(c.pooled)
+        for i, a in enumerate(accs):
+            acc[i], pooled[i] = a.on_step(acc[i], pooled[i], ctx)
+        z_new, jupd = env_jumps(p, L, jnp.where(pre[None], z_end, z), pre, tp, tbs)
+        lanes = L._replace(t=jnp.where(pre, tp, t), z=z_new, **upd, **jupd)
+        return c._replace(lanes=lanes, acc=tuple(acc), pooled=tuple(pooled))
+
     def env_body(p, c: Carry, horizon):
         """With a disturbance or noise (`jaxetc.environment`): one piece per iteration, ending at the step's end `h`
         or at the next boundary of a held value, whichever comes first (and, for a dynamic rule, at the end of the
@@ -371,7 +425,11 @@ def make_kernel(cfg: Cfg):
         to it, `parts.taylor_shift`), so the dwell time costs no piece of its own. The flow is
         the series of the augmented loop (`parts.state_at`); outside the dwell time the trigger's polynomial on the
         piece is that of the step rescaled to it (`p(r sigma)`, `r` the piece over `h`), with its own Bernstein
-        coefficients; the localisation is the flow kernel's (fast path, slow path)."""
+        coefficients; the localisation is the flow kernel's (fast path, slow path). With a dwell time and held
+        signals, a piece inside the dwell time that ends at a boundary comes first, in the same iteration
+        (`dwell_boundary`)."""
+        if cfg.dwell and (cfg.env_w or cfg.env_v or cfg.env_delay):
+            c = dwell_boundary(p, c, horizon)
         L = c.lanes
         N = L.t.shape[0]
         Q = p["Q"]
