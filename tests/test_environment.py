@@ -210,6 +210,17 @@ def test_a_boundary_inside_the_dwell_time_takes_no_iteration_of_its_own():
     outside = int(b.size - per.sum())
     assert per.max() >= 1 and n + b.size > n + outside + 100  # the case this is about: most boundaries inside
     assert res["iterations"] <= n + outside + int(np.maximum(per - 1, 0).sum()) + 2
+    # where boundaries seldom fall inside a dwell time the first piece would cost more than it saves: it runs for a
+    # hold of at most run.PRE_HOLD dwell times, or with a delay (its update always falls inside the dwell time)
+    from jaxetc.sim import run as R
+
+    def pre(w, delay=None):
+        s = driver.run_system("paper-21b", *[None] * 7, delay, w, None, None)
+        return R.make_cfg(s, capacity=16, max_events=0, dtype="float64").env_pre
+
+    assert pre(f"gauss:std=1:hold={hold}") and pre(f"uniform:std=1:hold={1.4 * T}")
+    assert not pre(f"gauss:std=1:hold={1.6 * T}") and not pre("step:amp=1:at=0.3")
+    assert pre("gauss:std=1:hold=0.05", delay=0.004) and pre("step:amp=1:at=0.3", delay=0.004)
 
 
 @pytest.mark.slow

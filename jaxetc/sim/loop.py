@@ -425,10 +425,10 @@ def make_kernel(cfg: Cfg):
         to it, `parts.taylor_shift`), so the dwell time costs no piece of its own. The flow is
         the series of the augmented loop (`parts.state_at`); outside the dwell time the trigger's polynomial on the
         piece is that of the step rescaled to it (`p(r sigma)`, `r` the piece over `h`), with its own Bernstein
-        coefficients; the localisation is the flow kernel's (fast path, slow path). With a dwell time and held
-        signals, a piece inside the dwell time that ends at a boundary comes first, in the same iteration
-        (`dwell_boundary`)."""
-        if cfg.dwell and (cfg.env_w or cfg.env_v or cfg.env_delay):
+        coefficients; the localisation is the flow kernel's (fast path, slow path). With a dwell time, a hold short
+        against it or a delay (`cfg.env_pre`), a piece inside the dwell time that ends at a boundary comes first, in
+        the same iteration (`dwell_boundary`)."""
+        if cfg.dwell and cfg.env_pre:
             c = dwell_boundary(p, c, horizon)
         L = c.lanes
         N = L.t.shape[0]

@@ -62,6 +62,7 @@ class Cfg:
     env_v_idx: tuple = ()
     env_ey: tuple = ()
     env_j0: tuple = (0, 0)
+    env_pre: bool = False  # an iteration's first piece inside the dwell time (loop.dwell_boundary; run.PRE_HOLD)
     env_sampled: bool = False  # a sampled rule under the environment: checked where a piece ends at a k period
     env_delay: bool = False  # a constant delay under the environment: the update is a piece's end (loop.env_body)
     burst_below: float = 0.0  # the environment's count of inter-transmission times below this (s; accumulators.Bursts)

@@ -62,6 +62,14 @@ def make_cfg(
     )
 
 
+# the first piece of an iteration inside the dwell time (loop.dwell_boundary) where a held random value's hold is at
+# most this many dwell times, or with a delay (whose update always falls inside the dwell time): it saves the
+# iterations of the boundaries inside the dwell times (about T / hold of a transmission's) for about a third of an
+# iteration's cost each time; paper-21b under gauss:std=1:hold=0.01 (T = 0.0109 s), paired 1.24; under hold=0.05,
+# 0.92 with it
+PRE_HOLD = 1.5
+
+
 def _env_cfg(system: HybridSystem) -> dict:
     """The static part of a disturbance and noise (`jaxetc.environment`): the held models and where they sit."""
     if system.env is None or system.aug is None:
@@ -76,6 +84,8 @@ def _env_cfg(system: HybridSystem) -> dict:
         "burst_below": float(system.burst_below),
     }
     j0 = [0, 0]
+    T = float(system.params["T"]) if system.rule.uses_dwell else 0.0
+    pre = False
     for k, (name, sig, idx) in enumerate(
         (("w", system.env.disturbance, system.aug.w_idx), ("v", system.env.noise, system.aug.v_idx))
     ):
@@ -84,7 +94,9 @@ def _env_cfg(system: HybridSystem) -> dict:
             out[f"env_{name}"] = t.kind
             out[f"env_{name}_idx"] = tuple(int(i) for i in idx)
             j0[k] = environment.first_interval(t)
+            pre = pre or (t.random and t.get("hold") <= PRE_HOLD * T)
     out["env_j0"] = tuple(j0)
+    out["env_pre"] = bool(T > 0 and (pre or system.delay is not None))
     return out
 
 
