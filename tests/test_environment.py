@@ -218,8 +218,8 @@ def test_a_boundary_inside_the_dwell_time_takes_no_iteration_of_its_own():
         s = driver.run_system("paper-21b", *[None] * 7, delay, w, None, None)
         return R.make_cfg(s, capacity=16, max_events=0, dtype="float64").env_pre
 
-    assert pre(f"gauss:std=1:hold={hold}") and pre(f"uniform:std=1:hold={1.4 * T}")
-    assert not pre(f"gauss:std=1:hold={1.6 * T}") and not pre("step:amp=1:at=0.3")
+    assert pre(f"gauss:std=1:hold={hold}") and pre(f"uniform:std=1:hold={1.1 * T}")
+    assert not pre(f"gauss:std=1:hold={1.3 * T}") and not pre("step:amp=1:at=0.3")
     assert pre("gauss:std=1:hold=0.05", delay=0.004) and pre("step:amp=1:at=0.3", delay=0.004)
 
 

@@ -65,9 +65,9 @@ def make_cfg(
 # the first piece of an iteration inside the dwell time (loop.dwell_boundary) where a held random value's hold is at
 # most this many dwell times, or with a delay (whose update always falls inside the dwell time): it saves the
 # iterations of the boundaries inside the dwell times (about T / hold of a transmission's) for about a third of an
-# iteration's cost each time; paper-21b under gauss:std=1:hold=0.01 (T = 0.0109 s), paired 1.24; under hold=0.05,
-# 0.92 with it
-PRE_HOLD = 1.5
+# iteration's cost each time. Paired with it against without it on paper-21b (T = 0.0109 s), gauss:std=1 held
+# 0.01 s (0.92 T): 1.24; 0.012 s (1.10 T): 1.02; 0.015 s (1.38 T): 0.92; 0.02 s (1.83 T): 0.89; 0.05 s: 0.92
+PRE_HOLD = 1.2
 
 
 def _env_cfg(system: HybridSystem) -> dict:
