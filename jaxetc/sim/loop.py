@@ -105,14 +105,42 @@ def make_kernel(cfg: Cfg):
             upd["lost_run"] = jnp.where(fire, jnp.where(lo, L.lost_run + 1, 0), L.lost_run)
         return nodes & ~lo[None], upd
 
-    def apply(c: Carry, step_ctx, tr_ctx):
+    def on_steps(c: Carry, step_ctx):
+        """Every accumulator's view of one piece (lists, for `apply` to go on with, or to put back as tuples)."""
         acc, pooled = list(c.acc), list(c.pooled)
         for i, a in enumerate(accs):
             acc[i], pooled[i] = a.on_step(acc[i], pooled[i], step_ctx)
+        return acc, pooled
+
+    def apply(c: Carry, step_ctx, tr_ctx):
+        acc, pooled = on_steps(c, step_ctx)
         tr = tr_ctx._replace(n_before=acc[0]["n_ev"], t_last=acc[0]["t_last"])
         for i, a in enumerate(accs):
             acc[i], pooled[i] = a.on_transmission(acc[i], pooled[i], tr)
         return tuple(acc), tuple(pooled)
+
+    def flow_piece(p, L: Lanes, covered, s_len, t_end, final, horizon):
+        """The accumulators' view of a piece in which no trigger is checked, from the lanes' `t` and `z`, `s_len`
+        long (`dwell_boundary`, `env_sampled_body`)."""
+        N = L.t.shape[0]
+        no = jnp.zeros((N,), bool)
+        return FlowStep(
+            covered=covered,
+            t0=L.t,
+            z0=L.z,
+            dwell=no,
+            ta=L.t,
+            za=L.z,
+            sig_hi=jnp.where(covered, s_len / p["h"], 0.0),
+            t_end=t_end,
+            final=final,
+            scale=L.scale,
+            horizon=horizon,
+            unresolved=jnp.zeros((N,), jnp.int64),
+            loc_err=jnp.zeros((N,), dt),
+            found=no,
+            params=p,
+        )
 
     def localise(p, P, Bc, pa, pb, delta, stepl, cross, h, tol, r=None):
         """The crossings of a step's polynomials (`P` monomial, `Bc` Bernstein, `(nn, D1, N)`), in units of the step:
@@ -393,27 +421,7 @@ def make_kernel(cfg: Cfg):
             upd["t_up"] = jnp.where(due, jnp.inf, L.t_up)
         if cfg.memory:  # eta' = -lam eta inside the dwell time
             upd["eta"] = jnp.where(pre[None], L.eta * jnp.exp(-p["mem_lam"] * s_len)[None], L.eta)
-        no = jnp.zeros((N,), bool)
-        ctx = FlowStep(
-            covered=pre,
-            t0=t,
-            z0=z,
-            dwell=no,
-            ta=t,
-            za=z,
-            sig_hi=jnp.where(pre, s_len / h, 0.0),
-            t_end=tp,
-            final=no,
-            scale=L.scale,
-            horizon=horizon,
-            unresolved=jnp.zeros((N,), jnp.int64),
-            loc_err=jnp.zeros((N,), dt),
-            found=no,
-            params=p,
-        )
-        acc, pooled = list(c.acc), list(c.pooled)
-        for i, a in enumerate(accs):
-            acc[i], pooled[i] = a.on_step(acc[i], pooled[i], ctx)
+        acc, pooled = on_steps(c, flow_piece(p, L, pre, s_len, tp, jnp.zeros((N,), bool), horizon))
         z_new, jupd = env_jumps(p, L, jnp.where(pre[None], z_end, z), pre, tp, tbs)
         lanes = L._replace(t=jnp.where(pre, tp, t), z=z_new, **upd, **jupd)
         return c._replace(lanes=lanes, acc=tuple(acc), pooled=tuple(pooled))
@@ -580,7 +588,6 @@ def make_kernel(cfg: Cfg):
         values that change there change first (the signals are right-continuous); at a sampling instant the rule is
         then checked on that state, as the sampled kernel checks it."""
         L = c.lanes
-        N = L.t.shape[0]
         h = p["h"]
         keep = 1.0 - p["reset"]
         active = ~L.done
@@ -609,24 +616,7 @@ def make_kernel(cfg: Cfg):
         nodes, fire, kmax_upd = sample_rule(p, L, zb, sample, k1)
         sent, upd = delivered(p, c, fire, nodes)
         upd.update(kmax_upd)
-        zero = jnp.zeros((N,), dt)
-        ctx = FlowStep(
-            covered=covered,
-            t0=t,
-            z0=z,
-            dwell=jnp.zeros((N,), bool),
-            ta=t,
-            za=z,
-            sig_hi=jnp.where(covered, s_len / h, 0.0),
-            t_end=te,
-            final=final,
-            scale=L.scale,
-            horizon=horizon,
-            unresolved=jnp.zeros((N,), jnp.int64),
-            loc_err=zero,
-            found=jnp.zeros((N,), bool),
-            params=p,
-        )
+        ctx = flow_piece(p, L, covered, s_len, te, final, horizon)
         acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=ts, nodes=nodes, n_before=None, t_last=None))
         if cfg.env_delay:  # nothing changes at the sample: the update comes d later, within the period
             got = fire & parts.rows_any(sent, 0)
