@@ -211,7 +211,12 @@ def slow_roots(P, delta, SB, idx, N, h, tol):
         up = horner(Pc, m)[1] > 0
         return jnp.where(up, m, a), jnp.where(up, b, m)
 
-    a_u, b_u = jax.lax.fori_loop(0, 60, bisect, (lo_u, hi_u))
+    # the maximum's bisection only where a lane needs it: most steps here are simple crossings whose Newton did not
+    # converge, and 60 rounds of tiny kernels cost more than the rest of the slow path (the bracket is read only where
+    # `inner`, so skipping it elsewhere changes nothing)
+    a_u, b_u = jax.lax.cond(
+        jnp.any(inner), lambda ab: jax.lax.fori_loop(0, 60, bisect, ab), lambda ab: ab, (lo_u, hi_u)
+    )
     c_u = 0.5 * (a_u + b_u)
     p_c = horner(Pc, c_u)[0]
     hump = inner & (p_c >= 0)
