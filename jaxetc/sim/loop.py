@@ -413,6 +413,7 @@ def make_kernel(cfg: Cfg):
         # the piece env_body would make, wholly inside the dwell time and before the horizon
         pre = active & (t < L.t_dw) & (tp <= L.t_dw) & (tp < horizon)
         s_len = jnp.maximum(tp - t, 0.0)
+        pre, s_len, tp = parts.materialise((pre, s_len, tp), h)  # once, not in every row that reads them
         z_end = parts.state_at(p["Wt"], p["R"], z, s_len, cfg.taylor)
         upd = {}
         if cfg.env_delay:
@@ -472,6 +473,8 @@ def make_kernel(cfg: Cfg):
             whole = in_dw & (L.t_dw >= te)  # the piece lies inside the dwell time
             s0 = jnp.where(in_dw & ~whole, L.t_dw - t, 0.0)
         rc = (s_len - s0) / h  # the checked part over h
+        # the lane's piece computed once, not in every row and coefficient that reads it (parts.materialise)
+        te, s_len, r, s0, rc, in_dw, whole = parts.materialise((te, s_len, r, s0, rc, in_dw, whole), h)
         prods, nrm2 = parts.packed_products(z)
         P = (p["WM"] @ jnp.stack(prods)).reshape(nn, D1, N) - off[:, :, None] * p["off_basis"][0][None, :, None]
         if cfg.memory:
@@ -514,6 +517,10 @@ def make_kernel(cfg: Cfg):
         fire_t = t + s_off
         nodes = jnp.where(at_a[None], pa >= 0, first_node)
         adv = active & ~deferred & ~fire  # the piece covered to its end (the dwell time's pieces too)
+        # what the lane does, once (XLA CPU would recompute these chains in every row of the selects below)
+        found, fire, adv, at_a, s_off, fire_t, te, deferred, nodes, s_len = parts.materialise(
+            (found, fire, adv, at_a, s_off, fire_t, te, deferred, nodes, s_len), h
+        )
         # one series per lane: to the transmission where it fires, else to the piece's end (z_star, z_end: the
         # same array, read only where each applies)
         z_star = z_end = parts.state_at(p["Wt"], p["R"], z, jnp.where(fire, s_off, s_len), cfg.taylor)
@@ -542,6 +549,7 @@ def make_kernel(cfg: Cfg):
         final = covered & ((fire & ~in_h) | (t_next >= horizon))
         le = parts.rows_min(jnp.where(first_node, e_node, jnp.inf), 0)
         t_end = jnp.where(fire, fire_t, te)
+        covered, final, t_next, t_end, in_h = parts.materialise((covered, final, t_next, t_end, in_h), h)
         ctx = FlowStep(
             covered=covered,
             t0=t,

@@ -131,7 +131,9 @@ def taylor_shift(P, alpha):
 
 def materialise(x, h):
     """`x` computed once: without this XLA fuses the Newton chain into every row of the state updates
-    that depend on the roots and recomputes it there (`optimization_barrier` is dropped by XLA CPU)."""
+    that depend on the roots and recomputes it there (`optimization_barrier` is dropped by XLA CPU). The same
+    for a lane's masks and times (`loop.env_body`): XLA CPU fuses their chains of compares and selects into
+    every (nz, N) select that reads them, once per row."""
     return jax.lax.cond(h > 0, lambda v: v, lambda v: jax.tree.map(jnp.zeros_like, v), x)
 
 
