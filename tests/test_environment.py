@@ -662,3 +662,38 @@ def test_the_sampled_trajectory_of_a_delay_and_a_dynamic_rule_under_signals(kind
         np.testing.assert_allclose(
             yhat[inside, 0], sampled[k[inside], 0], rtol=0, atol=64 * np.finfo(float).eps * scale * te.size
         )
+
+
+def test_the_figures_integrals_keep_the_rows_that_count():
+    """Under a signal the kernel integrates the cost, `|xp|^2` and `|w|^2` over a piece with the rows of their
+    polynomials that count in float64 (`tables.significant_rows`): a held w's `|w|^2` is constant over a piece (one
+    row), an oscillator's is not. The rows dropped sum to at most eps / 8 of the first, so on random plant states and
+    piece lengths the cost's integral from the kept rows is the full one's within eps / 8 |c_0|_1 max|ww| (the dropped
+    terms) and the rounding of the two sums (one rounding per term and per addition: 2 (D1 + 1) u of the terms' sizes)."""
+    from jaxetc.sim import tables
+    from jaxetc.stats import driver
+
+    np.testing.assert_array_equal(tables.significant_rows(np.array([[1.0, 2.0], [0.0, 0.0]])), [[1.0, 2.0]])
+    rows = np.array([[1.0], [1e-10], [1e-17], [1e-30]])  # the tail from the third row, 1e-17, is below eps / 8
+    assert tables.significant_rows(rows).shape == (2, 1)
+    assert tables.significant_rows(np.zeros((3, 2))).shape == (1, 2)
+    eps = np.finfo(float).eps
+    held = driver.run_system(design(), *[None] * 8, "gauss:std=1:hold=0.01", None, None).params
+    sine = driver.run_system(design(), *[None] * 8, "sine:amp=1:freq=2", None, None).params
+    assert held["l2w_rows"].shape[0] == 1
+    assert sine["l2w_rows"].shape[0] > 1
+    rng = np.random.default_rng(0)
+    for p in (held, sine):
+        f, k = p["cost_rows"], p["cost_rows_env"]
+        assert 1 <= k.shape[0] <= f.shape[0] and np.array_equal(k, f[: k.shape[0]])
+        assert np.abs(f[k.shape[0] :]).sum() <= eps / 8 * np.abs(f[0]).sum()
+        nw = int(round((np.sqrt(8 * f.shape[1] + 1) - 1) / 2))  # f has nw (nw + 1) / 2 columns
+        iu, ju = np.triu_indices(nw)
+        for _ in range(50):
+            w = rng.standard_normal(nw) * 10.0 ** rng.uniform(-3, 3, nw)
+            ww = w[iu] * w[ju]
+            x = rng.uniform(0, 1)
+            t_full = (f @ ww) * x ** np.arange(1, f.shape[0] + 1)
+            t_kept = (k @ ww) * x ** np.arange(1, k.shape[0] + 1)
+            bound = eps / 8 * np.abs(f[0]).sum() * np.abs(ww).max() + 2 * (f.shape[0] + 1) * U * np.abs(t_full).sum()
+            assert abs(t_kept.sum() - t_full.sum()) <= bound, (t_kept.sum(), t_full.sum(), bound)

@@ -501,7 +501,9 @@ class Cost(Accumulator):
             if c.pend is not None:  # [t0, t0 + d] from the state at the transmission, [t0 + d, ta] from w at ta
                 late = small_matmul(c.params["delay_dwell_row"][None], ww)[0] + _packed_dot(c.params["delay_K"], c.z0)
                 dwell = jnp.where(c.pend, late, dwell)
-            piece = _poly_integral(small_matmul(c.params["cost_rows"], ww), c.sig_hi) + jnp.where(c.dwell, dwell, 0.0)
+            # under a signal the rows that count (`tables.significant_rows`), else all of them (today's figures)
+            rows = c.params.get("cost_rows_env", c.params["cost_rows"])
+            piece = _poly_integral(small_matmul(rows, ww), c.sig_hi) + jnp.where(c.dwell, dwell, 0.0)
         else:
             piece = _packed_dot(c.params["K_h"], c.z0)
             if c.pend is not None:  # the period holds a delayed update
@@ -554,8 +556,8 @@ class Energy(Accumulator):
         p = c.params
         prods, _ = packed_products(small_matmul(p["Cw"], c.z0))
         ww = jnp.stack(prods)
-        lx = _poly_integral(small_matmul(p["l2_rows"][0], ww), c.sig_hi)
-        lw = _poly_integral(small_matmul(p["l2_rows"][1], ww), c.sig_hi)
+        lx = _poly_integral(small_matmul(p["l2x_rows"], ww), c.sig_hi)
+        lw = _poly_integral(small_matmul(p["l2w_rows"], ww), c.sig_hi)
         add = c.covered & ~c.final  # the last piece, to the horizon, in finish (from the probe's state)
         xp2 = small_matmul(p["xp_row"][None], ww)[0]
         late = c.covered & (c.t0 >= 0.5 * c.horizon)
@@ -572,8 +574,8 @@ class Energy(Accumulator):
         rho = jnp.clip(horizon - se[0], 0.0, p["h"])
         prods, _ = packed_products(small_matmul(p["Cw"], ze))
         ww = jnp.stack(prods)
-        res["l2x"] = res["l2x"] + _poly_integral(small_matmul(p["l2_rows"][0], ww), rho / p["h"])
-        res["l2w"] = res["l2w"] + _poly_integral(small_matmul(p["l2_rows"][1], ww), rho / p["h"])
+        res["l2x"] = res["l2x"] + _poly_integral(small_matmul(p["l2x_rows"], ww), rho / p["h"])
+        res["l2w"] = res["l2w"] + _poly_integral(small_matmul(p["l2w_rows"], ww), rho / p["h"])
         zH = state_at(p["Wt"], p["R"], ze, rho, cfg.taylor)
         prods, _ = packed_products(small_matmul(p["Cw"], zH))
         res["ub"] = jnp.maximum(res["ub"], small_matmul(p["xp_row"][None], jnp.stack(prods))[0])

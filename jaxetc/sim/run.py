@@ -260,7 +260,8 @@ def _read_exported(export, path, args):
 def compiled(cfg: Cfg, ndev: int, p: dict, z0, valid):
     """`(init, step, finish)` compiled ahead of time for these shapes, and the compile time
     (0 when they were compiled before in this process; JAX's persistent cache serves later processes)."""
-    key = (cfg, ndev, z0.shape)
+    # the tables' shapes too: most follow from cfg, a figure's significant rows from the system's numbers
+    key = (cfg, ndev, z0.shape, tuple(sorted((k, np.shape(v)) for k, v in p.items())))
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     t0 = time.perf_counter()

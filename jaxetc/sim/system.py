@@ -477,6 +477,7 @@ class HybridSystem:
             params.update(tables.delay_tables(F, Qc, G, scheme.reset_mask(nx, ny, nu)[0], nx, delay, span, Fw, Qw))
         if aug is not None:
             params.update(_env_params(env, aug, Wsym, B, iu.size, degree, mem, Cw, Fw, h, n_p))
+            params["cost_rows_env"] = tables.significant_rows(params["cost_rows"])  # the rows that count
             if scheme.sampled:  # the sampling instants k period, checked at the ends of the pieces (loop.env_body)
                 params["period"] = np.float64(period)
         if mem is not None:
@@ -545,6 +546,9 @@ def _env_params(env, aug, Wsym, B, nsym, degree, mem, Cw, Fw, h, n_p) -> dict:
     Qx[:n_p, :n_p] = np.eye(n_p)
     Qd = np.zeros((nwv, nwv))
     Qd[nwv - na :, nwv - na :] = aug.Cw.T @ aug.Cw
-    out["l2_rows"] = np.stack([tables.cost_rows(Fw, Q_, h, degree)[0] for Q_ in (Qx, Qd)])
+    # the figures' integrals under a signal, in the rows that count (`tables.significant_rows`: a held w's |w|^2 is one)
+    out["l2x_rows"], out["l2w_rows"] = (
+        tables.significant_rows(tables.cost_rows(Fw, Q_, h, degree)[0]) for Q_ in (Qx, Qd)
+    )
     out["xp_row"] = tables.pack_upper(Qx)  # |xp|^2 as a form of the packed products of (xp, uhat, a)
     return out

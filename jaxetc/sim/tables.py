@@ -40,6 +40,7 @@ __all__ = [
     "pack_upper",
     "input_held_flow",
     "cost_rows",
+    "significant_rows",
     "van_loan",
     "finite_horizon_gramian",
 ]
@@ -209,6 +210,19 @@ def cost_rows(Fw, Qw, h, degree):
     m = np.arange(degree + 1)
     rows = pack_upper(np.stack(W[: degree + 1])) * (h / (m + 1.0))[:, None]
     return rows, float(h * tail[degree]), d
+
+
+def significant_rows(rows):
+    """The leading rows of a figure's integral polynomial (`cost_rows`) that count in float64: rows past them sum (in
+    absolute value) to at most eps / 8 of the first row's, below the rounding of the sum itself (each term of the
+    kernel's sum is rounded to eps of it), so dropping them changes the integral by less than its rounding. Rows
+    that are exactly zero (a held signal's `|w|^2`, constant over a piece) are always dropped. At least one row."""
+    a = np.abs(np.asarray(rows, float)).sum(axis=1)
+    tail = np.cumsum(a[::-1])[::-1]  # tail[m] = sum of the rows from m on
+    k = 1
+    while k < len(a) and tail[k] > np.finfo(float).eps / 8 * a[0]:
+        k += 1
+    return np.ascontiguousarray(rows[:k])
 
 
 def van_loan(F, Qc, s):
