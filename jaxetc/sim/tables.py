@@ -214,9 +214,10 @@ def cost_rows(Fw, Qw, h, degree):
 
 def significant_rows(rows):
     """The leading rows of a figure's integral polynomial (`cost_rows`) that count in float64: rows past them sum (in
-    absolute value) to at most eps / 8 of the first row's, below the rounding of the sum itself (each term of the
-    kernel's sum is rounded to eps of it), so dropping them changes the integral by less than its rounding. Rows
-    that are exactly zero (a held signal's `|w|^2`, constant over a piece) are always dropped. At least one row."""
+    absolute value) to at most eps / 8 of the first row's, so dropping them changes the integral over a piece by at
+    most eps / 8 |c_0|_1 max|ww|, below float64's resolution of the first row's form at that `w` (not always below
+    the rounding of the integral itself: where the form is near 0 at the piece's start the integral is much smaller).
+    Rows that are exactly zero (a held signal's `|w|^2`, constant over a piece) are always dropped. At least one."""
     a = np.abs(np.asarray(rows, float)).sum(axis=1)
     tail = np.cumsum(a[::-1])[::-1]  # tail[m] = sum of the rows from m on
     k = 1
