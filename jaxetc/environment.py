@@ -21,7 +21,8 @@ exact flow and event localisation; a held value changes only at its boundaries, 
 Draws are counter-based (the keys of `jaxetc.channel`): the value of component `i` in hold interval `j` of
 condition `gid` is a function of `(seed, gid, stream, j, i)` only (`stream` 1 for `w`, 2 for `v`), the same
 whatever the chunk, device count or cluster, and the same for every rule (common random numbers). Gaussian values
-come from two uniforms by Box and Muller, `sqrt(-2 ln(1 - u1)) cos(2 pi u2)`.
+come from two uniforms by Box and Muller, `sqrt(-2 ln(1 - u1)) cos(2 pi u2)` (the cosine from `cos_2pi`, the same
+formula on the host and in the kernel).
 """
 
 from __future__ import annotations
@@ -254,12 +255,37 @@ def _u(skey: int, counter: int) -> float:
     return (channel.splitmix64(skey ^ int(counter)) >> 11) * 2.0**-53
 
 
+# cos(2 pi u) on [0, 1) for the Gaussian draws, shared by the host and the kernel (`parts.held_values`), written with
+# `where` and `round` of the array library given: XLA CPU's cos on [0, 2 pi) took 19 of a draw's 29 ns
+_COS = tuple((-1.0) ** k / math.factorial(2 * k) for k in range(10))  # 1 - x^2/2! + ... + x^18/18!
+_SIN = tuple((-1.0) ** k / math.factorial(2 * k + 1) for k in range(10))  # x - x^3/3! + ... + x^19/19!
+
+
+def cos_2pi(u, xp=np):
+    """`cos(2 pi u)` for `u` in [0, 1) (`xp`: numpy or jax.numpy): the nearest quarter `q = round(4 u)` is split off
+    exactly (`r = u - q / 4`, |r| <= 1/8, exact by Sterbenz's lemma), `x = 2 pi r` is rounded once, and `cos x` or
+    `sin x` (|x| <= pi / 4) comes from its Taylor polynomial, whose first omitted term is below 3e-21 (cos) and 1e-22
+    (sin): within about 2 ulps of 1 of the exact value (`tests/test_environment.py`)."""
+    q = xp.round(4.0 * u)
+    x = (2.0 * math.pi) * (u - 0.25 * q)
+    x2 = x * x
+    c = _COS[-1]
+    for k in _COS[-2::-1]:
+        c = c * x2 + k
+    sn = _SIN[-1]
+    for k in _SIN[-2::-1]:
+        sn = sn * x2 + k
+    sn = sn * x
+    m = xp.asarray(q).astype("int32") % 4  # 0 cos, 1 -sin, 2 -cos, 3 sin
+    return xp.where(m == 0, c, xp.where(m == 1, -sn, xp.where(m == 2, -c, sn)))
+
+
 def held_value(term: Term, skey: int, j: int, i: int, nd: int) -> float:
     """The value of the held `term` for component `i` (of `nd`) in hold interval `j` (the kernel's rule)."""
     if term.kind == "gauss":
         c = 2 * (j * nd + i)
         u1, u2 = _u(skey, c), _u(skey, c + 1)
-        return term.get("std") * math.sqrt(-2.0 * math.log(1.0 - u1)) * math.cos(2.0 * math.pi * u2)
+        return term.get("std") * math.sqrt(-2.0 * math.log(1.0 - u1)) * float(cos_2pi(np.float64(u2)))
     if term.kind == "uniform":
         return term.get("std") * math.sqrt(3.0) * (2.0 * _u(skey, j * nd + i) - 1.0)
     if term.kind == "step":  # interval 0 before `at`, 1 after (a step at 0 starts in interval 1)

@@ -697,3 +697,31 @@ def test_the_figures_integrals_keep_the_rows_that_count():
             t_kept = (k @ ww) * x ** np.arange(1, k.shape[0] + 1)
             bound = eps / 8 * np.abs(f[0]).sum() * np.abs(ww).max() + 2 * (f.shape[0] + 1) * U * np.abs(t_full).sum()
             assert abs(t_kept.sum() - t_full.sum()) <= bound, (t_kept.sum(), t_full.sum(), bound)
+
+
+def test_the_draws_cosine_is_within_two_ulps():
+    """`environment.cos_2pi`, the cosine of the Gaussian draws on the host and in the kernel: the quarter split off
+    exactly, `x = 2 pi r` rounded once (at most pi / 4 u_r of error, times |sin| <= 1) and a Taylor polynomial whose
+    first omitted term is below 3e-21, evaluated by Horner (about 1 eps): within 2 eps of cos(2 pi u) on random and
+    edge points of [0, 1), against an extended-precision reference where the platform has one (else against libm's
+    cos of the rounded 2 pi u, itself within pi eps + 1 eps). The kernel's (jax.numpy, XLA) agrees with the host's
+    within 1 eps."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxetc.sim import jaxconf
+
+    jaxconf.configure()  # float64 in JAX, as the kernel runs
+    rng = np.random.default_rng(0)
+    k = np.arange(1, 54)
+    u = np.concatenate([rng.uniform(0, 1, 200_000), np.arange(0, 1, 1 / 64), 1 - 2.0**-k, 2.0**-k])
+    eps = np.finfo(float).eps
+    host = env.cos_2pi(u)
+    if np.finfo(np.longdouble).eps < eps / 16:
+        two_pi = np.longdouble(2) * np.longdouble("3.14159265358979323846264338327950288")
+        err = np.abs(host - np.cos(two_pi * u.astype(np.longdouble))).astype(float)
+        assert err.max() <= 2 * eps, err.max() / eps
+    else:  # no wider type: libm's cos of fl(2 pi u) is within (pi + 1) eps of the exact value
+        assert np.abs(host - np.cos(2 * np.pi * u)).max() <= (2 + np.pi + 1) * eps
+    kern = np.asarray(jax.jit(lambda v: env.cos_2pi(v, jnp))(jnp.asarray(u)))
+    assert np.abs(kern - host).max() <= eps

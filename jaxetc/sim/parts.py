@@ -319,6 +319,8 @@ def stream_key(key, stream: int):
 def held_values(kind: str, skey, j, nd: int, std, at, width, dt):
     """The held values (nd, N) of hold interval `j` (N,) of a model (`jaxetc.environment.held_value`, the same
     draws): Gaussian by Box and Muller from two uniforms, uniform on `[-sqrt(3) std, sqrt(3) std]`, a step, a pulse."""
+    from ..environment import cos_2pi
+
     jj = j.astype(jnp.uint64)
     out = []
     for i in range(nd):
@@ -326,7 +328,7 @@ def held_values(kind: str, skey, j, nd: int, std, at, width, dt):
             c = jnp.uint64(2) * (jj * jnp.uint64(nd) + jnp.uint64(i))
             u1 = loss_draw(skey, c)
             u2 = loss_draw(skey, c + jnp.uint64(1))
-            g = jnp.sqrt(-2.0 * jnp.log(1.0 - u1)) * jnp.cos(2.0 * jnp.pi * u2)
+            g = jnp.sqrt(-2.0 * jnp.log(1.0 - u1)) * cos_2pi(u2, jnp)
             out.append((std * g).astype(dt))
         elif kind == "uniform":
             u = loss_draw(skey, jj * jnp.uint64(nd) + jnp.uint64(i))
