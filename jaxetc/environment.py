@@ -47,6 +47,7 @@ __all__ = [
     "augment",
     "stream_key",
     "held_value",
+    "cos_2pi",
     "STREAM_W",
     "STREAM_V",
     "HELD_KINDS",
