@@ -518,8 +518,8 @@ def make_kernel(cfg: Cfg):
         nodes = jnp.where(at_a[None], pa >= 0, first_node)
         adv = active & ~deferred & ~fire  # the piece covered to its end (the dwell time's pieces too)
         # what the lane does, once (XLA CPU would recompute these chains in every row of the selects below)
-        found, fire, adv, at_a, s_off, fire_t, te, deferred, nodes, s_len = parts.materialise(
-            (found, fire, adv, at_a, s_off, fire_t, te, deferred, nodes, s_len), h
+        found, fire, adv, at_a, s_off, fire_t, deferred, nodes = parts.materialise(
+            (found, fire, adv, at_a, s_off, fire_t, deferred, nodes), h
         )
         # one series per lane: to the transmission where it fires, else to the piece's end (z_star, z_end: the
         # same array, read only where each applies)
