@@ -38,6 +38,8 @@ __all__ = [
     "splitmix64",
     "condition_key",
     "condition_keys",
+    "splitmix64_array",
+    "condition_key_array",
     "uniform",
     "lost_mask",
     "KEY_PARTS",
@@ -108,13 +110,26 @@ def condition_key(seed: int, gid: int) -> int:
     return splitmix64(splitmix64(int(seed) & _M64) ^ int(gid))
 
 
+def splitmix64_array(x: np.ndarray) -> np.ndarray:
+    """`splitmix64` of each element of a uint64 array (NumPy's uint64 arithmetic wraps, as the `& _M64` of the scalar
+    version): the host's keys and draws for many conditions at once."""
+    x = np.asarray(x, np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+    z = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+def condition_key_array(seed: int, gids) -> np.ndarray:
+    """`condition_key(seed, i)` for each condition of `gids`, as a uint64 array."""
+    s = np.uint64(splitmix64(int(seed) & _M64))
+    return splitmix64_array(s ^ np.asarray(gids, np.int64).astype(np.uint64))
+
+
 def condition_keys(seed: int, gids) -> np.ndarray:
     """`key_i` of conditions `gids` as (len, KEY_PARTS) 16-bit parts, most significant first (floats)."""
-    out = np.zeros((len(gids), KEY_PARTS))
-    for j, g in enumerate(gids):
-        k = condition_key(seed, g)
-        out[j] = [(k >> (16 * (KEY_PARTS - 1 - q))) & 0xFFFF for q in range(KEY_PARTS)]
-    return out
+    k = condition_key_array(seed, gids)
+    sh = np.array([16 * (KEY_PARTS - 1 - q) for q in range(KEY_PARTS)], np.uint64)
+    return ((k[:, None] >> sh[None]) & np.uint64(0xFFFF)).astype(np.float64).reshape(len(k), KEY_PARTS)
 
 
 def _draw(key: int, k: int) -> float:

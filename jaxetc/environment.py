@@ -47,6 +47,7 @@ __all__ = [
     "augment",
     "stream_key",
     "held_value",
+    "held_values_array",
     "cos_2pi",
     "STREAM_W",
     "STREAM_V",
@@ -294,6 +295,24 @@ def held_value(term: Term, skey: int, j: int, i: int, nd: int) -> float:
     return term.get("amp") if j == 1 else 0.0  # pulse
 
 
+def held_values_array(term: Term, skeys: np.ndarray, j: int, i: int, nd: int) -> np.ndarray:
+    """`held_value(term, skey, j, i, nd)` for each stream key of the uint64 array `skeys`, the same numbers (the
+    same IEEE operations elementwise; the logarithm is `math.log`'s, as `held_value`'s)."""
+    skeys = np.asarray(skeys, np.uint64)
+
+    def u(counter: int) -> np.ndarray:
+        return (channel.splitmix64_array(skeys ^ np.uint64(counter)) >> np.uint64(11)).astype(np.float64) * 2.0**-53
+
+    if term.kind == "gauss":
+        c = 2 * (j * nd + i)
+        u1, u2 = u(c), u(c + 1)
+        lg = np.fromiter(map(math.log, 1.0 - u1), np.float64, count=u1.size)
+        return term.get("std") * np.sqrt(-2.0 * lg) * cos_2pi(u2)
+    if term.kind == "uniform":
+        return term.get("std") * math.sqrt(3.0) * (2.0 * u(j * nd + i) - 1.0)
+    return np.full(skeys.shape, held_value(term, 0, j, i, nd))  # step, pulse: no draw
+
+
 def boundary(term: Term, j: int) -> float:
     """The end of hold interval `j` of a held term (inf: none)."""
     if term.random:
@@ -445,7 +464,7 @@ def augment(cl, E: np.ndarray, n_p: int, env: Environment) -> Augmented:
 
 def initial_states(aug: Augmented, env: Environment, z: np.ndarray, keys, nz: int) -> np.ndarray:
     """The kernel's initial states `(x, e - v(0), a(0))` (N, nk) for conditions `z` (N, nz) = `(x, e)` with
-    `e = y_hat - y`, and their keys (`channel.condition_key`, ints)."""
+    `e = y_hat - y`, and their keys (`channel.condition_key`: ints, or a uint64 array)."""
     N = z.shape[0]
     out = np.zeros((N, nz + aug.na))
     out[:, :nz] = z
@@ -461,10 +480,9 @@ def initial_states(aug: Augmented, env: Environment, z: np.ndarray, keys, nz: in
         if t is None:
             continue
         j0 = first_interval(t)
-        for r in range(N):
-            sk = stream_key(int(keys[r]), stream)
-            for i in range(nd):
-                out[r, idx[i]] = held_value(t, sk, j0, i, nd)
+        sk = channel.splitmix64_array(np.asarray(keys, np.uint64) ^ np.uint64((stream * _STREAM_MUL) & _M64))
+        for i in range(nd):
+            out[:, idx[i]] = held_values_array(t, sk, j0, i, nd)
     # the error the trigger reads: y_hat - (y + v(0))
     v0 = out[:, nz:] @ aug.Cv.T
     out[:, aug.ey_idx] -= v0

@@ -223,6 +223,31 @@ def test_a_boundary_inside_the_dwell_time_takes_no_iteration_of_its_own():
     assert pre("gauss:std=1:hold=0.05", delay=0.004) and pre("step:amp=1:at=0.3", delay=0.004)
 
 
+@pytest.mark.parametrize(
+    "spec", ["gauss:std=0.7:hold=0.01", "uniform:std=2:hold=0.05", "step:amp=2:at=0.1", "pulse:amp=1:at=0:width=0.2"]
+)
+def test_the_hosts_draws_for_many_conditions_are_the_documented_ones(spec):
+    """The host's first draws for a whole queue (`channel.condition_key_array`, `environment.held_values_array`, what
+    `initial_states` uses) are bit for bit the documented scalar ones (`condition_key`, `stream_key`, `held_value`),
+    for seeds past 2^63, conditions past 2^32 and both streams; so are the keys' 16-bit parts."""
+    rng = np.random.default_rng(5)
+    t = env.parse_signal(spec).held
+    for seed in (0, 2**63 + 7):
+        gids = np.concatenate([np.arange(40), rng.integers(2**32, 2**40, 40)])
+        keys = channel.condition_key_array(seed, gids)
+        want = [channel.condition_key(seed, int(g)) for g in gids]
+        assert [int(k) for k in keys] == want
+        parts_ = [[(k >> (16 * (channel.KEY_PARTS - 1 - q))) & 0xFFFF for q in range(channel.KEY_PARTS)] for k in want]
+        assert np.array_equal(channel.condition_keys(seed, gids), np.array(parts_, float))
+        for stream in (env.STREAM_W, env.STREAM_V):
+            sk = channel.splitmix64_array(keys ^ np.uint64((stream * env._STREAM_MUL) & env._M64))
+            assert [int(k) for k in sk] == [env.stream_key(k, stream) for k in want]
+            for j, i, nd in ((0, 0, 1), (1, 0, 1), (7, 1, 2)):
+                got = env.held_values_array(t, sk, j, i, nd)
+                ref = [env.held_value(t, env.stream_key(k, stream), j, i, nd) for k in want]
+                assert np.array_equal(got, np.array(ref)), (seed, stream, j, i)
+
+
 @pytest.mark.slow
 def test_kernel_draws_are_the_documented_ones():
     """The kernel's held values after a boundary are `environment.held_value`'s: with a constant input (no feedback

@@ -121,7 +121,7 @@ class HybridSystem:
         if (
             self.env is not None and self.aug is not None
         ):  # the environment's states at t = 0 (its first draws), e as the trigger reads it
-            keys = [channel.condition_key(seed, g) for g in gids]
+            keys = channel.condition_key_array(seed, gids)
             zn = environment.initial_states(self.aug, self.env, zn, keys, self.nz)
         cols = [zn]
         if self.memory is not None:
