@@ -122,7 +122,7 @@ def continuous_cost(
 _COMPILED: dict = {}  # (signals, devices, shapes) -> the compiled scan
 
 
-BLOCK = 1024  # conditions per block of the baseline's scan
+BLOCK = 512  # conditions per block of the baseline's scan
 
 
 def _scan(held: tuple, ndev: int):
@@ -138,8 +138,9 @@ def _scan(held: tuple, ndev: int):
         def body(carry, x):
             f, cost = carry
             i = x[0]
-            cost = cost + jnp.sum(f * (K[i] @ f), axis=0)
-            f = Phi[i] @ f
+            # written out as elementwise chains (`parts.small_matmul`): a dot this small is a kernel of its own
+            cost = cost + parts.rows_sum(f * parts.small_matmul(K[i], f), 0)
+            f = parts.small_matmul(Phi[i], f)
             for (_name, stream, fidx, nd, kind, (std, at, width)), jn in zip(held, x[1:]):
                 vals = parts.held_values(
                     kind, parts.stream_key(key, stream), jnp.full((N,), jnp.maximum(jn, 0)), nd, std, at, width, dt
