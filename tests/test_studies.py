@@ -313,6 +313,31 @@ def test_experiments_run_in_reduced_size(script, tmp_path):
 
 
 @pytest.mark.slow
+def test_the_kernel_profile_under_a_signal_names_its_lines(tmp_path):
+    """`experiments/profile_sim.py --disturbance SPEC --trace --lines`: the kernel under the signal beside the nominal
+    one, and the profile's time by line of jaxetc (the compiled step's stack frames resolved to the kernel's files)."""
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "experiments" / "profile_sim.py"),
+            "--smoke",
+            "--disturbance",
+            "gauss:std=1:hold=0.01",
+            "--trace",
+            "--lines",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "under gauss:std=1:hold=0.01" in r.stdout and "that piece costs about" in r.stdout
+    lines = [ln for ln in r.stdout.splitlines() if " us/it " in ln]
+    assert lines and any("sim/loop.py:" in ln for ln in lines) and any("sim/parts.py:" in ln for ln in lines)
+
+
+@pytest.mark.slow
 def test_bench_sees_one_device_per_core():
     # the bench names its devices before it runs anything: JAX must not be loaded before jaxetc configures
     # one XLA host device per core (it ran on one device when it was)
