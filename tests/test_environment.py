@@ -223,6 +223,65 @@ def test_a_boundary_inside_the_dwell_time_takes_no_iteration_of_its_own():
     assert pre("gauss:std=1:hold=0.05", delay=0.004) and pre("step:amp=1:at=0.3", delay=0.004)
 
 
+def test_newton_under_a_signal_starts_where_a_bent_crossing_converges():
+    """`parts.quadratic_start`: after a boundary of a held value the trigger's polynomial on a piece often falls
+    and then rises steeply (`c2` large against `c1`). From the false position Newton first meets a negative slope
+    and then halves its error for steps, so the fast path's five steps leave many such crossings unconverged (to
+    the slow path, whose buffer then holds lanes back); from the root of the quadratic part they converge. Checked
+    on random polynomials of that shape, with small higher terms, against the root NumPy finds."""
+    import jax.numpy as jnp
+
+    from jaxetc.sim import parts
+
+    rng = np.random.default_rng(2)
+    n, D = 4000, 10
+    c = np.zeros((n, D + 1))
+    c[:, 0] = -rng.uniform(0.01, 1.0, n)
+    c[:, 1] = rng.uniform(-10.0, 1.0, n)
+    c[:, 2] = rng.uniform(5.0, 100.0, n)
+    for m in range(3, D + 1):  # the series' decay: |c_m| ~ c_2 0.1^(m-2) / m!
+        c[:, m] = c[:, 2] * rng.uniform(-1, 1, n) * 0.1 ** (m - 2) / math.factorial(m)
+    c = c[c.sum(axis=1) > 0]  # p(0) < 0 <= p(1): a crossing
+    roots = []
+    for row in c:
+        r = np.roots(row[::-1])
+        r = r[(np.abs(r.imag) < 1e-12) & (r.real >= 0) & (r.real <= 1)].real
+        roots.append(r)
+    one = np.array([len(r) == 1 for r in roots])
+    c, want = c[one], np.array([r[0] for r in roots if len(r) == 1])
+    assert len(c) > 3000
+    P = jnp.asarray(c.T[None])  # (1, D + 1, n)
+    pa, pb = P[:, 0], jnp.sum(P, axis=1)
+    tol = 1e-10  # in units of the step: 1e-12 s on a step of 0.01 s
+    got = {}
+    for quadratic in (False, True):
+        sg, err = parts.fast_roots(P, pa, pb, 1.0, quadratic=quadratic)
+        sg, err = np.asarray(sg)[0], np.asarray(err)[0]
+        conv = err <= tol
+        # where it says it converged it holds the root within its error (plus the root's own conditioning)
+        assert np.all(np.abs(sg[conv] - want[conv]) <= err[conv] + 1e-12), quadratic
+        got[quadratic] = conv.mean()
+    assert got[True] == 1.0
+    assert got[False] < 0.9  # the shape this is about: from the false position many do not converge
+
+
+def test_a_disturbance_dominated_run_keeps_its_lanes_out_of_the_slow_paths_buffer():
+    """From conditions of radius 1 under gauss:std=1 held 0.01 s the disturbance dominates, the case where
+    crossings bend most; with the fast path converging, no lane waits for the slow path's buffer (1024 lanes, 32
+    places), so the launch takes one iteration per hold interval. From the false position it took 207 for 200 over
+    2 s (and 3500 for 2000 over 20 s, 1.8 times the time)."""
+    from jaxetc.stats import driver
+
+    hold, H, n = 0.01, 2.0, 1024
+    system = driver.run_system("paper-21b", *[None] * 8, f"gauss:std=1:hold={hold}", None, None)
+    kw = dict(samples=n, radius=1.0, horizon=H, seed=3, z0=None, chunk=n, devices=1, dtype="float64")
+    kw.update(first_events=0, max_steps=None, capacity_fraction=1 / 32, histogram=False, cost=False)
+    spec, _ = driver.plan_run(system, None, **kw, keep_rows=True, chunk_size=None, store=None)
+    res = driver.run_chunk(spec, 0)
+    assert res["lanes"] == n and res["capacity"] == 32
+    assert res["iterations"] <= round(H / hold) + 1
+
+
 @pytest.mark.parametrize(
     "spec", ["gauss:std=0.7:hold=0.01", "uniform:std=2:hold=0.05", "step:amp=2:at=0.1", "pulse:amp=1:at=0:width=0.2"]
 )

@@ -147,9 +147,9 @@ def make_kernel(cfg: Cfg):
         per node its root (inf: none) and its error (s), their first, the lanes deferred for want of room in the
         slow path's buffer and the sub-intervals it left unresolved. A crossing step with one sign change of the
         Bernstein coefficients, none of them within `delta` of 0, holds exactly one root, found by Newton from the
-        false position (the fast path; `r`: the step is `r h` long, which scales its error); a step where a crossing
-        cannot be excluded, or whose crossing is not simple or not converged, goes to the slow path, on compacted
-        lanes."""
+        false position (the fast path; `r`: the step is `r h` long, which scales its error, and Newton starts from the
+        root of p's quadratic part, `parts.quadratic_start`); a step where a crossing cannot be excluded, or whose
+        crossing is not simple or not converged, goes to the slow path, on compacted lanes."""
         N = P.shape[-1]
         nn = P.shape[0]
         clear = parts.bernstein_clear(Bc, delta)
@@ -157,7 +157,8 @@ def make_kernel(cfg: Cfg):
         simple = (parts.rows_sum((sgn[:, 1:] != sgn[:, :-1]).astype(jnp.int32), 1) == 1) & ~parts.rows_any(
             jnp.abs(Bc[:, 1:deg]) <= delta[:, None], 1
         )
-        sg, err_m = parts.fast_roots(P, pa, pb, h)
+        # under a signal (`r`: env_body) Newton starts from the root of p's quadratic part (parts.quadratic_start)
+        sg, err_m = parts.fast_roots(P, pa, pb, h, quadratic=r is not None)
         if r is not None:
             err_m = err_m * r[None]
         s_m = jnp.where(cross, sg, jnp.inf)

@@ -10,7 +10,7 @@ axis would become a separate, slow kernel.
   in the monomial and in the Bernstein basis;
 - `horner`, `newton_step`, `false_position`: evaluation and a safeguarded Newton step on a polynomial;
 - `bernstein_clear`: the exclusion test `phi < 0` on an interval;
-- `fast_roots`: the crossing of a step with exactly one simple root;
+- `fast_roots`: the crossing of a step with exactly one simple root (`quadratic_start`: where it starts under a signal);
 - `slow_roots`: the scan of a step in `N_SUB` sub-intervals (short excursions, several roots);
 - `state_at`: the state inside a step, from the series of the flow;
 - `jump`: a transmission (reset of the transmitting nodes' error); `rescale`: the renormalisation.
@@ -43,6 +43,7 @@ __all__ = [
     "state_at",
     "phi_at",
     "fast_roots",
+    "quadratic_start",
     "slow_roots",
     "jump",
     "rescale",
@@ -164,12 +165,32 @@ def phi_at(Q, off, z):
     return jnp.sum(Qz * z[None], axis=1) - off
 
 
-def fast_roots(P, pa, pb, h):
-    """The root of each node's polynomial in [0, 1] by safeguarded Newton from the false position
-    (`NEWTON` steps and one more whose size bounds the error before it), materialised; and that error
-    in seconds. Meaningful where the step holds exactly one simple root."""
+def quadratic_start(P, pa, pb):
+    """Where the safeguarded Newton of `fast_roots` starts under a held signal: the root in (0, 1] of the polynomial's
+    quadratic part `c0 + c1 sigma + c2 sigma^2` (the smaller of two; Vieta's stable form), else the false position.
+    A boundary of a held value bends the trigger: a piece often starts with `p` falling and then rises steeply
+    (`c2` large against `c1`), and from the false position, near 0, Newton first meets a negative slope (a
+    bisection) and then halves its error for steps; five steps left 2965 of 17439 simple crossings unconverged
+    (paper-21b, gauss:std=1 held 0.01 s, conditions of radius 1), against 4 from here."""
+    c0, c1, c2 = P[:, 0], P[:, 1], P[:, 2]
+    disc = c1 * c1 - 4.0 * c0 * c2
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    q = -0.5 * (c1 + jnp.where(c1 >= 0, sq, -sq))
+    r1 = jnp.where(c2 != 0, q / jnp.where(c2 != 0, c2, 1.0), jnp.inf)
+    r2 = jnp.where(q != 0, c0 / jnp.where(q != 0, q, 1.0), jnp.inf)
+    inside = lambda r: jnp.where((r > 0) & (r <= 1), r, jnp.inf)  # noqa: E731
+    cand = jnp.minimum(inside(r1), inside(r2))
     zero = jnp.zeros_like(pa)
-    sg, a_n, b_n = false_position(zero, zero + 1.0, pa, pb), zero, zero + 1.0
+    return jnp.where((disc >= 0) & jnp.isfinite(cand), cand, false_position(zero, zero + 1.0, pa, pb))
+
+
+def fast_roots(P, pa, pb, h, quadratic=False):
+    """The root of each node's polynomial in [0, 1] by safeguarded Newton from the false position
+    (`quadratic`: from `quadratic_start`) (`NEWTON` steps and one more whose size bounds the error before it),
+    materialised; and that error in seconds. Meaningful where the step holds exactly one simple root."""
+    zero = jnp.zeros_like(pa)
+    start = quadratic_start(P, pa, pb) if quadratic else false_position(zero, zero + 1.0, pa, pb)
+    sg, a_n, b_n = start, zero, zero + 1.0
     for _ in range(NEWTON):
         sg, a_n, b_n, _e = newton_step(P, sg, a_n, b_n)
     sg, a_n, b_n, err_m = newton_step(P, sg, a_n, b_n)  # its |step| bounds the error before it
