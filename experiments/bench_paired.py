@@ -30,6 +30,8 @@ d = jaxetc.load_design(a["design"])
 kw = {"delay": a["delay"]} if a.get("delay") else {}
 if a.get("disturbance"):
     kw["disturbance"] = a["disturbance"]
+if a.get("radius") is not None:
+    kw["radius"] = a["radius"]
 r = jaxetc.monte_carlo(d, samples=a["samples"], horizon=a["horizon"], seed=0, mode=a["mode"], h=a["h"], **kw)
 r = jaxetc.monte_carlo(d, samples=a["samples"], horizon=a["horizon"], seed=1, mode=a["mode"], h=a["h"], **kw)
 print(json.dumps({"ics": r.ic_seconds_per_s, "tau_avg": r.tau_avg, "file": jaxetc.__file__}))
@@ -46,6 +48,7 @@ def run(tree: Path, args, delay=None, disturbance=None) -> dict:
             "h": args.h,
             "delay": delay,
             "disturbance": disturbance,
+            "radius": args.radius,
         }
     )
     out = subprocess.run([sys.executable, "-c", JOB, job, str(tree)], capture_output=True, text=True, check=True)
@@ -64,6 +67,13 @@ def main() -> None:
     p.add_argument("--design", default="paper-21b")
     p.add_argument("--mode", default=None)
     p.add_argument("--h", type=float, default=None)
+    p.add_argument(
+        "--radius",
+        type=float,
+        default=None,
+        help="the ball of initial conditions (default monte_carlo's, 25): under a signal of std 1, a radius of 1 is "
+        "the disturbance-dominated regime",
+    )
     p.add_argument(
         "--this-delay",
         type=float,
