@@ -162,6 +162,26 @@ def test_decentralized_monte_carlo_against_reference():
     assert np.all(np.abs(r.first_events[0] - ref) <= event_time_bound(ref))
 
 
+def test_the_decentralized_rule_keeps_its_lanes_out_of_the_slow_paths_buffer():
+    """The decentralised rule's crossings bend within a step; from the false position the fast path left about half
+    of its checked steps unconverged, so the slow path's buffer (32 places for 1024 lanes) held lanes back: 1714
+    iterations over 5 s took 20488, and a default run of 8192 conditions stopped 1366 at the step limit. From
+    `parts.quadratic_start` (the rules without a dwell time) no lane waits: the launch takes the iterations it
+    takes with a buffer for every lane (and every status is OK)."""
+    from jaxetc.stats import driver
+
+    system = driver.run_system("paper-21b", "decentralized", *[None] * 10)
+    its = []
+    for frac in (1 / 32, 1.0):  # the default buffer, and one with room for every lane
+        kw = dict(samples=1024, radius=25.0, horizon=1.0, seed=3, z0=None, chunk=1024, devices=1, dtype="float64")
+        kw.update(first_events=0, max_steps=None, capacity_fraction=frac, histogram=False, cost=False)
+        spec, _ = driver.plan_run(system, None, **kw, keep_rows=True, chunk_size=None, store=None)
+        res = driver.run_chunk(spec, 0)
+        assert np.all(res["rows"]["status"] == 0)
+        its.append(res["iterations"])
+    assert its[0] <= its[1] + 2, its
+
+
 def test_no_recompilation_across_designs_of_one_size():
     a = HybridSystem.from_design(design("paper-21a"))
     b = HybridSystem.from_design(design("paper-21b"))

@@ -142,13 +142,23 @@ def make_kernel(cfg: Cfg):
             params=p,
         )
 
+    # where the fast path's Newton starts from the root of p's quadratic part (parts.quadratic_start): under a signal
+    # (env_body) and for rules without a dwell time, whose check starts at the transmission; there the trigger often
+    # falls and then rises steeply within a step, and from the false position five steps left 155231 of 321945
+    # checked steps of the decentralised rule unconverged (paper-21b, radius 25), against 2 from there: the slow
+    # path's buffer then held the lanes back (1714 iterations over 5 s took 20488 with 1024 lanes, 32 in the
+    # buffer), and a default run of 8192 conditions stopped 1366 at the step limit. Rule (14) and the dynamic rule
+    # keep the false position (none of their nominal crossings is left unconverged; their figures stay bit-identical)
+    quadratic_nominal = not cfg.dwell
+
     def localise(p, P, Bc, pa, pb, delta, stepl, cross, h, tol, r=None):
         """The crossings of a step's polynomials (`P` monomial, `Bc` Bernstein, `(nn, D1, N)`), in units of the step:
         per node its root (inf: none) and its error (s), their first, the lanes deferred for want of room in the
         slow path's buffer and the sub-intervals it left unresolved. A crossing step with one sign change of the
         Bernstein coefficients, none of them within `delta` of 0, holds exactly one root, found by Newton from the
-        false position (the fast path; `r`: the step is `r h` long, which scales its error, and Newton starts from the
-        root of p's quadratic part, `parts.quadratic_start`); a step where a crossing cannot be excluded, or whose
+        false position (the fast path; `r`: the step is `r h` long, which scales its error; with `r`, or for a rule
+        without a dwell time, Newton starts from the root of p's quadratic part, `parts.quadratic_start`); a step
+        where a crossing cannot be excluded, or whose
         crossing is not simple or not converged, goes to the slow path, on compacted lanes."""
         N = P.shape[-1]
         nn = P.shape[0]
@@ -157,8 +167,8 @@ def make_kernel(cfg: Cfg):
         simple = (parts.rows_sum((sgn[:, 1:] != sgn[:, :-1]).astype(jnp.int32), 1) == 1) & ~parts.rows_any(
             jnp.abs(Bc[:, 1:deg]) <= delta[:, None], 1
         )
-        # under a signal (`r`: env_body) Newton starts from the root of p's quadratic part (parts.quadratic_start)
-        sg, err_m = parts.fast_roots(P, pa, pb, h, quadratic=r is not None)
+        # under a signal (`r`: env_body) and without a dwell time Newton starts from the root of p's quadratic part
+        sg, err_m = parts.fast_roots(P, pa, pb, h, quadratic=r is not None or quadratic_nominal)
         if r is not None:
             err_m = err_m * r[None]
         s_m = jnp.where(cross, sg, jnp.inf)
