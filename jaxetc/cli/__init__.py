@@ -5,6 +5,7 @@ is lost or half-written (`jaxetc.outputs`)."""
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import re
 import signal
@@ -114,6 +115,10 @@ def _on_sigterm(signum, frame):
 
 def _on_sigint(signum, frame):
     _arm_watchdog(130, "jaxetc: interrupted")
+    # what libraries log while the run unwinds is not for the user's terminal: a Dask callback cancelled by the
+    # interrupt (distributed.utils.sync) once logged a NameError traceback through tornado before the local
+    # cluster was closed (whose close silences the rest); jaxetc's own lines are printed, not logged
+    logging.disable(logging.CRITICAL)
     raise KeyboardInterrupt
 
 
@@ -243,6 +248,7 @@ def _main(argv) -> int:
         _report("jaxetc: interrupted")
         if own_process:
             _exit_now(130)
+        logging.disable(logging.NOTSET)  # in a caller's process (tests): its logging as it was
         return 130
     except _Terminated:
         _report("jaxetc: terminated")
