@@ -46,6 +46,7 @@ __all__ = [
     "Augmented",
     "augment",
     "stream_key",
+    "stream_keys_array",
     "held_value",
     "held_values_array",
     "cos_2pi",
@@ -251,6 +252,11 @@ def parse_environment(disturbance=None, noise=None, doc=None, explicit: bool = F
 def stream_key(key: int, stream: int) -> int:
     """The key of a condition's stream (`w`: STREAM_W, `v`: STREAM_V), from its key (`channel.condition_key`)."""
     return channel.splitmix64((int(key) ^ ((stream * _STREAM_MUL) & _M64)) & _M64)
+
+
+def stream_keys_array(keys, stream: int) -> np.ndarray:
+    """`stream_key(key, stream)` for each key of `keys` (ints or a uint64 array), as a uint64 array."""
+    return channel.splitmix64_array(np.asarray(keys, np.uint64) ^ np.uint64((stream * _STREAM_MUL) & _M64))
 
 
 def _u(skey: int, counter: int) -> float:
@@ -480,7 +486,7 @@ def initial_states(aug: Augmented, env: Environment, z: np.ndarray, keys, nz: in
         if t is None:
             continue
         j0 = first_interval(t)
-        sk = channel.splitmix64_array(np.asarray(keys, np.uint64) ^ np.uint64((stream * _STREAM_MUL) & _M64))
+        sk = stream_keys_array(keys, stream)
         for i in range(nd):
             out[:, idx[i]] = held_values_array(t, sk, j0, i, nd)
     # the error the trigger reads: y_hat - (y + v(0))

@@ -158,8 +158,8 @@ def make_kernel(cfg: Cfg):
         Bernstein coefficients, none of them within `delta` of 0, holds exactly one root, found by Newton from the
         false position (the fast path; `r`: the step is `r h` long, which scales its error; with `r`, or for a rule
         without a dwell time, Newton starts from the root of p's quadratic part, `parts.quadratic_start`); a step
-        where a crossing cannot be excluded, or whose
-        crossing is not simple or not converged, goes to the slow path, on compacted lanes."""
+        where a crossing cannot be excluded, or whose crossing is not simple or not converged, goes to the slow
+        path, on compacted lanes."""
         N = P.shape[-1]
         nn = P.shape[0]
         clear = parts.bernstein_clear(Bc, delta)
@@ -167,7 +167,6 @@ def make_kernel(cfg: Cfg):
         simple = (parts.rows_sum((sgn[:, 1:] != sgn[:, :-1]).astype(jnp.int32), 1) == 1) & ~parts.rows_any(
             jnp.abs(Bc[:, 1:deg]) <= delta[:, None], 1
         )
-        # under a signal (`r`: env_body) and without a dwell time Newton starts from the root of p's quadratic part
         sg, err_m = parts.fast_roots(P, pa, pb, h, quadratic=r is not None or quadratic_nominal)
         if r is not None:
             err_m = err_m * r[None]

@@ -10,7 +10,7 @@ axis would become a separate, slow kernel.
   in the monomial and in the Bernstein basis;
 - `horner`, `newton_step`, `false_position`: evaluation and a safeguarded Newton step on a polynomial;
 - `bernstein_clear`: the exclusion test `phi < 0` on an interval;
-- `fast_roots`: the crossing of a step with exactly one simple root (`quadratic_start`: where it starts under a signal);
+- `fast_roots`: the crossing of a step with exactly one simple root (`quadratic_start`: where it may start);
 - `slow_roots`: the scan of a step in `N_SUB` sub-intervals (short excursions, several roots);
 - `state_at`: the state inside a step, from the series of the flow;
 - `jump`: a transmission (reset of the transmitting nodes' error); `rescale`: the renormalisation.
@@ -166,8 +166,9 @@ def phi_at(Q, off, z):
 
 
 def quadratic_start(P, pa, pb):
-    """Where the safeguarded Newton of `fast_roots` starts under a held signal: the root in (0, 1] of the polynomial's
-    quadratic part `c0 + c1 sigma + c2 sigma^2` (the smaller of two; Vieta's stable form), else the false position.
+    """Where the safeguarded Newton of `fast_roots` starts under a held signal and for rules without a dwell time
+    (`loop.localise`): the root in (0, 1] of the polynomial's quadratic part `c0 + c1 sigma + c2 sigma^2` (the smaller
+    of two; Vieta's stable form), else the false position.
     A boundary of a held value bends the trigger: a piece often starts with `p` falling and then rises steeply
     (`c2` large against `c1`), and from the false position, near 0, Newton first meets a negative slope (a
     bisection) and then halves its error for steps; five steps left 2965 of 17439 simple crossings unconverged
@@ -185,8 +186,8 @@ def quadratic_start(P, pa, pb):
 
 
 def fast_roots(P, pa, pb, h, quadratic=False):
-    """The root of each node's polynomial in [0, 1] by safeguarded Newton from the false position
-    (`quadratic`: from `quadratic_start`) (`NEWTON` steps and one more whose size bounds the error before it),
+    """The root of each node's polynomial in [0, 1] by safeguarded Newton from the false position, or with
+    `quadratic` from `quadratic_start` (`NEWTON` steps and one more whose size bounds the error before it),
     materialised; and that error in seconds. Meaningful where the step holds exactly one simple root."""
     zero = jnp.zeros_like(pa)
     start = quadratic_start(P, pa, pb) if quadratic else false_position(zero, zero + 1.0, pa, pb)
