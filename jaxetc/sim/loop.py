@@ -668,7 +668,14 @@ def make_kernel(cfg: Cfg):
                 # lanes whose condition ended in the last iteration hand it in and take the next one first:
                 # the figures are read from the carried buffers, so XLA does not fuse (and recompute) this
                 # iteration's updates into the hand-in
-                c = queue.take_next(c, z0, valid, fresh.lanes, fresh.acc)
+                # only in an iteration after which a lane has a condition to hand in (in most iterations none has:
+                # the work of the hand-in is skipped, not only its effect)
+                c = jax.lax.cond(
+                    jnp.any(c.lanes.done & (c.lanes.ic < Nq)),
+                    lambda c: queue.take_next(c, z0, valid, fresh.lanes, fresh.acc),
+                    lambda c: c,
+                    c,
+                )
             if cfg.sampled:
                 c, active, progressed = sampled_body(p, c, horizon, k_last)
             elif cfg.env_sampled:
