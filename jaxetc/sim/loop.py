@@ -502,7 +502,7 @@ def make_kernel(cfg: Cfg):
             shift_err = jnp.where(s0 > 0, 4 * D1 * jnp.finfo(dt).eps * parts.rows_sum(jnp.abs(P) * powers(r), 1), 0.0)
             P = parts.taylor_shift(P, s0 / h)  # p(alpha + x) in sigma = s / h, alpha = s0 / h (exact where s0 = 0)
         P = P * powers(rc)  # p(rc sigma): the checked part in its own sigma in [0, 1]
-        Bc = jnp.einsum("jm,qmn->qjn", p["Bmat"], P)
+        Bc = jnp.stack([parts.small_matmul(p["Bmat"], P[q]) for q in range(nn)])
         pa = Bc[:, 0]
         pb = Bc[:, deg]
         check = active & ~whole
