@@ -46,6 +46,7 @@ __all__ = [
 ]
 
 KEY_PARTS = 4  # 16-bit parts of a condition's key in the kernel's queue
+MAX_LOSS_RUN = 2**31 - 1  # the largest M of `--loss P:M`: the kernel counts a lane's run of losses in an int32
 _M64 = (1 << 64) - 1
 
 
@@ -60,7 +61,7 @@ class Loss:
         p = checks.finite_number(self.p, "loss P")
         if not 0.0 <= p < 1.0:
             raise InputError(f"loss: expected a probability P in [0, 1), got {self.p!r}")
-        m = checks.nonneg_int(self.m, "loss M (most consecutive losses)")
+        m = checks.nonneg_int(self.m, "loss M (most consecutive losses)", maximum=MAX_LOSS_RUN)
         object.__setattr__(self, "p", float(p))
         object.__setattr__(self, "m", int(m))
 
@@ -91,7 +92,7 @@ def parse_loss(spec, what: str = "--loss") -> Loss | None:
     if len(rest) > 1:
         raise InputError(f"{what}: expected P or P:M, got {spec!r}")
     p = checks.finite_number(head, f"{what} P")
-    m = checks.nonneg_int(rest[0], f"{what} M") if rest else 0
+    m = checks.nonneg_int(rest[0], f"{what} M", maximum=MAX_LOSS_RUN) if rest else 0
     if not 0.0 <= p < 1.0:
         raise InputError(f"{what}: expected a probability P in [0, 1), got {head!r}")
     return Loss(p, m)

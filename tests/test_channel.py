@@ -126,3 +126,25 @@ def test_compare_with_losses_records_them(capsys):
     assert res.to_dict()["loss"] == {"p": 0.2, "m": 0}
     alone = jaxetc.monte_carlo("paper-21b", samples=16, horizon=2.0, seed=0, loss="0.2")
     assert res.rows[0]["tau_avg"] == alone.tau_avg
+
+
+def test_the_most_consecutive_losses_fit_the_kernels_counter():
+    """M of `--loss P:M` is counted in an int32 in the kernel: a larger M is refused in one line (it wrapped around,
+    2^31 ran as no limit at all and 2^32 + 1 as M = 1), the largest is taken."""
+    assert parse_loss("0.5:2147483647") == Loss(0.5, 2**31 - 1)
+    for bad in ("0.5:2147483648", "0.5:1e30"):
+        with pytest.raises(jaxetc.InputError, match=r"--loss M: expected an integer of at most 2,147,483,647"):
+            parse_loss(bad)
+    with pytest.raises(jaxetc.InputError, match=r"loss M \(most consecutive losses\): expected an integer of at most"):
+        Loss(0.5, 2**32 + 1)
+
+
+def test_a_refused_compare_leaves_no_staging_folder(capsys, tmp_path):
+    """compare --out DIR refused after its folder was set up (a delay not below a rule's T) leaves nothing behind: no
+    `.DIR.jaxetc-partial`, which would have blocked the corrected command."""
+    from .helpers import refused
+
+    out = tmp_path / "c"
+    refused(capsys, "compare", "paper-21b", "--rules", "rule14", "--samples", 4, "--horizon", 0.5, "--delay", 0.05,
+            "--out", out, match="--delay: d = 0.05 s is not below the dwell time")  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

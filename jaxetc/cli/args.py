@@ -205,7 +205,7 @@ def add_sim_options(p, samples: bool = False):
     p.add_argument("--eps", dest="dh_eps", type=pair, action=deprecated, new="--dh-eps", help=argparse.SUPPRESS)
     add_channel_options(
         p,
-        "lost packets: each transmission lost with probability P in [0, 1), at most M in a row (default none); "
+        "lost packets: each transmission lost with probability P in [0, 1), at most M in a row (M = 0 or none: no limit; default no loss); "
         "a lost one resets the clock but not the held values (jaxetc/channel.py)",
         "a constant delay in seconds between a transmission and the update of the held values, below the "
         "rule's dwell time T or sampling period h (default none; jaxetc/channel.py)",
