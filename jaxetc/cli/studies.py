@@ -166,6 +166,10 @@ def cmd_reproduce(a):
 COMPARE_FILES = ["compare.csv", "compare.json", "compare.png"]
 
 
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
 def cmd_compare(a):
     import csv
     import io
@@ -176,24 +180,29 @@ def cmd_compare(a):
     for s in specs:  # unknown kinds and bad parameters, before any work
         parse_rule(s)
     od = OutputDir(a.out, COMPARE_FILES, a.force) if a.out is not None else None
-    with _cluster(a) as executor:
-        res = compare(
-            a.design,
-            specs,
-            samples=a.samples,
-            radius=a.radius,
-            horizon=a.horizon,
-            seed=a.seed,
-            cost_q=a.cost_q,
-            cost_r=a.cost_r,
-            executor=executor,
-            progress=not a.quiet,
-            loss=a.loss,
-            delay=a.delay,
-            disturbance=a.disturbance,
-            noise=a.noise,
-            burst_below=a.burst_below,
-        )
+    try:
+        with _cluster(a) as executor:
+            res = compare(
+                a.design,
+                specs,
+                samples=a.samples,
+                radius=a.radius,
+                horizon=a.horizon,
+                seed=a.seed,
+                cost_q=a.cost_q,
+                cost_r=a.cost_r,
+                executor=executor,
+                progress=not a.quiet,
+                loss=a.loss,
+                delay=a.delay,
+                disturbance=a.disturbance,
+                noise=a.noise,
+                burst_below=a.burst_below,
+            )
+    except InputError:
+        if od is not None:  # refused (a rule's delay, a design's E or environment): no staging folder left behind
+            od.discard()
+        raise
     if od is not None:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
@@ -231,7 +240,7 @@ def cmd_compare(a):
         )
     print(
         f"  {'rule':<34} {'guarantee':>12} {'T':>9} {'tau_min':>9} {'tau_avg [95% CI]':>28} {'cost':>9} {'cost/cont':>9} "
-        f"{'decay':>7}" + (f" {'l2_gain':>9} {'ult_bound':>9}" if env is not None else "")
+        f"{'decay':>7}" + (f" {'l2_gain':>9} {'ult_bound':>9} {'bursts':>9}" if env is not None else "")
     )
     g = lambda v, f=".4g": "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, f)  # noqa: E731
     for r in res.rows:
@@ -239,8 +248,10 @@ def cmd_compare(a):
         print(
             f"  {r['rule']:<34} {r['guarantee']:>12} {g(r['T']):>9} {g(r['tau_min']):>9} {ci:>28} {g(r['cost']):>9} "
             f"{g(r['cost_ratio']):>9} {g(r['decay_rate'], '.3g'):>7}"
-            + (f" {g(r['l2_gain']):>9} {g(r['ultimate_bound']):>9}" if env is not None else "")
+            + (f" {g(r['l2_gain']):>9} {g(r['ultimate_bound']):>9} {g(r['bursts']):>9}" if env is not None else "")
         )
+    if env is not None and any(not _finite(r.get("l2_gain")) for r in res.rows):
+        print("  l2_gain —: no disturbance energy over the horizon (l2_w = 0: noise alone, a zero or a late signal)")
     if od is not None:
         print(f"  written: {od.target}/compare.csv, compare.json, compare.png")
     return 0
