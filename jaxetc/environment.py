@@ -140,6 +140,7 @@ class Noise(Signal):
 
 BURST_BELOW = 1e-3  # s: the default threshold of the figure `bursts` (inter-transmission times below it)
 MAX_LEVEL = 1e100  # the largest standard deviation or amplitude of a term (squares stay within float64)
+MAX_SIGNAL_RATE = 1e9  # rad/s: the fastest sine or low-pass the simulator follows (2 pi freq, 2 pi lowpass)
 
 
 def _num(text: str, what: str) -> float:
@@ -180,6 +181,12 @@ def _term(text: str, what: str) -> Term:
     for k in ("std", "amp"):  # the kernel's forms square the state, which is not renormalised under a signal
         if k in vals and not abs(vals[k]) <= MAX_LEVEL:
             raise InputError(f"{what}: {kind} {k} must be at most {MAX_LEVEL:.0e} in size, got {vals[k]:g}")
+    for k in ("freq", "lowpass"):  # refused with the spec, before any work (also in a study's search)
+        if k in vals and not 2.0 * math.pi * vals[k] <= MAX_SIGNAL_RATE:
+            raise InputError(
+                f"{what}: {kind} {k} must be at most {MAX_SIGNAL_RATE / (2.0 * math.pi):.4g} Hz (a rate of "
+                f"{MAX_SIGNAL_RATE:.0e} rad/s, the fastest the simulator follows), got {vals[k]:g}"
+            )
     for k in ("hold", "width"):
         if k in vals and not vals[k] > 0:
             raise InputError(f"{what}: {kind} {k} must be > 0 (seconds), got {vals[k]:g}")
@@ -202,6 +209,10 @@ def parse_signal(spec, what: str = "--disturbance") -> Signal:
     if not isinstance(spec, str) or not spec.strip():
         raise InputError(
             f"{what}: expected a signal such as {_EXAMPLE['gauss']!r} or {_EXAMPLE['sine']!r}, got {spec!r}"
+        )
+    if any(not t.strip() for t in spec.split("+")):
+        raise InputError(
+            f"{what}: an empty term in {spec!r} (terms are joined by +, e.g. 'sine:amp=1:freq=2+{_EXAMPLE['gauss']}')"
         )
     terms = tuple(_term(t, what) for t in spec.split("+"))
     if sum(t.held for t in terms) > 1:

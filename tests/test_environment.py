@@ -392,6 +392,9 @@ def test_other_rules_take_a_disturbance():
         ("gauss:std=1:hold=1+step:amp=1", "at most one held term"),
         ("sine:amp=1:freq", "expected name=value"),
         ("", "expected a signal"),
+        ("gauss:std=1:hold=0.01+", "an empty term in 'gauss:std=1:hold=0.01\\+'"),
+        ("sine:amp=1:freq=1e12", "sine freq must be at most 1.592e\\+08 Hz"),
+        ("gauss:std=1:hold=0.01:lowpass=1e9", "gauss lowpass must be at most"),
     ],
 )
 def test_bad_specs(spec, match):
@@ -413,7 +416,7 @@ def test_refusals_on_the_command_line(capsys, tmp_path):
         "sine:amp=1:freq=1e300",
         "--out",
         out,
-        match="beyond what the simulator",
+        match="freq must be at most",
     )
     assert not out.exists()
     with pytest.raises(InputError, match=r"Plant.E: expected 2 rows"):
@@ -444,6 +447,17 @@ def test_cli_evaluate_reports_the_environment(capsys):
     d = json.loads(text)
     assert d["environment"] == {"disturbance": "gauss:hold=0.01:std=1"}
     assert d["l2_gain"]["mean"] > 0 and "no disturbance" in d["guarantee"]["channel"]
+    # the text says the gain, the ultimate bound and the count of short intervals (the same run, compiled once)
+    rc, text, _ = cli(
+        capsys, "evaluate", "paper-21a", "--samples", 20, "--horizon", 0.5, "--quiet", "--disturbance",
+        "gauss:std=1:hold=0.01",
+    )  # fmt: skip
+    gain = f"empirical L2 gain w -> xp = {d['l2_gain']['mean']:.4g} (95% CI"
+    short = f"bursts: {d['bursts']['mean']:.4g} inter-transmission times below 0.001 s per condition"
+    assert rc == 0 and gain in text and short in text and "ultimate bound" in text
+    from jaxetc.cli.sim import _gain
+
+    assert _gain(float("nan")).startswith("n/a (no disturbance energy")  # noise alone: l2_w = 0, no gain
 
 
 @pytest.mark.slow

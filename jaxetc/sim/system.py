@@ -23,7 +23,7 @@ from .tables import N_SUB
 __all__ = ["HybridSystem", "cost_form", "MAX_SIGNAL_RATE"]
 
 MAX_FLOW_NORM = 1e100  # the largest norm of the flow matrix whose series' tables stay within float64
-MAX_SIGNAL_RATE = 1e9  # rad/s: the fastest sine or low-pass of a disturbance or noise (jaxetc.environment)
+MAX_SIGNAL_RATE = environment.MAX_SIGNAL_RATE  # rad/s: the fastest sine or low-pass (refused with the spec)
 
 
 def cost_form(design: Design, nz: int, Q=None, R=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
