@@ -314,16 +314,7 @@ def design_from_dict(d: dict, where: str = "design", require_trigger: bool = Tru
     else:
         T = 0.0
     cost = check_cost(d.get("cost"), plant, where=f"{where}.cost") if d.get("cost") is not None else None
-    environment = None
-    if d.get("environment") is not None:
-        from .environment import parse_signal
-
-        env_d = d["environment"]
-        if not isinstance(env_d, dict) or set(env_d) - {"disturbance", "noise"}:
-            raise InputError(
-                f"{where}.environment: expected an object with 'disturbance' and/or 'noise' (signal specs)"
-            )
-        environment = {k: str(parse_signal(v, f"{where}.environment.{k}")) for k, v in env_d.items() if v is not None}
+    environment = _environment_block(d, where)
     for k in ("lmi", "certificate", "polish", "trigger_codesign", "info"):
         if d.get(k) is not None and not isinstance(d[k], dict):
             raise InputError(f"{where}.{k}: expected an object, got {type(d[k]).__name__}")
@@ -406,6 +397,39 @@ def _from_front(src: str, require_trigger: bool) -> Design:
             f"DESIGN {src}: no trial {trial!r} in the front (its trials: {', '.join(str(t) for t in trials)})"
         ) from None
     return design_from_dict(designs[k], where=f"{path}#{trial}", require_trigger=require_trigger)
+
+
+def _environment_block(d: dict, where: str) -> dict | None:
+    """A document's `"environment": {"disturbance": SPEC, "noise": SPEC}` (jaxetc.environment), its specs checked and
+    written canonically; None where it has none."""
+    if d.get("environment") is None:
+        return None
+    from .environment import parse_signal
+
+    env_d = d["environment"]
+    if not isinstance(env_d, dict):
+        raise InputError(f"{where}.environment: expected an object with 'disturbance' and/or 'noise' (signal specs)")
+    unknown = sorted(set(env_d) - {"disturbance", "noise"})
+    if unknown:
+        raise InputError(
+            f"{where}.environment: unexpected field(s) {', '.join(map(repr, unknown))} (expected 'disturbance' "
+            "and/or 'noise', signal specs)"
+        )
+    env = {k: str(parse_signal(v, f"{where}.environment.{k}")) for k, v in env_d.items() if v is not None}
+    return env or None
+
+
+def load_environment(src) -> dict | None:
+    """The `environment` block of a plant or design document (a dict or a JSON path; None for a shipped example or a
+    model object, which have none): the run's default disturbance and noise, as `load_design` reads them."""
+    if not isinstance(src, (str, Path, dict)):
+        return None
+    from . import examples
+
+    if isinstance(src, str) and (src in examples.PLANTS or src in examples.DESIGNS):
+        return None
+    d = src if isinstance(src, dict) else read_json(src, "PLANT")
+    return _environment_block(d, "PLANT" if not isinstance(src, (str, Path)) else str(src))
 
 
 def load_plant(src) -> Plant:

@@ -573,6 +573,27 @@ def test_a_search_under_a_disturbance(tmp_path):
     assert r.tau_avg == res.fresh["tau_avg"]
     with pytest.raises(jaxetc.InputError, match="other arguments"):
         O.optimize("donkers2012", trials=2, seed=0, storage=url, disturbance="gauss:std=0.2:hold=0.01", **SMALL)
+    # a document's environment is the default (the same study: resumed, its trials kept); one given replaces it
+    doc = {"plant": jaxetc.load_plant("donkers2012").to_dict(), "environment": {"disturbance": w}}
+    again = O.optimize(doc, trials=2, seed=0, storage=url, **SMALL)
+    assert again.best.info["optimize"]["environment"] == cfg["environment"] and again.fresh == res.fresh
+    with pytest.raises(jaxetc.InputError, match="other arguments"):
+        O.optimize(doc, trials=2, seed=0, storage=url, disturbance="gauss:std=0.2:hold=0.01", **SMALL)
+
+
+def test_a_search_refuses_a_documents_bad_environment_before_any_work(tmp_path):
+    """A document's `environment` is read and checked as `evaluate` reads it, before the study is opened."""
+    doc = {
+        "plant": jaxetc.load_plant("donkers2012").to_dict(),
+        "environment": {"disturbance": "gauss:std=-1:hold=0.01"},
+    }
+    db = tmp_path / "s.db"
+    with pytest.raises(jaxetc.InputError, match=r"environment\.disturbance: gauss std must be >= 0"):
+        O.optimize(doc, trials=1, storage=_url(db), **SMALL)
+    doc["environment"] = {"disturbanse": "gauss:std=1:hold=0.01"}
+    with pytest.raises(jaxetc.InputError, match=r"unexpected field\(s\) 'disturbanse'"):
+        O.optimize(doc, trials=1, storage=_url(db), **SMALL)
+    assert not db.exists()
 
 
 def test_ctrl_c_while_another_process_locks_the_storage_stops_at_once(tmp_path):

@@ -160,6 +160,21 @@ def cmd_optimize(a):
         f"{c['feasible']} feasible, {c['not_certified']} without a certified design, {c['not_simulated']} with T "
         f"below a bound, {c['failed']} failed; {c['retried']} retried; {res.wall_s:.0f} s"
     )
+    conds = []  # what every evaluation ran under (the study's record): the guarantees are the nominal loop's
+    if res.config.get("loss"):
+        conds.append(
+            f"lost packets {res.config['loss']['p']:g}"
+            + (f" (at most {res.config['loss']['m']} in a row)" if res.config["loss"].get("m") else "")
+        )
+    if res.config.get("delay"):
+        conds.append(f"delay {res.config['delay']:g} s")
+    for k, v in (res.config.get("environment") or {}).items():
+        conds.append(f"{k} {v}")
+    if conds:
+        print(
+            f"  every evaluation under: {', '.join(conds)} (the same draws for every candidate); the guarantees are "
+            "the nominal loop's"
+        )
     print(f"  study {res.study!r} in {O.storage._public_url(res.storage)}")
     hdr = f"  {'':<16} {'T':>9} {'tau_avg':>9} {'tau_min':>9} {'cost':>10} {'cost/cont':>8} {'decay':>8}"
     if pareto is None:

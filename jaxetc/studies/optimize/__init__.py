@@ -185,7 +185,9 @@ def optimize(
       with the design, log-uniform in LAM_RANGE and THETA_RANGE, `eta0 = 0`).
     - `loss`, `delay`: lost packets and a constant delay (`jaxetc.channel`) in every evaluation (a candidate whose
       dwell time is not above the delay is not simulated: its reason says so).
-    - `disturbance`, `noise`: the signals of `jaxetc.environment` in every evaluation (part of the study's record).
+    - `disturbance`, `noise`: the signals of `jaxetc.environment` in every evaluation (part of the study's record);
+      by default the `"environment"` of a design document given as the plant, each of its signals replaced by one
+      given (a zero one removes it).
     - `workers`: local processes sharing the study; `client`: a `dask.distributed.Client` whose workers run
       batches of trials (the storage must be reachable from them).
 
@@ -199,6 +201,9 @@ def optimize(
 
     _optuna()
     t_start = time.perf_counter()
+    from ...document import load_environment
+
+    doc_env = load_environment(plant)  # a document's signals: the default, each replaced by one given (a zero one too)
     plant = as_plant(plant)
     plant.check_stabilizable_detectable()
     if pareto is not None:
@@ -256,7 +261,7 @@ def optimize(
         rule,
         loss=lo if lo is not None and lo.active else None,
         delay=parse_delay(delay, "--delay"),
-        environment=_environment_record(disturbance, noise),
+        environment=_environment_record(disturbance, noise, doc_env),
     )
     st = _open_study(url, study, cfg, force)
     rec = _recover(st)
@@ -346,8 +351,8 @@ def optimize(
             msg += (
                 f"; closest: trial #{cl['trial']}, "
                 + ", ".join(f"{k} = {v:.4g}" for k, v in cl["figures"].items() if k in FIGURES)
-                + f", unmet {', '.join(cl['unmet'])}"
-                + ("" if cl["simulated"] else " (not simulated)")
+                + (f", unmet {', '.join(cl['unmet'])}" if cl["unmet"] else "")
+                + ("" if cl["simulated"] else f" (not simulated: {cl.get('reason') or 'no figures'})")
             )
         msg += f"); the study is kept in {_public_url(url)} (study {study!r}): relax --constraint or raise --trials"
         err = InputError(msg)

@@ -27,11 +27,12 @@ def _figures(design, res) -> dict:
     }
 
 
-def _environment_record(disturbance, noise) -> dict | None:
-    """The study's record of its signals (their specs), None when none is active."""
+def _environment_record(disturbance, noise, doc=None) -> dict | None:
+    """The study's record of its signals (their specs; `doc`: the plant document's environment, each of its signals
+    replaced by one given), None when none is active."""
     from ...environment import parse_environment
 
-    env = parse_environment(disturbance, noise)
+    env = parse_environment(disturbance, noise, doc=doc)
     return env.to_dict() if env is not None else None
 
 

@@ -122,6 +122,7 @@ def _closest(trials, constraints) -> dict | None:
         "params": _params_doc(t),
         "unmet": [str(c) for c in constraints if c.name in figs and not c.holds(figs[c.name])],
         "simulated": "tau_avg" in figs,
+        "reason": t.user_attrs.get("reason"),  # why it is not feasible, as the trial recorded it
     }
 
 
