@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -180,6 +181,16 @@ def _environment(a):
     return Environment(w, v)  # inactive (zero signals): none, whatever the design's environment
 
 
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def _gain(v) -> str:
+    """An empirical L2 gain as printed: n/a where the disturbance brought no energy (`l2_w = 0`: noise alone, a zero
+    or a late signal), where sqrt(l2_x / l2_w) has no value."""
+    return f"{v:.4g}" if _finite(v) else "n/a (no disturbance energy over the horizon: l2_w = 0)"
+
+
 def cmd_simulate(a):
     plot = check_output_file(a.plot, a.force, "--plot") if a.plot is not None else None
     csvp = check_output_file(a.csv, a.force, "--csv") if a.csv is not None else None
@@ -235,6 +246,13 @@ def cmd_simulate(a):
             else "no continuous-feedback baseline"
         )
         print(f"  cost {res.cost:.6g} ({base}), decay rate {res.decay_rate:.4g} /s")
+        if res.robustness is not None:
+            rb = res.robustness
+            print(
+                f"  under the signals: empirical L2 gain w -> xp {_gain(rb.get('l2_gain'))}, ultimate bound max |xp| "
+                f"over [H/2, H] {rb['ultimate_bound']:.4g}, {rb['bursts']} inter-transmission times below "
+                f"{system.burst_below:g} s"
+            )
         for what, p in (("plot", plot), ("trajectory", csvp)):
             if p is not None:
                 print(f"  {what} written to {p}")
@@ -361,10 +379,17 @@ def cmd_evaluate(a):
             )
             if system.env is not None:
                 lg, ub = res.summary("l2_gain"), res.summary("ultimate_bound")
-                print(
-                    f"  empirical L2 gain w -> xp = {lg['mean']:.4g} (95% CI {lg['ci'][0]:.4g} .. {lg['ci'][1]:.4g}), "
-                    f"ultimate bound max |xp| over [H/2, H] = {ub['mean']:.4g}"
+                gain = (
+                    f"{lg['mean']:.4g} (95% CI {lg['ci'][0]:.4g} .. {lg['ci'][1]:.4g})"
+                    if _finite(lg["mean"])
+                    else _gain(None)
                 )
+                print(f"  empirical L2 gain w -> xp = {gain}, ultimate bound max |xp| over [H/2, H] = {ub['mean']:.4g}")
+        if system.env is not None:
+            b = res.summary("bursts")
+            print(
+                f"  bursts: {b['mean']:.4g} inter-transmission times below {system.burst_below:g} s per condition (mean)"
+            )
         print(
             f"  status: {res.status_counts}; wall {res.wall_s:.2f} s + compilation {res.compile_s:.2f} s, "
             f"{res.ic_seconds_per_s:.0f} IC-s/s on "
