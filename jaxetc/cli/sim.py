@@ -463,7 +463,10 @@ def add_parsers(sub):
         "--first-events", type=A.first_events, default=0, help="keep the first K transmission times per condition"
     )
     p.add_argument(
-        "--no-cost", action="store_true", help="skip the control figures (cost, continuous baseline, decay rate)"
+        "--no-cost",
+        action="store_true",
+        help="skip the control figures (cost, continuous baseline, decay rate; under a signal also the L2 norms and "
+        "gains and the ultimate bound; bursts are kept)",
     )
     p.add_argument(
         "--out",
