@@ -400,23 +400,15 @@ def _from_front(src: str, require_trigger: bool) -> Design:
 
 
 def _environment_block(d: dict, where: str) -> dict | None:
-    """A document's `"environment": {"disturbance": SPEC, "noise": SPEC}` (jaxetc.environment), its specs checked and
-    written canonically; None where it has none."""
+    """A document's `"environment": {"disturbance": SPEC, "noise": SPEC}` (jaxetc.environment), checked as a run reads
+    it (`environment.parse_environment`) and its specs written canonically; None where it has none."""
     if d.get("environment") is None:
         return None
-    from .environment import parse_signal
+    from .environment import parse_environment
 
-    env_d = d["environment"]
-    if not isinstance(env_d, dict):
-        raise InputError(f"{where}.environment: expected an object with 'disturbance' and/or 'noise' (signal specs)")
-    unknown = sorted(set(env_d) - {"disturbance", "noise"})
-    if unknown:
-        raise InputError(
-            f"{where}.environment: unexpected field(s) {', '.join(map(repr, unknown))} (expected 'disturbance' "
-            "and/or 'noise', signal specs)"
-        )
-    env = {k: str(parse_signal(v, f"{where}.environment.{k}")) for k, v in env_d.items() if v is not None}
-    return env or None
+    env = parse_environment(doc=d["environment"], explicit=True, where=f"{where}.environment")
+    assert env is not None  # explicit: an Environment, active or not
+    return env.to_dict() or None
 
 
 def load_environment(src) -> dict | None:

@@ -237,20 +237,23 @@ class Environment:
         return {k: str(s) for k, s in (("disturbance", self.disturbance), ("noise", self.noise)) if s is not None}
 
 
-def parse_environment(disturbance=None, noise=None, doc=None, explicit: bool = False) -> Environment | None:
+def parse_environment(
+    disturbance=None, noise=None, doc=None, explicit: bool = False, where: str = "environment"
+) -> Environment | None:
     """The environment of a run from `--disturbance`, `--noise` (texts or Signals) over the design document's
-    `"environment": {"disturbance": ..., "noise": ...}` (`doc`); None when nothing is active (today's kernel), unless
-    `explicit`: then the Environment itself, inactive (zero signals: none, whatever the design document says)."""
+    `"environment": {"disturbance": ..., "noise": ...}` (`doc`, named `where` in messages); None when nothing is active
+    (today's kernel), unless `explicit`: then the Environment itself, inactive (zero signals: none, whatever the design
+    document says)."""
     if doc is not None:
         if not isinstance(doc, dict):
-            raise InputError(f"environment: expected an object with 'disturbance' and/or 'noise', got {doc!r}")
+            raise InputError(f"{where}: expected an object with 'disturbance' and/or 'noise', got {doc!r}")
         unknown = sorted(set(doc) - {"disturbance", "noise"})
         if unknown:
-            raise InputError(f"environment: unexpected field(s) {', '.join(map(repr, unknown))}")
+            raise InputError(f"{where}: unexpected field(s) {', '.join(map(repr, unknown))}")
         if disturbance is None and doc.get("disturbance") is not None:
-            disturbance = parse_signal(doc["disturbance"], "environment.disturbance")
+            disturbance = parse_signal(doc["disturbance"], f"{where}.disturbance")
         if noise is None and doc.get("noise") is not None:
-            noise = parse_signal(doc["noise"], "environment.noise")
+            noise = parse_signal(doc["noise"], f"{where}.noise")
     w = parse_signal(disturbance, "--disturbance") if disturbance is not None else None
     v = parse_signal(noise, "--noise") if noise is not None else None
     env = Environment(w, v)
