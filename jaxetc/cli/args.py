@@ -8,6 +8,7 @@ way the API validates the argument it feeds; argparse turns the InputError into 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from .. import checks, rules
@@ -76,6 +77,11 @@ def _without_flag(msg: str, flag: str) -> str:
 def loss(value: str):
     """`--loss P[:M]` (jaxetc.channel), checked when the command line is parsed."""
     return _channel("parse_loss", "--loss", value)
+
+
+def is_finite(v) -> bool:
+    """A figure that has a value to print (not None, NaN or infinite)."""
+    return isinstance(v, (int, float)) and math.isfinite(v)
 
 
 def delay(value: str):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 from pathlib import Path
 
 import numpy as np
@@ -181,14 +180,10 @@ def _environment(a):
     return Environment(w, v)  # inactive (zero signals): none, whatever the design's environment
 
 
-def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and math.isfinite(v)
-
-
 def _gain(v) -> str:
     """An empirical L2 gain as printed: n/a where the disturbance brought no energy (`l2_w = 0`: noise alone, a zero
     or a late signal), where sqrt(l2_x / l2_w) has no value."""
-    return f"{v:.4g}" if _finite(v) else "n/a (no disturbance energy over the horizon: l2_w = 0)"
+    return f"{v:.4g}" if A.is_finite(v) else "n/a (no disturbance energy over the horizon: l2_w = 0)"
 
 
 def cmd_simulate(a):
@@ -381,7 +376,7 @@ def cmd_evaluate(a):
                 lg, ub = res.summary("l2_gain"), res.summary("ultimate_bound")
                 gain = (
                     f"{lg['mean']:.4g} (95% CI {lg['ci'][0]:.4g} .. {lg['ci'][1]:.4g})"
-                    if _finite(lg["mean"])
+                    if A.is_finite(lg["mean"])
                     else _gain(None)
                 )
                 print(f"  empirical L2 gain w -> xp = {gain}, ultimate bound max |xp| over [H/2, H] = {ub['mean']:.4g}")

@@ -166,10 +166,6 @@ def cmd_reproduce(a):
 COMPARE_FILES = ["compare.csv", "compare.json", "compare.png"]
 
 
-def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and math.isfinite(v)
-
-
 def cmd_compare(a):
     import csv
     import io
@@ -250,7 +246,7 @@ def cmd_compare(a):
             f"{g(r['cost_ratio']):>9} {g(r['decay_rate'], '.3g'):>7}"
             + (f" {g(r['l2_gain']):>9} {g(r['ultimate_bound']):>9} {g(r['bursts']):>9}" if env is not None else "")
         )
-    if env is not None and any(not _finite(r.get("l2_gain")) for r in res.rows):
+    if env is not None and any(not A.is_finite(r.get("l2_gain")) for r in res.rows):
         print("  l2_gain —: no disturbance energy over the horizon (l2_w = 0: noise alone, a zero or a late signal)")
     if od is not None:
         print(f"  written: {od.target}/compare.csv, compare.json, compare.png")
