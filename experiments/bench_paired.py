@@ -4,6 +4,7 @@
     python experiments/bench_paired.py --base . --this-delay 0.005    # a delay's cost against the nominal kernel
     python experiments/bench_paired.py --base . --this-disturbance gauss:std=1:hold=0.01   # a disturbance's cost
     python experiments/bench_paired.py --base /tmp/base --disturbance gauss:std=1:hold=0.01  # both trees under it
+    python experiments/bench_paired.py --base /tmp/base --loss 0.2:2  # both trees with lost packets
 
 Each pair runs the same Monte Carlo job (paper-21b, 20 s, seed 0; `--mode` another rule) once with the base
 tree's `jaxetc` and once with this one's, in that order then the other (a shared, noisy machine: ratios
@@ -32,6 +33,8 @@ if a.get("disturbance"):
     kw["disturbance"] = a["disturbance"]
 if a.get("radius") is not None:
     kw["radius"] = a["radius"]
+if a.get("loss"):
+    kw["loss"] = a["loss"]
 r = jaxetc.monte_carlo(d, samples=a["samples"], horizon=a["horizon"], seed=0, mode=a["mode"], h=a["h"], **kw)
 r = jaxetc.monte_carlo(d, samples=a["samples"], horizon=a["horizon"], seed=1, mode=a["mode"], h=a["h"], **kw)
 print(json.dumps({"ics": r.ic_seconds_per_s, "tau_avg": r.tau_avg, "file": jaxetc.__file__}))
@@ -49,6 +52,7 @@ def run(tree: Path, args, delay=None, disturbance=None) -> dict:
             "delay": delay,
             "disturbance": disturbance,
             "radius": args.radius,
+            "loss": args.loss,
         }
     )
     out = subprocess.run([sys.executable, "-c", JOB, job, str(tree)], capture_output=True, text=True, check=True)
@@ -93,6 +97,9 @@ def main() -> None:
         default=None,
         metavar="SPEC",
         help="run both trees' jobs with this disturbance (a change to the kernel under a signal, paired)",
+    )
+    p.add_argument(
+        "--loss", default=None, metavar="P[:M]", help="run both trees' jobs with lost packets (jaxetc/channel.py)"
     )
     a = p.parse_args()
     print(f"{'pair':>4} {'base IC-s/s':>12} {'this IC-s/s':>12} {'ratio':>6}  tau_avg base / this")

@@ -207,7 +207,12 @@ def trajectory(res, path=None, title=None):
             ax.step(t, u[:, j], where="post", lw=1, label=f"held input u_hat,{j + 1}")
         if ev.size:
             lo, hi = ax.get_ylim()
-            ax.vlines(ev, lo, lo + 0.04 * (hi - lo), color="k", lw=0.4, label="transmissions")
+            # with lost packets (jaxetc.channel), the lost ones apart: the channel was used, no held value changed
+            lost = np.asarray(tr["t"])[np.asarray(tr["lost"]) == 1] if "lost" in tr else np.zeros(0)
+            kept = ev[~np.isin(ev, lost)] if lost.size else ev
+            ax.vlines(kept, lo, lo + 0.04 * (hi - lo), color="k", lw=0.4, label="transmissions")
+            if lost.size:
+                ax.vlines(lost, lo, lo + 0.08 * (hi - lo), color="C3", lw=0.6, label=f"lost ({lost.size})")
         ax.set_ylabel("input to the plant")
         ax.legend(fontsize=7, loc="upper right")
         if signals:
@@ -236,7 +241,9 @@ def trajectory(res, path=None, title=None):
         rob = getattr(res, "robustness", None) or {}
         gain = f", L2 gain {rob['l2_gain']:.3g}" if np.isfinite(rob.get("l2_gain", np.nan)) else ""
         title = (
-            f"{res.mode}: {res.n_events} transmissions in {res.horizon:g} s; "
+            f"{res.mode}: {res.n_events} transmissions"
+            + (f" ({res.n_lost} lost)" if getattr(res, "n_lost", None) is not None else "")
+            + f" in {res.horizon:g} s; "
             f"cost {res.cost:.4g}{ratio}, decay rate {res.decay_rate:.3g} /s{gain}"
         )
     fig.suptitle(title, fontsize=9)

@@ -126,6 +126,9 @@ def test_compare_with_losses_records_them(capsys):
     assert res.to_dict()["loss"] == {"p": 0.2, "m": 0}
     alone = jaxetc.monte_carlo("paper-21b", samples=16, horizon=2.0, seed=0, loss="0.2")
     assert res.rows[0]["tau_avg"] == alone.tau_avg
+    assert res.rows[0]["lost"] == alone.summary("lost")["mean"] and "lost" in res.columns
+    head = next(x for x in out.splitlines() if x.split()[:2] == ["rule", "guarantee"])
+    assert head.split()[-1] == "lost"
 
 
 def test_the_most_consecutive_losses_fit_the_kernels_counter():
@@ -148,3 +151,57 @@ def test_a_refused_compare_leaves_no_staging_folder(capsys, tmp_path):
     refused(capsys, "compare", "paper-21b", "--rules", "rule14", "--samples", 4, "--horizon", 0.5, "--delay", 0.05,
             "--out", out, match="--delay: d = 0.05 s is not below the dwell time")  # fmt: skip
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "rule,env",
+    [
+        ("rule14", None),
+        ("periodic", None),
+        ("rule14", "gauss:std=0.5:hold=0.01"),
+        ("periodic", "gauss:std=0.5:hold=0.01"),
+    ],
+)
+def test_the_lost_count_is_the_documented_draws(rule, env):
+    """`lost`, per condition, counts the transmissions within the horizon that the documented draws (written apart
+    here, `_lost`) lose, in each of the kernel's four bodies (continuous and sampled, nominal and under a signal)."""
+    res = jaxetc.monte_carlo("paper-21b", samples=24, horizon=1.0, seed=7, mode=rule, loss="0.4:2", disturbance=env)
+    n, lost = res.rows["n_events"], res.rows["lost"]
+    draws = [_lost(0.4, 2, 7, i) for i in range(n.size)]
+    ref = [sum(f(k) for k in range(int(n_i))) for f, n_i in zip(draws, n)]
+    assert lost.tolist() == ref and 0 < lost.sum() < n.sum()
+    # the summary's mean of 24 integers: exact sums, one rounding in each step of the merge
+    assert abs(res.summary("lost")["mean"] - np.mean(ref)) <= 24 * np.finfo(float).eps * np.mean(ref)
+
+
+def test_no_loss_has_no_lost_figure():
+    res = jaxetc.monte_carlo("paper-21b", samples=8, horizon=0.5, seed=7)
+    assert "lost" not in res.rows and "lost" not in res.to_dict().get("figures", {})
+
+
+def test_simulate_counts_and_marks_its_lost_packets_for_its_seed(capsys, tmp_path):
+    """`simulate --loss` prints and records the lost packets, its `--seed` picks the draws (those of condition 0 of
+    that seed), and the trajectory's `lost` column marks exactly the lost transmissions."""
+    import csv
+    import json
+
+    seen = []
+    for seed in (0, 3):
+        path = tmp_path / f"t{seed}.csv"
+        rc, out, err = cli(capsys, "simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--horizon", "1", "--loss",
+                           "0.3:2", "--seed", seed, "--json", "--csv", path)  # fmt: skip
+        assert rc == 0, err
+        rec = json.loads(out)
+        f = _lost(0.3, 2, seed, 0)
+        mask = [f(k) for k in range(rec["n_events"])]
+        assert rec["lost"] == sum(mask) > 0
+        with open(path) as fh:
+            rows = list(csv.DictReader(fh))
+        ev = [r for r in rows if float(r["transmission"]) == 1]
+        assert [float(r["lost"]) == 1 for r in ev] == mask
+        assert all(float(r["lost"]) == 0 for r in rows if float(r["transmission"]) == 0)
+        seen.append(mask)
+        rc, out, err = cli(capsys, "simulate", "paper-21b", "--z0", "10,-10,0,0,0,0", "--horizon", "1", "--loss",
+                           "0.3:2", "--seed", seed)  # fmt: skip
+        assert f"lost packets: {sum(mask)} of the {len(mask)} transmissions" in out
+    assert seen[0] != seen[1]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -215,7 +216,9 @@ def cmd_simulate(a):
             f"--dt: {a.horizon / dt:.3g} points on the grid over {a.horizon:g} s; at most "
             f"{MAX_SAMPLED_POINTS:,} (a larger --dt or a shorter --horizon)"
         )
-    res = simulate(system, z0, horizon=a.horizon, dtype=a.dtype, max_events=a.max_events, max_steps=a.max_steps, dt=dt)
+    res = simulate(
+        system, z0, horizon=a.horizon, dtype=a.dtype, max_events=a.max_events, max_steps=a.max_steps, dt=dt, seed=a.seed
+    )
     res = res.__class__(**{**res.__dict__, "guarantee": g})
     if csvp is not None:
         res.to_csv(csvp)
@@ -235,6 +238,11 @@ def cmd_simulate(a):
             print(f"  first transmission at {res.event_times[0]:.6g} s")
         if iet.size:
             print(f"  inter-transmission times: min {iet.min():.6g}, mean {iet.mean():.6g}, max {iet.max():.6g} s")
+        if res.n_lost is not None:
+            print(
+                f"  lost packets: {res.n_lost} of the {res.n_events} transmissions (--loss {system.loss}, "
+                f"the draws of seed {a.seed})"
+            )
         base = (
             f"continuous feedback {res.cost_continuous:.6g}, ratio {res.cost_ratio:.4g}"
             if np.isfinite(res.cost_continuous)
@@ -366,6 +374,13 @@ def cmd_evaluate(a):
         print(
             f"  mean of per-condition averages = {res.tau_avg_per_ic:.6g} s; {res.events_per_ic:.1f} transmissions per condition"
         )
+        if system.loss is not None:
+            nl = res.summary("lost")
+            frac = nl["mean"] / res.events_per_ic if res.events_per_ic > 0 else math.nan
+            print(
+                f"  lost packets: {nl['mean']:.4g} of them per condition (95% CI {nl['ci'][0]:.4g} .. {nl['ci'][1]:.4g}), "
+                f"{frac:.4g} of all transmissions (--loss {system.loss})"
+            )
         if not a.no_cost:
             c, r, d = res.summary("cost"), res.summary("cost_ratio"), res.summary("decay_rate")
             print(
@@ -420,6 +435,13 @@ def add_parsers(sub):
         type=A.positive_number,
         default=None,
         help="seconds: sample x_p, x_c, y, uhat, e, |z| on this grid (and at each transmission), in the JSON",
+    )
+    p.add_argument(
+        "--seed",
+        type=A.seed,
+        default=0,
+        help="seed of the draws of --loss, --disturbance and --noise: those of condition 0 of this seed in evaluate "
+        "(default 0)",
     )
     A.add_output_file(p, "the sampled trajectory as CSV (default grid: horizon / 2000)", "--csv")
     A.add_output_file(p, "a plot: plant state, held input, transmissions, inter-transmission times (PNG)", "--plot")

@@ -236,7 +236,9 @@ def cmd_compare(a):
         )
     print(
         f"  {'rule':<34} {'guarantee':>12} {'T':>9} {'tau_min':>9} {'tau_avg [95% CI]':>28} {'cost':>9} {'cost/cont':>9} "
-        f"{'decay':>7}" + (f" {'l2_gain':>9} {'ult_bound':>9} {'bursts':>9}" if env is not None else "")
+        f"{'decay':>7}"
+        + (f" {'lost':>9}" if res.loss is not None else "")
+        + (f" {'l2_gain':>9} {'ult_bound':>9} {'bursts':>9}" if env is not None else "")
     )
     g = lambda v, f=".4g": "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, f)  # noqa: E731
     for r in res.rows:
@@ -244,6 +246,7 @@ def cmd_compare(a):
         print(
             f"  {r['rule']:<34} {r['guarantee']:>12} {g(r['T']):>9} {g(r['tau_min']):>9} {ci:>28} {g(r['cost']):>9} "
             f"{g(r['cost_ratio']):>9} {g(r['decay_rate'], '.3g'):>7}"
+            + (f" {g(r['lost']):>9}" if res.loss is not None else "")
             + (f" {g(r['l2_gain']):>9} {g(r['ultimate_bound']):>9} {g(r['bursts']):>9}" if env is not None else "")
         )
     if env is not None and any(not A.is_finite(r.get("l2_gain")) for r in res.rows):

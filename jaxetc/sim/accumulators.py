@@ -51,6 +51,7 @@ __all__ = [
     "Decay",
     "Energy",
     "accumulators_for",
+    "Losses",
     "HIST_BINS",
     "hist_edges",
     "STATUS",
@@ -101,6 +102,7 @@ class Transmission(NamedTuple):
     nodes: jax.Array  # (nn, N) which nodes transmit
     n_before: Any  # (N,) transmissions of the lane's condition before this one (None for the sampled schemes)
     t_last: Any  # (N,) the time of the previous one (NaN: none; None for the sampled schemes)
+    lost: Any = None  # (N,) the transmission is lost (jaxetc.channel; None without lost packets)
 
 
 class Accumulator:
@@ -616,8 +618,30 @@ class Bursts(Accumulator):
         return {"bursts": np.asarray(out["bursts"], np.int64)}
 
 
+class Losses(Accumulator):
+    """With lost packets (`jaxetc.channel`): `lost`, the count of transmissions within the horizon whose packet was
+    lost (the channel was used, `tau` reset, no held value changed), per condition; `n_events` counts them too."""
+
+    name = "lost"
+
+    def init(self, N, dt, cfg):
+        return {"lost": jnp.zeros((N,), jnp.int64)}
+
+    def on_transmission(self, st, pooled, c):
+        return {"lost": st["lost"] + (c.ev & c.lost)}, pooled
+
+    def rows(self, out, info):
+        return {"lost": np.asarray(out["lost"], np.int64)}
+
+
 def accumulators_for(
-    first_events: int, histogram: bool, control: bool, nodes: int, env: bool = False, burst_below: float = 0.0
+    first_events: int,
+    histogram: bool,
+    control: bool,
+    nodes: int,
+    env: bool = False,
+    burst_below: float = 0.0,
+    loss: bool = False,
 ) -> list:
     """The accumulators of a run, in the kernel's order (`Transmissions` first: the others read its count;
     `Energy` before `Probes`, whose finish takes the last piece's state)."""
@@ -626,6 +650,8 @@ def accumulators_for(
         accs.append(PooledHistogram())
     if first_events:
         accs.append(FirstEvents(first_events, nodes))
+    if loss:
+        accs.append(Losses())
     if env:
         accs.append(Bursts(burst_below))
     if control:

@@ -92,10 +92,11 @@ def make_kernel(cfg: Cfg):
         return dict(z=z, scale=scale)
 
     def delivered(p, c: Carry, fire, nodes):
-        """The nodes whose transmission arrives (all of them without lost packets, jaxetc.channel), and the lanes'
-        updated run of losses (a dict for `Lanes._replace`, empty when there is none)."""
+        """The nodes whose transmission arrives (all of them without lost packets, jaxetc.channel), the lanes'
+        updated run of losses (a dict for `Lanes._replace`, empty when there is none) and the lanes whose
+        transmission is lost (None without lost packets; `accumulators.Losses` counts them)."""
         if not cfg.loss:
-            return nodes, {}
+            return nodes, {}, None
         L = c.lanes
         u = parts.loss_draw(L.key, c.acc[0]["n_ev"])
         lo = fire & (u < p["loss_p"])
@@ -103,7 +104,7 @@ def make_kernel(cfg: Cfg):
         if cfg.loss_max:
             lo = lo & (L.lost_run < cfg.loss_max)
             upd["lost_run"] = jnp.where(fire, jnp.where(lo, L.lost_run + 1, 0), L.lost_run)
-        return nodes & ~lo[None], upd
+        return nodes & ~lo[None], upd, lo
 
     def on_steps(c: Carry, step_ctx):
         """Every accumulator's view of one piece (lists, for `apply` to go on with, or to put back as tuples)."""
@@ -226,7 +227,7 @@ def make_kernel(cfg: Cfg):
         inside = active & (k1 <= k_last)
         nodes, fire, kmax_upd = sample_rule(p, L, z1, inside, k1)
         # a lost transmission used the channel but changed no held value
-        sent, upd = delivered(p, c, fire, nodes)
+        sent, upd, lost = delivered(p, c, fire, nodes)
         upd.update(kmax_upd)
         # with a delay nothing changes at the sample: the update comes d later, within the next period
         zn = z1 if cfg.delay else jnp.where(fire[None], parts.jump(z1, sent, keep), z1)
@@ -234,7 +235,7 @@ def make_kernel(cfg: Cfg):
         ctx = SampledStep(
             covered=active, t0=L.t, z0=z, t_end=t1, final=final, scale=L.scale, horizon=horizon, params=p, pend=pend
         )
-        acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=t1, nodes=nodes, n_before=None, t_last=None))
+        acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=t1, nodes=nodes, n_before=None, t_last=None, lost=lost))
         done = L.done | (active & (k1 >= k_last))
         if cfg.control:
             done = L.done | final  # the last period to the horizon is covered for the cost and decay rate
@@ -302,7 +303,7 @@ def make_kernel(cfg: Cfg):
         adv = stepl & ~deferred & ~found
         z_star = parts.state_at(p["Wt"], p["R"], za, s_safe, cfg.taylor)
         # a lost transmission used the channel (tau resets) but changed no held value (e kept)
-        sent, upd = delivered(p, c, fire, nodes)
+        sent, upd, lost = delivered(p, c, fire, nodes)
         if cfg.delay:  # nothing changes at the transmission: the update comes d later, inside the dwell time
             zj = jnp.where(at_a[None], za, z_star)
             pend_next = jnp.where(fire, parts.rows_any(sent, 0), L.pend & deferred)
@@ -345,7 +346,9 @@ def make_kernel(cfg: Cfg):
             pend=None if pend is None else pend & covered,
         )
         ev = fire & in_h
-        acc, pooled = apply(c, ctx, Transmission(ev=ev, t_ev=fire_t, nodes=nodes, n_before=None, t_last=None))
+        acc, pooled = apply(
+            c, ctx, Transmission(ev=ev, t_ev=fire_t, nodes=nodes, n_before=None, t_last=None, lost=lost)
+        )
         move = active & ~final if cfg.control else active  # a lane's last piece leaves its state at its start
         if cfg.delay:  # a lane that does not move keeps its state, and the update pending in it
             upd["pend"] = jnp.where(move, pend_next, L.pend)
@@ -534,7 +537,7 @@ def make_kernel(cfg: Cfg):
         # one series per lane: to the transmission where it fires, else to the piece's end (z_star, z_end: the
         # same array, read only where each applies)
         z_star = z_end = parts.state_at(p["Wt"], p["R"], z, jnp.where(fire, s_off, s_len), cfg.taylor)
-        sent, upd = delivered(p, c, fire, nodes)
+        sent, upd, lost = delivered(p, c, fire, nodes)
         in_h = fire_t <= horizon
         if cfg.env_delay:
             # the update at t_k + d: e <- e - e(t_k) on the components sent (y_hat, u_hat take the values sampled at
@@ -578,7 +581,9 @@ def make_kernel(cfg: Cfg):
             params=p,
         )
         ev = fire & in_h
-        acc, pooled = apply(c, ctx, Transmission(ev=ev, t_ev=fire_t, nodes=nodes, n_before=None, t_last=None))
+        acc, pooled = apply(
+            c, ctx, Transmission(ev=ev, t_ev=fire_t, nodes=nodes, n_before=None, t_last=None, lost=lost)
+        )
         move = active & ~final if cfg.control else active
         z_new = jnp.where(move[None], z_next, z)
         z_new, jupd = env_jumps(p, L, z_new, move & (fire | adv), t_next, tbs)
@@ -632,10 +637,10 @@ def make_kernel(cfg: Cfg):
         zb, jupd = env_jumps(p, L, z_end, active, te, tbs)
         sample = active & (te >= ts) & (ts <= horizon)
         nodes, fire, kmax_upd = sample_rule(p, L, zb, sample, k1)
-        sent, upd = delivered(p, c, fire, nodes)
+        sent, upd, lost = delivered(p, c, fire, nodes)
         upd.update(kmax_upd)
         ctx = flow_piece(p, L, covered, s_len, te, final, horizon)
-        acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=ts, nodes=nodes, n_before=None, t_last=None))
+        acc, pooled = apply(c, ctx, Transmission(ev=fire, t_ev=ts, nodes=nodes, n_before=None, t_last=None, lost=lost))
         if cfg.env_delay:  # nothing changes at the sample: the update comes d later, within the period
             got = fire & parts.rows_any(sent, 0)
             z_next = zb

@@ -73,7 +73,9 @@ class Cfg:
         return self.loss or self.env
 
     def accumulators(self):
-        return accumulators_for(self.max_events, self.histogram, self.control, self.n_nodes, self.env, self.burst_below)
+        return accumulators_for(
+            self.max_events, self.histogram, self.control, self.n_nodes, self.env, self.burst_below, self.loss
+        )
 
 
 class Lanes(NamedTuple):

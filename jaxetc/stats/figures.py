@@ -174,6 +174,8 @@ BUILTIN = tuple(
             horizon=True,
             control=True,
         ),
+        # with lost packets only (sim.accumulators.Losses writes it)
+        Figure("lost", "transmissions within the horizon whose packet was lost (--loss)", fmt="int", summary=True),
         # with a disturbance or noise only (sim.accumulators.Bursts and Energy write them)
         Figure(
             "bursts",

@@ -47,6 +47,8 @@ class SimulationResult:
     guarantee: dict | None = None
     # the figures of a disturbance or noise (jaxetc.environment): ROBUSTNESS
     robustness: dict | None = None
+    # with lost packets (jaxetc.channel): the transmissions within the horizon whose packet was lost (None: no loss)
+    n_lost: int | None = None
 
     @property
     def inter_event_times(self) -> np.ndarray:
@@ -67,6 +69,8 @@ class SimulationResult:
             "cost_ratio": self.cost_ratio,
             "decay_rate": self.decay_rate,
         }
+        if self.n_lost is not None:
+            d["lost"] = self.n_lost
         if self.robustness is not None:
             d.update(self.robustness)
         if self.guarantee is not None:
@@ -76,7 +80,8 @@ class SimulationResult:
         return d
 
     def to_csv(self, path) -> None:
-        """The sampled trajectory as CSV (one row a time point; `transmission` = 1 at a transmission)."""
+        """The sampled trajectory as CSV (one row a time point; `transmission` = 1 at a transmission; with lost
+        packets `lost` = 1 at a transmission whose packet was lost)."""
         import csv
         import io
 
@@ -110,7 +115,8 @@ class SimulationResult:
         return trajectory(self, path, title)
 
 
-TRAJECTORY_COLUMNS = ("t", "transmission", "xp", "xc", "y", "uhat", "e", "norm_z")  # and "eta" for a dynamic rule
+# and "lost" with lost packets, "w" and "v" under a disturbance and a noise, "eta" for a dynamic rule
+TRAJECTORY_COLUMNS = ("t", "transmission", "xp", "xc", "y", "uhat", "e", "norm_z")
 
 
 def _boundaries(system: HybridSystem, seed: int, horizon: float) -> list:
@@ -251,6 +257,7 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None, see
     out = {
         "t": times,
         "transmission": is_ev.astype(int),
+        **({"lost": _lost_rows(is_ev, order, events.size, grid.size, lost)} if system.loss is not None else {}),
         "xp": xp,
         "xc": xc,
         "y": y,
@@ -263,6 +270,15 @@ def _sample(system: HybridSystem, z0, events, nodes, horizon, dt, lost=None, see
     if system.memory is not None:
         out["eta"] = _eta(system, F, bz, bt, tk, times)
     return out
+
+
+def _lost_rows(is_ev, order, n_events: int, n_grid: int, lost) -> np.ndarray:
+    """The trajectory's `lost` column: 1 on the row of a transmission whose packet was lost (`order` sorts the grid
+    points, then the transmissions, into the rows)."""
+    flag = np.concatenate(
+        [np.zeros(n_grid, bool), np.zeros(n_events, bool) if lost is None else np.asarray(lost, bool)]
+    )
+    return (flag[order] & is_ev).astype(int)
 
 
 def _eta(system: HybridSystem, F, bz, bt, tk, times) -> np.ndarray:
@@ -390,4 +406,5 @@ def simulate(
         decay_rate=float(rows["decay_rate"][0]),
         trajectory=traj,
         robustness=rob,
+        n_lost=int(rows["lost"][0]) if "lost" in rows else None,
     )

@@ -21,7 +21,7 @@ from ..design.guarantee import guarantee
 from ..document import load_design
 from ..errors import InputError
 
-__all__ = ["compare", "parse_rule", "CompareResult", "COLUMNS", "ENV_COLUMNS"]
+__all__ = ["compare", "parse_rule", "CompareResult", "COLUMNS", "LOSS_COLUMNS", "ENV_COLUMNS"]
 
 COLUMNS = [
     "rule",
@@ -39,11 +39,12 @@ COLUMNS = [
     "decay_rate",
     "samples",
 ]
+LOSS_COLUMNS = ["lost"]  # after COLUMNS, with lost packets (jaxetc.channel): the mean count a condition
 ENV_COLUMNS = [
     "l2_gain",
     "ultimate_bound",
     "bursts",
-]  # after COLUMNS, under a disturbance or noise (jaxetc.environment)
+]  # last, under a disturbance or noise (jaxetc.environment)
 
 
 parse_rule = rules.parse_spec  # `kind[:key=value...]` -> `(kind, {key: number})`
@@ -62,8 +63,12 @@ class CompareResult:
 
     @property
     def columns(self) -> list:
-        """The rows' columns: COLUMNS, and ENV_COLUMNS under a disturbance or noise."""
-        return COLUMNS + (ENV_COLUMNS if self.environment is not None else [])
+        """The rows' columns: COLUMNS, LOSS_COLUMNS with lost packets, and ENV_COLUMNS under a disturbance or noise."""
+        return (
+            COLUMNS
+            + (LOSS_COLUMNS if self.loss is not None else [])
+            + (ENV_COLUMNS if self.environment is not None else [])
+        )
 
     def to_dict(self) -> dict:
         out = {
@@ -192,6 +197,8 @@ def compare(
                 "samples": r.samples,
             }
         )
+        if r.system.loss is not None:
+            rows[-1].update({k: r.summary(k)["mean"] for k in LOSS_COLUMNS})
         if r.system.env is not None:
             env = {**r.system.env.to_dict(), "burst_below": r.system.burst_below}
             rows[-1].update({k: r.summary(k)["mean"] for k in ENV_COLUMNS})
