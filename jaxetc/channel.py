@@ -179,6 +179,6 @@ def check_delay(d: float, kind: str, uses_dwell: bool, sampled: bool, T: float, 
     if not d < T:
         what_T = "sampling period h" if sampled else "dwell time T"
         raise InputError(
-            f"{what}: d = {d:g} s is not below the {what_T} = {T:.6g} s (the held values must be updated "
+            f"{what}: d = {float(d)!r} s is not below the {what_T} = {float(T)!r} s (the held values must be updated "
             "before the next transmission can come)"
         )

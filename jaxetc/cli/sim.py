@@ -157,7 +157,7 @@ def design_and_system(a):
         )
     if system.delay is not None:
         notes.append(
-            f"nominal: the guarantee assumes no delay; the held values are updated {system.delay:g} s after each "
+            f"nominal: the guarantee assumes no delay; the held values are updated {system.delay!r} s after each "
             "transmission here (--delay), which it does not cover"
         )
     if system.env is not None:

@@ -224,7 +224,7 @@ def cmd_compare(a):
         )
     if res.delay is not None:
         print(
-            f"  delay: the held values are updated {res.delay:g} s after each transmission, for every rule; the "
+            f"  delay: the held values are updated {res.delay!r} s after each transmission, for every rule; the "
             "guarantees are the nominal loop's: they assume no delay"
         )
     env = res.environment
