@@ -356,6 +356,13 @@ def test_the_design_documents_environment():
     n = monte_carlo(d, samples=8, radius=2.0, horizon=0.3)
     assert c.system.env is None and "l2_w" not in c.rows
     np.testing.assert_array_equal(c.rows["t_last"], n.rows["t_last"])
+    # a zero disturbance over the document's, its noise kept: the noise alone, neither listed nor simulated (its
+    # boundaries would split the pieces), so the figures are the noise alone's, bit for bit
+    z = monte_carlo(jaxetc.load_design(both), samples=8, radius=2.0, horizon=0.3, disturbance="gauss:std=0:hold=0.01")
+    v = monte_carlo(d, samples=8, radius=2.0, horizon=0.3, noise="sine:amp=0.01:freq=3")
+    assert z.system.env.to_dict() == {"noise": "sine:amp=0.01:freq=3"}
+    for k in v.rows:
+        np.testing.assert_array_equal(z.rows[k], v.rows[k], err_msg=k)
 
 
 @pytest.mark.slow
@@ -418,6 +425,9 @@ def test_refusals_on_the_command_line(capsys, tmp_path):
         out,
         match="freq must be at most",
     )
+    # a hold so short that its boundaries alone exceed the step limit: the hold is named, not the horizon or --h
+    refused(capsys, "evaluate", "paper-21a", "--noise", "gauss:std=1:hold=1e-9", "--horizon", 1, "--out", out,
+            match=r"^jaxetc: error: --noise: a hold of 1e-09 s ends a piece .* \(a longer hold or a shorter horizon\)$")  # fmt: skip
     assert not out.exists()
     with pytest.raises(InputError, match=r"Plant.E: expected 2 rows"):
         jaxetc.Plant([[0, 1], [-2, 3]], [[0], [1]], [[1, 0]], E=[[1.0]])
