@@ -340,8 +340,23 @@ def dumps(obj, indent=None) -> str:
     return json.dumps(jsonable(obj), indent=indent, allow_nan=False)
 
 
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _unique_keys(pairs: list) -> dict:
+    """An object of a JSON document, refused where it gives a key twice (Python's json keeps the last, silently)."""
+    seen: dict = {}
+    for k, v in pairs:
+        if k in seen:
+            raise _DuplicateKey(k)
+        seen[k] = v
+    return seen
+
+
 def read_json(path, what: str) -> dict:
-    """A JSON object from a file, or a one-line InputError naming `what`."""
+    """A JSON object from a file, or a one-line InputError naming `what` (a key given twice in one object is
+    refused: which of the two was meant is not known)."""
     p = Path(path)
     if not p.exists():
         raise InputError(f"{what}: no such file {path}")
@@ -352,7 +367,11 @@ def read_json(path, what: str) -> dict:
         if size > 64 * 2**20:
             raise InputError(f"{what}: {path} is {size / 2**20:.0f} MiB, too large for a jaxetc document")
         with open(p, "rb") as f:
-            d = json.loads(f.read().decode("utf-8"))
+            d = json.loads(f.read().decode("utf-8"), object_pairs_hook=_unique_keys)
+    except _DuplicateKey as exc:
+        raise InputError(
+            f"{what}: {path} gives the key {exc.args[0]!r} twice in one object; give each field once"
+        ) from None
     except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
         raise InputError(f"{what}: {path} is not valid JSON ({type(exc).__name__}: {str(exc)[:80]})") from None
     except OSError as exc:

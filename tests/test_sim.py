@@ -344,7 +344,16 @@ def test_cli_design_without_trigger_and_not_a_design(tmp_path):
     (tmp_path / "nt.json").write_text(json.dumps(doc))
     (tmp_path / "x.json").write_text(json.dumps({"foo": 1}))
     (tmp_path / "bad.json").write_text("[1, 2")
-    for f, match in (("nt.json", "trigger"), ("x.json", "not a design"), ("bad.json", "not valid JSON")):
+    # a field given twice (json keeps the last silently): refused, which of the two was meant is not known
+    text = json.dumps(paper_design("paper-21b"))
+    (tmp_path / "dup.json").write_text(text.replace('"trigger": {', '"trigger": {"T": 1.0, ', 1))
+    assert text.count('"trigger": {') == 1 and '"T": ' in text.split('"trigger": {')[1].split("}")[0]
+    for f, match in (
+        ("nt.json", "trigger"),
+        ("x.json", "not a design"),
+        ("bad.json", "not valid JSON"),
+        ("dup.json", "gives the key 'T' twice in one object"),
+    ):
         r = run_cli(["evaluate", str(tmp_path / f), "--samples", "5"], tmp_path)
         assert r.returncode != 0 and "Traceback" not in r.stderr and match in r.stderr, r.stderr
 
