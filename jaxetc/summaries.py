@@ -1,7 +1,8 @@
 """Summaries that merge exactly (NumPy): what a chunk of initial conditions returns, and how two combine.
 
-- `moments`: count, mean and centred second moment (Welford), minimum and maximum; `merge_moments` is
-  Chan's pairwise formula (exact for counts, minima and maxima; to rounding for the mean and variance);
+- `moments`: count, mean and centred second moment (Welford; scaled by a power of two where the values' squares
+  would leave float64, `second_moment`), minimum and maximum; `merge_moments` is Chan's pairwise formula (exact for
+  counts, minima and maxima; to rounding for the mean and variance);
 - `comoments`: the same for a pair `(S, M)`, with the centred cross moment (the pooled ratio estimator
   `sum S / sum M` and its delta-method interval);
 - `histogram`: a fixed signed log-binned histogram (`PER_DECADE` bins per decade over
@@ -21,6 +22,7 @@ import numpy as np
 __all__ = [
     "moments",
     "merge_moments",
+    "second_moment",
     "t_interval",
     "comoments",
     "merge_comoments",
@@ -55,14 +57,42 @@ LO, HI, PER_DECADE = -15.0, 15.0, 100
 NB = int((HI - LO) * PER_DECADE)  # bins on each side of 0
 
 
+# the centred second moment is kept as `m2 * 4^k`: `k` = 0 while the deviations are at most 2^M2_SAFE (their squares
+# and sums stay in float64: the figures exactly as before), else a power of two that brings the largest to 2^M2_SAFE,
+# so values beyond 1e154 (a cost under a disturbance of std 1e100 is about 1e200) keep a finite interval
+M2_SAFE = 400
+
+
+def _scale_exp(x: float) -> int:
+    """The exponent `k` of `moments`' scale for deviations up to `x`: 0 unless `x > 2^M2_SAFE` (or not finite)."""
+    if not (math.isfinite(x) and x > 2.0**M2_SAFE):
+        return 0
+    return math.frexp(x)[1] - M2_SAFE
+
+
+def _ldexp(x: float, k: int) -> float:
+    try:
+        return math.ldexp(x, k)
+    except OverflowError:
+        return math.copysign(math.inf, x)
+
+
+def second_moment(m: dict) -> float:
+    """The centred second moment `sum (v - mean)^2` of `moments` (inf where it is beyond float64)."""
+    return _ldexp(m["m2"], 2 * m.get("k", 0))
+
+
 def moments(v) -> dict:
     v = np.asarray(v, float)
     v = v[np.isfinite(v)]
     n = int(v.size)
     if n == 0:
-        return {"n": 0, "mean": 0.0, "m2": 0.0, "min": math.inf, "max": -math.inf}
+        return {"n": 0, "mean": 0.0, "m2": 0.0, "k": 0, "min": math.inf, "max": -math.inf}
     mean = float(v.mean())
-    return {"n": n, "mean": mean, "m2": float(np.sum((v - mean) ** 2)), "min": float(v.min()), "max": float(v.max())}
+    dev = v - mean
+    k = _scale_exp(float(np.max(np.abs(dev))))
+    m2 = float(np.sum((dev if k == 0 else np.ldexp(dev, -k)) ** 2))
+    return {"n": n, "mean": mean, "m2": m2, "k": k, "min": float(v.min()), "max": float(v.max())}
 
 
 def merge_moments(a: dict, b: dict) -> dict:
@@ -72,10 +102,14 @@ def merge_moments(a: dict, b: dict) -> dict:
         return dict(a)
     n = a["n"] + b["n"]
     d = b["mean"] - a["mean"]
+    ka, kb = a.get("k", 0), b.get("k", 0)  # partials written before the scale have none: 0
+    k = max(ka, kb, _scale_exp(abs(d)))
+    dk = math.ldexp(d, -k) if math.isfinite(d) else d
     return {
         "n": n,
         "mean": a["mean"] + d * b["n"] / n,
-        "m2": a["m2"] + b["m2"] + d * d * a["n"] * b["n"] / n,
+        "m2": math.ldexp(a["m2"], 2 * (ka - k)) + math.ldexp(b["m2"], 2 * (kb - k)) + dk * dk * a["n"] * b["n"] / n,
+        "k": k,
         "min": min(a["min"], b["min"]),
         "max": max(a["max"], b["max"]),
     }
@@ -89,7 +123,7 @@ def t_interval(m: dict, level: float = 0.95) -> tuple:
     from scipy.special import stdtrit  # scipy.special, not scipy.stats: a tenth of the import time
 
     q = float(stdtrit(n - 1, 0.5 + level / 2))
-    se = math.sqrt(max(m["m2"], 0.0) / (n - 1)) / math.sqrt(n)
+    se = _ldexp(math.sqrt(max(m["m2"], 0.0) / (n - 1)), m.get("k", 0)) / math.sqrt(n)
     return (m["mean"] - q * se, m["mean"] + q * se)
 
 

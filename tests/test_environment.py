@@ -833,3 +833,11 @@ def test_the_draws_cosine_is_within_two_ulps():
         assert np.abs(host - np.cos(2 * np.pi * u)).max() <= (2 + np.pi + 1) * eps
     kern = np.asarray(jax.jit(lambda v: env.cos_2pi(v, jnp))(jnp.asarray(u)))
     assert np.abs(kern - host).max() <= eps
+
+
+def test_a_huge_disturbance_keeps_finite_intervals():
+    """std = 1e100: costs about 1e200, whose squares leave float64; the intervals stay finite and around the mean
+    (jaxetc/summaries.py keeps the second moment scaled), they were -inf..inf."""
+    r = monte_carlo("paper-21a", samples=16, horizon=0.5, seed=2, disturbance="gauss:std=1e100:hold=0.01")
+    c = r.summary("cost")
+    assert c["mean"] > 1e150 and c["ci"][0] < c["mean"] < c["ci"][1] and all(np.isfinite(c["ci"]))

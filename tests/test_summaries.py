@@ -143,3 +143,32 @@ def test_the_transmission_summary_merges_in_any_order(conds, cuts, rnd):
     for k in ("tau_avg", "tau_avg_per_ic"):
         a, b = fin[k], one[k]
         assert (math.isnan(a) and math.isnan(b)) or abs(a - b) <= 64 * len(conds) * U * max(abs(b), 1.0)
+
+
+# values whose deviations' squares are normal floats (a nonzero deviation is at least the spacing of 1e-100, whose
+# square is 1e-232): scaling them by a power of two scales every sum and square exactly, with no subnormal rounding
+normal_values = st.lists(
+    st.one_of(st.floats(-1e6, 1e6, allow_nan=False).filter(lambda x: x == 0 or abs(x) >= 1e-100), st.just(0.0)),
+    min_size=0,
+    max_size=60,
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(chunked(normal_values), st.integers(0, 700))
+@example(([1.0, -1.0, 3.0], [[1.0, -1.0], [3.0]], [0, 0]), 600)
+def test_the_interval_scales_with_the_values_beyond_the_squares_range(case, e):
+    """Values times 2^e give the interval times 2^e, bit for bit, however the chunks merge: up to e = 700 (values to
+    5e216, whose squares are beyond float64; the interval was -inf..inf there before the moments kept a scale), and
+    the moments below 2^400 are kept as before (k = 0)."""
+    v, chunks, picks = case
+    parts = [S.figure_partial(c) for c in chunks]
+    big = [S.figure_partial(np.ldexp(np.asarray(c, float), e)) for c in chunks]
+    f, g = S.figure_final(merged(parts, S.figure_merge, picks)), S.figure_final(merged(big, S.figure_merge, picks))
+    for a, b in zip(f["ci"], g["ci"]):
+        assert (math.isnan(a) and math.isnan(b)) or math.ldexp(a, e) == b
+    assert (math.isnan(f["mean"]) and math.isnan(g["mean"])) or math.ldexp(f["mean"], e) == g["mean"]
+    m = S.moments(v)
+    assert m["k"] == 0 and S.second_moment(m) == m["m2"]
+    if len(v) >= 2 and np.ptp(v) > 0 and e >= 600:
+        assert all(math.isfinite(x) for x in g["ci"])
