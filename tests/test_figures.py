@@ -36,9 +36,9 @@ def extra_figures():
 
 
 def test_the_builtin_columns_are_unchanged():
-    """The nominal columns, in their order, then those of a disturbance or noise (issue 20), which only a run with
-    one writes (per_ic.csv writes the figures its rows have)."""
-    env = ["bursts", "l2_x", "l2_w", "l2_gain", "l2_gain_cost", "ultimate_bound"]
+    """The nominal columns, in their order, then that of lost packets and those of a disturbance or noise (issue 20),
+    which only a run with them writes (per_ic.csv writes the figures its rows have)."""
+    env = ["lost", "bursts", "l2_x", "l2_w", "l2_gain", "l2_gain_cost", "ultimate_bound"]
     assert F.csv_columns()[-len(env) :] == env
     assert F.csv_columns()[: -len(env)] == [
         "ic",
@@ -59,12 +59,13 @@ def test_the_builtin_columns_are_unchanged():
         "cost_continuous",
         "cost_ratio",
         "decay_rate",
+        "lost",
         "bursts",
         "l2_gain",
         "l2_gain_cost",
         "ultimate_bound",
     )
-    assert F.row_bytes() == 18 * 8
+    assert F.row_bytes() == 19 * 8
 
 
 def test_a_registered_figure_is_in_the_result_the_json_and_the_csv(extra_figures, tmp_path, capsys):
