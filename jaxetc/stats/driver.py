@@ -326,8 +326,8 @@ class ChunkStore:
         if kf.exists() and self.recorded(self.folder).get("key") != key:
             if not force:
                 raise InputError(
-                    f"--out: the chunk store {self.folder} belongs to a run with other arguments; "
-                    "rerun with those, or pass --force to start anew"
+                    f"--out: the chunk store {self.folder} belongs to a run with other arguments (or of a jaxetc "
+                    "whose figures differ); rerun with those, or pass --force to start anew"
                 )
             for p in self.folder.glob("chunk_*.npz"):  # another run's chunks: discarded
                 p.unlink()

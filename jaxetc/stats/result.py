@@ -28,6 +28,16 @@ from ..errors import InputError
 from ..summaries import HIST_BINS, HIST_HI, HIST_LO
 from . import figures
 
+# why a figure is not in a run's summaries, where it is not the control figures' cost=False
+_WHY_MISSING = {
+    "lost": "a figure of lost packets: give loss=",
+    "bursts": "a figure of a disturbance or noise",
+    **{
+        k: "a figure of a disturbance or noise, with the control figures (not cost=False)"
+        for k in ("l2_x", "l2_w", "l2_gain", "l2_gain_cost", "ultimate_bound")
+    },
+}
+
 __all__ = ["MonteCarloResult"]
 
 
@@ -170,7 +180,7 @@ class MonteCarloResult:
     def summary(self, name: str) -> dict:
         """`{"mean", "ci", "quantiles", "n"}` of a per-condition figure (`cost`, `cost_ratio`, `decay_rate`, ...)."""
         if name not in self.figures:
-            raise InputError(f"{name}: not computed in this run (cost=False?)")
+            raise InputError(f"{name}: not computed in this run ({_WHY_MISSING.get(name, 'cost=False?')})")
         return _thaw(self.figures[name])
 
     def quantiles(self) -> dict:

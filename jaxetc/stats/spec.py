@@ -122,6 +122,7 @@ class RunSpec:
         }
         if m.loss is not None:
             blob["loss"], blob["loss_seed"] = m.loss, m.loss_seed
+            blob["lost"] = True  # the figure lost: chunks written before it (without it) are another run's
         if m.delay is not None:
             blob["delay"] = m.delay
         if m.environment:
