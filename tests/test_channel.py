@@ -194,7 +194,7 @@ def test_simulate_counts_and_marks_its_lost_packets_for_its_seed(capsys, tmp_pat
         rec = json.loads(out)
         f = _lost(0.3, 2, seed, 0)
         mask = [f(k) for k in range(rec["n_events"])]
-        assert rec["lost"] == sum(mask) > 0
+        assert rec["lost"] == sum(mask) > 0 and rec["seed"] == seed  # the JSON alone says which draws
         with open(path) as fh:
             rows = list(csv.DictReader(fh))
         ev = [r for r in rows if float(r["transmission"]) == 1]

@@ -167,7 +167,7 @@ def cmd_optimize(a):
             + (f" (at most {res.config['loss']['m']} in a row)" if res.config["loss"].get("m") else "")
         )
     if res.config.get("delay"):
-        conds.append(f"delay {res.config['delay']:g} s")
+        conds.append(f"delay {float(res.config['delay'])!r} s")
     for k, v in (res.config.get("environment") or {}).items():
         conds.append(f"{k} {v}")
     if conds:

@@ -229,6 +229,7 @@ def cmd_simulate(a):
         if a.dt is None:
             d.pop("trajectory", None)
         d.update(_channel_record(system))
+        d["seed"] = a.seed  # the draws of the lost packets and the signals (condition 0 of this seed)
         print(dumps(d))
     else:
         iet = res.inter_event_times

@@ -155,8 +155,8 @@ def default_max_steps(system: HybridSystem, horizon: float) -> int:
         if held and min(held)[0] <= min(system.h, system.T if system.rule.uses_dwell else math.inf):
             hold, opt = min(held)
             raise InputError(
-                f"{opt}: a hold of {hold:.3g} s ends a piece of the simulator every {hold:.3g} s, about {est:.3g} "
-                f"pieces per condition over {horizon:g} s; at most {checks.MAX_STEPS:.0e} are allowed (a longer hold or "
+                f"{opt}: a hold of {hold:.3g} s ends a piece of the simulator every {hold:.3g} s, about {est:,.0f} "
+                f"pieces per condition over {horizon:g} s; at most {checks.MAX_STEPS:,.0f} are allowed (a longer hold or "
                 "a shorter horizon)"
             )
         raise InputError(
