@@ -75,10 +75,30 @@ def test_the_command_writes_its_table(tmp_path, capsys):
         ("", r"expected at least one rule"),
         ("dynamic:lam=0.1:foo=1", r"the rule dynamic has no parameter 'foo'"),
         ("dynamic:lam=-1:theta=1", r"trigger.lam: expected a positive rate"),
+        # the built-in rules name their parameters too: a T the decentralized rule would ignore is refused
+        ("decentralized:T=0.005", r"the rule decentralized has no parameter 'T' \(expected sigma, eps, h\)"),
+        ("rule14:foo=1", r"the rule rule14 has no parameter 'foo' \(expected T, h\)"),
+        ("petc:T=0.01", r"the rule petc has no parameter 'T' \(expected h\)"),
+        ("decentralized:sigma=-1", r"trigger.sigma: expected one or two numbers >= 0"),
     ],
 )
 def test_bad_specs(capsys, spec, match):
     refused(capsys, "compare", "paper-21b", "--rules", spec, "--samples", "8", match=match)
+
+
+def test_mode_names_the_rules_parameters(capsys):
+    """`--mode` checks a built-in rule's parameters when the command line is parsed (a pair's default included), and
+    `--loss` on a rule that can take neither a dwell time nor a period says so rather than asking for one."""
+    from jaxetc.cli import args as A
+
+    assert A.mode("decentralized") == "decentralized"
+    assert A.mode("decentralized:sigma=0.002") == "decentralized:sigma=0.002"
+    refused(capsys, "evaluate", "paper-21b", "--mode", "decentralized:T=0.005", "--samples", 4,
+            match=r"argument --mode: the rule decentralized has no parameter 'T'")  # fmt: skip
+    refused(capsys, "evaluate", "paper-21b", "--mode", "decentralized:sigma=-1", "--samples", 4,
+            match=r"argument --mode: decentralized:sigma: expected one or two numbers >= 0")  # fmt: skip
+    refused(capsys, "evaluate", "paper-21b", "--mode", "decentralized", "--loss", 0.2, "--samples", 4,
+            match=r"--loss: the rule decentralized has neither .* it takes neither: use a rule with one")  # fmt: skip
 
 
 def test_parse_rule():

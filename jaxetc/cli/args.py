@@ -40,7 +40,11 @@ def mode(value: str) -> str:
         if cls.spec_keys is not None:  # the values given are checked now (the others come from the document)
             import dataclasses
 
-            base = {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+            base = {  # a document's values: a pair as a JSON list
+                f.name: list(f.default) if isinstance(f.default, tuple) else f.default
+                for f in dataclasses.fields(cls)
+                if f.default is not dataclasses.MISSING
+            }
             try:
                 cls.from_trigger({**base, **params}, f"{kind}:", {})
             except InputError as exc:  # "dynamic:lam: expected ...", kept whole after argparse's "--mode: "

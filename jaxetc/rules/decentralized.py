@@ -19,15 +19,17 @@ def _json_pair(trigger: dict, k: str, where: str) -> list[float]:
     v = trigger.get(k)
     if v is None:
         return [1e-3, 1e-3]
+    name = where + k if where.endswith(":") else f"{where}.{k}"  # `--mode decentralized:sigma`, `trigger.sigma`
     items = v if isinstance(v, list) else [v]
     if not items or any(isinstance(x, bool) or not isinstance(x, int | float) for x in items):
-        raise InputError(f"{where}.{k}: expected one or two numbers >= 0 (y node, u node), got {v!r}")
-    return checks.pair(items, f"{where}.{k}")
+        raise InputError(f"{name}: expected one or two numbers >= 0 (y node, u node), got {v!r}")
+    return checks.pair(items, name)
 
 
 @dataclasses.dataclass(frozen=True)
 class Decentralized(Rule):
     kind = "decentralized"
+    spec_keys = ("sigma", "eps", "h")  # per node (one number: both), the step
     doc = "Donkers & Heemels 2012: a relative and absolute threshold per node (y, u)"
     guarantee = "none"
     sigma: tuple = (1e-3, 1e-3)

@@ -16,6 +16,7 @@ __all__ = ["Periodic"]
 @dataclasses.dataclass(frozen=True)
 class Periodic(Rule):
     kind = "periodic"
+    spec_keys = ("h", "T")  # the period (default T)
     doc = "time-triggered: a transmission every h (default T)"
     guarantee = "theorem1"
 

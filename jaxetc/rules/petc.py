@@ -15,6 +15,7 @@ __all__ = ["PETC"]
 @dataclasses.dataclass(frozen=True)
 class PETC(Rule):
     kind = "petc"
+    spec_keys = ("h",)  # the sampling period
     doc = "rule (14)'s condition checked every h"
     guarantee = "none"
     uses_gain = True

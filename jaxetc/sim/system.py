@@ -266,7 +266,12 @@ class HybridSystem:
         if loss is not None and loss.active and not (scheme.uses_dwell or scheme.sampled):
             raise InputError(
                 f"--loss: the rule {kind} has neither a dwell time nor a sampling period, so a lost packet would be "
-                "sent again at the same instant (the held values did not change); give the rule a T or an h"
+                "sent again at the same instant (the held values did not change); "
+                + (
+                    "give the rule a T or an h"
+                    if rules.rule_class(kind).own_dwell
+                    else "it takes neither: use a rule with one (rule14, periodic, petc, tabuada:T=...)"
+                )
             )
         cl = closed_loop(design.plant, design.controller)
         scheme.check_loop(cl, "--mode" if mode is not None else "trigger")
