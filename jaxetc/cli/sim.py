@@ -375,7 +375,7 @@ def cmd_evaluate(a):
         print(
             f"  mean of per-condition averages = {res.tau_avg_per_ic:.6g} s; {res.events_per_ic:.1f} transmissions per condition"
         )
-        if system.loss is not None:
+        if system.loss is not None and "lost" in res.figures:  # (the figures are committed already)
             nl = res.summary("lost")
             frac = nl["mean"] / res.events_per_ic if res.events_per_ic > 0 else math.nan
             print(
