@@ -242,9 +242,8 @@ class HybridSystem:
                     doc_env.disturbance if env.disturbance is None else env.disturbance,
                     doc_env.noise if env.noise is None else env.noise,
                 )
-        if (
-            env is not None
-        ):  # a zero signal removes the document's and is not simulated (its pieces would change nothing)
+        # a zero signal removes the document's and is not simulated (its pieces would change nothing)
+        if env is not None:
             env = environment.Environment(*(None if s is None or s.zero else s for s in (env.disturbance, env.noise)))
         if env is not None and not env.active:
             env = None
