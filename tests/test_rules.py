@@ -228,3 +228,24 @@ def test_rule14_keeps_its_former_name(capsys):
     assert rules.canonical("continuous") == "rule14" and "continuous" not in rules.kinds()
     with pytest.raises(jaxetc.InputError, match="jaxetc's own"):
         rules.unregister("petc")
+
+
+def test_a_subclass_of_a_built_in_rule_keeps_its_own_parameters(capsys):
+    """The built-in rules refuse keys they do not take (`spec_keys`); a user's subclass with a parameter of its own is
+    held to what it declares itself (nothing: not checked there), not to its base's `T` and `h`."""
+    from jaxetc.rules.rule14 import Rule14
+
+    @dataclasses.dataclass(frozen=True)
+    class Scaled(Rule14):
+        kind = "scaled14"
+        aliases = ()  # rule (14)'s own are taken
+        alpha: float = 1.0
+
+    rules.register(Scaled)
+    try:
+        assert rules.parse_spec("scaled14:alpha=2", "--mode") == ("scaled14", {"alpha": 2.0})
+        assert rules.own_spec_keys(Scaled) is None and rules.own_spec_keys(Rule14) == ("T", "h")
+        with pytest.raises(jaxetc.InputError, match=r"the rule rule14 has no parameter 'alpha' \(expected T, h\)"):
+            rules.parse_spec("rule14:alpha=2", "--mode")
+    finally:
+        rules.unregister("scaled14")

@@ -37,7 +37,7 @@ def mode(value: str) -> str:
     try:
         kind, params = rules.parse_spec(value, "--mode")
         cls = rules.rule_class(kind)
-        if cls.spec_keys is not None:  # the values given are checked now (the others come from the document)
+        if rules.own_spec_keys(cls) is not None:  # the values given are checked now (the others come from the document)
             import dataclasses
 
             base = {  # a document's values: a pair as a JSON list

@@ -35,6 +35,7 @@ __all__ = [
     "rule_class",
     "rule_for",
     "parse_spec",
+    "own_spec_keys",
     "DEFAULT",
 ]
 
@@ -101,6 +102,12 @@ def rule_for(kind, trigger: dict | None = None, where: str = "trigger", **option
     )
 
 
+def own_spec_keys(cls) -> tuple[str, ...] | None:
+    """The command-line parameters a rule class declares itself (`Rule.spec_keys`), None where it declares none: a
+    user's subclass of a built-in rule, with parameters of its own, is not held to its base's."""
+    return vars(cls).get("spec_keys")
+
+
 def parse_spec(spec: str, what: str = "--rules") -> tuple[str, dict]:
     """A rule on the command line, `kind[:key=value...]` (e.g. `petc:h=0.01`, `dynamic:lam=0.1:theta=1`) ->
     `(kind, {key: number})`; one-line errors naming `what`. A rule that lists its `spec_keys` refuses others."""
@@ -108,7 +115,7 @@ def parse_spec(spec: str, what: str = "--rules") -> tuple[str, dict]:
         raise InputError(f"{what}: expected a rule such as rule14 or petc:h=0.01, got {spec!r}")
     head, *rest = spec.strip().split(":")
     kind = canonical(head.strip(), what)
-    keys = _RULES[kind].spec_keys
+    keys = own_spec_keys(_RULES[kind])
     params = {}
     for item in rest:
         if "=" not in item:

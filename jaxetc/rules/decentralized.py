@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import numpy as np
 
@@ -29,7 +30,7 @@ def _json_pair(trigger: dict, k: str, where: str) -> list[float]:
 @dataclasses.dataclass(frozen=True)
 class Decentralized(Rule):
     kind = "decentralized"
-    spec_keys = ("sigma", "eps", "h")  # per node (one number: both), the step
+    spec_keys: ClassVar[tuple[str, ...] | None] = ("sigma", "eps", "h")  # per node (one number: both), the step
     doc = "Donkers & Heemels 2012: a relative and absolute threshold per node (y, u)"
     guarantee = "none"
     sigma: tuple = (1e-3, 1e-3)

@@ -4,6 +4,7 @@ time (the MASP of (15)); Theorem 1's `gamma` guarantees it for `h < MASP`."""
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import numpy as np
 
@@ -16,7 +17,7 @@ __all__ = ["Periodic"]
 @dataclasses.dataclass(frozen=True)
 class Periodic(Rule):
     kind = "periodic"
-    spec_keys = ("h", "T")  # the period (default T)
+    spec_keys: ClassVar[tuple[str, ...] | None] = ("h", "T")  # the period (default T)
     doc = "time-triggered: a transmission every h (default T)"
     guarantee = "theorem1"
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 from ..errors import InputError
 from .base import Rule
@@ -15,7 +16,7 @@ __all__ = ["PETC"]
 @dataclasses.dataclass(frozen=True)
 class PETC(Rule):
     kind = "petc"
-    spec_keys = ("h",)  # the sampling period
+    spec_keys: ClassVar[tuple[str, ...] | None] = ("h",)  # the sampling period
     doc = "rule (14)'s condition checked every h"
     guarantee = "none"
     uses_gain = True

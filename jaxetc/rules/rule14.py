@@ -29,7 +29,7 @@ def rule14_form(design, cl, nz: int) -> np.ndarray:
 @dataclasses.dataclass(frozen=True)
 class Rule14(Rule):
     kind = "rule14"
-    spec_keys = ("T", "h")  # the dwell time, the step
+    spec_keys: ClassVar[tuple[str, ...] | None] = ("T", "h")  # the dwell time, the step
     aliases: ClassVar[tuple[str, ...]] = (
         "continuous",
     )  # its name before 0.2: the mode of rule (14), checked continuously
