@@ -579,6 +579,29 @@ def test_a_search_under_a_disturbance(tmp_path):
     assert again.best.info["optimize"]["environment"] == cfg["environment"] and again.fresh == res.fresh
     with pytest.raises(jaxetc.InputError, match="other arguments"):
         O.optimize(doc, trials=2, seed=0, storage=url, disturbance="gauss:std=0.2:hold=0.01", **SMALL)
+    # a bound on the empirical L2 gain: the search's and the fresh figures are the Monte Carlo means of the runs
+    assert res.fresh["l2_gain"] == r.summary("l2_gain")["mean"]
+    assert res.fresh["ultimate_bound"] == r.summary("ultimate_bound")["mean"]
+    bound = 1.5 * res.fresh["l2_gain"]
+    g = O.optimize(
+        "donkers2012", trials=2, seed=0, storage=_url(tmp_path / "g.db"), disturbance=w,
+        constraints=[f"l2_gain<={bound!r}"], **SMALL,
+    )  # fmt: skip
+    assert g.search["l2_gain"] <= bound and "l2_gain" in g.fresh
+
+
+def test_a_figure_of_a_signal_needs_its_signal_before_any_work(tmp_path):
+    """A bound or a front on the L2 gain or the ultimate bound is refused without the signal that makes them, before
+    the study opens: the L2 gain needs a disturbance (noise alone brings no disturbance energy), the bound either."""
+    db = tmp_path / "s.db"
+    kw = dict(trials=1, storage=_url(db), **SMALL)
+    with pytest.raises(jaxetc.InputError, match=r"^--constraint: l2_gain is a figure of a disturbance or noise"):
+        O.optimize("donkers2012", constraints=["l2_gain<=1"], **kw)
+    with pytest.raises(jaxetc.InputError, match=r"^--constraint: l2_gain is the gain from the disturbance"):
+        O.optimize("donkers2012", constraints=["l2_gain<=1"], noise="gauss:std=0.01:hold=0.01", **kw)
+    with pytest.raises(jaxetc.InputError, match=r"^--pareto: ultimate_bound .* give --disturbance or --noise$"):
+        O.optimize("donkers2012", pareto="tau_avg,ultimate_bound", **kw)
+    assert not db.exists()
 
 
 def test_a_search_refuses_a_documents_bad_environment_before_any_work(tmp_path):

@@ -73,6 +73,8 @@ def _row(name, f):
     return (
         f"  {name:<16} {_g(f['T']):>9} {_g(f['tau_avg']):>9} {_g(f['tau_min']):>9} {_g(f['cost']):>10} "
         f"{_g(f['cost_ratio']):>8} {_g(f['decay_rate'], '.3g'):>8}"
+        # under a disturbance or noise: its figures (studies.optimize.SIGNAL_FIGURES)
+        + "".join(f" {_g(f[k]):>9}" for k in ("l2_gain", "ultimate_bound") if k in f)
     )
 
 
@@ -176,7 +178,9 @@ def cmd_optimize(a):
             "the nominal loop's"
         )
     print(f"  study {res.study!r} in {O.storage._public_url(res.storage)}")
-    hdr = f"  {'':<16} {'T':>9} {'tau_avg':>9} {'tau_min':>9} {'cost':>10} {'cost/cont':>8} {'decay':>8}"
+    hdr = f"  {'':<16} {'T':>9} {'tau_avg':>9} {'tau_min':>9} {'cost':>10} {'cost/cont':>8} {'decay':>8}" + (
+        f" {'l2_gain':>9} {'ult_bound':>9}" if "l2_gain" in (res.fresh or (res.pareto or [{}])[0]) else ""
+    )
     if pareto is None:
         b, o = res.best, res.best.info["optimize"]
         p = o["params"]
@@ -237,13 +241,15 @@ def add_parser(sub):
         default=None,
         metavar="NAME<=V",
         help="a bound on a Monte Carlo mean, repeatable: T>=0.07, cost<=3700, decay_rate<=-0.2, "
-        "cost_ratio<=1.5, tau_min>=..., tau_avg>=... (operators <=, >=, <, >)",
+        "cost_ratio<=1.5, tau_min>=..., tau_avg>=...; under --disturbance also l2_gain<=... (the empirical L2 gain "
+        "w -> xp) and ultimate_bound<=... (operators <=, >=, <, >)",
     )
     p.add_argument(
         "--pareto",
         default=None,
         metavar="A,B",
-        help="two figures, e.g. tau_avg,cost: the non-dominated designs (NSGA-II): --out FILE holds every one of them as a "
+        help="two figures, e.g. tau_avg,cost (or tau_avg,l2_gain under --disturbance): the non-dominated designs "
+        "(NSGA-II): --out FILE holds every one of them as a "
         "certified design document (jaxetc evaluate FILE#TRIAL reads one), with FILE_pareto.csv and .png",
     )
     p.add_argument(

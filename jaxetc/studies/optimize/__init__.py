@@ -59,7 +59,18 @@ from .constraints import Constraint, _feasible, parse_constraint, parse_pareto
 from .objective import _conditions_record, _environment_record, _evaluate
 from .result import OptimizeResult, _closest, _largest_T, _summary, front_document, pareto_csv, pareto_plot, study_plots
 from .runners import _open_study, _run_trials, _worker_env, run_on
-from .space import DYNAMIC_SPACE, FIGURES, LAM_RANGE, MAXIMIZABLE, RULES, SPACE, THETA_RANGE, _params_doc, candidate
+from .space import (
+    DYNAMIC_SPACE,
+    FIGURES,
+    LAM_RANGE,
+    MAXIMIZABLE,
+    RULES,
+    SIGNAL_FIGURES,
+    SPACE,
+    THETA_RANGE,
+    _params_doc,
+    candidate,
+)
 from .storage import (
     MAX_RETRIES,
     STUDY,
@@ -142,6 +153,25 @@ def _config(
             **extra,
         }
     )
+
+
+def _check_signal_figures(pareto: tuple, constraints: tuple, environment: dict | None) -> None:
+    """A front or a bound on a figure of a disturbance or noise needs one (refused before the study opens): the L2
+    gain needs a disturbance (noise alone brings no energy, l2_w = 0), the ultimate bound either."""
+    for what, names in (("--pareto", pareto), ("--constraint", tuple(c.name for c in constraints))):
+        for n in names:
+            if n not in SIGNAL_FIGURES:
+                continue
+            if environment is None:
+                raise InputError(
+                    f"{what}: {n} is a figure of a disturbance or noise, measured only under one: give --disturbance"
+                    + (" or --noise" if n != "l2_gain" else "")
+                )
+            if n == "l2_gain" and "disturbance" not in environment:
+                raise InputError(
+                    f"{what}: l2_gain is the gain from the disturbance, and there is none (noise alone brings no "
+                    "disturbance energy, l2_w = 0): give --disturbance"
+                )
 
 
 def optimize(
@@ -263,6 +293,7 @@ def optimize(
         delay=parse_delay(delay, "--delay"),
         environment=_environment_record(disturbance, noise, doc_env),
     )
+    _check_signal_figures(objective if pareto is not None else (), constraints, cfg.get("environment"))
     st = _open_study(url, study, cfg, force)
     rec = _recover(st)
     before = _n_counted(st)
@@ -393,7 +424,9 @@ def optimize(
                     "figures": fresh,
                     "constraints_met": {str(c): c.holds(fresh[c.name]) for c in constraints},
                 },
-                "paper_fresh": {k: {f: v["fresh"][f] for f in FIGURES} for k, v in paper.items() if "fresh" in v},
+                "paper_fresh": {
+                    k: {f: v["fresh"][f] for f in FIGURES if f in v["fresh"]} for k, v in paper.items() if "fresh" in v
+                },
                 "trials": counts,
                 "sampler": "TPE (optuna, seeded per trial)",
                 "space": cfg["space"],
@@ -453,8 +486,8 @@ def optimize(
                     "masp": d.masp,
                     "L": d.L,
                     "certified": bool(d.certified),
-                    **{k: f[k] for k in FIGURES if k != "T"},
-                    **{f"fresh_{k}": fr[k] for k in FIGURES if k != "T"},
+                    **{k: f[k] for k in FIGURES if k != "T" and k in f},
+                    **{f"fresh_{k}": fr[k] for k in FIGURES if k != "T" and k in fr},
                 }
             )
         rows.sort(key=lambda r: r[a])

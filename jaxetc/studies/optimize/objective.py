@@ -12,12 +12,12 @@ import numpy as np
 
 from ...errors import JaxetcError
 from .constraints import UNKNOWN_VIOLATION, parse_constraint
-from .space import _plant_from, _suggest, candidate
+from .space import SIGNAL_FIGURES, _plant_from, _suggest, candidate
 from .storage import _counted, _new_constraints, _optuna
 
 
 def _figures(design, res) -> dict:
-    return {
+    out = {
         "T": float(design.T),
         "tau_avg": float(res.tau_avg),
         "tau_min": float(res.tau_min),
@@ -25,6 +25,10 @@ def _figures(design, res) -> dict:
         "cost_ratio": float(res.summary("cost_ratio")["mean"]),
         "decay_rate": float(res.summary("decay_rate")["mean"]),
     }
+    for k in SIGNAL_FIGURES:  # under a disturbance or noise (a nominal study keeps its figures)
+        if k in res.figures:
+            out[k] = float(res.summary(k)["mean"])
+    return out
 
 
 def _environment_record(disturbance, noise, doc=None) -> dict | None:

@@ -16,7 +16,12 @@ FIGURES = {
     "cost": "minimize",
     "cost_ratio": "minimize",
     "decay_rate": "minimize",
+    # under a disturbance or noise only (sim.accumulators.Energy): the empirical L2 gain from w to xp and the ultimate
+    # bound, for a search of designs that hold a disturbance down
+    "l2_gain": "minimize",
+    "ultimate_bound": "minimize",
 }
+SIGNAL_FIGURES = ("l2_gain", "ultimate_bound")  # measured only under a disturbance (l2_gain) or a noise
 
 
 MAXIMIZABLE = ("tau_avg", "tau_min", "T")
