@@ -202,7 +202,7 @@ def test_small_optimize_on_a_cluster_equals_one_machine(client, tmp_path):
         tb = 2 * (20.0 / d.T) * (LOC_TOL + U * 20.0)  # any transmission time's (event_time_bound's last term)
         times = lambda v, tb=tb: 2 * tb  # noqa: E731 (tau_min, tau_avg: differences of two times, over counts >= 1)
         here = O.objective._evaluate(d, res.config, 0, 20, devices=1)
-        for k in O.FIGURES:
+        for k in (k for k in O.FIGURES if k in t.user_attrs["figures"]):  # a nominal study: no signal's figures
             want = t.user_attrs["figures"][k]
             assert abs(here[k] - want) <= tol.get(k, times)(want), k
 

@@ -604,6 +604,40 @@ def test_a_figure_of_a_signal_needs_its_signal_before_any_work(tmp_path):
     assert not db.exists()
 
 
+def test_a_resumed_studys_rows_with_and_without_the_signals_figures(tmp_path):
+    """A study under a signal resumed across the change that added its figures holds rows with and without them: the
+    front's CSV has every row's columns (empty where a row has none), the text tables a "—" (and for a NaN)."""
+    import csv
+
+    from jaxetc.cli.optimize import _row
+    from jaxetc.studies.optimize.result import pareto_csv
+
+    base = {"trial": 0, "T": 0.01, "tau_avg": 0.02, "tau_min": 0.01, "cost": 1.0, "cost_ratio": 1.1, "decay_rate": -1}
+    rows = [base, {**base, "trial": 1, "l2_gain": 0.5, "ultimate_bound": 2.0}]
+    pareto_csv(rows, tmp_path / "p.csv")
+    with open(tmp_path / "p.csv") as f:
+        got = list(csv.DictReader(f))
+    assert list(got[0]) == [*base, "l2_gain", "ultimate_bound"]
+    assert got[0]["l2_gain"] == "" and float(got[1]["l2_gain"]) == 0.5
+    assert _row("#0", base, True).split()[-2:] == ["—", "—"]
+    assert _row("#1", {**rows[1], "l2_gain": float("nan")}, True).split()[-2:] == ["—", "2"]
+    assert _row("#0", base) == _row("#0", base, False) and "—" not in _row("#0", base)
+
+
+@pytest.mark.slow
+def test_a_bound_on_a_gain_that_has_no_value_says_why(tmp_path, capsys):
+    """A disturbance that brings no energy within the horizon (a step after it): every L2 gain is NaN, no trial can
+    meet a bound on it, and the failure says so rather than only asking to relax the bound."""
+    from .helpers import cli
+
+    rc, out, err = cli(capsys, "optimize", "donkers2012", "--constraint", "l2_gain<=100", "--disturbance",
+                       "step:amp=1:at=5", "--trials", 2, "--samples", 16, "--horizon", 2, "--out",
+                       tmp_path / "o.json", "--quiet")  # fmt: skip
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "l2_gain is not a number: the disturbance brought no energy over the horizon" in err
+    assert err.strip().endswith("raise --trials")  # the whole message, not clipped
+
+
 def test_a_search_refuses_a_documents_bad_environment_before_any_work(tmp_path):
     """A document's `environment` is read and checked as `evaluate` reads it, before the study is opened."""
     doc = {

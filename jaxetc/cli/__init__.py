@@ -61,8 +61,10 @@ def build_parser():
 
 
 def _one_line(exc: BaseException) -> str:
+    # at most 1000 characters: room for optimize's account of a search that found nothing (its counts, its closest
+    # trial's figures, the study's address), not for a library's dump of an array
     text = str(exc).strip().splitlines()
-    return text[0][:500] if text else type(exc).__name__
+    return text[0][:1000] if text else type(exc).__name__
 
 
 class _Terminated(Exception):

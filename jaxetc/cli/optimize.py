@@ -9,6 +9,7 @@ non-dominated design as a certified design document; `FILE#TRIAL` names one for 
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from ..design.guarantee import guarantee
@@ -66,15 +67,16 @@ def _paths(a, storage=None):
 
 
 def _g(v, fmt=".4g"):
-    return "—" if v is None else format(v, fmt)
+    # None or NaN: not measured (an L2 gain without disturbance energy, a trial from before a figure was kept)
+    return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
 
 
-def _row(name, f):
+def _row(name, f, signal=False):
     return (
         f"  {name:<16} {_g(f['T']):>9} {_g(f['tau_avg']):>9} {_g(f['tau_min']):>9} {_g(f['cost']):>10} "
         f"{_g(f['cost_ratio']):>8} {_g(f['decay_rate'], '.3g'):>8}"
-        # under a disturbance or noise: its figures (studies.optimize.SIGNAL_FIGURES)
-        + "".join(f" {_g(f[k]):>9}" for k in ("l2_gain", "ultimate_bound") if k in f)
+        # under a disturbance or noise: its figures (studies.optimize.SIGNAL_FIGURES), "—" where a row has none
+        + ("".join(f" {_g(f.get(k)):>9}" for k in ("l2_gain", "ultimate_bound")) if signal else "")
     )
 
 
@@ -178,8 +180,9 @@ def cmd_optimize(a):
             "the nominal loop's"
         )
     print(f"  study {res.study!r} in {O.storage._public_url(res.storage)}")
+    signal = bool(res.config.get("environment"))  # the tables add the signal's figures
     hdr = f"  {'':<16} {'T':>9} {'tau_avg':>9} {'tau_min':>9} {'cost':>10} {'cost/cont':>8} {'decay':>8}" + (
-        f" {'l2_gain':>9} {'ult_bound':>9}" if "l2_gain" in (res.fresh or (res.pareto or [{}])[0]) else ""
+        f" {'l2_gain':>9} {'ult_bound':>9}" if signal else ""
     )
     if pareto is None:
         b, o = res.best, res.best.info["optimize"]
@@ -194,13 +197,13 @@ def cmd_optimize(a):
             f"  measured on fresh initial conditions ({fr['samples']}, seed {fr['seed']}), the paper's designs on the same:"
         )
         print(hdr)
-        print(_row("winner (fresh)", res.fresh))
-        print(_row("winner (search)", res.search))
+        print(_row("winner (fresh)", res.fresh, signal))
+        print(_row("winner (search)", res.search, signal))
         for k, v in res.paper.items():
             if "skipped" in v:
                 print(f"  {k}: not evaluated ({v['skipped']})")
                 continue
-            print(_row(k, v["fresh"]) + ("" if v["fresh_feasible"] else "  (constraints not met)"))
+            print(_row(k, v["fresh"], signal) + ("" if v["fresh_feasible"] else "  (constraints not met)"))
         unmet = [k for k, ok in fr["constraints_met"].items() if not ok]
         if unmet:
             print(
@@ -215,12 +218,12 @@ def cmd_optimize(a):
         print(f"  {len(res.pareto)} non-dominated certified designs meeting the constraints (search conditions):")
         print(hdr)
         for r in res.pareto:
-            print(_row(f"#{r['trial']}", r))
+            print(_row(f"#{r['trial']}", r, signal))
         for k, v in res.paper.items():
             if "skipped" in v:
                 print(f"  {k}: not evaluated ({v['skipped']})")
                 continue
-            print(_row(k, v["search"]) + ("" if v["feasible"] else "  (constraints not met)"))
+            print(_row(k, v["search"], signal) + ("" if v["feasible"] else "  (constraints not met)"))
     for n in notes:
         print(f"  note: {n}")
     print("  written: " + ", ".join(str(p) for p in written))

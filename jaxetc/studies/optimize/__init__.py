@@ -379,11 +379,19 @@ def optimize(
         if tmax is not None:
             msg += f"; the largest certified T of any candidate's trigger family is {tmax:.4g} s"
         if cl is not None:
+            # T and the figures the search is about (the others would push the message past a line's room)
+            named = dict.fromkeys(("T", *objective, *(c.name for c in constraints)))
+            figs = {k: v for k, v in cl["figures"].items() if k in FIGURES and k in named}
             msg += (
                 f"; closest: trial #{cl['trial']}, "
-                + ", ".join(f"{k} = {v:.4g}" for k, v in cl["figures"].items() if k in FIGURES)
+                + ", ".join(f"{k} = {v:.4g}" for k, v in figs.items())
                 + (f", unmet {', '.join(cl['unmet'])}" if cl["unmet"] else "")
                 + ("" if cl["simulated"] else f" (not simulated: {cl.get('reason') or 'no figures'})")
+                + (
+                    " (l2_gain is not a number: the disturbance brought no energy over the horizon, l2_w = 0)"
+                    if isinstance(figs.get("l2_gain"), float) and math.isnan(figs["l2_gain"])
+                    else ""
+                )
             )
         msg += f"); the study is kept in {_public_url(url)} (study {study!r}): relax --constraint or raise --trials"
         err = InputError(msg)

@@ -151,9 +151,10 @@ def pareto_csv(rows, path) -> None:
 
     from ...outputs import write_text
 
-    cols = list(rows[0].keys()) if rows else ["trial"]
+    # every row's columns, in their first order: a resumed study may hold trials from before a figure was measured
+    cols = list(dict.fromkeys(k for r in rows for k in r)) if rows else ["trial"]
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n", restval="")
     w.writeheader()
     for r in rows:
         w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
