@@ -7,7 +7,13 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-__all__ = ["Rule", "Memory"]
+__all__ = ["Rule", "Memory", "param_name"]
+
+
+def param_name(where: str, key: str) -> str:
+    """A rule's parameter as its messages name it: `trigger.lam` in a document, `--mode dynamic:lam` on the command
+    line (`where` ends with the rule's `kind:` there)."""
+    return where + key if where.endswith(":") else f"{where}.{key}"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import checks
 from ..errors import InputError
-from .base import Rule
+from .base import Rule, param_name
 
 __all__ = ["Decentralized"]
 
@@ -20,7 +20,7 @@ def _json_pair(trigger: dict, k: str, where: str) -> list[float]:
     v = trigger.get(k)
     if v is None:
         return [1e-3, 1e-3]
-    name = where + k if where.endswith(":") else f"{where}.{k}"  # `--mode decentralized:sigma`, `trigger.sigma`
+    name = param_name(where, k)
     items = v if isinstance(v, list) else [v]
     if not items or any(isinstance(x, bool) or not isinstance(x, int | float) for x in items):
         raise InputError(f"{name}: expected one or two numbers >= 0 (y node, u node), got {v!r}")

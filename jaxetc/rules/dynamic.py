@@ -35,22 +35,17 @@ import dataclasses
 
 from .. import checks
 from ..errors import InputError
-from .base import Memory
+from .base import Memory, param_name
 from .rule14 import Rule14, rule14_form
 
 __all__ = ["Dynamic"]
-
-
-def _name(where: str, key: str) -> str:
-    """`trigger.lam` in a document, `--mode dynamic:lam` on the command line."""
-    return where + key if where.endswith(":") else f"{where}.{key}"
 
 
 def _param(trigger, options, key, where):
     v = options.get(key, trigger.get(key))
     if v is None:
         return None
-    return checks.finite_number(v, _name(where, key))
+    return checks.finite_number(v, param_name(where, key))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,18 +69,18 @@ class Dynamic(Rule14):
             if v is None:
                 if key in ("lam", "theta"):
                     raise InputError(
-                        f"{_name(where, key)}: missing (the dynamic rule needs lam > 0 and theta >= 0, e.g. "
+                        f"{param_name(where, key)}: missing (the dynamic rule needs lam > 0 and theta >= 0, e.g. "
                         "dynamic:lam=0.1:theta=1)"
                     )
                 v = 0.0
             vals[key] = v
         if not vals["lam"] > 0:
-            raise InputError(f"{_name(where, 'lam')}: expected a positive rate (1/s), got {vals['lam']:g}")
+            raise InputError(f"{param_name(where, 'lam')}: expected a positive rate (1/s), got {vals['lam']:g}")
         if not vals["theta"] >= 0:
-            raise InputError(f"{_name(where, 'theta')}: expected a number >= 0, got {vals['theta']:g}")
+            raise InputError(f"{param_name(where, 'theta')}: expected a number >= 0, got {vals['theta']:g}")
         if not vals["eta0"] >= 0:
             raise InputError(
-                f"{_name(where, 'eta0')}: expected a number >= 0 (eta starts non-negative), got {vals['eta0']:g}"
+                f"{param_name(where, 'eta0')}: expected a number >= 0 (eta starts non-negative), got {vals['eta0']:g}"
             )
         return cls(**vals)
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from .. import checks
 from ..errors import InputError
-from .base import Memory, Rule
+from .base import Memory, Rule, param_name
 from .rule14 import H_PER_T
 
 __all__ = ["Tabuada", "relative_form"]
@@ -42,10 +42,6 @@ def relative_form(sigma: float, nx: int, nz: int) -> np.ndarray:
     Q[:nx, :nx] = -(sigma**2) * np.eye(nx)
     Q[nx:, nx:] = np.eye(nz - nx)
     return Q
-
-
-def _name(where: str, key: str) -> str:
-    return where + key if where.endswith(":") else f"{where}.{key}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,50 +63,52 @@ class Tabuada(Rule):
     def from_trigger(cls, trigger, where, options):
         if trigger.get("sigma") is None:
             raise InputError(
-                f"{_name(where, 'sigma')}: missing (Tabuada's rule needs sigma > 0, e.g. tabuada:sigma=0.3)"
+                f"{param_name(where, 'sigma')}: missing (Tabuada's rule needs sigma > 0, e.g. tabuada:sigma=0.3)"
             )
-        sigma = checks.positive_number(trigger["sigma"], _name(where, "sigma"))
+        sigma = checks.positive_number(trigger["sigma"], param_name(where, "sigma"))
         if not (sigma * sigma > 0 and math.isfinite(sigma * sigma)):
             raise InputError(
-                f"{_name(where, 'sigma')}: sigma^2 = {sigma * sigma:g} is not a positive float64, got {sigma:g}"
+                f"{param_name(where, 'sigma')}: sigma^2 = {sigma * sigma:g} is not a positive float64, got {sigma:g}"
             )
         period = None
         if trigger.get("h") is not None:
-            period = checks.positive_number(options.get("h", trigger["h"]), _name(where, "h"), unit=" (seconds)")
+            period = checks.positive_number(options.get("h", trigger["h"]), param_name(where, "h"), unit=" (seconds)")
         kmax = 0
         if trigger.get("kmax") is not None:
-            kmax = checks.nonneg_int(trigger["kmax"], _name(where, "kmax"))
+            kmax = checks.nonneg_int(trigger["kmax"], param_name(where, "kmax"))
             if kmax and period is None:
                 raise InputError(
-                    f"{_name(where, 'kmax')}: needs a sampling period h (a sample is forced kmax h after the last)"
+                    f"{param_name(where, 'kmax')}: needs a sampling period h (a sample is forced kmax h after the last)"
                 )
         T = trigger.get("T")
-        has_dwell = T is not None and checks.nonneg_number(T, _name(where, "T")) > 0
+        has_dwell = T is not None and checks.nonneg_number(T, param_name(where, "T")) > 0
         if has_dwell and period is not None:
             raise InputError(f"{where.rstrip(':')}: give a dwell time T or a sampling period h, not both")
         lam = trigger.get("lam")
         theta = trigger.get("theta")
         eta0 = trigger.get("eta0")
         if lam is None and (theta is not None or eta0 is not None):
-            raise InputError(f"{_name(where, 'lam')}: missing (Girard's dynamic rule needs lam > 0 with theta)")
+            raise InputError(f"{param_name(where, 'lam')}: missing (Girard's dynamic rule needs lam > 0 with theta)")
         if lam is not None:
-            lam = checks.finite_number(lam, _name(where, "lam"))
+            lam = checks.finite_number(lam, param_name(where, "lam"))
             if not lam > 0:
-                raise InputError(f"{_name(where, 'lam')}: expected a positive rate (1/s), got {lam:g}")
+                raise InputError(f"{param_name(where, 'lam')}: expected a positive rate (1/s), got {lam:g}")
             if theta is None:
-                raise InputError(f"{_name(where, 'theta')}: missing (Girard's dynamic rule needs theta >= 0 with lam)")
-            theta = checks.finite_number(theta, _name(where, "theta"))
+                raise InputError(
+                    f"{param_name(where, 'theta')}: missing (Girard's dynamic rule needs theta >= 0 with lam)"
+                )
+            theta = checks.finite_number(theta, param_name(where, "theta"))
             if not theta >= 0:
-                raise InputError(f"{_name(where, 'theta')}: expected a number >= 0, got {theta:g}")
+                raise InputError(f"{param_name(where, 'theta')}: expected a number >= 0, got {theta:g}")
             if theta == 0 and not has_dwell:
                 raise InputError(
-                    f"{_name(where, 'theta')}: expected a number > 0 without a dwell time (with theta = 0 the rule "
+                    f"{param_name(where, 'theta')}: expected a number > 0 without a dwell time (with theta = 0 the rule "
                     "transmits whenever eta = 0, at once after a transmission)"
                 )
-            eta0 = checks.finite_number(0.0 if eta0 is None else eta0, _name(where, "eta0"))
+            eta0 = checks.finite_number(0.0 if eta0 is None else eta0, param_name(where, "eta0"))
             if not eta0 >= 0:
                 raise InputError(
-                    f"{_name(where, 'eta0')}: expected a number >= 0 (eta starts non-negative), got {eta0:g}"
+                    f"{param_name(where, 'eta0')}: expected a number >= 0 (eta starts non-negative), got {eta0:g}"
                 )
             if period is not None:
                 raise InputError(
