@@ -236,6 +236,15 @@ class Environment:
     def to_dict(self) -> dict:
         return {k: str(s) for k, s in (("disturbance", self.disturbance), ("noise", self.noise)) if s is not None}
 
+    def random_holds(self) -> dict:
+        """`{"disturbance" or "noise": hold}` of the signals with a held random term (gauss, uniform): a piece of the
+        simulator ends at each boundary of their hold intervals."""
+        return {
+            k: float(s.held.get("hold"))
+            for k, s in (("disturbance", self.disturbance), ("noise", self.noise))
+            if s is not None and s.held is not None and s.held.random
+        }
+
 
 def parse_environment(
     disturbance=None, noise=None, doc=None, explicit: bool = False, where: str = "environment"

@@ -145,17 +145,12 @@ def default_max_steps(system: HybridSystem, horizon: float) -> int:
     unless it waits for the slow path's buffer. Refused beyond `checks.MAX_STEPS`."""
     est = system.steps_for(horizon)
     if not (math.isfinite(est) and est <= checks.MAX_STEPS):
-        held = []  # a held random signal whose hold is the shortest time scale: a piece ends at each of its boundaries
-        for opt, sig in (
-            () if system.env is None else (("--disturbance", system.env.disturbance), ("--noise", system.env.noise))
-        ):
-            t = None if sig is None else sig.held
-            if t is not None and t.random:
-                held.append((float(t.get("hold")), opt))
-        if held and min(held)[0] <= min(system.h, system.T if system.rule.uses_dwell else math.inf):
-            hold, opt = min(held)
+        # a held random signal whose hold is the shortest time scale: a piece ends at each of its boundaries
+        held = sorted((v, k) for k, v in system.env.random_holds().items()) if system.env is not None else []
+        if held and held[0][0] <= min(system.h, system.T if system.rule.uses_dwell else math.inf):
+            hold, name = held[0]
             raise InputError(
-                f"{opt}: a hold of {hold:.3g} s ends a piece of the simulator every {hold:.3g} s, about {est:,.0f} "
+                f"--{name}: a hold of {hold:.3g} s ends a piece of the simulator every {hold:.3g} s, about {est:,.0f} "
                 f"pieces per condition over {horizon:g} s; at most {checks.MAX_STEPS:,.0f} are allowed (a longer hold or "
                 "a shorter horizon)"
             )

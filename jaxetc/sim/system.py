@@ -308,11 +308,7 @@ class HybridSystem:
                     f"--disturbance/--noise: a signal's rate ({rate:.3g} rad/s: a sine's 2 pi freq, a low-pass's "
                     f"2 pi cut-off) is beyond what the simulator follows (at most {MAX_SIGNAL_RATE:.0e} rad/s)"
                 )
-            holds = [
-                float(sig.held.get("hold"))
-                for sig in (env.disturbance, env.noise)
-                if sig is not None and sig.held is not None and sig.held.random
-            ]
+            holds = list(env.random_holds().values())
             if holds and not user_h and not scheme.sampled:
                 # a piece ends at every boundary of a held value anyway: a step no longer than the shortest hold
                 # (and a hair longer, so that t + h never ends a piece just short of a boundary) costs no piece
